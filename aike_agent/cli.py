@@ -1,0 +1,46 @@
+"""The ``aike`` command: offline exploration, benchmarks, the Pioneer tools, fleet agents."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from aike_agent.errors import UsageError
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that exits 2 with one line (no usage dump) on a bad argument."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The parser with every subcommand registered by its own module."""
+    from aike_agent import explore_cli
+    from aike_agent.robot import pioneer_cli
+
+    parser = _Parser(prog="aike", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    explore_cli.register(sub)
+    pioneer_cli.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point: parse, dispatch, and turn a usage error into one line and exit 2."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except UsageError as exc:
+        print(f"aike: error: {exc}", file=sys.stderr)  # noqa: T201 - CLI output
+        return 2
+    except KeyboardInterrupt:
+        print("aike: interrupted", file=sys.stderr)  # noqa: T201 - CLI output
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
