@@ -1,0 +1,10 @@
+image: gateway.pgm
+mode: trinary
+resolution: 0.05
+origin: [-0.5, -0.5, 0.0]
+negate: 0
+occupied_thresh: 0.65
+free_thresh: 0.196
+start: [1.0, 1.0]
+doors:
+- [2.9, 3.6, 0.9, true]
