@@ -69,6 +69,15 @@ class FloorPlan:
         self.doors.append(door)
         return door
 
+    def door_rect(self, x0: float, y0: float, x1: float, y1: float) -> Doorway:
+        """A doorway given as the free rectangle cut through a wall; its long side opens."""
+        rect = _ordered(x0, y0, x1, y1)
+        dx, dy = rect[2] - rect[0], rect[3] - rect[1]
+        door = Doorway((rect[0] + rect[2]) / 2, (rect[1] + rect[3]) / 2, max(dx, dy), dx >= dy)
+        self.door_rects.append(rect)
+        self.doors.append(door)
+        return door
+
     def bounds(self) -> Rect:
         """The drawn area: free space grown by the wall and the margin."""
         if not self.free_rects:

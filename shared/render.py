@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
-from shared.grid import FREE, OCCUPIED, OccupancyGrid
+from shared.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 from shared.world import World
 
 RGB = tuple[int, int, int]
@@ -118,7 +118,9 @@ def render_map_png(
     """
     scale = max(1, int(scale))
     rows, cols = grid.rows, grid.cols
-    labels = ["wall", "free", "unknown"]
+    labels = ["wall", "free"]
+    if (grid.data == UNKNOWN).any():
+        labels.append("unknown")
     path = None if path_xy is None else np.asarray(path_xy, dtype=np.float64).reshape(-1, 2)
     gates = [_gateway_fields(g) for g in gateways]
     if path is not None and len(path):
