@@ -1,0 +1,74 @@
+"""``create_app(settings)``: the PIKE server as a FastAPI app (built on call, not at import)."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, Response
+
+from pike_server import __version__, db
+from pike_server.deps import PikeDep
+from pike_server.domain import Clock
+from pike_server.errors import BodyLimitMiddleware, install_error_handlers
+from pike_server.hub import Hub
+from pike_server.metrics import Metrics, MetricsMiddleware
+from pike_server.routes import router
+from pike_server.schemas import Health
+from pike_server.services import Pike
+from pike_server.settings import Settings, resolve_keys
+from pike_server.ws import ws_router
+from shared.errors import ServerUnavailable
+
+log = logging.getLogger(__name__)
+
+
+def healthz(pike: PikeDep) -> Health:
+    """Liveness and database reachability (no key needed)."""
+    try:
+        pike.check_database()
+    except Exception as exc:
+        raise ServerUnavailable(f"database unreachable: {type(exc).__name__}") from None
+    return Health(status="ok", database=pike.engine.dialect.name, version=__version__)
+
+
+def metrics(pike: PikeDep) -> Response:
+    """Prometheus text exposition."""
+    return Response(pike.metrics.render(), media_type="text/plain; version=0.0.4")
+
+
+def create_app(settings: Settings | None = None, *, clock: Clock = time.time) -> FastAPI:
+    """The app for ``settings`` (default: from ``PIKE_*``); migrates the schema first."""
+    settings = settings or Settings()
+    operator_key, fleet_key = resolve_keys(settings)
+    engine = db.make_engine(settings.effective_database_url)
+    if settings.apply_migrations:
+        db.upgrade(engine)
+    log.info("PIKE %s settings: %s", __version__, settings.masked())
+    met = Metrics()
+    pike = Pike(settings, engine, clock, Hub(), met, operator_key, fleet_key)
+
+    @asynccontextmanager
+    async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        yield
+        engine.dispose()
+
+    app = FastAPI(
+        title="PIKE",
+        version=__version__,
+        description="Coordinates AIKE agents: map library, refinement tokens, gateways, commands.",
+        lifespan=lifespan,
+    )
+    app.state.pike = pike
+    app.state.settings = settings
+    install_error_handlers(app)
+    app.include_router(router)
+    app.include_router(ws_router)
+    app.add_api_route("/healthz", healthz, methods=["GET"], tags=["meta"])
+    app.add_api_route("/metrics", metrics, methods=["GET"], tags=["meta"],
+                      response_class=Response)
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    app.add_middleware(MetricsMiddleware, metrics=met)
+    return app

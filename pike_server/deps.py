@@ -1,0 +1,78 @@
+"""Request dependencies as module-level ``Annotated`` aliases: who is asking, and may they."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends, Path, Request
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from pike_server.schemas import MAX_ID
+from pike_server.services import Caller, Pike
+from shared.errors import Forbidden, NotAuthorized
+
+_bearer = HTTPBearer(auto_error=False, description="operator key, fleet key or agent token")
+
+
+def get_pike(request: Request) -> Pike:
+    """The app's service layer."""
+    pike: Pike = request.app.state.pike
+    return pike
+
+
+PikeDep = Annotated[Pike, Depends(get_pike)]
+
+
+def get_caller(
+    pike: PikeDep,
+    cred: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+) -> Caller:
+    """401 unless the bearer is the operator key, the fleet key or an agent's token."""
+    if cred is None or not cred.credentials:
+        raise NotAuthorized("send Authorization: Bearer <key or token>")
+    return pike.authenticate(cred.credentials)
+
+
+CallerDep = Annotated[Caller, Depends(get_caller)]
+
+
+def require_operator(caller: CallerDep) -> Caller:
+    if not caller.is_operator:
+        raise Forbidden("this route is for the operator key")
+    return caller
+
+
+def require_fleet(caller: CallerDep) -> Caller:
+    if caller.role != "fleet":
+        raise Forbidden("agents are registered with the fleet key")
+    return caller
+
+
+def require_agent(caller: CallerDep) -> Caller:
+    if caller.role != "agent":
+        raise Forbidden("this route is for an agent's own token")
+    return caller
+
+
+def require_agent_or_operator(caller: CallerDep) -> Caller:
+    if caller.role not in ("agent", "operator"):
+        raise Forbidden("this route is for agents and the operator")
+    return caller
+
+
+OperatorDep = Annotated[Caller, Depends(require_operator)]
+FleetDep = Annotated[Caller, Depends(require_fleet)]
+AgentDep = Annotated[Caller, Depends(require_agent)]
+ReaderDep = Annotated[Caller, Depends(require_agent_or_operator)]
+
+AgentId = Annotated[int, Path(ge=1, le=MAX_ID, description="agent id")]
+PlaceId = Annotated[int, Path(ge=1, le=MAX_ID, description="place id")]
+GatewayId = Annotated[int, Path(ge=1, le=MAX_ID, description="gateway id")]
+Version = Annotated[int, Path(ge=1, le=MAX_ID, description="map version")]
+
+
+def require_self(caller: Caller, agent_id: int) -> int:
+    """An agent acts only as itself."""
+    if caller.agent_id != agent_id:
+        raise Forbidden("an agent acts only as itself")
+    return agent_id

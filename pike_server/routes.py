@@ -1,0 +1,236 @@
+"""The HTTP routes under ``/api/v1``: parse, check the caller, call one service, answer."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Query, Response, status
+
+from pike_server import render
+from pike_server.deps import (
+    AgentDep,
+    AgentId,
+    FleetDep,
+    GatewayId,
+    OperatorDep,
+    PikeDep,
+    PlaceId,
+    ReaderDep,
+    Version,
+    require_self,
+)
+from pike_server.schemas import (
+    MAX_ID,
+    AgentCreate,
+    AgentPublic,
+    AgentRegistered,
+    AgentStateIn,
+    CommandIn,
+    CommandPublic,
+    CommandsPublic,
+    ErrorPublic,
+    GatewayCreate,
+    GatewayPublic,
+    GridIn,
+    LeaseGrant,
+    LeasePublic,
+    MapCreated,
+    MapInfo,
+    MapPublic,
+    PlaceCreate,
+    PlacePublic,
+)
+
+_ERRORS: dict[int | str, dict[str, Any]] = {
+    code: {"model": ErrorPublic} for code in (401, 403, 404, 409, 413, 422)
+}
+
+router = APIRouter(prefix="/api/v1", responses=_ERRORS)
+
+
+# --- agents -----------------------------------------------------------------------------------
+@router.post("/agents", status_code=status.HTTP_201_CREATED, tags=["agents"])
+def register_agent(body: AgentCreate, pike: PikeDep, _fleet: FleetDep) -> AgentRegistered:
+    """Register an agent (fleet key); the answer carries its token, shown only this once."""
+    return pike.register_agent(body.name)
+
+
+@router.get("/agents", tags=["agents"])
+def list_agents(pike: PikeDep, _op: OperatorDep) -> list[AgentPublic]:
+    """Every agent with its mode, pose, commanded state and liveness (operator)."""
+    return pike.list_agents()
+
+
+@router.get("/agents/{agent_id}", tags=["agents"])
+def get_agent(agent_id: AgentId, pike: PikeDep, caller: ReaderDep) -> AgentPublic:
+    """One agent (operator, or the agent itself)."""
+    if not caller.is_operator:
+        require_self(caller, agent_id)
+    return pike.get_agent(agent_id)
+
+
+@router.put("/agents/{agent_id}/state", tags=["agents"])
+def put_state(agent_id: AgentId, body: AgentStateIn, pike: PikeDep, caller: AgentDep
+              ) -> AgentPublic:
+    """The agent reports its mode, place and pose (only about itself)."""
+    require_self(caller, agent_id)
+    return pike.put_state(agent_id, body)
+
+
+@router.post("/agents/{agent_id}/commands", status_code=status.HTTP_202_ACCEPTED,
+             tags=["commands"])
+def command_agent(agent_id: AgentId, body: CommandIn, pike: PikeDep, _op: OperatorDep
+                  ) -> CommandPublic:
+    """Pause, resume or halt one agent (operator); repeating a command changes nothing."""
+    return pike.command(agent_id, body.command)
+
+
+@router.post("/commands", status_code=status.HTTP_202_ACCEPTED, tags=["commands"])
+def command_all(body: CommandIn, pike: PikeDep, _op: OperatorDep) -> CommandsPublic:
+    """Pause, resume or halt every agent (operator)."""
+    return pike.command_all(body.command)
+
+
+# --- places and maps ----------------------------------------------------------------------------
+@router.post("/places", status_code=status.HTTP_201_CREATED, tags=["places"])
+def create_place(body: PlaceCreate, pike: PikeDep, caller: ReaderDep) -> PlacePublic:
+    """Add a place (a room or hallway) to the map library."""
+    return pike.create_place(caller, body)
+
+
+@router.get("/places", tags=["places"])
+def list_places(pike: PikeDep, _caller: ReaderDep) -> list[PlacePublic]:
+    """Every place with its newest map version and its refinement token."""
+    return pike.list_places()
+
+
+@router.get("/places/{place_id}", tags=["places"])
+def get_place(place_id: PlaceId, pike: PikeDep, _caller: ReaderDep) -> PlacePublic:
+    """One place."""
+    return pike.get_place(place_id)
+
+
+@router.post("/places/{place_id}/lease", status_code=status.HTTP_201_CREATED, tags=["leases"])
+def acquire_lease(place_id: PlaceId, pike: PikeDep, caller: AgentDep) -> LeaseGrant:
+    """Take the place's refinement token; 409 place_leased with the holder when taken."""
+    assert caller.agent_id is not None
+    return pike.acquire("place", place_id, caller.agent_id)
+
+
+@router.put("/places/{place_id}/lease", tags=["leases"])
+def renew_lease(place_id: PlaceId, pike: PikeDep, caller: AgentDep) -> LeaseGrant:
+    """Renew the caller's token for another TTL; 409 lease_expired once it lapsed."""
+    assert caller.agent_id is not None
+    return pike.renew("place", place_id, caller.agent_id)
+
+
+@router.delete("/places/{place_id}/lease", status_code=status.HTTP_204_NO_CONTENT,
+               tags=["leases"])
+def release_lease(place_id: PlaceId, pike: PikeDep, caller: AgentDep) -> Response:
+    """Give the token back; a release by a former holder is ignored."""
+    assert caller.agent_id is not None
+    pike.release("place", place_id, caller.agent_id)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.post("/places/{place_id}/maps", status_code=status.HTTP_201_CREATED, tags=["maps"])
+def post_map(place_id: PlaceId, body: GridIn, pike: PikeDep, caller: AgentDep) -> MapCreated:
+    """Append a map version; only with the current token holder's fencing number."""
+    assert caller.agent_id is not None
+    return pike.post_map(place_id, caller.agent_id, body)
+
+
+@router.get("/places/{place_id}/maps", tags=["maps"])
+def list_maps(place_id: PlaceId, pike: PikeDep, _caller: ReaderDep) -> list[MapInfo]:
+    """The place's map history, oldest first (without cells)."""
+    return pike.list_maps(place_id)
+
+
+@router.get("/places/{place_id}/maps/latest", tags=["maps"])
+def latest_map(place_id: PlaceId, pike: PikeDep, caller: ReaderDep) -> MapPublic:
+    """The newest version, as posted; an agent fetching it hears of newer ones."""
+    return pike.get_map(place_id, None, caller.agent_id)[0]
+
+
+@router.get("/places/{place_id}/maps/latest.pgm", tags=["maps"],
+            response_class=Response, responses={200: {"content": {"image/x-portable-graymap": {}}}})
+def latest_pgm(place_id: PlaceId, pike: PikeDep, caller: ReaderDep) -> Response:
+    """The newest version as a ROS map_server PGM (trinary)."""
+    grid = pike.get_map(place_id, None, caller.agent_id)[1]
+    return Response(render.to_pgm(grid), media_type="image/x-portable-graymap")
+
+
+@router.get("/places/{place_id}/maps/latest.yaml", tags=["maps"],
+            response_class=Response, responses={200: {"content": {"application/yaml": {}}}})
+def latest_yaml(place_id: PlaceId, pike: PikeDep, caller: ReaderDep) -> Response:
+    """The map_server YAML for ``latest.pgm``."""
+    grid = pike.get_map(place_id, None, caller.agent_id)[1]
+    return Response(render.to_yaml(grid, "latest.pgm"), media_type="application/yaml")
+
+
+@router.get("/places/{place_id}/maps/latest.png", tags=["maps"],
+            response_class=Response, responses={200: {"content": {"image/png": {}}}})
+def latest_png(place_id: PlaceId, pike: PikeDep, caller: ReaderDep) -> Response:
+    """The newest version as a PNG."""
+    grid = pike.get_map(place_id, None, caller.agent_id)[1]
+    return Response(render.to_png(grid), media_type="image/png")
+
+
+@router.get("/places/{place_id}/maps/{version}", tags=["maps"])
+def get_map(place_id: PlaceId, version: Version, pike: PikeDep, caller: ReaderDep) -> MapPublic:
+    """One version, as posted."""
+    return pike.get_map(place_id, version, caller.agent_id)[0]
+
+
+# --- gateways -------------------------------------------------------------------------------------
+@router.post("/gateways", status_code=status.HTTP_201_CREATED, tags=["gateways"])
+def create_gateway(body: GatewayCreate, pike: PikeDep, caller: ReaderDep) -> GatewayPublic:
+    """Add a doorway joining place_a to place_b (pose in place_a's frame)."""
+    return pike.create_gateway(caller, body)
+
+
+@router.get("/gateways", tags=["gateways"])
+def list_gateways(
+    pike: PikeDep,
+    _caller: ReaderDep,
+    place_id: Annotated[int | None, Query(ge=1, le=MAX_ID)] = None,
+) -> list[GatewayPublic]:
+    """Every gateway (or those of one place) with its reservation."""
+    return pike.list_gateways(place_id)
+
+
+@router.post("/gateways/{gateway_id}/reservation", status_code=status.HTTP_201_CREATED,
+             tags=["gateways"])
+def reserve_gateway(gateway_id: GatewayId, pike: PikeDep, caller: AgentDep) -> LeaseGrant:
+    """Reserve the doorway before passing it; 409 gateway_reserved with the holder."""
+    assert caller.agent_id is not None
+    return pike.acquire("gateway", gateway_id, caller.agent_id)
+
+
+@router.put("/gateways/{gateway_id}/reservation", tags=["gateways"])
+def renew_reservation(gateway_id: GatewayId, pike: PikeDep, caller: AgentDep) -> LeaseGrant:
+    """Renew the caller's reservation."""
+    assert caller.agent_id is not None
+    return pike.renew("gateway", gateway_id, caller.agent_id)
+
+
+@router.delete("/gateways/{gateway_id}/reservation", status_code=status.HTTP_204_NO_CONTENT,
+               tags=["gateways"])
+def release_reservation(gateway_id: GatewayId, pike: PikeDep, caller: AgentDep) -> Response:
+    """Free the doorway; a release by a former holder is ignored."""
+    assert caller.agent_id is not None
+    pike.release("gateway", gateway_id, caller.agent_id)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+# --- leases (operator view) --------------------------------------------------------------------
+@router.get("/leases", tags=["leases"])
+def list_leases(pike: PikeDep, caller: ReaderDep) -> list[LeasePublic]:
+    """Live leases and reservations: all for the operator, its own for an agent."""
+    return pike.list_leases(None if caller.is_operator else caller.agent_id)
+
+
+@router.get("/noop", tags=["meta"], include_in_schema=False)
+def noop() -> dict[str, bool]:
+    """A bare endpoint, the benchmark's yardstick."""
+    return {"ok": True}

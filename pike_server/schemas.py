@@ -1,0 +1,216 @@
+"""Request and answer models, split by role: ``*Create``/``*In`` in, ``*Public`` out.
+
+Every input model forbids unknown fields (a client never sets ``fencing``, ``holder`` or
+``role``), bounds every string, number and list, and refuses NaN and infinities.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints
+
+MAX_INT = 2**53 - 1
+MAX_ID = 2**31 - 1
+MAX_COORD_M = 1e6
+MAX_SIDE = 4000
+MAX_DATA_CHARS = 4 * ((MAX_SIDE * MAX_SIDE + 2) // 3)
+
+Name = Annotated[
+    str,
+    StringConstraints(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.:\-]*$"),
+]
+Flag = Annotated[
+    str, StringConstraints(min_length=1, max_length=40, pattern=r"^[A-Za-z0-9_.:\-]+$")
+]
+ShortText = Annotated[str, StringConstraints(max_length=200)]
+Scalar = ShortText | int | float | bool | None
+Id = Annotated[int, Field(ge=1, le=MAX_ID)]
+Coord = Annotated[float, Field(ge=-MAX_COORD_M, le=MAX_COORD_M)]
+Angle = Annotated[float, Field(ge=-1000.0, le=1000.0)]
+Mode = Literal["exploring", "navigating", "refining", "idle"]
+Shown = Literal["running", "paused", "halted", "lost"]
+
+
+class In(BaseModel):
+    """Base of every input model."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class Out(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+
+# --- agents ---------------------------------------------------------------------------------
+class AgentCreate(In):
+    name: Name
+
+
+class AgentRegistered(Out):
+    id: int
+    name: str
+    token: str
+
+
+class AgentStateIn(In):
+    mode: Mode
+    place_id: Id | None = None
+    x: Coord | None = None
+    y: Coord | None = None
+    theta: Angle | None = None
+    battery: Annotated[float, Field(ge=0.0, le=100.0)] | None = None
+    status: Annotated[dict[Annotated[str, StringConstraints(max_length=40)], Scalar], Field(
+        max_length=32
+    )] | None = None
+
+
+class AgentPublic(Out):
+    id: int
+    name: str
+    mode: str
+    state: Shown
+    commanded: Literal["running", "paused", "halted"]
+    command_version: int
+    place_id: int | None
+    x: float | None
+    y: float | None
+    theta: float | None
+    battery: float | None
+    status: dict[str, Any] | None
+    last_seen: datetime | None
+
+
+class CommandIn(In):
+    command: Literal["pause", "resume", "halt"]
+
+
+class CommandPublic(Out):
+    agent_id: int
+    name: str
+    command: str
+    state: str
+    command_version: int
+    changed: bool
+
+
+class CommandsPublic(Out):
+    command: str
+    agents: list[CommandPublic]
+
+
+# --- places and maps -------------------------------------------------------------------------
+class Gps(In):
+    lat: Annotated[float, Field(ge=-90.0, le=90.0)]
+    lon: Annotated[float, Field(ge=-180.0, le=180.0)]
+
+
+class GpsPublic(Out):
+    lat: float
+    lon: float
+
+
+class PlaceCreate(In):
+    name: Name
+    gps: Gps | None = None
+    flags: Annotated[list[Flag], Field(max_length=16)] = []
+    features: Annotated[
+        dict[Annotated[str, StringConstraints(max_length=40)], Scalar], Field(max_length=64)
+    ] = {}
+
+
+class LeasePublic(Out):
+    kind: Literal["place", "gateway"]
+    resource_id: int
+    holder: int | None
+    holder_name: str | None
+    fencing: int
+    expires_at: datetime | None
+
+
+class PlacePublic(Out):
+    id: int
+    name: str
+    gps: GpsPublic | None
+    flags: list[str]
+    features: dict[str, Any]
+    latest_version: int | None
+    lease: LeasePublic | None
+    created_at: datetime
+
+
+class GridIn(In):
+    """A grid on the wire (nav_msgs/OccupancyGrid) plus the writer's fencing number."""
+
+    resolution: Annotated[float, Field(ge=0.005, le=10.0)]
+    origin: Annotated[list[Coord], Field(min_length=3, max_length=3)]
+    width: Annotated[int, Field(ge=1, le=MAX_SIDE)]
+    height: Annotated[int, Field(ge=1, le=MAX_SIDE)]
+    data: Annotated[str, StringConstraints(min_length=4, max_length=MAX_DATA_CHARS)]
+    fencing: Annotated[int, Field(ge=0, le=MAX_INT)]
+
+
+class MapCreated(Out):
+    place_id: int
+    version: int
+
+
+class MapInfo(Out):
+    place_id: int
+    version: int
+    resolution: float
+    origin: list[float]
+    width: int
+    height: int
+    author: str | None
+    author_id: int | None
+    fencing: int
+    created_at: datetime
+
+
+class MapPublic(MapInfo):
+    data: str
+
+
+# --- gateways ---------------------------------------------------------------------------------
+class GatewayCreate(In):
+    place_a: Id
+    place_b: Id | None = None
+    x: Coord
+    y: Coord
+    width: Annotated[float, Field(ge=0.1, le=5.0)]
+    x_b: Coord | None = None
+    y_b: Coord | None = None
+
+
+class GatewayPublic(Out):
+    id: int
+    place_a: int
+    place_b: int | None
+    x: float
+    y: float
+    width: float
+    x_b: float | None
+    y_b: float | None
+    reservation: LeasePublic | None
+
+
+class LeaseGrant(Out):
+    kind: Literal["place", "gateway"]
+    resource_id: int
+    holder: int
+    fencing: int
+    expires_at: datetime
+    ttl_s: float
+
+
+class Health(Out):
+    status: str
+    database: str
+    version: str
+
+
+class ErrorPublic(Out):
+    code: str
+    detail: str

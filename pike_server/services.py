@@ -1,0 +1,805 @@
+"""The service layer: one method per use case, each one database transaction.
+
+The invariants live in the database, never in process memory, so they hold with several
+server processes on one Postgres:
+
+* a lease (refinement token or gateway reservation) is granted by one conditional
+  ``UPDATE leases ... WHERE free-or-lapsed ... RETURNING``: of any number of concurrent claims
+  exactly one matches the row, and every grant adds one to its fencing number;
+* a map write locks the place's lease row (``FOR NO KEY UPDATE``) and checks the writer's
+  fencing number against it in the same transaction as the insert, so no re-grant can slip in
+  between; versions are unique per place (a unique constraint);
+* an agent's row is locked while a lease is granted to it or it is halted, so a halted agent
+  never ends up holding a new lease.
+
+On SQLite every transaction is ``BEGIN IMMEDIATE`` (see ``db``), which serialises writers.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import logging
+import zlib
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+from sqlalchemy import Engine, and_, case, func, or_, select, text, update
+from sqlalchemy.dialects import postgresql, sqlite
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from pike_server import domain
+from pike_server.db import session_factory
+from pike_server.hub import Hub
+from pike_server.metrics import Metrics
+from pike_server.models import Agent, Gateway, Lease, MapVersion, MapWatch, Place
+from pike_server.schemas import (
+    AgentPublic,
+    AgentRegistered,
+    AgentStateIn,
+    CommandPublic,
+    CommandsPublic,
+    GatewayCreate,
+    GatewayPublic,
+    GpsPublic,
+    GridIn,
+    LeaseGrant,
+    LeasePublic,
+    MapCreated,
+    MapInfo,
+    MapPublic,
+    PlaceCreate,
+    PlacePublic,
+)
+from pike_server.settings import Settings
+from shared.errors import (
+    GatewayBusy,
+    Halted,
+    InvalidInput,
+    LeaseExpired,
+    NameTaken,
+    NotAuthorized,
+    NotFound,
+    PlaceLeased,
+    StaleFencing,
+)
+from shared.grid import GridError, OccupancyGrid
+
+log = logging.getLogger(__name__)
+
+LeaseKind = Literal["place", "gateway"]
+#: how stale last_seen may get before an agent's request refreshes it (saves a write per read).
+TOUCH_INTERVAL_S = 1.0
+
+
+@dataclass(frozen=True)
+class Caller:
+    """Who is asking: the operator, the fleet (registration only) or one agent."""
+
+    role: Literal["operator", "fleet", "agent"]
+    agent_id: int | None = None
+    name: str | None = None
+
+    @property
+    def is_operator(self) -> bool:
+        return self.role == "operator"
+
+
+@dataclass(frozen=True)
+class SessionPoll:
+    """What an agent's websocket session compares against what it already sent."""
+
+    commanded: str
+    command_version: int
+    newer_maps: list[tuple[int, int]]
+
+
+class Pike:
+    """PIKE's use cases over one database."""
+
+    def __init__(
+        self,
+        settings: Settings,
+        engine: Engine,
+        clock: domain.Clock,
+        hub: Hub,
+        metrics: Metrics,
+        operator_key: str,
+        fleet_key: str,
+    ) -> None:
+        self.settings = settings
+        self.engine = engine
+        self.clock = clock
+        self.hub = hub
+        self.metrics = metrics
+        self._operator_key = operator_key
+        self._fleet_key = fleet_key
+        self._sessions = session_factory(engine)
+
+    # --- plumbing -------------------------------------------------------------------------
+    @contextmanager
+    def tx(self) -> Iterator[Session]:
+        """One transaction (on SQLite: BEGIN IMMEDIATE)."""
+        with self._sessions() as session, session.begin():
+            yield session
+
+    def _cutoff(self, now: float) -> float:
+        return now - self.settings.agent_timeout_s
+
+    def _agent_public(self, a: Agent, now: float) -> AgentPublic:
+        return AgentPublic(
+            id=a.id,
+            name=a.name,
+            mode=a.mode,
+            state=domain.shown_state(  # type: ignore[arg-type]
+                a.commanded, a.last_seen, now, self.settings.agent_timeout_s
+            ),
+            commanded=a.commanded,  # type: ignore[arg-type]
+            command_version=a.command_version,
+            place_id=a.place_id,
+            x=a.x,
+            y=a.y,
+            theta=a.theta,
+            battery=a.battery,
+            status=a.status,
+            last_seen=domain.to_datetime(a.last_seen),
+        )
+
+    def _lease_public(self, lease: Lease, holder: Agent | None, now: float) -> LeasePublic | None:
+        """The lease as shown, or None when it is free or lapsed (expired, holder lost)."""
+        if (
+            lease.holder_id is None
+            or holder is None
+            or lease.expires_at <= now
+            or domain.is_lost(holder.last_seen, now, self.settings.agent_timeout_s)
+        ):
+            return None
+        return LeasePublic(
+            kind=lease.kind,  # type: ignore[arg-type]
+            resource_id=lease.resource_id,
+            holder=holder.id,
+            holder_name=holder.name,
+            fencing=lease.fencing,
+            expires_at=domain.to_datetime(lease.expires_at),
+        )
+
+    def _leases(self, s: Session, kind: LeaseKind, ids: list[int] | None, now: float
+                ) -> dict[int, LeasePublic | None]:
+        q = select(Lease, Agent).outerjoin(Agent, Agent.id == Lease.holder_id).where(
+            Lease.kind == kind
+        )
+        if ids is not None:
+            q = q.where(Lease.resource_id.in_(ids))
+        return {
+            lease.resource_id: self._lease_public(lease, holder, now)
+            for lease, holder in s.execute(q).tuples()
+        }
+
+    # --- who is asking --------------------------------------------------------------------
+    def authenticate(self, key: str) -> Caller:
+        """The caller behind a bearer key or token; NotAuthorized when it is none of ours."""
+        import hmac
+
+        if hmac.compare_digest(key.encode(), self._operator_key.encode()):
+            return Caller("operator")
+        if hmac.compare_digest(key.encode(), self._fleet_key.encode()):
+            return Caller("fleet")
+        if not key.startswith(domain.TOKEN_PREFIX) or len(key) > 200:
+            raise NotAuthorized("unknown key or token")
+        digest = domain.hash_token(key)
+        now = self.clock()
+        with self._sessions() as s:
+            row = s.execute(
+                select(Agent.id, Agent.name, Agent.last_seen).where(Agent.token_hash == digest)
+            ).first()
+        if row is None:
+            raise NotAuthorized("unknown key or token")
+        agent_id, name, last_seen = row
+        if last_seen is None or now - last_seen > TOUCH_INTERVAL_S:
+            self.touch(agent_id)
+        return Caller("agent", agent_id, name)
+
+    def touch(self, agent_id: int) -> None:
+        """Note that the agent was heard from; a lost agent's leases lapse for good first."""
+        now = self.clock()
+        with self.tx() as s:
+            a = s.get(Agent, agent_id, with_for_update={"key_share": True})
+            if a is None:
+                return
+            if domain.is_lost(a.last_seen, now, self.settings.agent_timeout_s):
+                self._release_all(s, agent_id, now)
+            a.last_seen = now
+
+    # --- agents ---------------------------------------------------------------------------
+    def register_agent(self, name: str) -> AgentRegistered:
+        """A new agent with a fresh token (only its hash is kept); NameTaken when it exists."""
+        token = domain.new_token()
+        now = self.clock()
+        try:
+            with self.tx() as s:
+                a = Agent(
+                    name=name,
+                    token_hash=domain.hash_token(token),
+                    mode="idle",
+                    commanded="running",
+                    command_version=0,
+                    last_seen=now,
+                    created_at=now,
+                )
+                s.add(a)
+                s.flush()
+                public = self._agent_public(a, now)
+        except IntegrityError:
+            raise NameTaken(f"an agent named {name!r} is already registered") from None
+        log.info("registered agent %s as %d", name, public.id)
+        self.hub.event({"type": "agent", "agent": public.model_dump(mode="json")})
+        return AgentRegistered(id=public.id, name=name, token=token)
+
+    def list_agents(self) -> list[AgentPublic]:
+        now = self.clock()
+        with self._sessions() as s:
+            return [self._agent_public(a, now) for a in s.scalars(select(Agent).order_by(Agent.id))]
+
+    def get_agent(self, agent_id: int) -> AgentPublic:
+        now = self.clock()
+        with self._sessions() as s:
+            a = s.get(Agent, agent_id)
+            if a is None:
+                raise NotFound(f"no agent {agent_id}")
+            return self._agent_public(a, now)
+
+    def find_agent(self, name: str) -> AgentPublic:
+        now = self.clock()
+        with self._sessions() as s:
+            a = s.scalars(select(Agent).where(Agent.name == name)).first()
+            if a is None:
+                raise NotFound(f"no agent named {name!r}")
+            return self._agent_public(a, now)
+
+    def put_state(self, agent_id: int, body: AgentStateIn) -> AgentPublic:
+        """Record what the agent reports about itself, and that it was heard from."""
+        now = self.clock()
+        with self.tx() as s:
+            if body.place_id is not None and s.get(Place, body.place_id) is None:
+                raise InvalidInput(f"place_id {body.place_id} does not exist")
+            a = s.get(Agent, agent_id, with_for_update={"key_share": True})
+            if a is None:
+                raise NotFound(f"no agent {agent_id}")
+            if domain.is_lost(a.last_seen, now, self.settings.agent_timeout_s):
+                self._release_all(s, agent_id, now)
+            a.mode = body.mode
+            a.place_id = body.place_id
+            a.x, a.y, a.theta = body.x, body.y, body.theta
+            if body.battery is not None:
+                a.battery = body.battery
+            if body.status is not None:
+                a.status = dict(body.status)
+            a.last_seen = now
+            public = self._agent_public(a, now)
+        self.metrics.state_updates.inc()
+        self.hub.event({"type": "agent", "agent": public.model_dump(mode="json")})
+        return public
+
+    def _release_all(self, s: Session, agent_id: int, now: float) -> None:
+        s.execute(
+            update(Lease)
+            .where(Lease.holder_id == agent_id)
+            .values(holder_id=None, expires_at=now),
+            execution_options={"synchronize_session": False},
+        )
+
+    def _command_locked(self, s: Session, a: Agent, command: domain.Command, now: float
+                        ) -> CommandPublic:
+        outcome = domain.apply_command(a.commanded, a.command_version, command)
+        if outcome.changed:
+            a.commanded = outcome.state
+            a.command_version = outcome.version
+            if command == "halt":
+                a.mode = "idle"
+                self._release_all(s, a.id, now)
+        return CommandPublic(
+            agent_id=a.id,
+            name=a.name,
+            command=command,
+            state=outcome.state,
+            command_version=outcome.version,
+            changed=outcome.changed,
+        )
+
+    def _announce_command(self, result: CommandPublic) -> None:
+        msg = {
+            "type": "command",
+            "command": result.command,
+            "state": result.state,
+            "version": result.command_version,
+        }
+        self.hub.to_agent(result.agent_id, msg)
+        self.hub.event({**msg, "agent_id": result.agent_id, "name": result.name})
+
+    def command(self, agent_id: int, command: domain.Command) -> CommandPublic:
+        """Pause, resume or halt one agent; repeating a command changes nothing."""
+        now = self.clock()
+        with self.tx() as s:
+            a = s.get(Agent, agent_id, with_for_update={"key_share": True})
+            if a is None:
+                raise NotFound(f"no agent {agent_id}")
+            result = self._command_locked(s, a, command, now)
+        if result.changed:
+            self.metrics.commands.labels(command).inc()
+            log.info("agent %s: %s -> %s", result.name, command, result.state)
+        self._announce_command(result)
+        return result
+
+    def command_all(self, command: domain.Command) -> CommandsPublic:
+        """The same command for every registered agent."""
+        now = self.clock()
+        with self.tx() as s:
+            agents = s.scalars(
+                select(Agent).order_by(Agent.id).with_for_update(key_share=True)
+            ).all()
+            results = [self._command_locked(s, a, command, now) for a in agents]
+        for r in results:
+            if r.changed:
+                self.metrics.commands.labels(command).inc()
+            self._announce_command(r)
+        return CommandsPublic(command=command, agents=results)
+
+    def session_poll(self, agent_id: int) -> SessionPoll:
+        """The agent's commanded state and the watched places with a version it has not seen."""
+        with self._sessions() as s:
+            row = s.execute(
+                select(Agent.commanded, Agent.command_version).where(Agent.id == agent_id)
+            ).first()
+            if row is None:
+                raise NotFound(f"no agent {agent_id}")
+            latest = (
+                select(MapVersion.place_id, func.max(MapVersion.version).label("v"))
+                .group_by(MapVersion.place_id)
+                .subquery()
+            )
+            newer = s.execute(
+                select(MapWatch.place_id, latest.c.v)
+                .join(latest, latest.c.place_id == MapWatch.place_id)
+                .where(MapWatch.agent_id == agent_id, latest.c.v > MapWatch.seen_version)
+            ).tuples().all()
+        return SessionPoll(row[0], row[1], [(int(p), int(v)) for p, v in newer])
+
+    # --- places and maps ------------------------------------------------------------------
+    def _place_public(self, s: Session, p: Place, now: float) -> PlacePublic:
+        latest = s.scalar(select(func.max(MapVersion.version)).where(MapVersion.place_id == p.id))
+        lease = self._leases(s, "place", [p.id], now).get(p.id)
+        return PlacePublic(
+            id=p.id,
+            name=p.name,
+            gps=None if p.gps_lat is None else GpsPublic(lat=p.gps_lat, lon=p.gps_lon or 0.0),
+            flags=list(p.flags or []),
+            features=dict(p.features or {}),
+            latest_version=latest,
+            lease=lease,
+            created_at=domain.to_datetime(p.created_at),  # type: ignore[arg-type]
+        )
+
+    def create_place(self, caller: Caller, body: PlaceCreate) -> PlacePublic:
+        """A new place (and its free refinement token); NameTaken when the name exists."""
+        now = self.clock()
+        try:
+            with self.tx() as s:
+                p = Place(
+                    name=body.name,
+                    gps_lat=body.gps.lat if body.gps else None,
+                    gps_lon=body.gps.lon if body.gps else None,
+                    flags=list(body.flags),
+                    features=dict(body.features),
+                    created_by=caller.agent_id,
+                    created_at=now,
+                )
+                s.add(p)
+                s.flush()
+                s.add(Lease(kind="place", resource_id=p.id, holder_id=None, fencing=0,
+                            expires_at=0.0, granted_at=0.0))
+                s.flush()
+                public = self._place_public(s, p, now)
+        except IntegrityError:
+            raise NameTaken(f"a place named {body.name!r} exists") from None
+        self.hub.event({"type": "place", "place": public.model_dump(mode="json")})
+        return public
+
+    def list_places(self) -> list[PlacePublic]:
+        now = self.clock()
+        with self._sessions() as s:
+            places = s.scalars(select(Place).order_by(Place.id)).all()
+            latest = dict(
+                s.execute(
+                    select(MapVersion.place_id, func.max(MapVersion.version)).group_by(
+                        MapVersion.place_id
+                    )
+                ).tuples().all()
+            )
+            leases = self._leases(s, "place", None, now)
+            return [
+                PlacePublic(
+                    id=p.id,
+                    name=p.name,
+                    gps=None if p.gps_lat is None else GpsPublic(lat=p.gps_lat,
+                                                                  lon=p.gps_lon or 0.0),
+                    flags=list(p.flags or []),
+                    features=dict(p.features or {}),
+                    latest_version=latest.get(p.id),
+                    lease=leases.get(p.id),
+                    created_at=domain.to_datetime(p.created_at),  # type: ignore[arg-type]
+                )
+                for p in places
+            ]
+
+    def get_place(self, place_id: int) -> PlacePublic:
+        now = self.clock()
+        with self._sessions() as s:
+            p = s.get(Place, place_id)
+            if p is None:
+                raise NotFound(f"no place {place_id}")
+            return self._place_public(s, p, now)
+
+    def find_place(self, ref: str) -> PlacePublic:
+        """A place by id or by name."""
+        now = self.clock()
+        with self._sessions() as s:
+            p = s.scalars(select(Place).where(Place.name == ref)).first()
+            if p is None and ref.isdigit() and len(ref) < 10:
+                p = s.get(Place, int(ref))
+            if p is None:
+                raise NotFound(f"no place {ref!r}")
+            return self._place_public(s, p, now)
+
+    def _check_grid(self, body: GridIn) -> OccupancyGrid:
+        if body.width > self.settings.max_map_side or body.height > self.settings.max_map_side:
+            raise InvalidInput(f"grid sides are at most {self.settings.max_map_side} cells")
+        if body.width * body.height > self.settings.max_map_cells:
+            raise InvalidInput(f"grid holds at most {self.settings.max_map_cells} cells")
+        try:
+            base64.b64decode(body.data, validate=True)
+        except (binascii.Error, ValueError) as exc:
+            raise InvalidInput(f"data is not base64: {exc}") from None
+        try:
+            return OccupancyGrid.from_wire(body.model_dump(exclude={"fencing"}))
+        except GridError as exc:
+            raise InvalidInput(str(exc)) from None
+
+    def post_map(self, place_id: int, agent_id: int, body: GridIn) -> MapCreated:
+        """Append a map version, if the writer holds the place's token with this fencing."""
+        grid = self._check_grid(body)
+        cells = zlib.compress(grid.to_int8().tobytes(), 6)
+        now = self.clock()
+        with self.tx() as s:
+            lease = s.get(Lease, ("place", place_id), with_for_update={"key_share": True})
+            if lease is None:
+                raise NotFound(f"no place {place_id}")
+            if lease.holder_id != agent_id or lease.expires_at <= now:
+                self.metrics.stale_writes.inc()
+                raise StaleFencing(
+                    f"fencing {body.fencing} is stale: you do not hold place {place_id}'s token"
+                )
+            if lease.fencing != body.fencing:
+                self.metrics.stale_writes.inc()
+                raise StaleFencing(
+                    f"fencing {body.fencing} is stale: the current grant is {lease.fencing}"
+                )
+            last = s.scalar(
+                select(func.max(MapVersion.version)).where(MapVersion.place_id == place_id)
+            )
+            version = (last or 0) + 1
+            s.add(
+                MapVersion(
+                    place_id=place_id,
+                    version=version,
+                    resolution=grid.resolution_m,
+                    origin_x=grid.origin[0],
+                    origin_y=grid.origin[1],
+                    yaw=grid.yaw,
+                    width=grid.cols,
+                    height=grid.rows,
+                    cells=cells,
+                    author_id=agent_id,
+                    fencing=body.fencing,
+                    created_at=now,
+                )
+            )
+            s.flush()
+            s.execute(
+                update(MapWatch)
+                .where(MapWatch.agent_id == agent_id, MapWatch.place_id == place_id)
+                .values(seen_version=version),
+                execution_options={"synchronize_session": False},
+            )
+            watchers = s.scalars(
+                select(MapWatch.agent_id).where(
+                    MapWatch.place_id == place_id,
+                    MapWatch.seen_version < version,
+                    MapWatch.agent_id != agent_id,
+                )
+            ).all()
+        self.metrics.map_versions.inc()
+        msg = {"type": "map_updated", "place_id": place_id, "version": version}
+        for w in watchers:
+            self.hub.to_agent(w, msg)
+        self.hub.event({**msg, "author": agent_id})
+        return MapCreated(place_id=place_id, version=version)
+
+    def _map_info(self, m: MapVersion, author: str | None) -> dict[str, Any]:
+        return {
+            "place_id": m.place_id,
+            "version": m.version,
+            "resolution": m.resolution,
+            "origin": [m.origin_x, m.origin_y, m.yaw],
+            "width": m.width,
+            "height": m.height,
+            "author": author,
+            "author_id": m.author_id,
+            "fencing": m.fencing,
+            "created_at": domain.to_datetime(m.created_at),
+        }
+
+    def list_maps(self, place_id: int) -> list[MapInfo]:
+        with self._sessions() as s:
+            if s.get(Place, place_id) is None:
+                raise NotFound(f"no place {place_id}")
+            rows = s.execute(
+                select(MapVersion, Agent.name)
+                .outerjoin(Agent, Agent.id == MapVersion.author_id)
+                .where(MapVersion.place_id == place_id)
+                .order_by(MapVersion.version)
+            ).tuples()
+            return [MapInfo(**self._map_info(m, name)) for m, name in rows]
+
+    def get_map(self, place_id: int, version: int | None, watcher: int | None
+                ) -> tuple[MapPublic, OccupancyGrid]:
+        """One version (None: the newest); an agent fetching it is told of newer ones."""
+        with self._sessions() as s:
+            q = (
+                select(MapVersion, Agent.name)
+                .outerjoin(Agent, Agent.id == MapVersion.author_id)
+                .where(MapVersion.place_id == place_id)
+            )
+            q = q.order_by(MapVersion.version.desc()) if version is None else q.where(
+                MapVersion.version == version
+            )
+            row = s.execute(q.limit(1)).tuples().first()
+        if row is None:
+            what = "no maps" if version is None else f"no version {version}"
+            raise NotFound(f"place {place_id} has {what}")
+        m, author = row
+        if watcher is not None:
+            self._watch(watcher, place_id, m.version)
+        raw = zlib.decompress(m.cells)
+        cells = np.frombuffer(raw, dtype=np.int8).reshape(m.height, m.width)
+        grid = OccupancyGrid.from_int8(cells, m.resolution, (m.origin_x, m.origin_y), m.yaw)
+        public = MapPublic(**self._map_info(m, author), data=base64.b64encode(raw).decode("ascii"))
+        return public, grid
+
+    def _watch(self, agent_id: int, place_id: int, version: int) -> None:
+        with self.tx() as s:
+            dialect = s.get_bind().dialect.name
+            ins: Any = (postgresql.insert if dialect == "postgresql" else sqlite.insert)(MapWatch)
+            stmt = ins.values(agent_id=agent_id, place_id=place_id, seen_version=version)
+            stmt = stmt.on_conflict_do_update(
+                index_elements=[MapWatch.agent_id, MapWatch.place_id],
+                set_={
+                    "seen_version": case(
+                        (stmt.excluded.seen_version > MapWatch.seen_version,
+                         stmt.excluded.seen_version),
+                        else_=MapWatch.seen_version,
+                    )
+                },
+            )
+            s.execute(stmt)
+
+    # --- gateways --------------------------------------------------------------------------
+    def create_gateway(self, caller: Caller, body: GatewayCreate) -> GatewayPublic:
+        """A doorway between place_a and place_b (or not yet known space)."""
+        now = self.clock()
+        with self.tx() as s:
+            for pid in (body.place_a, body.place_b):
+                if pid is not None and s.get(Place, pid) is None:
+                    raise InvalidInput(f"place {pid} does not exist")
+            if body.place_b is not None and body.place_b == body.place_a:
+                raise InvalidInput("a gateway joins two different places")
+            g = Gateway(
+                place_a=body.place_a,
+                place_b=body.place_b,
+                x=body.x,
+                y=body.y,
+                width=body.width,
+                x_b=body.x_b,
+                y_b=body.y_b,
+                created_by=caller.agent_id,
+                created_at=now,
+            )
+            s.add(g)
+            s.flush()
+            s.add(Lease(kind="gateway", resource_id=g.id, holder_id=None, fencing=0,
+                        expires_at=0.0, granted_at=0.0))
+            public = self._gateway_public(g, None)
+        self.hub.event({"type": "gateway", "gateway": public.model_dump(mode="json")})
+        return public
+
+    @staticmethod
+    def _gateway_public(g: Gateway, reservation: LeasePublic | None) -> GatewayPublic:
+        return GatewayPublic(
+            id=g.id,
+            place_a=g.place_a,
+            place_b=g.place_b,
+            x=g.x,
+            y=g.y,
+            width=g.width,
+            x_b=g.x_b,
+            y_b=g.y_b,
+            reservation=reservation,
+        )
+
+    def list_gateways(self, place_id: int | None = None) -> list[GatewayPublic]:
+        now = self.clock()
+        with self._sessions() as s:
+            q = select(Gateway).order_by(Gateway.id)
+            if place_id is not None:
+                q = q.where(or_(Gateway.place_a == place_id, Gateway.place_b == place_id))
+            gateways = s.scalars(q).all()
+            leases = self._leases(s, "gateway", [g.id for g in gateways], now)
+            return [self._gateway_public(g, leases.get(g.id)) for g in gateways]
+
+    # --- leases ----------------------------------------------------------------------------
+    def _conflict(self, kind: LeaseKind, holder: LeasePublic | None, resource_id: int
+                  ) -> Exception:
+        extra = {
+            "holder": holder.holder if holder else None,
+            "holder_name": holder.holder_name if holder else None,
+            "expires_at": holder.expires_at.isoformat() if holder and holder.expires_at else None,
+        }
+        if kind == "place":
+            return PlaceLeased(f"place {resource_id} is being refined by another agent", **extra)
+        return GatewayBusy(f"gateway {resource_id} is reserved by another agent", **extra)
+
+    def _ttl(self, kind: LeaseKind) -> float:
+        return self.settings.lease_ttl_s if kind == "place" else self.settings.reservation_ttl_s
+
+    def acquire(self, kind: LeaseKind, resource_id: int, agent_id: int) -> LeaseGrant:
+        """Grant the lease if it is free, expired or held by a lost agent (or by the caller).
+
+        Exactly one of any number of concurrent claims wins: the conditional UPDATE below is
+        the whole decision, and the database applies it to the row one claim at a time.
+        """
+        now = self.clock()
+        ttl = self._ttl(kind)
+        conflict: Exception = PlaceLeased("taken")
+        with self.tx() as s:
+            me = s.get(Agent, agent_id, with_for_update={"key_share": True})
+            if me is None:
+                raise NotFound(f"no agent {agent_id}")
+            if me.commanded == "halted":
+                raise Halted("a halted agent gets no new leases; resume it first")
+            lost = select(Agent.id).where(
+                or_(Agent.last_seen.is_(None), Agent.last_seen < self._cutoff(now))
+            )
+            row = s.execute(
+                update(Lease)
+                .where(
+                    Lease.kind == kind,
+                    Lease.resource_id == resource_id,
+                    or_(
+                        Lease.holder_id.is_(None),
+                        Lease.expires_at <= now,
+                        Lease.holder_id == agent_id,
+                        Lease.holder_id.in_(lost),
+                    ),
+                )
+                .values(holder_id=agent_id, fencing=Lease.fencing + 1, expires_at=now + ttl,
+                        granted_at=now)
+                .returning(Lease.fencing, Lease.expires_at),
+                execution_options={"synchronize_session": False},
+            ).first()
+            if row is None:
+                current = self._leases(s, kind, [resource_id], now)
+                if resource_id not in current:
+                    raise NotFound(f"no {kind} {resource_id}")
+                conflict = self._conflict(kind, current[resource_id], resource_id)
+        if row is None:
+            self.metrics.lease_conflicts.labels(kind).inc()
+            raise conflict
+        self.metrics.leases_granted.labels(kind).inc()
+        return self._granted("granted", kind, resource_id, agent_id, row[0], row[1], ttl)
+
+    def _granted(self, event: str, kind: LeaseKind, resource_id: int, agent_id: int,
+                 fencing: Any, expires_at: Any, ttl: float) -> LeaseGrant:
+        when = domain.to_datetime(float(expires_at))
+        assert when is not None
+        grant = LeaseGrant(kind=kind, resource_id=resource_id, holder=agent_id,
+                           fencing=int(fencing), expires_at=when, ttl_s=ttl)
+        self.hub.event({"type": "lease", "event": event, **grant.model_dump(mode="json")})
+        return grant
+
+    def renew(self, kind: LeaseKind, resource_id: int, agent_id: int) -> LeaseGrant:
+        """Extend the caller's live lease by its TTL; LeaseExpired once it lapsed."""
+        now = self.clock()
+        ttl = self._ttl(kind)
+        conflict: Exception = LeaseExpired("lapsed")
+        with self.tx() as s:
+            row = s.execute(
+                update(Lease)
+                .where(
+                    Lease.kind == kind,
+                    Lease.resource_id == resource_id,
+                    Lease.holder_id == agent_id,
+                    Lease.expires_at > now,
+                )
+                .values(expires_at=now + ttl)
+                .returning(Lease.fencing, Lease.expires_at),
+                execution_options={"synchronize_session": False},
+            ).first()
+            if row is None:
+                current = self._leases(s, kind, [resource_id], now)
+                if resource_id not in current:
+                    raise NotFound(f"no {kind} {resource_id}")
+                held = current[resource_id]
+                if held is not None and held.holder != agent_id:
+                    conflict = self._conflict(kind, held, resource_id)
+                else:
+                    conflict = LeaseExpired(f"your lease on {kind} {resource_id} lapsed")
+        if row is None:
+            raise conflict
+        return self._granted("renewed", kind, resource_id, agent_id, row[0], row[1], ttl)
+
+    def release(self, kind: LeaseKind, resource_id: int, agent_id: int) -> None:
+        """Give the lease up; a release by anyone but the holder is ignored (stale release)."""
+        now = self.clock()
+        with self.tx() as s:
+            if s.get(Lease, (kind, resource_id)) is None:
+                raise NotFound(f"no {kind} {resource_id}")
+            done = s.execute(
+                update(Lease)
+                .where(
+                    Lease.kind == kind,
+                    Lease.resource_id == resource_id,
+                    Lease.holder_id == agent_id,
+                )
+                .values(holder_id=None, expires_at=now)
+                .returning(Lease.fencing),
+                execution_options={"synchronize_session": False},
+            ).first()
+        if done is not None:
+            self.hub.event({"type": "lease", "event": "released", "kind": kind,
+                            "resource_id": resource_id, "holder": None})
+
+    def list_leases(self, agent_id: int | None = None) -> list[LeasePublic]:
+        """Every live lease and reservation (an agent sees only its own)."""
+        now = self.clock()
+        with self._sessions() as s:
+            q = (
+                select(Lease, Agent)
+                .join(Agent, Agent.id == Lease.holder_id)
+                .where(and_(Lease.holder_id.is_not(None), Lease.expires_at > now))
+                .order_by(Lease.kind, Lease.resource_id)
+            )
+            if agent_id is not None:
+                q = q.where(Lease.holder_id == agent_id)
+            out = [self._lease_public(lease, a, now) for lease, a in s.execute(q).tuples()]
+        return [x for x in out if x is not None]
+
+    # --- live views ------------------------------------------------------------------------
+    def snapshot(self) -> dict[str, Any]:
+        """Everything an operator's live feed starts from."""
+        return {
+            "type": "snapshot",
+            "agents": [a.model_dump(mode="json") for a in self.list_agents()],
+            "places": [p.model_dump(mode="json") for p in self.list_places()],
+            "gateways": [g.model_dump(mode="json") for g in self.list_gateways()],
+            "leases": [x.model_dump(mode="json") for x in self.list_leases()],
+            "connected": sorted(self.hub.connected_agents()),
+        }
+
+    def check_database(self) -> None:
+        """Raise if the database does not answer."""
+        with self.engine.connect() as conn:
+            conn.execute(text("SELECT 1"))
+

@@ -1,0 +1,142 @@
+"""The server's settings (``PIKE_*`` environment variables or flags), and its generated keys.
+
+When ``PIKE_OPERATOR_KEY`` / ``PIKE_FLEET_KEY`` are unset, a first start generates strong keys
+and keeps them in ``<data dir>/keys.json`` (mode 0600), where later starts and the ``pike`` CLI
+find them again.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import secrets
+from pathlib import Path
+from typing import Any
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+log = logging.getLogger(__name__)
+
+KEYS_FILE = "keys.json"
+_MIN_KEY_LEN = 16
+_WEAK_KEYS = {"changeme", "secret", "password", "operator", "fleet", "admin", "test"}
+
+
+def default_data_dir() -> Path:
+    """``$XDG_DATA_HOME/pike`` or ``~/.local/share/pike``."""
+    base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
+    return Path(base) / "pike"
+
+
+class Settings(BaseSettings):
+    """Everything the server reads from its environment; validated once, in ``create_app``."""
+
+    model_config = SettingsConfigDict(env_prefix="PIKE_", extra="ignore")
+
+    database_url: str | None = Field(
+        default=None, description="SQLAlchemy URL; default: SQLite file pike.sqlite3 in data_dir"
+    )
+    data_dir: Path = Field(default_factory=default_data_dir)
+    operator_key: str | None = None
+    fleet_key: str | None = None
+    #: development mode allows short keys (tests); never for a real fleet.
+    dev: bool = False
+    agent_timeout_s: float = Field(default=30.0, gt=0, le=86400)
+    lease_ttl_s: float = Field(default=30.0, gt=0, le=3600)
+    reservation_ttl_s: float = Field(default=15.0, gt=0, le=3600)
+    #: how often a websocket session looks in the database for changes made by other processes.
+    poll_interval_s: float = Field(default=1.0, gt=0, le=60)
+    max_body_bytes: int = Field(default=8 * 1024 * 1024, gt=1024, le=1 << 30)
+    max_map_cells: int = Field(default=4_000_000, gt=0, le=100_000_000)
+    max_map_side: int = Field(default=4000, gt=0, le=100_000)
+    apply_migrations: bool = True
+
+    @field_validator("operator_key", "fleet_key")
+    @classmethod
+    def _blank_is_unset(cls, v: str | None) -> str | None:
+        return v or None
+
+    @property
+    def effective_database_url(self) -> str:
+        """The configured URL, or the SQLite file in the data directory."""
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{self.data_dir / 'pike.sqlite3'}"
+
+    def masked(self) -> dict[str, Any]:
+        """The settings as shown at start: secrets and URL passwords masked."""
+        out: dict[str, Any] = {}
+        for name in type(self).model_fields:
+            value = getattr(self, name)
+            if name in ("operator_key", "fleet_key"):
+                value = "***" if value else None
+            elif name == "database_url" and value:
+                value = mask_url(value)
+            out[name] = str(value) if isinstance(value, Path) else value
+        return out
+
+
+def mask_url(url: str) -> str:
+    """The URL with its password replaced by ***."""
+    from sqlalchemy.engine import make_url
+
+    try:
+        return make_url(url).render_as_string(hide_password=True)
+    except Exception:  # an unparsable URL is reported later by the engine
+        return "<unparsable url>"
+
+
+def _check_key(name: str, key: str, dev: bool) -> None:
+    if dev:
+        return
+    if len(key) < _MIN_KEY_LEN or key.lower() in _WEAK_KEYS:
+        raise ValueError(
+            f"PIKE_{name.upper()} is too weak (at least {_MIN_KEY_LEN} characters, not a "
+            "default word); leave it unset to have a strong one generated"
+        )
+
+
+def read_stored_keys(data_dir: Path) -> dict[str, str]:
+    """The keys kept in the data directory, or {} when there are none."""
+    path = data_dir / KEYS_FILE
+    try:
+        raw = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return {k: v for k, v in raw.items() if isinstance(k, str) and isinstance(v, str)}
+
+
+def resolve_keys(settings: Settings) -> tuple[str, str]:
+    """The operator and fleet keys: configured, stored, or generated now and stored (0600)."""
+    operator, fleet = settings.operator_key, settings.fleet_key
+    if operator:
+        _check_key("operator_key", operator, settings.dev)
+    if fleet:
+        _check_key("fleet_key", fleet, settings.dev)
+    if operator and fleet:
+        return operator, fleet
+    stored = read_stored_keys(settings.data_dir)
+    changed = False
+    if not operator:
+        operator = stored.get("operator_key")
+        if not operator:
+            operator = stored["operator_key"] = "pko_" + secrets.token_urlsafe(32)
+            changed = True
+    if not fleet:
+        fleet = stored.get("fleet_key")
+        if not fleet:
+            fleet = stored["fleet_key"] = "pkf_" + secrets.token_urlsafe(32)
+            changed = True
+    if changed:
+        path = settings.data_dir / KEYS_FILE
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as fh:
+            json.dump(stored, fh, indent=2)
+        os.chmod(path, 0o600)
+        log.warning("generated keys stored in %s (mode 0600)", path)
+    else:
+        log.info("keys read from %s", settings.data_dir / KEYS_FILE)
+    return operator, fleet

@@ -1,0 +1,236 @@
+"""The live feeds: each agent's session, and the operator's event stream.
+
+Agent session ``WS /api/v1/agents/{id}/session`` (token in ``Authorization: Bearer`` or
+``?token=``). Server → agent::
+
+    {"type": "command", "command": "pause"|"resume"|"halt", "state": ..., "version": N}
+    {"type": "map_updated", "place_id": P, "version": V}
+    {"type": "ack", "seq": S}                 (for a state message that carried "seq")
+    {"type": "error", "code": ..., "detail": ...}
+
+The current commanded state is sent first on every (re)connect. Agent → server:
+``{"type": "state", "mode", "place_id", "x", "y", "theta", ..., "seq"?}`` and ``{"type": "ping"}``.
+Commands and map versions also live in the database, and the session polls it every
+``poll_interval_s``, so changes made through another server process reach the agent too.
+
+Operator events ``WS /api/v1/events`` (operator key): a ``snapshot`` first, then every change
+made through this server process (a fresh snapshot if the reader falls behind).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+from typing import Any
+
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
+
+from pike_server import domain
+from pike_server.hub import Subscriber
+from pike_server.schemas import MAX_ID, AgentStateIn
+from pike_server.services import Caller, Pike
+from shared.errors import InvalidInput, NotAuthorized, PikeError
+
+log = logging.getLogger(__name__)
+
+ws_router = APIRouter()
+
+CLOSE_NOT_AUTHORIZED = 4401
+CLOSE_FORBIDDEN = 4403
+MAX_MESSAGE_CHARS = 64 * 1024
+
+
+def _token(websocket: WebSocket) -> str | None:
+    header = websocket.headers.get("authorization", "")
+    scheme, _, value = header.partition(" ")
+    if scheme.lower() == "bearer" and value.strip():
+        return value.strip()
+    return websocket.query_params.get("token") or None
+
+
+async def _authenticate(websocket: WebSocket, pike: Pike) -> Caller | None:
+    """The caller, or None after closing the socket (4401 no/bad key)."""
+    token = _token(websocket)
+    if token is None:
+        await websocket.close(code=CLOSE_NOT_AUTHORIZED, reason="not_authorized")
+        return None
+    try:
+        return await run_in_threadpool(pike.authenticate, token)
+    except NotAuthorized:
+        await websocket.close(code=CLOSE_NOT_AUTHORIZED, reason="not_authorized")
+        return None
+
+
+class _Sender:
+    """Serialises sends from the reader and writer tasks of one socket."""
+
+    def __init__(self, websocket: WebSocket) -> None:
+        self.websocket = websocket
+        self.lock = asyncio.Lock()
+
+    async def __call__(self, msg: dict[str, Any]) -> None:
+        async with self.lock:
+            await self.websocket.send_text(json.dumps(msg))
+
+
+def _command_msg(state: str, version: int) -> dict[str, Any]:
+    return {"type": "command", "command": domain.STATE_COMMAND[state], "state": state,
+            "version": version}
+
+
+async def _agent_reader(websocket: WebSocket, pike: Pike, agent_id: int, send: _Sender) -> None:
+    while True:
+        raw = await websocket.receive_text()
+        try:
+            if len(raw) > MAX_MESSAGE_CHARS:
+                raise InvalidInput(f"message over {MAX_MESSAGE_CHARS} characters")
+            try:
+                msg = json.loads(raw)
+            except ValueError:
+                raise InvalidInput("message is not JSON") from None
+            if not isinstance(msg, dict):
+                raise InvalidInput("message must be a JSON object")
+            kind = msg.pop("type", None)
+            seq = msg.pop("seq", None)
+            if seq is not None and not (isinstance(seq, int) and 0 <= seq <= 2**53):
+                raise InvalidInput("seq must be a non-negative integer")
+            if kind == "state":
+                try:
+                    body = AgentStateIn.model_validate(msg)
+                except ValidationError as exc:
+                    reason = "; ".join(
+                        f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors()
+                    )
+                    raise InvalidInput(reason) from None
+                await run_in_threadpool(pike.put_state, agent_id, body)
+                if seq is not None:
+                    await send({"type": "ack", "seq": seq})
+            elif kind == "ping":
+                await run_in_threadpool(pike.touch, agent_id)
+                await send({"type": "pong", "seq": seq})
+            else:
+                raise InvalidInput(f"unknown message type {kind!r}")
+        except PikeError as exc:
+            await send({"type": "error", **exc.to_payload()})
+
+
+async def _agent_writer(pike: Pike, agent_id: int, sub: Subscriber, send: _Sender) -> None:
+    poll = await run_in_threadpool(pike.session_poll, agent_id)
+    sent_version = poll.command_version
+    await send(_command_msg(poll.commanded, poll.command_version))
+    announced: dict[int, int] = {}
+    pending: list[dict[str, Any]] = [
+        {"type": "map_updated", "place_id": p, "version": v} for p, v in poll.newer_maps
+    ]
+    interval = pike.settings.poll_interval_s
+    while True:
+        for msg in pending:
+            if msg["type"] == "command":
+                if msg["version"] > sent_version:
+                    sent_version = msg["version"]
+                    await send(_command_msg(msg["state"], msg["version"]))
+            elif msg["type"] == "map_updated":
+                if msg["version"] > announced.get(msg["place_id"], 0):
+                    announced[msg["place_id"]] = msg["version"]
+                    await send(msg)
+        try:
+            pending = [await asyncio.wait_for(sub.queue.get(), timeout=interval)]
+        except TimeoutError:
+            poll = await run_in_threadpool(pike.session_poll, agent_id)
+            pending = [{"type": "command", "state": poll.commanded,
+                        "version": poll.command_version}]
+            pending += [{"type": "map_updated", "place_id": p, "version": v}
+                        for p, v in poll.newer_maps]
+
+
+async def _run_until_first_ends(*coros: Any) -> None:
+    tasks = [asyncio.create_task(c) for c in coros]
+    try:
+        done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        for t in done:
+            exc = t.exception()
+            if exc is not None and not isinstance(exc, WebSocketDisconnect):
+                raise exc
+    finally:
+        for t in tasks:
+            t.cancel()
+        for t in tasks:
+            with contextlib.suppress(asyncio.CancelledError, WebSocketDisconnect, Exception):
+                await t
+
+
+@ws_router.websocket("/api/v1/agents/{agent_id}/session")
+async def agent_session(websocket: WebSocket, agent_id: int) -> None:
+    """An agent's live session: commands and map news out, state in."""
+    pike: Pike = websocket.app.state.pike
+    caller = await _authenticate(websocket, pike)
+    if caller is None:
+        return
+    if caller.role != "agent" or caller.agent_id != agent_id or not 1 <= agent_id <= MAX_ID:
+        await websocket.close(code=CLOSE_FORBIDDEN, reason="forbidden")
+        return
+    await websocket.accept()
+    sub = pike.hub.subscribe_agent(agent_id)
+    pike.metrics.sessions.labels("agent").inc()
+    send = _Sender(websocket)
+    log.info("agent %s connected", caller.name)
+    try:
+        await _run_until_first_ends(
+            _agent_reader(websocket, pike, agent_id, send),
+            _agent_writer(pike, agent_id, sub, send),
+        )
+    except Exception:
+        log.exception("agent session %s failed", agent_id)
+    finally:
+        pike.hub.unsubscribe_agent(agent_id, sub)
+        pike.metrics.sessions.labels("agent").dec()
+        log.info("agent %s disconnected", caller.name)
+        with contextlib.suppress(Exception):
+            await websocket.close()
+
+
+async def _events_writer(pike: Pike, sub: Subscriber, send: _Sender) -> None:
+    await send(await run_in_threadpool(pike.snapshot))
+    while True:
+        msg = await sub.queue.get()
+        if sub.overflowed:
+            sub.overflowed = False
+            while not sub.queue.empty():
+                sub.queue.get_nowait()
+            await send(await run_in_threadpool(pike.snapshot))
+            continue
+        await send(msg)
+
+
+async def _drain(websocket: WebSocket) -> None:
+    while True:
+        await websocket.receive_text()
+
+
+@ws_router.websocket("/api/v1/events")
+async def events(websocket: WebSocket) -> None:
+    """The operator's live feed: a snapshot, then every change."""
+    pike: Pike = websocket.app.state.pike
+    caller = await _authenticate(websocket, pike)
+    if caller is None:
+        return
+    if not caller.is_operator:
+        await websocket.close(code=CLOSE_FORBIDDEN, reason="forbidden")
+        return
+    await websocket.accept()
+    sub = pike.hub.subscribe_events()  # before the snapshot, so no change falls in between
+    pike.metrics.sessions.labels("operator").inc()
+    try:
+        await _run_until_first_ends(_events_writer(pike, sub, _Sender(websocket)),
+                                    _drain(websocket))
+    except Exception:
+        log.exception("event feed failed")
+    finally:
+        pike.hub.unsubscribe_events(sub)
+        pike.metrics.sessions.labels("operator").dec()
+        with contextlib.suppress(Exception):
+            await websocket.close()
