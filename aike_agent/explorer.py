@@ -1,0 +1,203 @@
+"""Exploring one place (paper Figure 6): scan, map, decide, move, until the place is done.
+
+The explorer owns the place map, drives a ``Robot`` through a ``Strategy`` and records a trace.
+It is free of I/O: the CLI, the benchmarks and the fleet agent all run it the same way.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from aike_agent.mapping.cleanup import clean_map, crop_known
+from aike_agent.mapping.direction import STEP_M, Direction
+from aike_agent.mapping.gateways import Gateway, find_gateways, gateway_mask
+from aike_agent.mapping.local_grid import apply_scan
+from aike_agent.robot.base import Pose, Robot, normalize_angle, scan_full_turn
+from aike_agent.strategies.base import Context, Move, Path, Rescan, Strategy
+from shared.grid import OccupancyGrid
+
+PLACE_MAP_M = 40.0
+RESOLUTION_M = 0.1
+
+
+@dataclass
+class StepRecord:
+    """The state after one step (a move and a full-turn scan)."""
+
+    step: int
+    x: float
+    y: float
+    theta: float
+    true_x: float | None
+    true_y: float | None
+    accuracy: float | None
+    coverage: float | None
+    sim_time_s: float
+    action: str
+
+
+@dataclass
+class ExplorationResult:
+    """A finished exploration of one place."""
+
+    grid: OccupancyGrid  # cleaned, cropped, robot frame (origin = start pose)
+    raw: OccupancyGrid  # the place map as mapped, uncropped
+    path: np.ndarray  # (N, 2) believed positions at each scan
+    steps: int
+    distance_m: float
+    sim_time_s: float
+    gateways: list[Gateway]
+    trace: list[StepRecord] = field(default_factory=list)
+    stop_reason: str = "done"
+
+
+#: Scores a place map's cells (on the explorer's lattice): returns (accuracy, coverage).
+ScoreFn = Callable[[np.ndarray], tuple[float, float]]
+
+
+class Explorer:
+    """Runs a strategy on a robot until the place is mapped or the step budget is spent."""
+
+    def __init__(
+        self,
+        robot: Robot,
+        strategy: Strategy,
+        max_steps: int = 150,
+        seed: int = 0,
+        score: ScoreFn | None = None,
+        truth_pose: Callable[[], Pose] | None = None,
+        on_step: Callable[[StepRecord], None] | None = None,
+        should_stop: Callable[[], bool] | None = None,
+    ) -> None:
+        self.robot = robot
+        self.strategy = strategy
+        self.max_steps = max_steps
+        self.rng = np.random.default_rng(seed)
+        self.score = score
+        self.truth_pose = truth_pose
+        self.on_step = on_step
+        self.should_stop = should_stop
+        n = int(round(PLACE_MAP_M / RESOLUTION_M))
+        self.grid = OccupancyGrid.unknown(n, n, RESOLUTION_M, (-PLACE_MAP_M / 2, -PLACE_MAP_M / 2))
+        self.snapshots: list[np.ndarray] = []
+        self._scans = 0
+        self._distance = 0.0
+
+    @staticmethod
+    def lattice() -> tuple[float, tuple[float, float], tuple[int, int]]:
+        """(resolution, origin, shape) of every explorer's place map, for scoring."""
+        n = int(round(PLACE_MAP_M / RESOLUTION_M))
+        return RESOLUTION_M, (-PLACE_MAP_M / 2, -PLACE_MAP_M / 2), (n, n)
+
+    # --- the loop ------------------------------------------------------------------------
+    def run(self) -> ExplorationResult:
+        """Explore until the strategy says done, the budget is spent or ``should_stop``."""
+        self.strategy.reset()
+        trace: list[StepRecord] = []
+        path: list[tuple[float, float]] = []
+        visited: list[tuple[float, float]] = []
+        previous: Direction | None = None
+        steps = 0
+        reason = "done"
+        self._map_here()
+        pose = self.robot.odometry()
+        visited.append((pose.x, pose.y))
+        path.append((pose.x, pose.y))
+        trace.append(self._record(0, "start"))
+        while True:
+            if self.should_stop is not None and self.should_stop():
+                reason = "stopped"
+                break
+            if steps >= self.max_steps:
+                reason = "max_steps"
+                break
+            pose = self.robot.odometry()
+            ctx = Context(
+                self.grid, pose.x, pose.y, previous, self._blocked(), visited, self.rng
+            )
+            action = self.strategy.next_action(ctx)
+            if action is None:
+                break
+            if isinstance(action, Rescan):
+                self._map_here()
+                continue
+            if isinstance(action, Move):
+                d = action.direction
+                dr, dc = d.value
+                self._drive_to(pose.x + dc * STEP_M, pose.y + dr * STEP_M)
+                previous = d
+                label = d.name.lower()
+            elif isinstance(action, Path):
+                for wx, wy in action.waypoints:
+                    self._drive_to(wx, wy)
+                previous = None
+                label = "frontier"
+            steps += 1
+            self._map_here()
+            pose = self.robot.odometry()
+            visited.append((pose.x, pose.y))
+            path.append((pose.x, pose.y))
+            trace.append(self._record(steps, label))
+        cleaned = crop_known(clean_map(self.grid))
+        gateways = find_gateways(cleaned)
+        return ExplorationResult(
+            grid=cleaned,
+            raw=self.grid,
+            path=np.array(path),
+            steps=steps,
+            distance_m=self._distance,
+            sim_time_s=self.robot.clock_s,
+            gateways=gateways,
+            trace=trace,
+            stop_reason=reason,
+        )
+
+    # --- pieces --------------------------------------------------------------------------
+    def _map_here(self) -> None:
+        """A full turn in place (alternating direction, so the turn error cancels) and one
+        MapPlace mapping pass with it."""
+        rays = scan_full_turn(self.robot, clockwise=bool(self._scans % 2))
+        self._scans += 1
+        pose = self.robot.odometry()
+        apply_scan(self.grid, pose.x, pose.y, rays)
+
+    def _blocked(self) -> np.ndarray:
+        """The gateways found so far: the robot stays inside its place."""
+        gws = find_gateways(clean_map(self.grid))
+        mask = gateway_mask(self.grid, gws)
+        if mask.any():
+            from scipy import ndimage
+
+            mask = ndimage.binary_dilation(mask, iterations=1)
+        return mask
+
+    def _drive_to(self, tx: float, ty: float) -> None:
+        """Turn toward (tx, ty) and drive there by odometry."""
+        pose = self.robot.odometry()
+        dist = math.hypot(tx - pose.x, ty - pose.y)
+        if dist < 1e-3:
+            return
+        turn = normalize_angle(math.atan2(ty - pose.y, tx - pose.x) - pose.theta)
+        if abs(turn) > 1e-4:
+            self.robot.rotate(turn)
+        res = self.robot.move(dist)
+        self._distance += abs(res.distance_m)
+
+    def _record(self, step: int, action: str) -> StepRecord:
+        pose = self.robot.odometry()
+        acc = cov = None
+        if self.score is not None:
+            acc, cov = self.score(self.grid.data)
+        tx = ty = None
+        if self.truth_pose is not None:
+            t = self.truth_pose()
+            tx, ty = t.x, t.y
+        self.snapshots.append(self.grid.data.copy())
+        rec = StepRecord(step, pose.x, pose.y, pose.theta, tx, ty, acc, cov, self.robot.clock_s, action)
+        if self.on_step is not None:
+            self.on_step(rec)
+        return rec

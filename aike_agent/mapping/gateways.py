@@ -1,0 +1,121 @@
+"""Gateway determination (paper section 4.3): doorways as gaps in the walls.
+
+A gateway is a run of free cells along a grid row (or column) that is longer than the wall
+smoothing threshold and shorter than ``MAX_WIDTH_M``, closed at both ends by wall cells. To
+keep the false gateways the paper reports out, the walls at both ends must continue in line
+with the run (a gap *in a wall*, not between a wall and a free-standing obstacle), and the
+cells either side of the gap must be free or unexplored (a passage through the wall).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from aike_agent.mapping.cleanup import SMOOTHING_CELLS
+from shared.grid import FREE, OCCUPIED, OccupancyGrid
+
+MIN_WIDTH_M = 0.5
+MAX_WIDTH_M = 1.1
+JAMB_CELLS = 3
+
+
+@dataclass(frozen=True)
+class Gateway:
+    """A doorway: centre (x, y) in the map's frame, width in metres, and the axis its gap runs
+    along ("x": the door is in a wall running east-west, so it is crossed north-south)."""
+
+    x: float
+    y: float
+    width: float
+    axis: str
+    cells: tuple[tuple[int, int], ...] = ()
+
+    def as_dict(self) -> dict[str, float | str]:
+        """The JSON form: x, y, width, axis."""
+        return {"x": round(self.x, 3), "y": round(self.y, 3), "width": round(self.width, 3), "axis": self.axis}
+
+
+def _row_gaps(data: np.ndarray, res: float, min_cells: int, max_cells: int) -> list[tuple[int, int, int]]:
+    """(row, first col, last col) of qualifying gaps along rows."""
+    occ = data == OCCUPIED
+    free = data == FREE
+    rows, cols = data.shape
+    out = []
+    for r in range(rows):
+        row_free = free[r]
+        if not row_free.any():
+            continue
+        c = 0
+        while c < cols:
+            if not row_free[c]:
+                c += 1
+                continue
+            start = c
+            while c < cols and row_free[c]:
+                c += 1
+            end = c - 1
+            n = end - start + 1
+            if not (min_cells <= n <= max_cells):
+                continue
+            if start - JAMB_CELLS < 0 or end + JAMB_CELLS >= cols:
+                continue
+            if not (occ[r, start - JAMB_CELLS : start].all() and occ[r, end + 1 : end + 1 + JAMB_CELLS].all()):
+                continue
+            # a passage: the cells just beside the gap (both sides) are mostly not wall
+            ok = True
+            for side in (-2, 2):
+                rr = r + side
+                if not (0 <= rr < rows) or occ[rr, start : end + 1].mean() > 0.34:
+                    ok = False
+            if ok:
+                out.append((r, start, end))
+    del res
+    return out
+
+
+def _merge(gaps: list[tuple[int, int, int]]) -> list[list[tuple[int, int, int]]]:
+    """Group gaps in adjacent rows that overlap (one doorway seen in a thick wall)."""
+    groups: list[list[tuple[int, int, int]]] = []
+    for g in sorted(gaps):
+        for grp in groups:
+            r, a, b = grp[-1]
+            if g[0] - r <= 1 and not (g[2] < a or g[1] > b):
+                grp.append(g)
+                break
+        else:
+            groups.append([g])
+    return groups
+
+
+def find_gateways(grid: OccupancyGrid, smoothing_cells: int = SMOOTHING_CELLS) -> list[Gateway]:
+    """All gateways of a (cleaned) place map."""
+    res = grid.resolution_m
+    min_cells = max(smoothing_cells + 1, int(np.ceil(MIN_WIDTH_M / res - 1e-9)))
+    max_cells = int(np.floor(MAX_WIDTH_M / res - 1e-9))
+    found: list[Gateway] = []
+    for axis, data in (("x", grid.data), ("y", grid.data.T)):
+        for grp in _merge(_row_gaps(data, res, min_cells, max_cells)):
+            cells = tuple((r, c) for r, a, b in grp for c in range(a, b + 1))
+            r_mid = sum(g[0] for g in grp) / len(grp)
+            a = min(g[1] for g in grp)
+            b = max(g[2] for g in grp)
+            width = (min(g[2] - g[1] for g in grp) + 1) * res
+            if axis == "x":
+                x, y = grid.cell_to_world(r_mid, (a + b) / 2)
+                rc = cells
+            else:
+                x, y = grid.cell_to_world((a + b) / 2, r_mid)
+                rc = tuple((c, r) for r, c in cells)
+            found.append(Gateway(x, y, width, axis, rc))
+    return found
+
+
+def gateway_mask(grid: OccupancyGrid, gateways: list[Gateway]) -> np.ndarray:
+    """Bool mask of the cells of the given gateways (a virtual wall that keeps a robot in its place)."""
+    mask = np.zeros(grid.data.shape, dtype=bool)
+    for g in gateways:
+        for r, c in g.cells:
+            mask[r, c] = True
+    return mask

@@ -1,0 +1,19 @@
+"""The paper's baseline (section 5.3): DetermineMoveDirection replaced by a random choice among
+the directions the robot can drive; it stops when no reachable frontier is left."""
+
+from __future__ import annotations
+
+from aike_agent.mapping.direction import ORDER, direction_info
+from aike_agent.strategies.base import Action, Context, Move, Strategy, frontier_path
+
+
+class RandomStrategy(Strategy):
+    """A random N/E/S/W step among those in range."""
+
+    name = "random"
+
+    def next_action(self, ctx: Context) -> Action:
+        options = [d for d in ORDER if direction_info(ctx.grid, ctx.x, ctx.y, d, ctx.blocked).in_range]
+        if not options or frontier_path(ctx) is None:
+            return None
+        return Move(options[int(ctx.rng.integers(len(options)))])
