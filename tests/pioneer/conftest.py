@@ -1,0 +1,88 @@
+"""Pioneer test fixtures: a small world, a simulator, an emulator on a free port."""
+
+from __future__ import annotations
+
+import contextlib
+import warnings
+
+import numpy as np
+import pytest
+
+from aike_agent.robot.pioneer import PioneerConfig, PioneerRobot
+from aike_agent.robot.pioneer.emulator import PioneerEmulator
+from aike_agent.robot.sim import SimRobot
+from shared.world import World
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _quiet_schemathesis_import():
+    """The schemathesis pytest plugin imports its hypothesis module lazily inside the first
+    test call, and that import warns (jsonschema deprecations), failing the run under
+    ``filterwarnings = error``. Import it once here, with those warnings silenced."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        with contextlib.suppress(ImportError):
+            import schemathesis._hypothesis  # noqa: F401
+    yield
+
+
+TIME_SCALE = 10.0
+
+
+def box_world(size_m: float = 6.0, res: float = 0.05) -> World:
+    """A closed square room, walls 0.1 m thick: the interior spans [0.1, size - 0.1]."""
+    n = round(size_m / res)
+    occ = np.zeros((n, n), dtype=bool)
+    occ[:2, :] = occ[-2:, :] = occ[:, :2] = occ[:, -2:] = True
+    return World(occ, res, name="box", default_start=(size_m / 2, size_m / 2))
+
+
+@pytest.fixture
+def world() -> World:
+    return box_world()
+
+
+@pytest.fixture
+def make_emulator(world):
+    """Start emulators (TCP on a free port, optionally a pty); all stopped at teardown."""
+    started: list[PioneerEmulator] = []
+
+    def make(start=(3.0, 3.0), pty=False, tcp=True, noise="none", **kw) -> PioneerEmulator:
+        kw.setdefault("time_scale", TIME_SCALE)
+        emu = PioneerEmulator(SimRobot(world, start, noise=noise, seed=1), **kw)
+        emu.start(port=0 if tcp else None, pty=pty)
+        started.append(emu)
+        return emu
+
+    yield make
+    for emu in started:
+        emu.stop()
+
+
+@pytest.fixture
+def connect():
+    """Connect drivers (closed at teardown); quick fault detection for tests."""
+    robots: list[PioneerRobot] = []
+
+    def conn(url: str, **kw) -> PioneerRobot:
+        kw.setdefault("answer_timeout_s", 1.0)
+        kw.setdefault("sync_timeout_s", 0.5)
+        robot = PioneerRobot.connect(url, PioneerConfig(**kw))
+        robots.append(robot)
+        return robot
+
+    yield conn
+    for robot in robots:
+        robot.close()
+
+
+def wait_until(cond, timeout_s: float = 5.0, poll_s: float = 0.005) -> bool:
+    """Poll ``cond`` until true or ``timeout_s`` (wall) passes."""
+    import time
+
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(poll_s)
+    return bool(cond())

@@ -1,0 +1,201 @@
+"""The driver against the emulator, over TCP and over a pseudo-terminal."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import serial
+
+from aike_agent.robot.base import PIONEER1_SONARS, RobotError, scan_full_turn
+from aike_agent.robot.pioneer import protocol as p
+
+from .conftest import wait_until
+
+
+def test_connect_over_tcp_reads_name_class_subclass_and_picks_pioneer1_units(
+    make_emulator, connect
+):
+    emu = make_emulator()
+    robot = connect(emu.url)
+    assert (robot.info.name, robot.info.robot_class, robot.info.subclass) == (
+        "AIKE emulator", "Pioneer", "pion1m",
+    )
+    assert robot.table is p.PIONEER1 and not robot.mobilesim
+    assert robot.sonars == PIONEER1_SONARS
+    assert robot.battery_v == pytest.approx(13.0)
+    pose = robot.odometry()
+    assert (pose.x, pose.y, pose.theta) == pytest.approx((0.0, 0.0, math.pi / 2))
+    assert emu.motors_enabled and emu.sonar_on
+
+
+def test_sense_gives_one_fresh_reading_per_sonar_at_the_wall_distances(make_emulator, connect):
+    emu = make_emulator()
+    robot = connect(emu.url)
+    before = robot.clock_s
+    readings = robot.sense()
+    assert [r.index for r in readings] == list(range(7))
+    assert all(r.time_s > before for r in readings)
+    # facing north in a room whose inner walls are at 0.1 and 5.9 m, from (3, 3)
+    assert readings[3].range_m == pytest.approx(5.9 - 3.0 - 0.13, abs=0.02)
+    assert readings[0].range_m == pytest.approx(3.0 - 0.1 - 0.1, abs=0.02)  # west
+    assert readings[6].range_m == pytest.approx(5.9 - 3.0 - 0.1, abs=0.02)  # east
+    latest = robot.latest_sonar()
+    assert all(r is not None for r in latest)
+
+
+def test_move_drives_the_distance_by_odometry_and_the_robot_follows(make_emulator, connect):
+    emu = make_emulator()
+    robot = connect(emu.url)
+    result = robot.move(1.0)
+    assert not result.stalled
+    assert result.distance_m == pytest.approx(1.0, abs=0.01)
+    pose = robot.odometry()
+    assert (pose.x, pose.y) == pytest.approx((0.0, 1.0), abs=0.01)
+    assert emu.sim.true_pose.y == pytest.approx(4.0, abs=0.01)
+    back = robot.move(-0.5)
+    assert back.distance_m == pytest.approx(-0.5, abs=0.01)
+    assert not emu.motors_running
+
+
+@pytest.mark.parametrize("deg", [90.0, -45.0, 200.0])
+def test_rotate_turns_by_odometry(make_emulator, connect, deg):
+    emu = make_emulator()
+    robot = connect(emu.url)
+    turned = robot.rotate(math.radians(deg))
+    assert math.degrees(turned) == pytest.approx(deg, abs=1.5)
+    expected = math.pi / 2 + math.radians(deg)
+    err = math.atan2(math.sin(robot.odometry().theta - expected),
+                     math.cos(robot.odometry().theta - expected))
+    assert abs(math.degrees(err)) < 1.5
+    assert not emu.motors_running
+
+
+def test_move_into_a_wall_stalls_and_stops_the_motors(make_emulator, connect):
+    emu = make_emulator(start=(3.0, 5.0))
+    robot = connect(emu.url)
+    result = robot.move(2.0)
+    assert result.stalled
+    assert 0.4 < result.distance_m < 0.8  # the wall is 0.9 m ahead, the body 0.22 m
+    assert emu.stops >= 1 and not emu.motors_running
+
+
+def test_full_turn_scan_through_the_driver(make_emulator, connect):
+    emu = make_emulator()
+    robot = connect(emu.url)
+    rays = scan_full_turn(robot, steps=8, readings=1)
+    assert len(rays) == 8 * 7
+    assert sum(r.range_m is not None for r in rays) > 40
+    err = robot.odometry().theta - math.pi / 2
+    assert abs(math.degrees(math.atan2(math.sin(err), math.cos(err)))) < 4.0
+
+
+def test_driver_over_a_pty_connects_moves_rotates_and_senses(make_emulator, connect):
+    emu = make_emulator(pty=True, tcp=False)
+    assert emu.pty_path is not None
+    robot = connect(emu.pty_path)
+    assert robot.info.subclass == "pion1m"
+    assert len(robot.sense()) == 7
+    assert robot.move(0.5).distance_m == pytest.approx(0.5, abs=0.01)
+    assert math.degrees(robot.rotate(math.radians(-90))) == pytest.approx(-90, abs=1.5)
+    robot.close()
+    assert emu.closes == 1
+
+
+def test_robot_left_open_by_a_crashed_client_is_closed_and_resynced(make_emulator, connect):
+    emu = make_emulator(pty=True, tcp=False)
+    # a client that syncs and opens, then dies without CLOSE: the robot keeps streaming SIPs
+    port = serial.serial_for_url(emu.pty_path, baudrate=9600, timeout=0.5)
+    for cmd in (0, 1, 2, 1):
+        port.write(p.encode_command(cmd))
+        if cmd != 1 or emu.sips_sent == 0:
+            port.read(3 if cmd != 2 else 60)
+    assert wait_until(lambda: emu.sips_sent > 3)
+    port.close()
+    robot = connect(emu.pty_path)
+    assert emu.closes == 1  # the driver saw SIPs while syncing and closed the old session
+    assert robot.move(0.3).distance_m == pytest.approx(0.3, abs=0.01)
+
+
+def test_mobilesim_flavour_mm_per_s_wheel_speeds_tail_and_sim_exit(make_emulator, connect):
+    emu = make_emulator(flavour="mobilesim", model="pion1x")
+    robot = connect(emu.url)
+    assert robot.mobilesim and robot.table is p.PIONEER1
+    robot.vel(200)
+    assert wait_until(lambda: abs(robot.wheel_velocities_mm_s()[0] - 200) < 1.0)
+    sip = robot.last_sip
+    assert sip is not None and sip.type == p.SIP_STOPPED and sip.battery_x10 == 130
+    assert len(sip.sonars) == 7  # every sonar in every SIP
+    robot.stop()
+    assert robot.rotate(math.radians(30)) == pytest.approx(math.radians(30), abs=0.03)
+    robot.sim_exit()
+    assert wait_until(emu.exit_requested.is_set)
+
+
+def test_p3dx_units_sixteen_sonars_and_the_move_command(make_emulator, connect):
+    emu = make_emulator(model="p3dx")
+    robot = connect(emu.url)
+    assert robot.table is p.P3DX and len(robot.sonars) == 16
+    readings = robot.sense()
+    assert len(readings) == 16
+    assert readings[3].range_m == pytest.approx(5.9 - 3.0 - 0.166, abs=0.05)
+    assert robot.move(0.8).distance_m == pytest.approx(0.8, abs=0.01)
+    start = robot.odometry().y
+    robot.move_mm(300)
+    assert wait_until(lambda: robot.odometry().y - start > 0.295)
+    assert robot.rotate(math.radians(-60)) == pytest.approx(math.radians(-60), abs=0.03)
+
+
+def test_pioneer1_has_no_move_command(make_emulator, connect):
+    robot = connect(make_emulator().url)
+    with pytest.raises(RobotError, match="no MOVE"):
+        robot.move_mm(100)
+
+
+def test_head_and_dhead_turn_with_the_robots_own_controller(make_emulator, connect):
+    emu = make_emulator()
+    robot = connect(emu.url)
+    robot.dhead(90)
+    assert wait_until(lambda: abs(robot.odometry().theta - math.pi) < 0.02)
+    robot.head(0)  # the robot's own frame: 0 is where it faced at the start
+    assert wait_until(lambda: abs(robot.odometry().theta - math.pi / 2) < 0.02)
+
+
+def test_keepalive_holds_off_the_watchdog_while_idle(make_emulator, connect):
+    emu = make_emulator()
+    robot = connect(emu.url)
+    robot.vel(100)
+    assert wait_until(lambda: robot.clock_s > 4.0)  # twice the robot's watchdog
+    assert robot.keepalives > 0 and emu.watchdog_trips == 0 and emu.motors_running
+    robot.stop()
+
+
+def test_watchdog_stops_a_robot_whose_client_goes_quiet(make_emulator, connect):
+    emu = make_emulator()
+    robot = connect(emu.url, keepalive_s=100.0)
+    robot.vel(100)
+    assert wait_until(lambda: emu.watchdog_trips >= 1)
+    assert not emu.motors_running
+
+
+def test_close_sends_stop_then_close(make_emulator, connect):
+    emu = make_emulator()
+    robot = connect(emu.url)
+    robot.vel(150)
+    robot.close()
+    assert wait_until(lambda: emu.closes == 1)
+    cmds = [c for _, c, _ in emu.commands if c != p.Command.PULSE]
+    assert cmds[-2:] == [p.Command.STOP, p.Command.CLOSE]
+    assert not emu.motors_running
+    robot.close()  # idempotent
+    with pytest.raises(RobotError, match="closed"):
+        robot.sense()
+
+
+def test_context_manager_closes(make_emulator):
+    from aike_agent.robot.pioneer import PioneerRobot
+
+    emu = make_emulator()
+    with PioneerRobot.connect(emu.url) as robot:
+        robot.sense()
+    assert wait_until(lambda: emu.closes == 1)
