@@ -1,0 +1,201 @@
+"""Fixtures for the PIKE server tests: every DB-backed test runs on SQLite and on Postgres.
+
+Postgres comes from ``PIKE_TEST_POSTGRES_URL`` (an SQLAlchemy URL, e.g.
+``postgresql+psycopg://postgres@127.0.0.1:5432/postgres``); each test gets a fresh database
+``pike_test_<random>``, dropped afterwards. Without the variable the Postgres cases skip.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import warnings
+
+import pytest
+
+import pike_server  # noqa: F401  (first: it silences a dependency warning, see there)
+
+#: Warnings from dependencies, not from us; each one named, nothing broader.
+DEPENDENCY_WARNINGS = [
+    # starlette's TestClient still uses an alias that anyio >= 4.12 deprecates.
+    r"ignore:The anyio\.abc\.BlockingPortal alias is deprecated:DeprecationWarning",
+    # schemathesis' pytest plugin (loaded for every test) touches a deprecated jsonschema name.
+    r"ignore:jsonschema\.exceptions\.RefResolutionError is deprecated:DeprecationWarning",
+]
+
+with warnings.catch_warnings():
+    for _spec in DEPENDENCY_WARNINGS:
+        _, _msg, _cat = _spec.split(":")
+        warnings.filterwarnings("ignore", message=_msg, category=DeprecationWarning)
+    from fastapi.testclient import TestClient
+
+import uvicorn
+from fastapi import FastAPI
+from sqlalchemy import create_engine, text
+from sqlalchemy.engine import make_url
+
+from pike_server.app import create_app
+from pike_server.settings import Settings
+
+PG_ENV = "PIKE_TEST_POSTGRES_URL"
+OPERATOR_KEY = "test-operator-key-0123456789"
+FLEET_KEY = "test-fleet-key-0123456789"
+OP = {"Authorization": f"Bearer {OPERATOR_KEY}"}
+FLEET = {"Authorization": f"Bearer {FLEET_KEY}"}
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        for spec in DEPENDENCY_WARNINGS:
+            item.add_marker(pytest.mark.filterwarnings(spec))
+
+
+class FakeClock:
+    """A clock the test moves by hand (epoch seconds)."""
+
+    def __init__(self) -> None:
+        self.now = time.time()
+        self._lock = threading.Lock()
+
+    def __call__(self) -> float:
+        with self._lock:
+            return self.now
+
+    def advance(self, seconds: float) -> None:
+        with self._lock:
+            self.now += seconds
+
+
+@contextmanager
+def fresh_postgres() -> Iterator[str]:
+    """A new, empty Postgres database for one test; dropped afterwards."""
+    admin = os.environ.get(PG_ENV)
+    if not admin:
+        pytest.skip(f"{PG_ENV} is not set (e.g. postgresql+psycopg://postgres@127.0.0.1/postgres)")
+    name = f"pike_test_{secrets.token_hex(6)}"
+    engine = create_engine(admin, isolation_level="AUTOCOMMIT")
+    try:
+        with engine.connect() as conn:
+            conn.execute(text(f'CREATE DATABASE "{name}"'))
+        yield make_url(admin).set(database=name).render_as_string(hide_password=False)
+    finally:
+        with engine.connect() as conn:
+            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        engine.dispose()
+
+
+@pytest.fixture(params=["sqlite", "postgres"])
+def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+    """The database URL of one test, on each backend in turn."""
+    if request.param == "sqlite":
+        yield f"sqlite:///{tmp_path / 'pike.sqlite3'}"
+    else:
+        with fresh_postgres() as url:
+            yield url
+
+
+@pytest.fixture
+def clock() -> FakeClock:
+    return FakeClock()
+
+
+def make_settings(db_url: str, data_dir: Path, **kw: object) -> Settings:
+    base: dict[str, object] = {
+        "database_url": db_url,
+        "data_dir": data_dir,
+        "operator_key": OPERATOR_KEY,
+        "fleet_key": FLEET_KEY,
+        "poll_interval_s": 0.2,
+    }
+    base.update(kw)
+    return Settings(**base)  # type: ignore[arg-type]
+
+
+@pytest.fixture
+def settings(db_url: str, tmp_path: Path) -> Settings:
+    return make_settings(db_url, tmp_path / "data")
+
+
+@pytest.fixture
+def app(settings: Settings, clock: FakeClock) -> FastAPI:
+    return create_app(settings, clock=clock)
+
+
+@pytest.fixture
+def client(app: FastAPI) -> Iterator[TestClient]:
+    with TestClient(app) as c:
+        yield c
+
+
+@dataclass
+class AgentCred:
+    id: int
+    name: str
+    token: str
+
+    @property
+    def headers(self) -> dict[str, str]:
+        return {"Authorization": f"Bearer {self.token}"}
+
+
+def register(client: TestClient, name: str) -> AgentCred:
+    r = client.post("/api/v1/agents", json={"name": name}, headers=FLEET)
+    assert r.status_code == 201, r.text
+    d = r.json()
+    return AgentCred(d["id"], d["name"], d["token"])
+
+
+def new_place(client: TestClient, name: str, who: dict[str, str] = OP) -> int:
+    r = client.post("/api/v1/places", json={"name": name}, headers=who)
+    assert r.status_code == 201, r.text
+    return int(r.json()["id"])
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class ThreadServer:
+    """A real uvicorn on 127.0.0.1 in a thread (for the websocket client and the CLI)."""
+
+    def __init__(self, app: FastAPI, port: int | None = None) -> None:
+        self.app = app
+        self.port = port or free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self._server: uvicorn.Server | None = None
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> ThreadServer:
+        config = uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning",
+                                lifespan="off", ws="websockets-sansio")
+        self._server = uvicorn.Server(config)
+        self._thread = threading.Thread(target=self._server.run, daemon=True)
+        self._thread.start()
+        deadline = time.monotonic() + 10
+        while not self._server.started:
+            if time.monotonic() > deadline:
+                raise RuntimeError("uvicorn did not start")
+            time.sleep(0.02)
+        return self
+
+    def stop(self) -> None:
+        assert self._server is not None and self._thread is not None
+        self._server.should_exit = True
+        self._thread.join(10)
+
+
+@pytest.fixture
+def live_server(app: FastAPI) -> Iterator[ThreadServer]:
+    server = ThreadServer(app).start()
+    yield server
+    server.stop()

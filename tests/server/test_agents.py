@@ -1,0 +1,124 @@
+"""Registration, state, liveness and operator commands."""
+
+from __future__ import annotations
+
+from fastapi.testclient import TestClient
+
+from tests.server.conftest import FLEET, OP, FakeClock, new_place, register
+
+
+def test_register_returns_token_once_and_duplicate_name_conflicts(client: TestClient) -> None:
+    a = register(client, "alpha")
+    assert a.token.startswith("pka_") and a.id >= 1
+    r = client.post("/api/v1/agents", json={"name": "alpha"}, headers=FLEET)
+    assert r.status_code == 409 and r.json()["code"] == "name_taken"
+    listed = client.get("/api/v1/agents", headers=OP).json()
+    assert [x["name"] for x in listed] == ["alpha"]
+    assert "token" not in listed[0] and "token_hash" not in listed[0]
+
+
+def test_register_refuses_unknown_fields_and_bad_names(client: TestClient) -> None:
+    r = client.post("/api/v1/agents", json={"name": "x", "role": "operator"}, headers=FLEET)
+    assert r.status_code == 422 and r.json()["code"] == "invalid"
+    assert "role" in r.json()["detail"]
+    for bad in ("", " ", "a" * 101, "bad name", "é"):
+        r = client.post("/api/v1/agents", json={"name": bad}, headers=FLEET)
+        assert r.status_code == 422, bad
+
+
+def test_state_update_is_recorded_and_shown(client: TestClient, clock: FakeClock) -> None:
+    a = register(client, "alpha")
+    pid = new_place(client, "hall")
+    clock.advance(5)
+    body = {"mode": "exploring", "place_id": pid, "x": 1.5, "y": -2.0, "theta": 0.3,
+            "battery": 80, "status": {"note": "ok", "sonar": 8}}
+    r = client.put(f"/api/v1/agents/{a.id}/state", json=body, headers=a.headers)
+    assert r.status_code == 200, r.text
+    got = client.get(f"/api/v1/agents/{a.id}", headers=OP).json()
+    assert (got["mode"], got["place_id"], got["x"], got["y"], got["theta"]) == (
+        "exploring", pid, 1.5, -2.0, 0.3)
+    assert got["state"] == "running" and got["status"] == {"note": "ok", "sonar": 8}
+
+
+def test_state_refuses_out_of_range_and_unknown_place(client: TestClient) -> None:
+    a = register(client, "alpha")
+    url = f"/api/v1/agents/{a.id}/state"
+    for body in ({"mode": "flying"}, {"mode": "idle", "x": 1e9}, {"mode": "idle", "z": 1},
+                 {"mode": "idle", "battery": -1}, {"mode": "idle", "place_id": 2**40}):
+        r = client.put(url, json=body, headers=a.headers)
+        assert r.status_code == 422, body
+    r = client.put(url, json={"mode": "idle", "place_id": 999}, headers=a.headers)
+    assert r.status_code == 422 and "999" in r.json()["detail"]
+
+
+def test_silent_agent_is_lost_and_its_lease_lapses(client: TestClient, clock: FakeClock,
+                                                   settings: object) -> None:
+    a, b = register(client, "alpha"), register(client, "beta")
+    pid = new_place(client, "hall")
+    assert client.post(f"/api/v1/places/{pid}/lease", headers=a.headers).status_code == 201
+    clock.advance(25)  # past nothing yet: lease TTL is 30 s, agent timeout 30 s
+    client.put(f"/api/v1/agents/{b.id}/state", json={"mode": "idle"}, headers=b.headers)
+    assert client.post(f"/api/v1/places/{pid}/lease", headers=b.headers).status_code == 409
+    clock.advance(6)  # alpha silent for 31 s
+    shown = {x["name"]: x["state"] for x in client.get("/api/v1/agents", headers=OP).json()}
+    assert shown == {"alpha": "lost", "beta": "running"}
+    assert client.get(f"/api/v1/places/{pid}", headers=OP).json()["lease"] is None
+    r = client.post(f"/api/v1/places/{pid}/lease", headers=b.headers)
+    assert r.status_code == 201 and r.json()["fencing"] == 2
+
+
+def test_lost_agent_that_returns_does_not_get_its_lease_back(client: TestClient,
+                                                             clock: FakeClock) -> None:
+    a = register(client, "alpha")
+    pid = new_place(client, "hall")
+    client.post(f"/api/v1/places/{pid}/lease", headers=a.headers)
+    clock.advance(29)
+    # A lease that has not run out by TTL is still dropped once its holder was lost.
+    client.app.state.pike.settings.agent_timeout_s = 10  # type: ignore[attr-defined]
+    r = client.put(f"/api/v1/places/{pid}/lease", headers=a.headers)
+    assert r.status_code == 409 and r.json()["code"] == "lease_expired"
+
+
+def test_commands_are_stored_with_a_version_and_idempotent(client: TestClient) -> None:
+    a = register(client, "alpha")
+    url = f"/api/v1/agents/{a.id}/commands"
+    r1 = client.post(url, json={"command": "pause"}, headers=OP)
+    assert r1.status_code == 202 and r1.json()["state"] == "paused"
+    r2 = client.post(url, json={"command": "pause"}, headers=OP)
+    assert r2.json()["command_version"] == r1.json()["command_version"]
+    assert r2.json()["changed"] is False
+    got = client.get(f"/api/v1/agents/{a.id}", headers=OP).json()
+    assert got["state"] == "paused" and got["command_version"] == 1
+    r3 = client.post(url, json={"command": "resume"}, headers=OP)
+    assert r3.json()["command_version"] == 2 and r3.json()["state"] == "running"
+    assert client.post(url, json={"command": "jump"}, headers=OP).status_code == 422
+    assert client.post("/api/v1/agents/999/commands", json={"command": "halt"},
+                       headers=OP).status_code == 404
+
+
+def test_command_all_reaches_every_agent(client: TestClient) -> None:
+    ids = [register(client, f"a{i}").id for i in range(3)]
+    r = client.post("/api/v1/commands", json={"command": "halt"}, headers=OP)
+    assert r.status_code == 202
+    assert sorted(x["agent_id"] for x in r.json()["agents"]) == ids
+    states = {x["state"] for x in client.get("/api/v1/agents", headers=OP).json()}
+    assert states == {"halted"}
+
+
+def test_halt_releases_leases_and_blocks_new_ones_until_resumed(client: TestClient) -> None:
+    a = register(client, "alpha")
+    pid = new_place(client, "hall")
+    gid = client.post("/api/v1/gateways", json={"place_a": pid, "x": 1, "y": 0, "width": 0.9},
+                      headers=OP).json()["id"]
+    assert client.post(f"/api/v1/places/{pid}/lease", headers=a.headers).status_code == 201
+    assert client.post(f"/api/v1/gateways/{gid}/reservation", headers=a.headers
+                       ).status_code == 201
+    client.post(f"/api/v1/agents/{a.id}/commands", json={"command": "halt"}, headers=OP)
+    assert client.get("/api/v1/leases", headers=OP).json() == []
+    r = client.post(f"/api/v1/places/{pid}/lease", headers=a.headers)
+    assert r.status_code == 409 and r.json()["code"] == "agent_halted"
+    r = client.post(f"/api/v1/gateways/{gid}/reservation", headers=a.headers)
+    assert r.status_code == 409 and r.json()["code"] == "agent_halted"
+    assert client.get(f"/api/v1/agents/{a.id}", headers=OP).json()["mode"] == "idle"
+    client.post(f"/api/v1/agents/{a.id}/commands", json={"command": "resume"}, headers=OP)
+    assert client.post(f"/api/v1/places/{pid}/lease", headers=a.headers).status_code == 201
