@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 
@@ -37,6 +38,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UsageError as exc:
         print(f"aike: error: {exc}", file=sys.stderr)  # noqa: T201 - CLI output
         return 2
+    except Exception as exc:  # noqa: BLE001 - a bug is one line for the user, not a traceback
+        if os.environ.get("AIKE_DEBUG"):
+            raise
+        print(f"aike: internal error: {type(exc).__name__}: {exc} (AIKE_DEBUG=1 shows the traceback)",
+              file=sys.stderr)  # noqa: T201 - CLI output
+        return 1
     except KeyboardInterrupt:
         print("aike: interrupted", file=sys.stderr)  # noqa: T201 - CLI output
         return 130

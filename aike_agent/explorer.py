@@ -14,7 +14,7 @@ import numpy as np
 
 from aike_agent.mapping.cleanup import clean_map, crop_known
 from aike_agent.mapping.direction import STEP_M, Direction
-from aike_agent.mapping.gateways import Gateway, find_gateways, gateway_mask
+from aike_agent.mapping.gateways import Gateway, find_gateways, gateway_mask, narrow_mask
 from aike_agent.mapping.local_grid import apply_scan
 from aike_agent.robot.base import Pose, Robot, normalize_angle, scan_full_turn
 from aike_agent.strategies.base import Context, Move, Path, Rescan, Strategy
@@ -22,6 +22,7 @@ from shared.grid import OccupancyGrid
 
 PLACE_MAP_M = 40.0
 RESOLUTION_M = 0.1
+VIEW_MARGIN_CELLS = 12
 
 
 @dataclass
@@ -116,9 +117,10 @@ class Explorer:
                 reason = "max_steps"
                 break
             pose = self.robot.odometry()
-            ctx = Context(
-                self.grid, pose.x, pose.y, previous, self._blocked(), visited, self.rng
-            )
+            # decide on the known part of the place map (plus a margin): the work per step
+            # then grows with the place, not with the map's allocation
+            view = crop_known(self.grid, margin=VIEW_MARGIN_CELLS)
+            ctx = Context(view, pose.x, pose.y, previous, self._blocked(view), visited, self.rng)
             action = self.strategy.next_action(ctx)
             if action is None:
                 break
@@ -165,15 +167,11 @@ class Explorer:
         pose = self.robot.odometry()
         apply_scan(self.grid, pose.x, pose.y, rays)
 
-    def _blocked(self) -> np.ndarray:
-        """The gateways found so far: the robot stays inside its place."""
-        gws = find_gateways(clean_map(self.grid))
-        mask = gateway_mask(self.grid, gws)
-        if mask.any():
-            from scipy import ndimage
-
-            mask = ndimage.binary_dilation(mask, iterations=1)
-        return mask
+    @staticmethod
+    def _blocked(view: OccupancyGrid) -> np.ndarray:
+        """The gateways and narrow passages found so far: the robot stays inside its place."""
+        cleaned = clean_map(view)
+        return gateway_mask(view, find_gateways(cleaned)) | narrow_mask(cleaned)
 
     def _drive_to(self, tx: float, ty: float) -> None:
         """Turn toward (tx, ty) and drive there by odometry."""

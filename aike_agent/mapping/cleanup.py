@@ -78,7 +78,8 @@ def centroid(grid: OccupancyGrid) -> tuple[float, float]:
     if len(pts) == 0:
         return grid.cell_to_world((grid.rows - 1) / 2, (grid.cols - 1) / 2)
     (r0, c0), (r1, c1) = pts.min(axis=0), pts.max(axis=0)
-    return grid.cell_to_world((r0 + r1) / 2, (c0 + c1) / 2)
+    x, y = grid.cell_to_world((r0 + r1) / 2, (c0 + c1) / 2)
+    return float(x), float(y)
 
 
 def recentre(grid: OccupancyGrid) -> OccupancyGrid:

@@ -32,6 +32,11 @@ class Gateway:
     axis: str
     cells: tuple[tuple[int, int], ...] = ()
 
+    @property
+    def horizontal(self) -> bool:
+        """True when the opening runs along x (what the renderer draws)."""
+        return self.axis == "x"
+
     def as_dict(self) -> dict[str, float | str]:
         """The JSON form: x, y, width, axis."""
         return {"x": round(self.x, 3), "y": round(self.y, 3), "width": round(self.width, 3), "axis": self.axis}
@@ -119,3 +124,24 @@ def gateway_mask(grid: OccupancyGrid, gateways: list[Gateway]) -> np.ndarray:
         for r, c in g.cells:
             mask[r, c] = True
     return mask
+
+
+def _narrow_rows(data: np.ndarray, res: float, min_cells: int) -> np.ndarray:
+    """Free cells lying in a row run between two occupied cells narrower than MAX_WIDTH_M."""
+    occ = data == OCCUPIED
+    rows, cols = occ.shape
+    idx = np.broadcast_to(np.arange(cols), occ.shape)
+    prev = np.maximum.accumulate(np.where(occ, idx, -1), axis=1)
+    nxt = np.minimum.accumulate(np.where(occ, idx, cols)[:, ::-1], axis=1)[:, ::-1]
+    run = nxt - prev - 1
+    bounded = (prev >= 0) & (nxt < cols)
+    return (data == FREE) & bounded & (run >= min_cells) & (run * res < MAX_WIDTH_M)
+
+
+def narrow_mask(grid: OccupancyGrid, smoothing_cells: int = SMOOTHING_CELLS) -> np.ndarray:
+    """Free cells of passages narrower than a gateway's maximum width, along a row or a column,
+    between walls: where a doorway may be. The explorer does not cross them, so it stays in its
+    place even before the doorway's walls are mapped well enough to find the gateway itself."""
+    res = grid.resolution_m
+    m = smoothing_cells + 1
+    return _narrow_rows(grid.data, res, m) | _narrow_rows(grid.data.T, res, m).T

@@ -116,7 +116,7 @@ class SimRobot(Robot):
         self._cast_cache: tuple[Pose, np.ndarray, np.ndarray, np.ndarray] | None = None
         offsets = np.linspace(-SONAR_CONE_RAD / 2, SONAR_CONE_RAD / 2, RAYS_PER_CONE)
         self._ray_offsets = offsets
-        step = res / 2
+        step = res * 0.98  # under a cell: a step crosses at most one row and one column
         self._samples = np.arange(step, SONAR_MAX_RANGE_M + step, step)
 
     # --- Robot interface -------------------------------------------------------------------
