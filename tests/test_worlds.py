@@ -197,11 +197,12 @@ def test_make_worlds_reproduces_the_committed_files(tmp_path: Path) -> None:
 # ------------------------------------------------------------------------------------------
 # unseen floor plans
 
+Plan = tuple[Path, tuple[float, float], World]
 PLANS = [(kind, seed) for kind in KINDS for seed in range(6)]
 
 
 @pytest.fixture(scope="module")
-def plans(tmp_path_factory: pytest.TempPathFactory) -> dict[tuple[str, int], tuple]:
+def plans(tmp_path_factory: pytest.TempPathFactory) -> dict[tuple[str, int], Plan]:
     out = tmp_path_factory.mktemp("plans")
     return {(k, s): make_floorplan(k, s, out) for k, s in PLANS}
 
@@ -219,7 +220,7 @@ def test_floorplan_rejects_unknown_kind(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize(("kind", "seed"), PLANS)
-def test_floorplan_properties(plans: dict, kind: str, seed: int) -> None:
+def test_floorplan_properties(plans: dict[tuple[str, int], Plan], kind: str, seed: int) -> None:
     yaml_path, start, truth = plans[(kind, seed)]
     meta = yaml.safe_load(Path(yaml_path).read_text())
     assert meta["resolution"] == 0.05 and meta["mode"] == "trinary"
@@ -247,9 +248,9 @@ def test_floorplan_properties(plans: dict, kind: str, seed: int) -> None:
     in_room = np.zeros(truth.occupied.shape, dtype=bool)
     for r in room:
         in_room |= (cx > r[0]) & (cx < r[2]) & (cy > r[1]) & (cy < r[3])
-    sealed = free_component(truth, *start, door_cells(truth, door))
+    sealed = free_component(truth, start[0], start[1], door_cells(truth, door))
     assert not (sealed & ~in_room).any()
-    whole = free_component(truth, *start)
+    whole = free_component(truth, start[0], start[1])
     assert (whole & ~in_room & ~door_cells(truth, door)).sum() * res**2 > 3.0  # the corridor
 
     # obstacles: free-standing, 0.9 m clear of walls and of each other
@@ -263,6 +264,8 @@ def test_floorplan_properties(plans: dict, kind: str, seed: int) -> None:
         assert (dist_px[island].min() - 1) * res >= 0.9 - 1e-9
 
 
-def test_floorplans_cover_all_kinds_with_and_without_obstacles(plans: dict) -> None:
+def test_floorplans_cover_all_kinds_with_and_without_obstacles(
+    plans: dict[tuple[str, int], Plan],
+) -> None:
     counts = {len(yaml.safe_load(Path(p[0]).read_text())["obstacles"]) for p in plans.values()}
     assert counts == {0, 1, 2}
