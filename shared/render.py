@@ -1,9 +1,10 @@
 """Pictures a person reads: occupancy maps with path and gateways, and acquisition plots.
 
-The one rendering module of the project (Pillow only). Maps are drawn north up: grid row 0 (the
-bottom row) is the image's last map row. A map picture is ``map_image_size(rows, cols, scale)``:
-``max(cols * scale, MIN_WIDTH)`` wide; the map fills its top-left ``cols * scale`` by
-``rows * scale`` pixels and a one-line legend strip of ``LEGEND_H`` pixels lies below it.
+The one rendering module of the project (Pillow, no plotting library). Maps are drawn north up:
+grid row 0 (the bottom row) is the image's last map row. A map picture has the size
+``map_image_size(rows, cols, scale)``: ``max(cols * scale, MIN_WIDTH)`` wide; the map fills its
+top-left ``cols * scale`` by ``rows * scale`` pixels and a one-line legend strip of ``LEGEND_H``
+pixels lies below it.
 Acquisition plots follow the paper's Figures 9, 11 and 13: map accuracy (0-1) against steps, one
 line per named series.
 """
@@ -16,7 +17,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from PIL import Image, ImageDraw, ImageFont
+from PIL import Image, ImageDraw, ImageFilter, ImageFont
+from scipy import ndimage
 
 from shared.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 from shared.world import World
@@ -210,16 +212,27 @@ def _draw_legend(draw: ImageDraw.ImageDraw, labels: list[str], top: int) -> None
         x += 14 + _text_width(draw, label) + 10
 
 
-def world_grid(world: World) -> OccupancyGrid:
-    """A world as an occupancy grid: solid cells occupied, the rest free."""
-    data = np.where(world.occupied, OCCUPIED, FREE).astype(np.float32)
+def world_grid(world: World, wall_m: float = 0.25) -> OccupancyGrid:
+    """A world as a grid for pictures: free cells free, walls occupied, and the solid margin
+    around the building (solid cells farther than ``wall_m`` from free space that reach the
+    picture's edge) unknown, so that the walls stand out."""
+    free = ~world.occupied
+    k = max(1, int(np.ceil(wall_m / world.resolution_m)))
+    mask = Image.fromarray(free.astype(np.uint8) * 255, "L")
+    near = np.asarray(mask.filter(ImageFilter.MaxFilter(2 * k + 1))) > 0
+    labels, _ = ndimage.label(world.occupied & ~near)
+    edge = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    outside = np.isin(labels, edge[edge > 0])
+    data = np.full(free.shape, OCCUPIED, dtype=np.float32)
+    data[outside] = UNKNOWN
+    data[free] = FREE
     return OccupancyGrid(data, world.resolution_m, world.origin)
 
 
 def render_world_png(
     world: World, out_path: str | Path, gateways: Iterable[Any] = (), scale: int = 2
 ) -> Path:
-    """Draw a world (solid dark, free white) with its default start and any doors; save PNG."""
+    """Draw a world (walls dark, free white, solid margin grey), its start and doors, as PNG."""
     return render_map_png(
         world_grid(world), out_path, gateways=gateways, start_xy=world.default_start, scale=scale
     )

@@ -152,7 +152,8 @@ def test_world_png_of_every_builtin_world(tmp_path: Path) -> None:
             2,
         )
         assert START_RGB in colours_near(img, *start)
-        assert img.getpixel((0, 0)) == WALL_RGB  # the solid margin
+        assert img.getpixel((0, 0)) == UNKNOWN_RGB  # the solid margin, grey beyond the walls
+        assert WALL_RGB in colours_near(img, *start, radius=200)
 
 
 def test_map_rendering_is_fast(tmp_path: Path) -> None:
