@@ -18,7 +18,6 @@ from typing import Any
 
 import numpy as np
 from PIL import Image, ImageDraw, ImageFilter, ImageFont
-from scipy import ndimage
 
 from shared.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 from shared.world import World
@@ -216,6 +215,8 @@ def world_grid(world: World, wall_m: float = 0.25) -> OccupancyGrid:
     """A world as a grid for pictures: free cells free, walls occupied, and the solid margin
     around the building (solid cells farther than ``wall_m`` from free space that reach the
     picture's edge) unknown, so that the walls stand out."""
+    from scipy import ndimage  # only world pictures need it; keeps `aike explore` start-up quick
+
     free = ~world.occupied
     k = max(1, int(np.ceil(wall_m / world.resolution_m)))
     mask = Image.fromarray(free.astype(np.uint8) * 255, "L")
