@@ -35,6 +35,7 @@ from __future__ import annotations
 import io
 import logging
 import math
+import os
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -467,9 +468,15 @@ def _world_from_grid(
     return world
 
 
-def resolve_world(spec: str) -> Path | Traversable:
+def resolve_world(spec: str | os.PathLike[str]) -> Path | Traversable:
     """The file behind a world spec: a built-in world's YAML, or the given path."""
-    if not isinstance(spec, str) or not spec.strip():
+    if isinstance(spec, os.PathLike):
+        spec = os.fspath(spec)
+    if not isinstance(spec, str):
+        raise MapFileError(
+            f"world must be a built-in name or a file path, got {type(spec).__name__}"
+        )
+    if not spec.strip():
         raise MapFileError("world must be a built-in name or a file path, got an empty string")
     if spec in BUILTIN_WORLDS:
         return _builtin(spec)
@@ -484,13 +491,15 @@ def resolve_world(spec: str) -> Path | Traversable:
     return path
 
 
-def load_world(spec: str, resolution_m: float | None = None) -> World:
+def load_world(spec: str | os.PathLike[str], resolution_m: float | None = None) -> World:
     """Load a world from a built-in name, a map_server YAML, or a PGM/PNG image.
 
     ``resolution_m`` (metres per pixel, default 0.05) applies to bare images only; a YAML carries
     its own. Occupied and unknown cells are solid. Raises MapFileError (a WorldError) with one line.
     """
     _check_resolution(resolution_m)
+    if isinstance(spec, os.PathLike):
+        spec = os.fspath(spec)
     try:
         source = resolve_world(spec)
         is_yaml = Path(str(source)).suffix.lower() in YAML_SUFFIXES
@@ -513,7 +522,7 @@ def load_world(spec: str, resolution_m: float | None = None) -> World:
         raise MapFileError(f"{spec}: cannot load world ({_one_line(exc)})") from None
 
 
-def world_doors(spec: str) -> list[Door]:
+def world_doors(spec: str | os.PathLike[str]) -> list[Door]:
     """The doorways a world's YAML lists under ``doors`` (empty for images or when absent)."""
     source = resolve_world(spec)
     if Path(str(source)).suffix.lower() not in YAML_SUFFIXES:

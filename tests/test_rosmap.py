@@ -416,3 +416,10 @@ def test_read_ros_map_raises_map_file_error(tmp_path: Path) -> None:
     (tmp_path / "x.yaml").write_text("image: [")
     with pytest.raises(MapFileError, match="malformed YAML at line"):
         read_ros_map(tmp_path / "x.yaml")
+
+
+def test_load_world_accepts_path_objects_and_rejects_other_types(tmp_path: Path) -> None:
+    write_p5(tmp_path / "a.pgm", PIXELS)
+    assert load_world(map_yaml(tmp_path, "a.pgm")).name == "m"
+    with pytest.raises(MapFileError, match="got int"):
+        load_world(5)  # type: ignore[arg-type]
