@@ -18,11 +18,12 @@ from aike_agent.mapping.gateways import Gateway, find_gateways, gateway_mask, na
 from aike_agent.mapping.local_grid import apply_scan
 from aike_agent.robot.base import Pose, Robot, normalize_angle, scan_full_turn
 from aike_agent.strategies.base import Context, Move, Path, Rescan, Strategy
-from shared.grid import OccupancyGrid
+from shared.grid import OCCUPIED, OccupancyGrid
 
 PLACE_MAP_M = 40.0
 RESOLUTION_M = 0.1
 VIEW_MARGIN_CELLS = 12
+BACK_OFF_M = 0.1
 
 
 @dataclass
@@ -135,7 +136,10 @@ class Explorer:
                 label = d.name.lower()
             elif isinstance(action, Path):
                 for wx, wy in action.waypoints:
-                    self._drive_to(wx, wy)
+                    if not self._drive_to(wx, wy):
+                        break
+                # the goal counts as tried even when a stall stopped the robot short of it
+                visited.append(action.waypoints[-1])
                 previous = None
                 label = "frontier"
             steps += 1
@@ -173,17 +177,30 @@ class Explorer:
         cleaned = clean_map(view)
         return gateway_mask(view, find_gateways(cleaned)) | narrow_mask(cleaned)
 
-    def _drive_to(self, tx: float, ty: float) -> None:
-        """Turn toward (tx, ty) and drive there by odometry."""
+    def _drive_to(self, tx: float, ty: float) -> bool:
+        """Turn toward (tx, ty) and drive there by odometry. On a stall the obstacle the body
+        ran into is marked in the map, the robot backs off a little, and this returns False."""
         pose = self.robot.odometry()
         dist = math.hypot(tx - pose.x, ty - pose.y)
         if dist < 1e-3:
-            return
+            return True
         turn = normalize_angle(math.atan2(ty - pose.y, tx - pose.x) - pose.theta)
         if abs(turn) > 1e-4:
             self.robot.rotate(turn)
         res = self.robot.move(dist)
         self._distance += abs(res.distance_m)
+        if not res.stalled:
+            return True
+        pose = self.robot.odometry()
+        ahead = self.robot.radius_m + self.grid.resolution_m / 2
+        r, c = self.grid.world_to_cell(
+            pose.x + math.cos(pose.theta) * ahead, pose.y + math.sin(pose.theta) * ahead
+        )
+        if self.grid.in_bounds(r, c):
+            self.grid.data[r, c] = OCCUPIED
+        back = self.robot.move(-BACK_OFF_M)
+        self._distance += abs(back.distance_m)
+        return False
 
     def _record(self, step: int, action: str) -> StepRecord:
         pose = self.robot.odometry()
