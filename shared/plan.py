@@ -15,22 +15,9 @@ import numpy as np
 from scipy import ndimage
 
 from shared.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
+from shared.rosmap import Door
 
 Rect = tuple[float, float, float, float]
-
-
-@dataclass(frozen=True)
-class Doorway:
-    """A doorway: centre (metres), opening width, and whether the opening runs along x."""
-
-    x: float
-    y: float
-    width: float
-    horizontal: bool
-
-    def as_list(self) -> list[float | bool]:
-        """``[x, y, width, horizontal]`` as the world YAMLs list it."""
-        return [round(self.x, 6), round(self.y, 6), round(self.width, 6), self.horizontal]
 
 
 @dataclass
@@ -43,7 +30,7 @@ class FloorPlan:
     free_rects: list[Rect] = field(default_factory=list)
     door_rects: list[Rect] = field(default_factory=list)
     solid_rects: list[Rect] = field(default_factory=list)
-    doors: list[Doorway] = field(default_factory=list)
+    doors: list[Door] = field(default_factory=list)
 
     def free(self, x0: float, y0: float, x1: float, y1: float) -> None:
         """Add a rectangle of free space."""
@@ -53,27 +40,27 @@ class FloorPlan:
         """Add a solid block (painted over free space)."""
         self.solid_rects.append(_ordered(x0, y0, x1, y1))
 
-    def door_h(self, x_center: float, y_wall: float, width: float) -> Doorway:
+    def door_h(self, x_center: float, y_wall: float, width: float) -> Door:
         """A doorway through the east-west wall whose lower face is at ``y_wall``."""
         rect = (x_center - width / 2, y_wall, x_center + width / 2, y_wall + self.wall_m)
-        door = Doorway(x_center, y_wall + self.wall_m / 2, width, True)
+        door = Door(x_center, y_wall + self.wall_m / 2, width, True)
         self.door_rects.append(rect)
         self.doors.append(door)
         return door
 
-    def door_v(self, x_wall: float, y_center: float, width: float) -> Doorway:
+    def door_v(self, x_wall: float, y_center: float, width: float) -> Door:
         """A doorway through the north-south wall whose west face is at ``x_wall``."""
         rect = (x_wall, y_center - width / 2, x_wall + self.wall_m, y_center + width / 2)
-        door = Doorway(x_wall + self.wall_m / 2, y_center, width, False)
+        door = Door(x_wall + self.wall_m / 2, y_center, width, False)
         self.door_rects.append(rect)
         self.doors.append(door)
         return door
 
-    def door_rect(self, x0: float, y0: float, x1: float, y1: float) -> Doorway:
+    def door_rect(self, x0: float, y0: float, x1: float, y1: float) -> Door:
         """A doorway given as the free rectangle cut through a wall; its long side opens."""
         rect = _ordered(x0, y0, x1, y1)
         dx, dy = rect[2] - rect[0], rect[3] - rect[1]
-        door = Doorway((rect[0] + rect[2]) / 2, (rect[1] + rect[3]) / 2, max(dx, dy), dx >= dy)
+        door = Door((rect[0] + rect[2]) / 2, (rect[1] + rect[3]) / 2, max(dx, dy), dx >= dy)
         self.door_rects.append(rect)
         self.doors.append(door)
         return door

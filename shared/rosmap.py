@@ -83,6 +83,10 @@ class Door:
     width: float
     horizontal: bool
 
+    def as_list(self) -> list[float | bool]:
+        """``[x, y, width, horizontal]`` as the world YAMLs list it."""
+        return [round(self.x, 6), round(self.y, 6), round(self.width, 6), self.horizontal]
+
 
 # --------------------------------------------------------------------------------------------
 # writing
