@@ -652,11 +652,8 @@ class Pike:
     # --- leases ----------------------------------------------------------------------------
     def _conflict(self, kind: LeaseKind, holder: LeasePublic | None, resource_id: int
                   ) -> Exception:
-        extra = {
-            "holder": holder.holder if holder else None,
-            "holder_name": holder.holder_name if holder else None,
-            "expires_at": holder.expires_at.isoformat() if holder and holder.expires_at else None,
-        }
+        shown = holder.model_dump(mode="json") if holder else {}
+        extra = {k: shown.get(k) for k in ("holder", "holder_name", "expires_at")}
         if kind == "place":
             return PlaceLeased(f"place {resource_id} is being refined by another agent", **extra)
         return GatewayBusy(f"gateway {resource_id} is reserved by another agent", **extra)

@@ -12,16 +12,18 @@ import secrets
 import socket
 import threading
 import time
+import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-import warnings
-
 import pytest
+import uvicorn
+from sqlalchemy import create_engine, text
+from sqlalchemy.engine import make_url
 
-import pike_server  # noqa: F401  (first: it silences a dependency warning, see there)
+from pike_server.settings import Settings
 
 #: Warnings from dependencies, not from us; each one named, nothing broader.
 DEPENDENCY_WARNINGS = [
@@ -29,21 +31,18 @@ DEPENDENCY_WARNINGS = [
     r"ignore:The anyio\.abc\.BlockingPortal alias is deprecated:DeprecationWarning",
     # schemathesis' pytest plugin (loaded for every test) touches a deprecated jsonschema name.
     r"ignore:jsonschema\.exceptions\.RefResolutionError is deprecated:DeprecationWarning",
+    # fastapi's telemetry imports opentelemetry._logs, deprecated since opentelemetry 1.46.
+    r"ignore:The opentelemetry\._logs module is deprecated:DeprecationWarning",
 ]
 
 with warnings.catch_warnings():
     for _spec in DEPENDENCY_WARNINGS:
         _, _msg, _cat = _spec.split(":")
         warnings.filterwarnings("ignore", message=_msg, category=DeprecationWarning)
+    from fastapi import FastAPI
     from fastapi.testclient import TestClient
 
-import uvicorn
-from fastapi import FastAPI
-from sqlalchemy import create_engine, text
-from sqlalchemy.engine import make_url
-
-from pike_server.app import create_app
-from pike_server.settings import Settings
+    from pike_server.app import create_app
 
 PG_ENV = "PIKE_TEST_POSTGRES_URL"
 OPERATOR_KEY = "test-operator-key-0123456789"
@@ -125,8 +124,10 @@ def settings(db_url: str, tmp_path: Path) -> Settings:
 
 
 @pytest.fixture
-def app(settings: Settings, clock: FakeClock) -> FastAPI:
-    return create_app(settings, clock=clock)
+def app(settings: Settings, clock: FakeClock) -> Iterator[FastAPI]:
+    app = create_app(settings, clock=clock)
+    yield app
+    app.state.pike.engine.dispose()
 
 
 @pytest.fixture

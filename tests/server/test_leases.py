@@ -1,0 +1,179 @@
+"""Refinement tokens and gateway reservations: exclusivity, fencing, expiry, renewal."""
+
+from __future__ import annotations
+
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
+from fastapi.testclient import TestClient
+
+from shared.grid import OccupancyGrid
+from tests.server.conftest import OP, AgentCred, FakeClock, new_place, register
+
+RACERS = 32
+ROUNDS = 3
+
+
+def _grid_body(fencing: int, fill: float = 0.5) -> dict[str, object]:
+    grid = OccupancyGrid.unknown(8, 12)
+    grid.data[:, :] = fill
+    return {**grid.to_wire(), "fencing": fencing}
+
+
+def _race(client: TestClient, agents: list[AgentCred], url: str) -> list[int]:
+    barrier = threading.Barrier(len(agents))
+
+    def claim(a: AgentCred) -> int:
+        barrier.wait(10)
+        return client.post(url, headers=a.headers).status_code
+
+    with ThreadPoolExecutor(len(agents)) as pool:
+        return list(pool.map(claim, agents))
+
+
+def test_32_way_lease_race_has_exactly_one_winner_every_round(client: TestClient) -> None:
+    agents = [register(client, f"r{i}") for i in range(RACERS)]
+    for rnd in range(ROUNDS):
+        pid = new_place(client, f"race{rnd}")
+        codes = _race(client, agents, f"/api/v1/places/{pid}/lease")
+        assert codes.count(201) == 1, codes
+        assert codes.count(409) == RACERS - 1, codes
+        leases = [x for x in client.get("/api/v1/leases", headers=OP).json()
+                  if x["resource_id"] == pid and x["kind"] == "place"]
+        assert len(leases) == 1 and leases[0]["fencing"] == 1
+
+
+def test_32_way_gateway_race_has_exactly_one_winner(client: TestClient) -> None:
+    agents = [register(client, f"g{i}") for i in range(RACERS)]
+    pid = new_place(client, "room")
+    gid = client.post("/api/v1/gateways", json={"place_a": pid, "x": 0, "y": 1, "width": 0.8},
+                      headers=OP).json()["id"]
+    codes = _race(client, agents, f"/api/v1/gateways/{gid}/reservation")
+    assert codes.count(201) == 1 and codes.count(409) == RACERS - 1, codes
+
+
+def test_acquire_lease_held_by_other_agent_conflicts_with_holder(client: TestClient) -> None:
+    a, b = register(client, "alpha"), register(client, "beta")
+    pid = new_place(client, "hall")
+    grant = client.post(f"/api/v1/places/{pid}/lease", headers=a.headers).json()
+    r = client.post(f"/api/v1/places/{pid}/lease", headers=b.headers)
+    assert r.status_code == 409
+    body = r.json()
+    assert body["code"] == "place_leased" and body["holder"] == a.id
+    assert body["expires_at"] == grant["expires_at"]
+
+
+def test_write_after_expiry_and_regrant_is_refused_as_stale(client: TestClient,
+                                                           clock: FakeClock) -> None:
+    a, b = register(client, "alpha"), register(client, "beta")
+    pid = new_place(client, "hall")
+    fa = client.post(f"/api/v1/places/{pid}/lease", headers=a.headers).json()["fencing"]
+    assert client.post(f"/api/v1/places/{pid}/maps", json=_grid_body(fa),
+                       headers=a.headers).status_code == 201
+    clock.advance(31)  # alpha's token ran out
+    r = client.post(f"/api/v1/places/{pid}/maps", json=_grid_body(fa), headers=a.headers)
+    assert r.status_code == 409 and r.json()["code"] == "stale_fencing"
+    for who in (a, b):  # keep both alive
+        client.put(f"/api/v1/agents/{who.id}/state", json={"mode": "idle"}, headers=who.headers)
+    fb = client.post(f"/api/v1/places/{pid}/lease", headers=b.headers).json()["fencing"]
+    assert fb > fa
+    r = client.post(f"/api/v1/places/{pid}/maps", json=_grid_body(fa), headers=a.headers)
+    assert r.status_code == 409 and r.json()["code"] == "stale_fencing"
+    # Even the new holder may not write with the old number.
+    r = client.post(f"/api/v1/places/{pid}/maps", json=_grid_body(fa), headers=b.headers)
+    assert r.status_code == 409 and r.json()["code"] == "stale_fencing"
+    r = client.post(f"/api/v1/places/{pid}/maps", json=_grid_body(fb), headers=b.headers)
+    assert r.status_code == 201 and r.json()["version"] == 2
+    r = client.put(f"/api/v1/places/{pid}/lease", headers=a.headers)
+    assert r.status_code == 409 and r.json()["code"] == "place_leased"
+
+
+def test_fencing_only_grows_across_grants_and_releases(client: TestClient) -> None:
+    a, b = register(client, "alpha"), register(client, "beta")
+    pid = new_place(client, "hall")
+    seen = []
+    for who in (a, b, a, a, b):
+        r = client.post(f"/api/v1/places/{pid}/lease", headers=who.headers)
+        assert r.status_code == 201, r.text
+        seen.append(r.json()["fencing"])
+        assert client.delete(f"/api/v1/places/{pid}/lease", headers=who.headers
+                             ).status_code == 204
+    assert seen == sorted(seen) and len(set(seen)) == len(seen)
+
+
+def test_renewal_extends_and_expiry_frees_the_token(client: TestClient, clock: FakeClock) -> None:
+    a, b = register(client, "alpha"), register(client, "beta")
+    pid = new_place(client, "hall")
+    g1 = client.post(f"/api/v1/places/{pid}/lease", headers=a.headers).json()
+    clock.advance(20)
+    r = client.put(f"/api/v1/places/{pid}/lease", headers=a.headers)
+    assert r.status_code == 200
+    assert r.json()["fencing"] == g1["fencing"] and r.json()["expires_at"] > g1["expires_at"]
+    clock.advance(20)  # 40 s after the grant, 20 s after renewal: still held
+    client.put(f"/api/v1/agents/{b.id}/state", json={"mode": "idle"}, headers=b.headers)
+    assert client.post(f"/api/v1/places/{pid}/lease", headers=b.headers).status_code == 409
+    clock.advance(11)  # 31 s after renewal: lapsed
+    r = client.put(f"/api/v1/places/{pid}/lease", headers=a.headers)
+    assert r.status_code == 409 and r.json()["code"] == "lease_expired"
+    assert client.get(f"/api/v1/places/{pid}", headers=OP).json()["lease"] is None
+    r = client.post(f"/api/v1/places/{pid}/lease", headers=b.headers)
+    assert r.status_code == 201 and r.json()["fencing"] == g1["fencing"] + 1
+
+
+def test_stale_release_is_ignored(client: TestClient, clock: FakeClock) -> None:
+    a, b = register(client, "alpha"), register(client, "beta")
+    pid = new_place(client, "hall")
+    client.post(f"/api/v1/places/{pid}/lease", headers=a.headers)
+    clock.advance(31)
+    client.put(f"/api/v1/agents/{b.id}/state", json={"mode": "idle"}, headers=b.headers)
+    fb = client.post(f"/api/v1/places/{pid}/lease", headers=b.headers).json()["fencing"]
+    assert client.delete(f"/api/v1/places/{pid}/lease", headers=a.headers).status_code == 204
+    lease = client.get(f"/api/v1/places/{pid}", headers=OP).json()["lease"]
+    assert lease["holder"] == b.id and lease["fencing"] == fb
+
+
+def test_gateway_reservation_is_exclusive_until_released_or_expired(client: TestClient,
+                                                                    clock: FakeClock) -> None:
+    a, b = register(client, "alpha"), register(client, "beta")
+    p1, p2 = new_place(client, "room"), new_place(client, "hall")
+    r = client.post("/api/v1/gateways", json={"place_a": p1, "place_b": p2, "x": 2, "y": 0,
+                                              "width": 0.9, "x_b": 0, "y_b": 3}, headers=a.headers)
+    assert r.status_code == 201
+    gid = r.json()["id"]
+    assert client.post(f"/api/v1/gateways/{gid}/reservation", headers=a.headers
+                       ).status_code == 201
+    r = client.post(f"/api/v1/gateways/{gid}/reservation", headers=b.headers)
+    assert r.status_code == 409
+    assert r.json()["code"] == "gateway_reserved" and r.json()["holder"] == a.id
+    shown = client.get("/api/v1/gateways", params={"place_id": p2}, headers=OP).json()
+    assert shown[0]["reservation"]["holder"] == a.id
+    assert client.delete(f"/api/v1/gateways/{gid}/reservation", headers=a.headers
+                         ).status_code == 204
+    assert client.post(f"/api/v1/gateways/{gid}/reservation", headers=b.headers
+                       ).status_code == 201
+    clock.advance(16)  # reservation TTL is 15 s
+    client.put(f"/api/v1/agents/{a.id}/state", json={"mode": "idle"}, headers=a.headers)
+    r = client.put(f"/api/v1/gateways/{gid}/reservation", headers=b.headers)
+    assert r.status_code == 409 and r.json()["code"] == "lease_expired"
+    assert client.post(f"/api/v1/gateways/{gid}/reservation", headers=a.headers
+                       ).status_code == 201
+
+
+def test_gateway_needs_existing_distinct_places_and_sane_width(client: TestClient) -> None:
+    pid = new_place(client, "room")
+    for body in ({"place_a": 99, "x": 0, "y": 0, "width": 0.8},
+                 {"place_a": pid, "place_b": pid, "x": 0, "y": 0, "width": 0.8},
+                 {"place_a": pid, "x": 0, "y": 0, "width": 50},
+                 {"place_a": pid, "x": 0, "y": 0, "width": 0.8, "holder": 1}):
+        assert client.post("/api/v1/gateways", json=body, headers=OP).status_code == 422, body
+
+
+def test_leases_of_unknown_objects_are_not_found(client: TestClient) -> None:
+    a = register(client, "alpha")
+    for method, url in (("POST", "/api/v1/places/77/lease"), ("PUT", "/api/v1/places/77/lease"),
+                        ("DELETE", "/api/v1/places/77/lease"),
+                        ("POST", "/api/v1/gateways/77/reservation"),
+                        ("POST", "/api/v1/places/77/maps")):
+        kw = {"json": _grid_body(1)} if url.endswith("maps") else {}
+        r = client.request(method, url, headers=a.headers, **kw)  # type: ignore[arg-type]
+        assert r.status_code == 404 and r.json()["code"] == "not_found", (method, url)

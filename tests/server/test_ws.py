@@ -1,0 +1,152 @@
+"""Live feeds: command delivery over the agent session (and after reconnect), map news, events."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import pytest
+from fastapi import FastAPI
+from fastapi.testclient import TestClient
+from starlette.websockets import WebSocketDisconnect
+
+from aike_agent.client import AgentSession, PikeClient
+from shared.grid import OccupancyGrid
+from tests.server.conftest import OP, ThreadServer, new_place, register
+
+
+def _next(ws: Any, kind: str, limit: int = 20) -> dict[str, Any]:
+    for _ in range(limit):
+        msg = ws.receive_json()
+        if msg.get("type") == kind:
+            return dict(msg)
+    raise AssertionError(f"no {kind} message in {limit}")
+
+
+def test_session_gets_current_command_then_new_ones(client: TestClient) -> None:
+    a = register(client, "alpha")
+    url = f"/api/v1/agents/{a.id}/session"
+    with client.websocket_connect(url, headers=a.headers) as ws:
+        first = ws.receive_json()
+        assert first == {"type": "command", "command": "resume", "state": "running",
+                         "version": 0}
+        client.post(f"/api/v1/agents/{a.id}/commands", json={"command": "pause"}, headers=OP)
+        msg = _next(ws, "command")
+        assert (msg["command"], msg["state"], msg["version"]) == ("pause", "paused", 1)
+        client.post("/api/v1/commands", json={"command": "halt"}, headers=OP)
+        assert _next(ws, "command")["command"] == "halt"
+
+
+def test_commanded_state_survives_a_reconnect(client: TestClient) -> None:
+    a = register(client, "alpha")
+    url = f"/api/v1/agents/{a.id}/session"
+    with client.websocket_connect(url, headers=a.headers) as ws:
+        assert ws.receive_json()["state"] == "running"
+    client.post(f"/api/v1/agents/{a.id}/commands", json={"command": "pause"}, headers=OP)
+    with client.websocket_connect(f"{url}?token={a.token}") as ws:
+        msg = ws.receive_json()
+        assert (msg["type"], msg["command"], msg["version"]) == ("command", "pause", 1)
+
+
+def test_state_messages_update_the_agent_and_are_acked(client: TestClient) -> None:
+    a = register(client, "alpha")
+    with client.websocket_connect(f"/api/v1/agents/{a.id}/session", headers=a.headers) as ws:
+        ws.receive_json()
+        ws.send_json({"type": "state", "mode": "exploring", "x": 1.0, "y": 2.0, "theta": 0.5,
+                      "seq": 7})
+        assert _next(ws, "ack")["seq"] == 7
+        ws.send_json({"type": "state", "mode": "flying"})
+        err = _next(ws, "error")
+        assert err["code"] == "invalid" and "mode" in err["detail"]
+        ws.send_text("not json")
+        assert _next(ws, "error")["code"] == "invalid"
+    got = client.get(f"/api/v1/agents/{a.id}", headers=OP).json()
+    assert (got["mode"], got["x"], got["y"]) == ("exploring", 1.0, 2.0)
+
+
+def test_session_refuses_missing_wrong_and_other_agents_tokens(client: TestClient) -> None:
+    a, b = register(client, "alpha"), register(client, "beta")
+    url = f"/api/v1/agents/{a.id}/session"
+    for headers, code in (({}, 4401), ({"Authorization": "Bearer pka_nope"}, 4401),
+                          (b.headers, 4403), (OP, 4403)):
+        with pytest.raises(WebSocketDisconnect) as exc, client.websocket_connect(
+                url, headers=headers) as ws:
+            ws.receive_json()
+        assert exc.value.code == code
+    with pytest.raises(WebSocketDisconnect) as exc, client.websocket_connect(
+            "/api/v1/events", headers=a.headers) as ws:
+        ws.receive_json()
+    assert exc.value.code == 4403
+
+
+def test_agents_that_fetched_a_place_hear_of_new_versions(client: TestClient) -> None:
+    writer, reader = register(client, "writer"), register(client, "reader")
+    pid = new_place(client, "hall")
+    f = client.post(f"/api/v1/places/{pid}/lease", headers=writer.headers).json()["fencing"]
+    grid = OccupancyGrid.unknown(5, 5).to_wire()
+    client.post(f"/api/v1/places/{pid}/maps", json={**grid, "fencing": f}, headers=writer.headers)
+    assert client.get(f"/api/v1/places/{pid}/maps/latest", headers=reader.headers
+                      ).status_code == 200
+    with client.websocket_connect(f"/api/v1/agents/{reader.id}/session",
+                                  headers=reader.headers) as ws:
+        ws.receive_json()
+        client.post(f"/api/v1/places/{pid}/maps", json={**grid, "fencing": f},
+                    headers=writer.headers)
+        assert _next(ws, "map_updated") == {"type": "map_updated", "place_id": pid,
+                                            "version": 2}
+    # Offline when version 3 lands: told on the next connect.
+    client.post(f"/api/v1/places/{pid}/maps", json={**grid, "fencing": f}, headers=writer.headers)
+    with client.websocket_connect(f"/api/v1/agents/{reader.id}/session",
+                                  headers=reader.headers) as ws:
+        ws.receive_json()
+        assert _next(ws, "map_updated")["version"] == 3
+
+
+def test_operator_events_start_with_a_snapshot_then_changes(client: TestClient) -> None:
+    a = register(client, "alpha")
+    with client.websocket_connect("/api/v1/events", headers=OP) as ws:
+        snap = ws.receive_json()
+        assert snap["type"] == "snapshot" and [x["name"] for x in snap["agents"]] == ["alpha"]
+        client.put(f"/api/v1/agents/{a.id}/state", json={"mode": "navigating"},
+                   headers=a.headers)
+        msg = _next(ws, "agent")
+        assert msg["agent"]["mode"] == "navigating"
+        pid = new_place(client, "hall")
+        assert _next(ws, "place")["place"]["id"] == pid
+        client.post(f"/api/v1/places/{pid}/lease", headers=a.headers)
+        lease = _next(ws, "lease")
+        assert lease["event"] == "granted" and lease["holder"] == a.id
+        client.post(f"/api/v1/agents/{a.id}/commands", json={"command": "pause"}, headers=OP)
+        assert _next(ws, "command")["agent_id"] == a.id
+
+
+def test_client_session_reconnects_and_sees_commands_across_restarts(app: FastAPI) -> None:
+    server = ThreadServer(app).start()
+    port = server.port
+    try:
+        with PikeClient(server.url) as op:
+            op.token = OP["Authorization"].split()[1]
+            with PikeClient(server.url) as fleet:
+                reg = fleet.register("alpha", "test-fleet-key-0123456789")
+            session = AgentSession(server.url, reg.id, reg.token, backoff_s=(0.05, 0.3)).start()
+            try:
+                assert session.connected.wait(5)
+                session.wait_for(lambda m: m.get("type") == "command")
+                assert session.commanded == "running"
+                op.command(reg.id, "pause")
+                session.wait_for(lambda m: m.get("state") == "paused")
+                server.stop()  # the server goes away ...
+                deadline = time.monotonic() + 5
+                while session.connected.is_set() and time.monotonic() < deadline:
+                    time.sleep(0.02)
+                assert not session.connected.is_set()
+                server = ThreadServer(app, port).start()  # ... and comes back
+                op.command(reg.id, "halt")
+                msg = session.wait_for(lambda m: m.get("state") == "halted", timeout_s=10)
+                assert msg["version"] == 2 and session.connects >= 2
+                assert session.send_state("idle", x=1.0, seq=1)
+                session.wait_for(lambda m: m.get("type") == "ack")
+            finally:
+                session.stop()
+    finally:
+        server.stop()
