@@ -50,15 +50,21 @@ def starts_for(world: World, count: int) -> list[tuple[float, float]]:
     res = world.resolution_m
     clear = ndimage.distance_transform_edt(~world.occupied) * res
     rows, cols = np.nonzero(clear >= 0.6)
-    pts = np.column_stack([world.origin[0] + (cols + 0.5) * res, world.origin[1] + (rows + 0.5) * res])
+    pts = np.column_stack(
+        [world.origin[0] + (cols + 0.5) * res, world.origin[1] + (rows + 0.5) * res]
+    )
     # keep points in the start's place: the free component of the default start
     labels, _ = ndimage.label(clear >= 0.6)
     if starts:
-        r, c = world.cell_of(*starts[0])  # type: ignore[misc]
+        r, c = world.cell_of(*starts[0])
         pts = pts[labels[rows, cols] == labels[r, c]]
     while len(starts) < count and len(pts):
         # farthest point from the starts chosen so far
-        d = np.min([np.hypot(pts[:, 0] - sx, pts[:, 1] - sy) for sx, sy in starts], axis=0) if starts else np.zeros(len(pts))
+        d = (
+            np.min([np.hypot(pts[:, 0] - sx, pts[:, 1] - sy) for sx, sy in starts], axis=0)
+            if starts
+            else np.zeros(len(pts))
+        )
         best = pts[int(np.argmax(d))]
         starts.append((round(float(best[0]) * 20) / 20, round(float(best[1]) * 20) / 20))
     return [s for s in starts if s is not None]
@@ -130,8 +136,18 @@ def bench_paper(out: Path, seeds: int = 3, quick: bool = False, n_starts: int = 
                 runs.append(Run(place, start, "aike", seed, aike))
                 # the random baseline gets a quarter more steps than AIKE took, as in the paper
                 budget = max(1, int(round(aike.result.steps * 1.25)))
-                runs.append(Run(place, start, "random", seed, run_trial(world, start, "random", seed, max_steps=budget)))
-                runs.append(Run(place, start, "frontier", seed, run_trial(world, start, "frontier", seed)))
+                runs.append(
+                    Run(
+                        place,
+                        start,
+                        "random",
+                        seed,
+                        run_trial(world, start, "random", seed, max_steps=budget),
+                    )
+                )
+                runs.append(
+                    Run(place, start, "frontier", seed, run_trial(world, start, "frontier", seed))
+                )
     _write(out, runs, seeds)
     return runs
 
@@ -156,7 +172,8 @@ def _write(out: Path, runs: list[Run], seeds: int) -> None:
         "translation; *acc @ AIKE steps* is each strategy's accuracy after as many steps as AIKE "
         "took from the same start and seed (accuracy per step); time is simulated robot time.",
         "",
-        "| place | strategy | runs | accuracy (mean ± sd) | min | steps | acc @ AIKE steps | sim time (min) | paper |",
+        "| place | strategy | runs | accuracy (mean ± sd) | min | steps | acc @ AIKE steps "
+        "| sim time (min) | paper |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for place in PLACES:
@@ -168,34 +185,69 @@ def _write(out: Path, runs: list[Run], seeds: int) -> None:
             steps = [r.trial.result.steps for r in rs]
             at = []
             for r in rs:
-                ref = next(a for a in runs if a.place == place and a.strategy == "aike"
-                           and a.start == r.start and a.seed == r.seed)
+                ref = next(
+                    a
+                    for a in runs
+                    if a.place == place
+                    and a.strategy == "aike"
+                    and a.start == r.start
+                    and a.seed == r.seed
+                )
                 at.append(_acc_at(r.trial, ref.trial.result.steps))
             sd = statistics.pstdev(accs) if len(accs) > 1 else 0.0
             paper = PAPER[place] if strat == "aike" else ""
             lines.append(
-                f"| {place} | {strat} | {len(rs)} | {np.mean(accs):.3f} ± {sd:.3f} | {min(accs):.3f} | "
+                f"| {place} | {strat} | {len(rs)} | {np.mean(accs):.3f} ± {sd:.3f} "
+                f"| {min(accs):.3f} | "
                 f"{np.mean(steps):.1f} | {np.mean(at):.3f} | "
                 f"{np.mean([r.trial.result.sim_time_s for r in rs]) / 60:.1f} | {paper} |"
             )
-    lines += ["", "## Consistency of centred maps from different starts", "",
-              "Mean pairwise agreement of AIKE's re-centred maps of one place (seed 0, every start).", "",
-              "| place | starts | agreement |", "|---|---|---|"]
+    lines += [
+        "",
+        "## Consistency of centred maps from different starts",
+        "",
+        "Mean pairwise agreement of AIKE's re-centred maps of one place (seed 0, every start).",
+        "",
+        "| place | starts | agreement |",
+        "|---|---|---|",
+    ]
     for place in PLACES:
-        grids = [r.trial.result.grid for r in runs if r.place == place and r.strategy == "aike" and r.seed == 0]
+        grids = [
+            r.trial.result.grid
+            for r in runs
+            if r.place == place and r.strategy == "aike" and r.seed == 0
+        ]
         lines.append(f"| {place} | {len(grids)} | {consistency(grids):.3f} |")
-    lines += ["", "## Acquisition (accuracy against steps; compare the paper's Figures 9, 11, 13)", ""]
+    lines += [
+        "",
+        "## Acquisition (accuracy against steps; compare the paper's Figures 9, 11, 13)",
+        "",
+    ]
     for place in PLACES:
         series = {}
         for strat in STRATEGIES:
             rs = [r for r in runs if r.place == place and r.strategy == strat and r.seed == 0]
             for k, r in enumerate(rs[:2]):
-                series[f"{strat} start {k + 1}"] = [(rec.step, rec.accuracy or 0.0) for rec in r.trial.trace]
-        render_acquisition_png(series, out / "img" / f"acquisition-{place}.png", title=f"{place}: accuracy against steps")
+                series[f"{strat} start {k + 1}"] = [
+                    (rec.step, rec.accuracy or 0.0) for rec in r.trial.trace
+                ]
+        render_acquisition_png(
+            series,
+            out / "img" / f"acquisition-{place}.png",
+            title=f"{place}: accuracy against steps",
+        )
         first = next(r for r in runs if r.place == place and r.strategy == "aike" and r.seed == 0)
         res = first.trial.result
-        render_map_png(res.grid, out / "img" / f"map-{place}.png", path_xy=res.path,
-                       gateways=[g.as_dict() | {"horizontal": g.horizontal} for g in res.gateways], start_xy=(0.0, 0.0))
-        lines.append(f"![{place} acquisition](img/acquisition-{place}.png) ![{place} map](img/map-{place}.png)")
+        render_map_png(
+            res.grid,
+            out / "img" / f"map-{place}.png",
+            path_xy=res.path,
+            gateways=[g.as_dict() | {"horizontal": g.horizontal} for g in res.gateways],
+            start_xy=(0.0, 0.0),
+        )
+        lines.append(
+            f"![{place} acquisition](img/acquisition-{place}.png) "
+            f"![{place} map](img/map-{place}.png)"
+        )
         lines.append("")
     (out / "RESULTS.md").write_text("\n".join(lines) + "\n")

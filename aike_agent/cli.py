@@ -55,8 +55,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:  # noqa: BLE001 - a bug is one line for the user, not a traceback
         if os.environ.get("AIKE_DEBUG"):
             raise
-        print(f"aike: internal error: {type(exc).__name__}: {exc} (AIKE_DEBUG=1 shows the traceback)",
-              file=sys.stderr)  # noqa: T201 - CLI output
+        print(  # noqa: T201 - CLI output
+            f"aike: internal error: {type(exc).__name__}: {exc} (AIKE_DEBUG=1 shows the traceback)",
+            file=sys.stderr,
+        )
         return 1
     except KeyboardInterrupt:
         print("aike: interrupted", file=sys.stderr)  # noqa: T201 - CLI output

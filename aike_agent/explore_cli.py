@@ -16,13 +16,20 @@ from aike_agent.strategies import STRATEGIES
 def register(sub: Any) -> None:
     """Add ``explore`` and ``bench`` to the ``aike`` parser."""
     p = sub.add_parser("explore", help="explore one place offline and write its map")
-    p.add_argument("--world", help="built-in name (gateway, l-place, complex, office) or a .yaml/.pgm/.png")
+    p.add_argument(
+        "--world", help="built-in name (gateway, l-place, complex, office) or a .yaml/.pgm/.png"
+    )
     p.add_argument("--start", help="true start X,Y in the world's frame (metres); faces north")
     p.add_argument("--strategy", default="aike", help=f"one of {', '.join(STRATEGIES)}")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--noise", default="realistic", choices=["realistic", "none"])
     p.add_argument("--max-steps", type=int, default=150)
-    p.add_argument("--resolution", type=float, default=None, help="metres per pixel of a .pgm/.png world (0.05)")
+    p.add_argument(
+        "--resolution",
+        type=float,
+        default=None,
+        help="metres per pixel of a .pgm/.png world (0.05)",
+    )
     p.add_argument("--out", default="out", help="output directory (default ./out)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--robot", default="sim", help="sim, or pioneer:DEVICE_OR_URL")
@@ -98,7 +105,13 @@ def cmd_explore(args: argparse.Namespace) -> int:
     progress = _progress(args)
     try:
         trial = run_trial(
-            world, start, args.strategy, args.seed, args.noise, args.max_steps, robot=robot,
+            world,
+            start,
+            args.strategy,
+            args.seed,
+            args.noise,
+            args.max_steps,
+            robot=robot,
             on_step=progress.step if progress else None,
         )
     except WorldError as exc:
@@ -115,10 +128,17 @@ def cmd_explore(args: argparse.Namespace) -> int:
         cx, cy = centroid(res.grid)
         write_ros_map(res.grid, out, "map", extra={"centroid": [round(cx, 3), round(cy, 3)]})
         gws = [g.as_dict() | {"horizontal": g.horizontal} for g in res.gateways]
-        render_map_png(res.grid, out / "map.png", path_xy=res.path, gateways=gws, start_xy=(0.0, 0.0))
-        series = [(r.step, r.accuracy if r.accuracy is not None else r.coverage or 0.0) for r in res.trace]
-        render_acquisition_png({args.strategy: series}, out / "acquisition.png",
-                               title=f"{args.world or args.robot}: accuracy against steps")
+        render_map_png(
+            res.grid, out / "map.png", path_xy=res.path, gateways=gws, start_xy=(0.0, 0.0)
+        )
+        series = [
+            (r.step, r.accuracy if r.accuracy is not None else r.coverage or 0.0) for r in res.trace
+        ]
+        render_acquisition_png(
+            {args.strategy: series},
+            out / "acquisition.png",
+            title=f"{args.world or args.robot}: accuracy against steps",
+        )
         (out / "trace.json").write_text(json.dumps([r.__dict__ for r in res.trace], indent=1))
     except OSError as exc:
         raise UsageError(f"cannot write to {out}: {exc}") from None
@@ -150,7 +170,10 @@ def cmd_explore(args: argparse.Namespace) -> int:
             f"simulated {res.sim_time_s / 60:.1f} min, accuracy {acc}, "
             f"{len(res.gateways)} gateway(s)"
         )
-        c.print(f"maps and pictures in [cyan]{out}/[/] (map.yaml, map.pgm, map.png, acquisition.png, trace.json)")
+        c.print(
+            f"maps and pictures in [cyan]{out}/[/] "
+            "(map.yaml, map.pgm, map.png, acquisition.png, trace.json)"
+        )
     return 0
 
 
@@ -165,8 +188,13 @@ class _Progress:
     def __init__(self, total: int) -> None:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
-        self._p = Progress(TextColumn("exploring"), BarColumn(), MofNCompleteColumn(),
-                           TextColumn("{task.fields[info]}"), transient=True)
+        self._p = Progress(
+            TextColumn("exploring"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[info]}"),
+            transient=True,
+        )
         self._task = self._p.add_task("explore", total=total, info="")
         self._p.start()
 

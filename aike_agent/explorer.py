@@ -212,7 +212,9 @@ class Explorer:
             t = self.truth_pose()
             tx, ty = t.x, t.y
         self.snapshots.append(self.grid.data.copy())
-        rec = StepRecord(step, pose.x, pose.y, pose.theta, tx, ty, acc, cov, self.robot.clock_s, action)
+        rec = StepRecord(
+            step, pose.x, pose.y, pose.theta, tx, ty, acc, cov, self.robot.clock_s, action
+        )
         if self.on_step is not None:
             self.on_step(rec)
         return rec

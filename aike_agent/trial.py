@@ -7,7 +7,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-from aike_agent.explorer import Explorer, ExplorationResult, StepRecord
+from aike_agent.explorer import ExplorationResult, Explorer, StepRecord
 from aike_agent.robot.base import Robot
 from aike_agent.robot.sim import SimRobot
 from aike_agent.strategies import make_strategy

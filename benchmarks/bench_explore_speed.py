@@ -32,8 +32,20 @@ def main() -> None:
             with tempfile.TemporaryDirectory() as d:
                 t0 = time.perf_counter()
                 out = subprocess.run(
-                    [sys.executable, "-m", "aike_agent.cli", "explore", "--world", world, "--json", "--out", d],
-                    capture_output=True, text=True, check=True,
+                    [
+                        sys.executable,
+                        "-m",
+                        "aike_agent.cli",
+                        "explore",
+                        "--world",
+                        world,
+                        "--json",
+                        "--out",
+                        d,
+                    ],
+                    capture_output=True,
+                    text=True,
+                    check=True,
                 )
                 times.append(time.perf_counter() - t0)
                 inner.append(json.loads(out.stdout)["wall_time_s"])
@@ -42,7 +54,8 @@ def main() -> None:
     lines = [
         "# `aike explore` speed",
         "",
-        f"Measured by `python benchmarks/bench_explore_speed.py --repeat {args.repeat}` on: {machine()}.",
+        f"Measured by `python benchmarks/bench_explore_speed.py --repeat {args.repeat}` "
+        f"on: {machine()}.",
         "Whole command in a fresh process (imports, exploration, scoring, writing the five files).",
         "",
         "| world | median s | max s | exploration + scoring (median s) |",

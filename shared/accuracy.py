@@ -29,7 +29,9 @@ class Truth:
     baseline: np.ndarray
 
 
-def rasterize(world: World, resolution_m: float, origin: tuple[float, float], shape: tuple[int, int]) -> np.ndarray:
+def rasterize(
+    world: World, resolution_m: float, origin: tuple[float, float], shape: tuple[int, int]
+) -> np.ndarray:
     """Occupied cells of ``world`` on the lattice (origin, resolution, shape); outside = wall."""
     rows, cols = shape
     k = max(1, int(round(resolution_m / world.resolution_m)))
@@ -68,7 +70,9 @@ def place_mask(occupied: np.ndarray, start_rc: tuple[int, int], resolution_m: fl
         region[r, c] = True
     else:
         region = labels == lab
-    near = ndimage.distance_transform_edt(~region) * resolution_m <= GATEWAY_MAX_M / 2 + resolution_m
+    near = (
+        ndimage.distance_transform_edt(~region) * resolution_m <= GATEWAY_MAX_M / 2 + resolution_m
+    )
     interior = near & free
     lab2, _ = ndimage.label(interior)
     keep = lab2 == lab2[r, c] if lab2[r, c] else interior
@@ -96,7 +100,10 @@ class Scorer:
         self.search = search
         res = resolution_m
         pad = search
-        world_origin = (origin[0] + start_world[0] - pad * res, origin[1] + start_world[1] - pad * res)
+        world_origin = (
+            origin[0] + start_world[0] - pad * res,
+            origin[1] + start_world[1] - pad * res,
+        )
         big = (shape[0] + 2 * pad, shape[1] + 2 * pad)
         occ = rasterize(world, res, world_origin, big)
         sr = int(np.floor((start_world[1] - world_origin[1]) / res))
@@ -155,7 +162,10 @@ def accuracy(
     """(accuracy, coverage) of ``grid`` (robot frame, origin at the start) against ``world``,
     at the best translation within ``search`` cells."""
     margin = int(np.ceil(max(world.width_m, world.height_m) / grid.resolution_m))
-    origin = (grid.origin[0] - margin * grid.resolution_m, grid.origin[1] - margin * grid.resolution_m)
+    origin = (
+        grid.origin[0] - margin * grid.resolution_m,
+        grid.origin[1] - margin * grid.resolution_m,
+    )
     shape = (grid.rows + 2 * margin, grid.cols + 2 * margin)
     scorer = Scorer(world, grid.resolution_m, origin, shape, start_world, search)
     data = np.full(shape, 0.5, dtype=np.float32)

@@ -167,6 +167,8 @@ class OccupancyGrid:
         if width <= 0 or height <= 0:
             raise GridError("width and height must be positive")
         if len(raw) != width * height:
-            raise GridError(f"data holds {len(raw)} cells, expected width*height = {width * height}")
+            raise GridError(
+                f"data holds {len(raw)} cells, expected width*height = {width * height}"
+            )
         cells = np.frombuffer(raw, dtype=np.int8).reshape(height, width)
         return cls.from_int8(cells, resolution, (ox, oy), yaw)

@@ -31,7 +31,9 @@ class World:
             raise WorldError(f"resolution must be positive, got {self.resolution_m}")
         self.occupied = np.asarray(self.occupied, dtype=bool)
         if self.occupied.ndim != 2 or 0 in self.occupied.shape:
-            raise WorldError(f"world must be a non-empty 2-D image, got shape {self.occupied.shape}")
+            raise WorldError(
+                f"world must be a non-empty 2-D image, got shape {self.occupied.shape}"
+            )
 
     @property
     def width_m(self) -> float:

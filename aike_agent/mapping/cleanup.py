@@ -58,7 +58,9 @@ def fill_speckle(grid: OccupancyGrid, max_cells: int = SPECKLE_CELLS) -> Occupan
         ndimage.binary_dilation(grid.data == OCCUPIED), labels, index=np.arange(1, n + 1)
     )
     out = grid.copy()
-    touches_edge = set(np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])))
+    touches_edge = set(
+        np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    )
     for k in range(1, n + 1):
         if sizes[k - 1] <= max_cells and not ring_occ[k - 1] and k not in touches_edge:
             out.data[labels == k] = FREE
@@ -85,7 +87,9 @@ def centroid(grid: OccupancyGrid) -> tuple[float, float]:
 def recentre(grid: OccupancyGrid) -> OccupancyGrid:
     """The same map with its origin moved so that the centroid lies at (0, 0)."""
     cx, cy = centroid(grid)
-    return OccupancyGrid(grid.data.copy(), grid.resolution_m, (grid.origin[0] - cx, grid.origin[1] - cy))
+    return OccupancyGrid(
+        grid.data.copy(), grid.resolution_m, (grid.origin[0] - cx, grid.origin[1] - cy)
+    )
 
 
 def crop_known(grid: OccupancyGrid, margin: int = 2) -> OccupancyGrid:

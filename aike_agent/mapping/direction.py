@@ -58,7 +58,9 @@ class DirectionInfo:
     distance_m: float  # TERMINAL when an obstacle comes before anything unknown
 
 
-def _strip(grid: np.ndarray, r: int, c: int, d: Direction, half: int, start: int, depth: int) -> np.ndarray:
+def _strip(
+    grid: np.ndarray, r: int, c: int, d: Direction, half: int, start: int, depth: int
+) -> np.ndarray:
     """Cells of the corridor from robot cell (r, c) along ``d``: shape (depth, 2*half+1), row k
     being the cross-section ``start + k`` cells ahead; cells off the grid are NaN."""
     dr, dc = d.value

@@ -39,10 +39,17 @@ class Gateway:
 
     def as_dict(self) -> dict[str, float | str]:
         """The JSON form: x, y, width, axis."""
-        return {"x": round(self.x, 3), "y": round(self.y, 3), "width": round(self.width, 3), "axis": self.axis}
+        return {
+            "x": round(self.x, 3),
+            "y": round(self.y, 3),
+            "width": round(self.width, 3),
+            "axis": self.axis,
+        }
 
 
-def _row_gaps(data: np.ndarray, res: float, min_cells: int, max_cells: int) -> list[tuple[int, int, int]]:
+def _row_gaps(
+    data: np.ndarray, res: float, min_cells: int, max_cells: int
+) -> list[tuple[int, int, int]]:
     """(row, first col, last col) of qualifying gaps along rows."""
     occ = data == OCCUPIED
     free = data == FREE
@@ -66,7 +73,10 @@ def _row_gaps(data: np.ndarray, res: float, min_cells: int, max_cells: int) -> l
                 continue
             if start - JAMB_CELLS < 0 or end + JAMB_CELLS >= cols:
                 continue
-            if not (occ[r, start - JAMB_CELLS : start].all() and occ[r, end + 1 : end + 1 + JAMB_CELLS].all()):
+            if not (
+                occ[r, start - JAMB_CELLS : start].all()
+                and occ[r, end + 1 : end + 1 + JAMB_CELLS].all()
+            ):
                 continue
             # a passage: the cells just beside the gap (both sides) are mostly not wall
             ok = True
@@ -118,7 +128,7 @@ def find_gateways(grid: OccupancyGrid, smoothing_cells: int = SMOOTHING_CELLS) -
 
 
 def gateway_mask(grid: OccupancyGrid, gateways: list[Gateway]) -> np.ndarray:
-    """Bool mask of the cells of the given gateways (a virtual wall that keeps a robot in its place)."""
+    """Bool mask of the given gateways' cells: a virtual wall keeping a robot in its place."""
     mask = np.zeros(grid.data.shape, dtype=bool)
     for g in gateways:
         for r, c in g.cells:

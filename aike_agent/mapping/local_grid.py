@@ -30,7 +30,9 @@ ECHO_LIMIT_RAD = np.radians(25.0)
 AXIS_HALF_RAD = np.radians(4.0)
 
 
-def local_window(grid: OccupancyGrid, x: float, y: float, size_m: float = LOCAL_SIZE_M) -> tuple[slice, slice]:
+def local_window(
+    grid: OccupancyGrid, x: float, y: float, size_m: float = LOCAL_SIZE_M
+) -> tuple[slice, slice]:
     """Row and column slices of the ``size_m`` square of cells centred on (x, y), clipped."""
     half = int(round(size_m / grid.resolution_m / 2))
     r, c = grid.world_to_cell(x, y)
@@ -85,8 +87,11 @@ def scan_evidence(
     depth = dx * np.cos(normal) + dy * np.sin(normal)
     off_n = np.abs(_wrap(ang - normal))
     line = (
-        walled & in_cone & (off_n < ECHO_LIMIT_RAD)
-        & (depth > d - ARC_NEAR_M) & (depth <= d + ARC_FAR_M)
+        walled
+        & in_cone
+        & (off_n < ECHO_LIMIT_RAD)
+        & (depth > d - ARC_NEAR_M)
+        & (depth <= d + ARC_FAR_M)
     )
     line_free = walled & in_cone & (depth <= d - ARC_NEAR_M) & (rho <= rng - ARC_NEAR_M)
     axis = np.abs(_wrap(ang - phi)) <= AXIS_HALF_RAD

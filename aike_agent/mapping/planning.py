@@ -44,7 +44,9 @@ def reachable(space: np.ndarray, start: tuple[int, int]) -> np.ndarray:
     return labels == labels[r, c]
 
 
-def astar(space: np.ndarray, start: tuple[int, int], goal: tuple[int, int]) -> list[tuple[int, int]] | None:
+def astar(
+    space: np.ndarray, start: tuple[int, int], goal: tuple[int, int]
+) -> list[tuple[int, int]] | None:
     """Shortest 8-connected path of cells through ``space`` from start to goal, or None."""
     rows, cols = space.shape
     if not (space[start] and space[goal]):
@@ -52,7 +54,9 @@ def astar(space: np.ndarray, start: tuple[int, int], goal: tuple[int, int]) -> l
     g = {start: 0.0}
     came: dict[tuple[int, int], tuple[int, int]] = {}
     heap = [(0.0, start)]
-    moves = [(dr, dc, SQRT2 if dr and dc else 1.0) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if dr or dc]
+    moves = [
+        (dr, dc, SQRT2 if dr and dc else 1.0) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if dr or dc
+    ]
     gr, gc = goal
     while heap:
         _, cur = heapq.heappop(heap)

@@ -35,8 +35,15 @@ class SonarSpec:
 PIONEER1_SONARS: tuple[SonarSpec, ...] = tuple(
     SonarSpec(i, x / 1000.0, y / 1000.0, math.radians(h))
     for i, (x, y, h) in enumerate(
-        [(100, 100, 90), (120, 80, 30), (130, 40, 15), (130, 0, 0),
-         (130, -40, -15), (120, -80, -30), (100, -100, -90)]
+        [
+            (100, 100, 90),
+            (120, 80, 30),
+            (130, 40, 15),
+            (130, 0, 0),
+            (130, -40, -15),
+            (120, -80, -30),
+            (100, -100, -90),
+        ]
     )
 )
 
@@ -135,7 +142,7 @@ def scan_full_turn(
     lowest valid of ``readings`` readings. Returns rays in the odometry frame."""
     rays: list[ScanRay] = []
     step = (-1.0 if clockwise else 1.0) * 2.0 * math.pi / steps
-    for k in range(steps):
+    for _ in range(steps):
         best: dict[int, float] = {}
         for _ in range(readings):
             for rd in robot.sense():

@@ -130,9 +130,7 @@ class SimRobot(Robot):
     def sense(self) -> list[SonarReading]:
         """One reading per sonar at the true pose (a full sonar cycle of simulated time)."""
         self._clock += SONAR_CYCLE_S
-        return [
-            SonarReading(i, r, self._clock) for i, r in enumerate(self.sonar_ranges())
-        ]
+        return [SonarReading(i, r, self._clock) for i, r in enumerate(self.sonar_ranges())]
 
     def rotate(self, angle_rad: float) -> float:
         """Turn in place; the truth turns by the odometry's angle times the turn error."""
@@ -202,7 +200,11 @@ class SimRobot(Robot):
             r = float(echo[i])
             if not math.isfinite(r):
                 # no echoing ray: silence or a long multipath reading
-                if nz.multipath_p and math.isfinite(axis_hit[i]) and self.rng.random() < nz.multipath_p:
+                if (
+                    nz.multipath_p
+                    and math.isfinite(axis_hit[i])
+                    and self.rng.random() < nz.multipath_p
+                ):
                     r = float(axis_hit[i]) * float(self.rng.uniform(1.3, 2.2))
                 else:
                     out.append(None)

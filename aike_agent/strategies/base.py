@@ -129,7 +129,9 @@ def frontier_path(ctx: Context, nearest_by_path: bool = False) -> Path | None:
     return Path(tuple(grid.cell_to_world(r, c) for r, c in cells))
 
 
-def _nearest_by_path(space: np.ndarray, start: tuple[int, int], goals: np.ndarray) -> tuple[int, int] | None:
+def _nearest_by_path(
+    space: np.ndarray, start: tuple[int, int], goals: np.ndarray
+) -> tuple[int, int] | None:
     """Breadth-first (8-connected, unit cost) search for the nearest goal cell."""
     from collections import deque
 

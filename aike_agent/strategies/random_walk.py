@@ -13,7 +13,9 @@ class RandomStrategy(Strategy):
     name = "random"
 
     def next_action(self, ctx: Context) -> Action:
-        options = [d for d in ORDER if direction_info(ctx.grid, ctx.x, ctx.y, d, ctx.blocked).in_range]
+        options = [
+            d for d in ORDER if direction_info(ctx.grid, ctx.x, ctx.y, d, ctx.blocked).in_range
+        ]
         if not options or frontier_path(ctx) is None:
             return None
         return Move(options[int(ctx.rng.integers(len(options)))])
