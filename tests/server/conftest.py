@@ -57,6 +57,14 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
             item.add_marker(pytest.mark.filterwarnings(spec))
 
 
+@pytest.fixture(autouse=True)
+def _no_pike_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Tests choose their own settings: drop PIKE_* from the environment (except the test DB)."""
+    for name in list(os.environ):
+        if name.startswith("PIKE_") and name != PG_ENV:
+            monkeypatch.delenv(name)
+
+
 class FakeClock:
     """A clock the test moves by hand (epoch seconds)."""
 

@@ -1,0 +1,138 @@
+"""Who may do what: every route against the operator, the agent itself, another agent, the
+fleet key, a wrong key and no key. 401 for a missing or wrong key; 403 (or the object's own
+conflict) for a right key on the wrong object or role."""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Callable
+from typing import Any
+
+from fastapi.testclient import TestClient
+
+from shared.grid import OccupancyGrid
+from tests.server.conftest import FLEET, OP, register
+
+WHO = ("none", "wrong", "fleet", "other", "op", "self")  # self last: its writes stick
+_n = itertools.count()
+
+Body = Callable[[], Any] | None
+# method, path, body, {who: status}; unlisted callers: none/wrong 401, fleet 403.
+Row = tuple[str, str, Body, dict[str, int]]
+
+
+def _rows(client: TestClient, pid: int, gid: int, a_id: int) -> list[Row]:
+    grid = OccupancyGrid.unknown(4, 4).to_wire()
+
+    def map_body() -> dict[str, Any]:
+        lease = client.get(f"/api/v1/places/{pid}", headers=OP).json()["lease"]
+        return {**grid, "fencing": lease["fencing"]}
+
+    def name() -> dict[str, Any]:
+        return {"name": f"n{next(_n)}"}
+
+    read = {"op": 200, "self": 200, "other": 200}
+    agent_only = {"op": 403, "other": 403, "self": 200}
+    place = f"/api/v1/places/{pid}"
+    return [
+        ("POST", "/api/v1/agents", name, {"fleet": 201, "op": 403, "self": 403, "other": 403}),
+        ("GET", "/api/v1/agents", None, {"op": 200, "self": 403, "other": 403}),
+        ("GET", f"/api/v1/agents/{a_id}", None, {"op": 200, "self": 200, "other": 403}),
+        ("PUT", f"/api/v1/agents/{a_id}/state", lambda: {"mode": "idle"}, agent_only),
+        ("POST", f"/api/v1/agents/{a_id}/commands", lambda: {"command": "resume"},
+         {"op": 202, "self": 403, "other": 403}),
+        ("POST", "/api/v1/commands", lambda: {"command": "resume"},
+         {"op": 202, "self": 403, "other": 403}),
+        ("POST", "/api/v1/places", name, {"op": 201, "self": 201, "other": 201}),
+        ("GET", "/api/v1/places", None, read),
+        ("GET", place, None, read),
+        ("POST", f"{place}/lease", None, {"op": 403, "other": 409, "self": 201}),
+        ("PUT", f"{place}/lease", None, {"op": 403, "other": 409, "self": 200}),
+        ("POST", f"{place}/maps", map_body, {"op": 403, "other": 409, "self": 201}),
+        ("GET", f"{place}/maps", None, read),
+        ("GET", f"{place}/maps/latest", None, read),
+        ("GET", f"{place}/maps/1", None, read),
+        ("GET", f"{place}/maps/latest.pgm", None, read),
+        ("GET", f"{place}/maps/latest.yaml", None, read),
+        ("GET", f"{place}/maps/latest.png", None, read),
+        ("POST", "/api/v1/gateways", lambda: {"place_a": pid, "x": 0, "y": 0, "width": 0.8},
+         {"op": 201, "self": 201, "other": 201}),
+        ("GET", "/api/v1/gateways", None, read),
+        ("POST", f"/api/v1/gateways/{gid}/reservation", None,
+         {"op": 403, "other": 409, "self": 201}),
+        ("PUT", f"/api/v1/gateways/{gid}/reservation", None,
+         {"op": 403, "other": 409, "self": 200}),
+        ("DELETE", f"/api/v1/gateways/{gid}/reservation", None,
+         {"op": 403, "other": 204, "self": 204}),
+        ("DELETE", f"{place}/lease", None, {"op": 403, "other": 204, "self": 204}),
+        ("GET", "/api/v1/leases", None, read),
+        ("GET", "/healthz", None, dict.fromkeys(WHO, 200)),
+        ("GET", "/metrics", None, dict.fromkeys(WHO, 200)),
+    ]
+
+
+def test_every_route_checks_its_caller(client: TestClient) -> None:
+    a, b = register(client, "alpha"), register(client, "beta")
+    pid = client.post("/api/v1/places", json={"name": "hall"}, headers=a.headers).json()["id"]
+    gid = client.post("/api/v1/gateways", json={"place_a": pid, "x": 1, "y": 1, "width": 0.8},
+                      headers=a.headers).json()["id"]
+    fencing = client.post(f"/api/v1/places/{pid}/lease", headers=a.headers).json()["fencing"]
+    client.post(f"/api/v1/places/{pid}/maps",
+                json={**OccupancyGrid.unknown(4, 4).to_wire(), "fencing": fencing},
+                headers=a.headers)
+    client.post(f"/api/v1/gateways/{gid}/reservation", headers=a.headers)
+    headers = {"none": {}, "wrong": {"Authorization": "Bearer pka_not-a-token"},
+               "fleet": FLEET, "other": b.headers, "op": OP, "self": a.headers}
+    rows = _rows(client, pid, gid, a.id)
+    failures = []
+    for method, path, body, expect in rows:
+        for who in WHO:
+            want = expect.get(who, 401 if who in ("none", "wrong") else 403)
+            kw = {"json": body()} if body is not None else {}
+            r = client.request(method, path, headers=headers[who], **kw)  # type: ignore[arg-type]
+            if r.status_code != want:
+                failures.append(f"{method} {path} as {who}: {r.status_code} != {want} {r.text}")
+            elif r.status_code >= 400:
+                assert set(r.json()) >= {"code", "detail"}
+    assert not failures, "\n".join(failures)
+    covered = {(m, _template(p)) for m, p, _, _ in rows}
+    in_schema = {(m.upper(), p) for p, ops in client.get("/openapi.json").json()["paths"].items()
+                 for m in ops}
+    assert in_schema <= covered, in_schema - covered
+
+
+def _template(path: str) -> str:
+    parts = path.split("/")
+    out = []
+    for i, part in enumerate(parts):
+        if part.isdigit():
+            name = {"agents": "agent_id", "places": "place_id", "gateways": "gateway_id",
+                    "maps": "version"}[parts[i - 1]]
+            out.append("{" + name + "}")
+        else:
+            out.append(part)
+    return "/".join(out)
+
+
+def test_other_agents_release_does_not_free_the_holders_lease(client: TestClient) -> None:
+    a, b = register(client, "alpha"), register(client, "beta")
+    pid = client.post("/api/v1/places", json={"name": "hall"}, headers=OP).json()["id"]
+    client.post(f"/api/v1/places/{pid}/lease", headers=a.headers)
+    assert client.delete(f"/api/v1/places/{pid}/lease", headers=b.headers).status_code == 204
+    assert client.get(f"/api/v1/places/{pid}", headers=OP).json()["lease"]["holder"] == a.id
+
+
+def test_agents_see_only_their_own_leases(client: TestClient) -> None:
+    a, b = register(client, "alpha"), register(client, "beta")
+    pid = client.post("/api/v1/places", json={"name": "hall"}, headers=OP).json()["id"]
+    client.post(f"/api/v1/places/{pid}/lease", headers=a.headers)
+    assert len(client.get("/api/v1/leases", headers=a.headers).json()) == 1
+    assert client.get("/api/v1/leases", headers=b.headers).json() == []
+    assert len(client.get("/api/v1/leases", headers=OP).json()) == 1
+
+
+def test_malformed_authorization_headers_are_401(client: TestClient) -> None:
+    for value in ("", "Bearer", "Basic abc", "Bearer " + "x" * 500, "bearer\tpka_"):
+        r = client.get("/api/v1/places", headers={"Authorization": value})
+        assert r.status_code == 401, value
+        assert r.json()["code"] == "not_authorized"
