@@ -107,6 +107,7 @@ class Explorer:
         reason = "done"
         self._map_here()
         pose = self.robot.odometry()
+        home = (pose.x, pose.y)
         visited.append((pose.x, pose.y))
         path.append((pose.x, pose.y))
         trace.append(self._record(0, "start"))
@@ -121,7 +122,9 @@ class Explorer:
             # decide on the known part of the place map (plus a margin): the work per step
             # then grows with the place, not with the map's allocation
             view = crop_known(self.grid, margin=VIEW_MARGIN_CELLS)
-            ctx = Context(view, pose.x, pose.y, previous, self._blocked(view), visited, self.rng)
+            ctx = Context(
+                view, pose.x, pose.y, previous, self._blocked(view), visited, home, self.rng
+            )
             action = self.strategy.next_action(ctx)
             if action is None:
                 break

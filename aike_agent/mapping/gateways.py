@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
 
 from aike_agent.mapping.cleanup import SMOOTHING_CELLS
 from shared.grid import FREE, OCCUPIED, OccupancyGrid
@@ -19,6 +20,8 @@ from shared.grid import FREE, OCCUPIED, OccupancyGrid
 MIN_WIDTH_M = 0.5
 MAX_WIDTH_M = 1.1
 JAMB_CELLS = 3
+#: An occupied component smaller than this is speckle, not a wall that can bound a doorway.
+MIN_WALL_CELLS = 4
 
 
 @dataclass(frozen=True)
@@ -136,9 +139,8 @@ def gateway_mask(grid: OccupancyGrid, gateways: list[Gateway]) -> np.ndarray:
     return mask
 
 
-def _narrow_rows(data: np.ndarray, res: float, min_cells: int) -> np.ndarray:
-    """Free cells lying in a row run between two occupied cells narrower than MAX_WIDTH_M."""
-    occ = data == OCCUPIED
+def _narrow_rows(data: np.ndarray, occ: np.ndarray, res: float, min_cells: int) -> np.ndarray:
+    """Free cells lying in a row run between two ``occ`` cells narrower than MAX_WIDTH_M."""
     rows, cols = occ.shape
     idx = np.broadcast_to(np.arange(cols), occ.shape)
     prev = np.maximum.accumulate(np.where(occ, idx, -1), axis=1)
@@ -154,4 +156,12 @@ def narrow_mask(grid: OccupancyGrid, smoothing_cells: int = SMOOTHING_CELLS) -> 
     place even before the doorway's walls are mapped well enough to find the gateway itself."""
     res = grid.resolution_m
     m = smoothing_cells + 1
-    return _narrow_rows(grid.data, res, m) | _narrow_rows(grid.data.T, res, m).T
+    # only walls bound a passage: lone occupied cells (sensor speckle, a bump) do not
+    occ = grid.data == OCCUPIED
+    labels, n = ndimage.label(occ, structure=np.ones((3, 3), dtype=bool))
+    if n:
+        sizes = np.bincount(labels.ravel())
+        occ = occ & (sizes[labels] >= MIN_WALL_CELLS)
+    rows = _narrow_rows(grid.data, occ, res, m)
+    cols = _narrow_rows(grid.data.T, occ.T, res, m).T
+    return rows | cols

@@ -36,11 +36,12 @@ def free_space(
 
 
 def reachable(space: np.ndarray, start: tuple[int, int]) -> np.ndarray:
-    """Cells of ``space`` 8-connected to ``start`` (empty when the start is not in it)."""
+    """Cells of ``space`` connected to ``start`` by paths that ``astar`` can take (diagonal
+    steps never cut a corner, so 4-connectivity decides); empty when the start is not in it."""
     r, c = start
     if not (0 <= r < space.shape[0] and 0 <= c < space.shape[1]) or not space[r, c]:
         return np.zeros_like(space)
-    labels, _ = ndimage.label(space, structure=np.ones((3, 3), dtype=bool))
+    labels, _ = ndimage.label(space)
     return labels == labels[r, c]
 
 

@@ -4,7 +4,15 @@ spiral search when stuck (section 4.1)."""
 from __future__ import annotations
 
 from aike_agent.mapping.direction import determine_move_direction
-from aike_agent.strategies.base import Action, Context, Move, Rescan, Strategy, frontier_path
+from aike_agent.strategies.base import (
+    Action,
+    Context,
+    Move,
+    Rescan,
+    Strategy,
+    frontier_path,
+    in_place,
+)
 
 
 class AikeStrategy(Strategy):
@@ -19,6 +27,8 @@ class AikeStrategy(Strategy):
         self.flag = False
 
     def next_action(self, ctx: Context) -> Action:
+        if not in_place(ctx):
+            return frontier_path(ctx)  # strayed through a doorway: back into the place
         move = determine_move_direction(ctx.grid, ctx.x, ctx.y, ctx.previous, ctx.blocked)
         if move is not None:
             self.flag = False

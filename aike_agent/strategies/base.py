@@ -35,6 +35,7 @@ class Context:
     previous: Direction | None
     blocked: np.ndarray  # cells the robot must not enter (gateways of the place)
     visited: list[tuple[float, float]] = field(default_factory=list)
+    home: tuple[float, float] = (0.0, 0.0)  # where the mapping of this place began
     rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
 
 
@@ -73,21 +74,53 @@ class Strategy(ABC):
         """The next thing to do at this pose."""
 
 
+def _anchor(
+    space: np.ndarray, cell: tuple[int, int], grid: OccupancyGrid
+) -> tuple[int, int] | None:
+    """``cell`` if the body fits there, else the nearest cell of ``space`` within 0.4 m."""
+    r, c = cell
+    if not (0 <= r < space.shape[0] and 0 <= c < space.shape[1]) or not space.any():
+        return None
+    if space[r, c]:
+        return (r, c)
+    dist, (ir, ic) = ndimage.distance_transform_edt(~space, return_indices=True)
+    if dist[r, c] * grid.resolution_m > 0.4:
+        return None
+    return (int(ir[r, c]), int(ic[r, c]))
+
+
+def place_region(ctx: Context) -> np.ndarray:
+    """The cells of the place being mapped: where the body fits, connected to the start
+    without crossing a gateway or a narrow passage."""
+    space = free_space(ctx.grid, ctx.blocked)
+    home = _anchor(space, ctx.grid.world_to_cell(*ctx.home), ctx.grid)
+    if home is None:
+        return np.zeros_like(space)
+    return reachable(space, home)
+
+
+def in_place(ctx: Context, region: np.ndarray | None = None) -> bool:
+    """Whether the robot is inside the place it is mapping (it may have strayed through a
+    doorway whose walls it had not yet seen)."""
+    region = place_region(ctx) if region is None else region
+    r, c = ctx.grid.world_to_cell(ctx.x, ctx.y)
+    if not ctx.grid.in_bounds(r, c):
+        return False
+    near = region[max(r - 2, 0) : r + 3, max(c - 2, 0) : c + 3]
+    return bool(near.any())
+
+
 def frontier_path(ctx: Context, nearest_by_path: bool = False) -> Path | None:
     """A planned path to a frontier of the place: the first frontier met by the increasing
-    spiral search (paper 4.1), or the nearest by path length (Yamauchi). None when no
-    reachable frontier remains."""
+    spiral search (paper 4.1), or the nearest by path length (Yamauchi). Goals lie in the
+    place (``place_region``); the path may cross back through a doorway to reach them. None
+    when no reachable frontier remains."""
     grid = ctx.grid
-    space = free_space(grid, ctx.blocked)
-    start = grid.world_to_cell(ctx.x, ctx.y)
-    if not (0 <= start[0] < grid.rows and 0 <= start[1] < grid.cols):
+    region = place_region(ctx)
+    space = free_space(grid)
+    start = _anchor(space, grid.world_to_cell(ctx.x, ctx.y), grid)
+    if start is None:
         return None
-    if not space[start]:
-        # the believed pose sits too close to a wall: start from the nearest free cell
-        dist, (ir, ic) = ndimage.distance_transform_edt(~space, return_indices=True)
-        if not space.any() or dist[start] * grid.resolution_m > 0.4:
-            return None
-        start = (int(ir[start]), int(ic[start]))
     reach = reachable(space, start)
     fmask = frontier_cells(grid.data, ctx.blocked)
     clusters = frontier_clusters(fmask)
@@ -96,9 +129,9 @@ def frontier_path(ctx: Context, nearest_by_path: bool = False) -> Path | None:
     big = np.zeros_like(fmask)
     for cl in clusters:
         big[cl[:, 0], cl[:, 1]] = True
-    # goal cells: reachable cells from which a frontier cell is in view, not yet visited
+    # goal cells: cells of the place from which a frontier cell is in view, not yet visited
     near_frontier = ndimage.distance_transform_edt(~big) * grid.resolution_m <= VIEW_M
-    goals = reach & near_frontier
+    goals = reach & region & near_frontier
     if ctx.visited:
         rr, cc = np.mgrid[0 : grid.rows, 0 : grid.cols]
         for vx, vy in ctx.visited:

@@ -4,7 +4,7 @@ the directions the robot can drive; it stops when no reachable frontier is left.
 from __future__ import annotations
 
 from aike_agent.mapping.direction import ORDER, direction_info
-from aike_agent.strategies.base import Action, Context, Move, Strategy, frontier_path
+from aike_agent.strategies.base import Action, Context, Move, Strategy, frontier_path, in_place
 
 
 class RandomStrategy(Strategy):
@@ -13,6 +13,8 @@ class RandomStrategy(Strategy):
     name = "random"
 
     def next_action(self, ctx: Context) -> Action:
+        if not in_place(ctx):
+            return frontier_path(ctx)
         options = [
             d for d in ORDER if direction_info(ctx.grid, ctx.x, ctx.y, d, ctx.blocked).in_range
         ]
