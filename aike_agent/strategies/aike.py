@@ -3,7 +3,9 @@ spiral search when stuck (section 4.1)."""
 
 from __future__ import annotations
 
-from aike_agent.mapping.direction import determine_move_direction
+import math
+
+from aike_agent.mapping.direction import STEP_M, Direction, determine_move_direction
 from aike_agent.strategies.base import (
     Action,
     Context,
@@ -13,6 +15,10 @@ from aike_agent.strategies.base import (
     frontier_path,
     in_place,
 )
+
+#: A move to a location scanned this many times already counts as no move.
+MAX_REVISITS = 2
+REVISIT_M = 0.2
 
 
 class AikeStrategy(Strategy):
@@ -30,6 +36,10 @@ class AikeStrategy(Strategy):
         if not in_place(ctx):
             return frontier_path(ctx)  # strayed through a doorway: back into the place
         move = determine_move_direction(ctx.grid, ctx.x, ctx.y, ctx.previous, ctx.blocked)
+        if move is not None and self._revisits(ctx, move) >= MAX_REVISITS:
+            # Figure 7 only forbids going straight back; a loop of moves over mapped cells
+            # teaches nothing, so it counts as no move (and leads to the frontier search)
+            move = None
         if move is not None:
             self.flag = False
             return Move(move)
@@ -38,3 +48,10 @@ class AikeStrategy(Strategy):
             return Rescan()
         self.flag = False
         return frontier_path(ctx)
+
+    @staticmethod
+    def _revisits(ctx: Context, move: Direction) -> int:
+        """How many scans were already taken where ``move`` would end."""
+        dr, dc = move.value
+        tx, ty = ctx.x + dc * STEP_M, ctx.y + dr * STEP_M
+        return sum(1 for vx, vy in ctx.visited if math.hypot(vx - tx, vy - ty) < REVISIT_M)
