@@ -1,0 +1,101 @@
+"""The ``pike`` operator CLI against a live server, and its one-line failures."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+
+from pike_server.cli import main
+from shared.grid import OccupancyGrid
+from tests.server.conftest import OPERATOR_KEY, TestClient, ThreadServer, free_port, register
+
+
+def _pike(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+@pytest.fixture
+def fleet(live_server: ThreadServer) -> dict[str, int]:
+    with TestClient(live_server.app) as c:
+        a = register(c, "alpha")
+        register(c, "beta")
+        op = {"Authorization": f"Bearer {OPERATOR_KEY}"}
+        pid = c.post("/api/v1/places", json={"name": "hall", "flags": ["elevator"]},
+                     headers=op).json()["id"]
+        f = c.post(f"/api/v1/places/{pid}/lease", headers=a.headers).json()["fencing"]
+        grid = OccupancyGrid.unknown(3, 4)
+        grid.data[0, 0] = 1.0
+        c.post(f"/api/v1/places/{pid}/maps", json={**grid.to_wire(), "fencing": f},
+               headers=a.headers)
+    return {"alpha": a.id, "place": pid}
+
+
+def test_cli_lists_and_commands_the_fleet(live_server: ThreadServer, fleet: dict[str, int],
+                                          capsys: pytest.CaptureFixture[str],
+                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("COLUMNS", "200")
+    base = ("--url", live_server.url, "--key", OPERATOR_KEY)
+    code, out, _ = _pike(capsys, *base, "agents")
+    assert code == 0 and "alpha" in out and "beta" in out and "running" in out
+    code, out, _ = _pike(capsys, *base, "places")
+    assert code == 0 and "hall" in out and "alpha" in out and "elevator" in out
+    code, out, _ = _pike(capsys, *base, "leases")
+    assert code == 0 and "place" in out and "alpha" in out
+    code, out, _ = _pike(capsys, *base, "pause", "alpha")
+    assert code == 0 and "paused" in out
+    code, out, _ = _pike(capsys, *base, "pause", "alpha")
+    assert code == 0 and "already" in out
+    code, out, _ = _pike(capsys, *base, "halt", "--all")
+    assert code == 0 and "2 agents" in out
+    code, _, err = _pike(capsys, *base, "resume", "nobody")
+    assert code == 1 and "no agent named 'nobody'" in err
+    code, _, err = _pike(capsys, *base, "resume")
+    assert code == 2 and "--all" in err
+
+
+def test_cli_exports_ros_and_png(live_server: ThreadServer, fleet: dict[str, int],
+                                 capsys: pytest.CaptureFixture[str], tmp_path: Path,
+                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("PIKE_URL", live_server.url)
+    monkeypatch.setenv("PIKE_OPERATOR_KEY", OPERATOR_KEY)
+    code, _, _ = _pike(capsys, "map", "export", "hall", "--format", "ros", "--out",
+                       str(tmp_path))
+    assert code == 0
+    doc = yaml.safe_load((tmp_path / "hall.yaml").read_text())
+    assert doc["image"] == "hall.pgm" and doc["resolution"] == pytest.approx(0.1)
+    assert (tmp_path / "hall.pgm").read_bytes().startswith(b"P5")
+    code, _, _ = _pike(capsys, "map", "export", str(fleet["place"]), "--format", "png",
+                       "--out", str(tmp_path / "png"))
+    assert code == 0 and (tmp_path / "png" / "hall.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_cli_finds_the_key_in_the_data_dir(live_server: ThreadServer, tmp_path: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "keys.json").write_text(json.dumps({"operator_key": OPERATOR_KEY}))
+    code, out, _ = _pike(capsys, "--url", live_server.url, "--data-dir", str(tmp_path),
+                         "agents")
+    assert code == 0 and "0 agents" in out
+
+
+def test_cli_says_one_line_when_server_down_or_key_wrong(live_server: ThreadServer,
+                                                         capsys: pytest.CaptureFixture[str]
+                                                         ) -> None:
+    code, _, err = _pike(capsys, "--url", f"http://127.0.0.1:{free_port()}", "--key", "k",
+                         "agents")
+    assert code == 1 and "is `pike serve` running?" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+    code, _, err = _pike(capsys, "--url", live_server.url, "--key", "wrong-key", "agents")
+    assert code == 1 and "refused the operator key" in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_cli_db_upgrade_reports_the_revision(db_url: str, tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = _pike(capsys, "db", "upgrade", "--database-url", db_url, "--data-dir",
+                         str(tmp_path))
+    assert code == 0 and "revision 0001" in out
