@@ -1,0 +1,158 @@
+"""Two real ``pike serve`` processes on one Postgres: agents racing through both never see two
+holders of a refinement token, because the database, not a process, holds the invariant."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import httpx
+import pytest
+
+from shared.grid import OccupancyGrid
+from tests.server.conftest import FLEET, FLEET_KEY, OP, OPERATOR_KEY, free_port, fresh_postgres
+
+AGENTS = 12
+ROUNDS = 4
+CHURN_S = 3.0
+
+
+def _pike_command() -> list[str]:
+    script = Path(sys.executable).parent / "pike"
+    return [str(script)] if script.exists() else [sys.executable, "-m", "pike_server.cli"]
+
+
+@pytest.fixture
+def two_servers(tmp_path: Path) -> Iterator[list[str]]:
+    with fresh_postgres() as url:
+        env = {**os.environ, "PIKE_DATA_DIR": str(tmp_path), "PIKE_OPERATOR_KEY": OPERATOR_KEY,
+               "PIKE_FLEET_KEY": FLEET_KEY, "PIKE_POLL_INTERVAL_S": "0.2"}
+        procs, urls = [], []
+        try:
+            for i in range(2):
+                port = free_port()
+                log = (tmp_path / f"server{i}.log").open("w")
+                procs.append(subprocess.Popen(
+                    [*_pike_command(), "serve", "--database-url", url, "--host", "127.0.0.1",
+                     "--port", str(port), "--log-level", "warning"],
+                    env=env, stdout=log, stderr=subprocess.STDOUT))
+                log.close()
+                urls.append(f"http://127.0.0.1:{port}")
+            deadline = time.monotonic() + 60
+            for u, p in zip(urls, procs, strict=True):
+                while True:
+                    assert p.poll() is None, (tmp_path / "server0.log").read_text()
+                    try:
+                        if httpx.get(f"{u}/healthz", timeout=1).status_code == 200:
+                            break
+                    except httpx.TransportError:
+                        pass
+                    assert time.monotonic() < deadline, "pike serve did not come up"
+                    time.sleep(0.1)
+            yield urls
+        finally:
+            for p in procs:
+                p.terminate()
+            for p in procs:
+                try:
+                    p.wait(10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait(5)
+
+
+def test_agents_racing_through_two_servers_never_see_two_holders(two_servers: list[str]
+                                                                 ) -> None:
+    clients = [httpx.Client(base_url=u, timeout=15) for u in two_servers]
+    try:
+        tokens = []
+        for i in range(AGENTS):
+            r = clients[i % 2].post("/api/v1/agents", json={"name": f"agent{i}"}, headers=FLEET)
+            assert r.status_code == 201, r.text
+            tokens.append(r.json()["token"])
+        # A name registered through one server is taken on the other as well.
+        assert clients[1].post("/api/v1/agents", json={"name": "agent0"},
+                               headers=FLEET).status_code == 409
+
+        # Rounds: everyone claims a fresh place at once, half through each server.
+        for rnd in range(ROUNDS):
+            pid = clients[0].post("/api/v1/places", json={"name": f"room{rnd}"},
+                                  headers=OP).json()["id"]
+            barrier = threading.Barrier(AGENTS)
+
+            def claim(i: int, pid: int = pid, barrier: threading.Barrier = barrier) -> int:
+                barrier.wait(10)
+                return clients[i % 2].post(f"/api/v1/places/{pid}/lease",
+                                           headers={"Authorization": f"Bearer {tokens[i]}"}
+                                           ).status_code
+
+            with ThreadPoolExecutor(AGENTS) as pool:
+                codes = list(pool.map(claim, range(AGENTS)))
+            assert codes.count(201) == 1 and codes.count(409) == AGENTS - 1, codes
+
+        # Churn: agents take, use and give back one token through either server for a while;
+        # the test watches that no two of them are ever inside at once.
+        pid = clients[0].post("/api/v1/places", json={"name": "contested"},
+                              headers=OP).json()["id"]
+        grid = OccupancyGrid.unknown(4, 4).to_wire()
+        lock = threading.Lock()
+        inside = [0]
+        worst = [0]
+        fencings: list[int] = []
+        stop = time.monotonic() + CHURN_S
+
+        def churn(i: int) -> int:
+            wins = 0
+            headers = {"Authorization": f"Bearer {tokens[i]}"}
+            n = 0
+            while time.monotonic() < stop:
+                n += 1
+                c = clients[(i + n) % 2]
+                r = c.post(f"/api/v1/places/{pid}/lease", headers=headers)
+                if r.status_code != 201:
+                    assert r.status_code == 409 and r.json()["code"] == "place_leased"
+                    continue
+                f = r.json()["fencing"]
+                with lock:
+                    inside[0] += 1
+                    worst[0] = max(worst[0], inside[0])
+                    fencings.append(f)
+                w = clients[(i + n + 1) % 2].post(f"/api/v1/places/{pid}/maps",
+                                                  json={**grid, "fencing": f}, headers=headers)
+                assert w.status_code == 201, w.text
+                with lock:
+                    inside[0] -= 1
+                assert c.delete(f"/api/v1/places/{pid}/lease", headers=headers
+                                ).status_code == 204
+                wins += 1
+            return wins
+
+        with ThreadPoolExecutor(AGENTS) as pool:
+            wins = list(pool.map(churn, range(AGENTS)))
+        assert worst[0] == 1
+        assert sum(wins) >= 5 and len(set(fencings)) == len(fencings)
+        history = clients[1].get(f"/api/v1/places/{pid}/maps", headers=OP).json()
+        assert [h["version"] for h in history] == list(range(1, len(fencings) + 1))
+        assert sorted(h["fencing"] for h in history) == sorted(fencings)
+    finally:
+        for c in clients:
+            c.close()
+
+
+def test_a_command_posted_to_one_server_reaches_a_session_on_the_other(two_servers: list[str]
+                                                                       ) -> None:
+    from aike_agent.client import AgentSession, PikeClient
+
+    with PikeClient(two_servers[0]) as fleet, PikeClient(two_servers[1], OPERATOR_KEY) as op:
+        reg = fleet.register("walker", FLEET_KEY)
+        with AgentSession(two_servers[0], reg.id, reg.token) as session:
+            session.wait_for(lambda m: m.get("type") == "command")
+            op.command(reg.id, "pause")
+            msg = session.wait_for(lambda m: m.get("state") == "paused", timeout_s=10)
+            assert msg["version"] == 1
