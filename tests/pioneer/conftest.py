@@ -26,7 +26,7 @@ def _quiet_schemathesis_import():
     yield
 
 
-TIME_SCALE = 10.0
+TIME_SCALE = 5.0
 
 
 def box_world(size_m: float = 6.0, res: float = 0.05) -> World:

@@ -77,7 +77,7 @@ def test_move_into_a_wall_stalls_and_stops_the_motors(make_emulator, connect):
     result = robot.move(2.0)
     assert result.stalled
     assert 0.4 < result.distance_m < 0.8  # the wall is 0.9 m ahead, the body 0.22 m
-    assert emu.stops >= 1 and not emu.motors_running
+    assert wait_until(lambda: emu.stops >= 1) and not emu.motors_running
 
 
 def test_full_turn_scan_through_the_driver(make_emulator, connect):

@@ -61,6 +61,11 @@ class PioneerConfig:
     min_turn_deg_s: float = 6.0
     move_gain: float = 2.0  # 1/s: commanded speed per remaining distance
     turn_gain: float = 2.5  # 1/s
+    # the speed profile leaves room to brake at this rate even after this long without a
+    # SIP (a garbled packet or two), so a lost SIP does not carry the robot past the goal
+    decel_mm_s2: float = 300.0
+    decel_deg_s2: float = 200.0
+    blind_s: float = 0.2
     heading_gain: float = 1.5  # deg/s per degree of heading error while driving
     dist_tolerance_mm: float = 5.0
     angle_tolerance_deg: float = 1.0
@@ -159,9 +164,10 @@ class PioneerRobot(Robot):
         atexit.register(self.close)
         self._send(Command.ENABLE, 1)
         self._send(Command.SONAR, 1)
+        # two SIPs after ENABLE / SONAR: the robot has acted on them
         with self._cond:
             deadline = time.monotonic() + cfg.answer_timeout_s + 1.0
-            while self._sip_count == 0 and self.fault is None:
+            while self._sip_count < 2 and self.fault is None:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     break
@@ -242,7 +248,7 @@ class PioneerRobot(Robot):
             if time.monotonic() >= deadline:
                 return None
             try:
-                data = self._port.read(self._reader.needed())
+                data = self._read_chunk()
             except (serial.SerialException, OSError) as exc:
                 raise RobotError(f"lost the connection to {self.url}: {exc}") from exc
             if data:
@@ -263,12 +269,23 @@ class PioneerRobot(Robot):
         self._reader = p.PacketReader()
         self._reader.stats = stats
 
+    def _read_chunk(self) -> bytes:
+        """Wait (up to the port timeout) for one byte, then take what is already there, never
+        more than the packet being read needs: low latency on every pyserial port kind."""
+        data = self._port.read(1)
+        more = self._reader.needed() - 1
+        if data and more > 0:
+            avail = self._port.in_waiting
+            if avail:
+                data += self._port.read(min(more, avail))
+        return bytes(data)
+
     # --- the reader thread ---------------------------------------------------------------------
     def _run(self) -> None:
         cfg = self.config
         while not self._stop_evt.is_set():
             try:
-                data = self._port.read(self._reader.needed())
+                data = self._read_chunk()
             except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
                 # TypeError/AttributeError: pyserial internals after the port was closed
                 if not self._stop_evt.is_set():
@@ -412,7 +429,8 @@ class PioneerRobot(Robot):
         r = self._reader.stats
         return {
             "packets": r.packets, "sips": self._sip_count, "garbage_bytes": r.garbage_bytes,
-            "bad_count": r.bad_count, "bad_checksum": r.bad_checksum, "bad_sips": self.bad_sips,
+            "bad_count": r.bad_count, "bad_checksum": r.bad_checksum, "truncated": r.truncated,
+            "bad_sips": self.bad_sips,
             "unknown_packets": self.unknown_packets, "keepalives": self.keepalives,
         }
 
@@ -547,7 +565,8 @@ class PioneerRobot(Robot):
                     log.warning("move of %.0f mm timed out at %.0f mm", target, done)
                     stalled = True
                     break
-                speed = max(cfg.min_speed_mm_s, min(top, cfg.move_gain * abs(remaining)))
+                speed = _profile(abs(remaining), top, cfg.move_gain, cfg.decel_mm_s2,
+                                 cfg.blind_s, cfg.min_speed_mm_s)
                 err = math.degrees(normalize_angle(start.theta - snap.theta))
                 self._cmd(Command.VEL, self._limit_speed(sign * speed))
                 self._cmd(Command.RVEL, int(round(max(-10.0, min(10.0, cfg.heading_gain * err)))))
@@ -593,7 +612,8 @@ class PioneerRobot(Robot):
                     log.warning("turn of %.1f deg timed out at %.1f deg", target, turned)
                     self.stop()
                     break
-                rate = max(cfg.min_turn_deg_s, min(top, cfg.turn_gain * abs(remaining)))
+                rate = _profile(abs(remaining), top, cfg.turn_gain, cfg.decel_deg_s2,
+                                cfg.blind_s, cfg.min_turn_deg_s)
                 self._cmd(Command.RVEL, self._limit_turn(sign * rate))
             self._cmd(Command.RVEL, 0, force=True)
             snap = self._settle(snap)
@@ -650,19 +670,28 @@ class PioneerRobot(Robot):
 
     def _shutdown_port(self) -> None:
         self._stop_evt.set()
-        try:
-            self._port.flush()
-        except (serial.SerialException, OSError, AttributeError, TypeError):
-            pass
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=2.0)
+        # pyserial's socket port skips close() when shutdown() fails on a dropped link
+        sock = getattr(self._port, "_socket", None)
         try:
             self._port.close()
-        except (serial.SerialException, OSError):
-            pass
+        except Exception as exc:  # best effort: the port may be gone (termios errors too)
+            log.debug("closing the port: %s", exc)
+        if sock is not None:
+            sock.close()
 
     def __repr__(self) -> str:
         return f"PioneerRobot({self.url!r}, {self.info.subclass or '?'})"
+
+
+def _profile(
+    remaining: float, top: float, gain: float, decel: float, blind_s: float, floor: float
+) -> float:
+    """Speed toward a goal ``remaining`` away: proportional, capped at ``top``, and slow enough
+    that coasting ``blind_s`` then braking at ``decel`` still stops short of the goal."""
+    braking = decel * (math.sqrt(blind_s * blind_s + 2.0 * remaining / decel) - blind_s)
+    return max(floor, min(top, gain * remaining, braking))
 
 
 __all__ = ["PioneerConfig", "PioneerRobot", "RobotInfo"]

@@ -265,9 +265,9 @@ class PioneerEmulator:
                     now = time.monotonic()
                     if now >= next_tick:
                         self._tick()
-                        next_tick += period
-                        if now - next_tick > 5 * period:
-                            next_tick = now + period  # fell behind: do not try to catch up
+                        # never burst to catch up: the client gets at least half a period to
+                        # answer each SIP, as on a real robot (simulated time slows instead)
+                        next_tick = max(next_tick + period, now + 0.5 * period)
         except Exception:  # the emulator thread must never die silently
             log.exception("pioneer emulator failed")
             raise

@@ -161,11 +161,27 @@ class ReaderStats:
     garbage_bytes: int = 0
     bad_count: int = 0
     bad_checksum: int = 0
+    truncated: int = 0
 
     @property
     def dropped(self) -> int:
         """Packets (or would-be packets) thrown away."""
-        return self.bad_count + self.bad_checksum
+        return self.bad_count + self.bad_checksum + self.truncated
+
+
+def _valid_packet_after(buf: bytearray) -> int | None:
+    """The offset (> 0) of the first complete packet with a good checksum in ``buf``."""
+    pos = buf.find(HEADER, 1)
+    while pos >= 0:
+        if pos + 3 <= len(buf):
+            count = buf[pos + 2]
+            end = pos + 3 + count
+            if 3 <= count <= MAX_COUNT and end <= len(buf):
+                payload = bytes(buf[pos + 3 : end - 2])
+                if checksum(payload) == (buf[end - 2] << 8) | buf[end - 1]:
+                    return pos
+        pos = buf.find(HEADER, pos + 1)
+    return None
 
 
 class PacketReader:
@@ -214,7 +230,15 @@ class PacketReader:
                 continue
             end = 3 + count
             if len(buf) < end:
-                break
+                # a garbled count may claim bytes that are really the next packets: if a
+                # complete, valid packet already starts inside, this candidate was not real
+                later = _valid_packet_after(buf)
+                if later is None:
+                    break
+                self.stats.truncated += 1
+                self.stats.garbage_bytes += later
+                del buf[:later]
+                continue
             payload = bytes(buf[3 : end - 2])
             if checksum(payload) != (buf[end - 2] << 8) | buf[end - 1]:
                 self.stats.bad_checksum += 1

@@ -1,0 +1,129 @@
+"""Faults injected by the emulator: the driver never crashes, never leaves the motors running,
+and reports the fault as a clear RobotError."""
+
+from __future__ import annotations
+
+import _thread
+import math
+import threading
+import time
+
+import pytest
+
+from aike_agent.robot.base import RobotError
+from aike_agent.robot.pioneer import PioneerConfig, PioneerRobot
+from aike_agent.robot.pioneer.emulator import Faults
+
+from .conftest import wait_until
+
+
+def _later(seconds: float, fn) -> threading.Timer:
+    t = threading.Timer(seconds, fn)
+    t.daemon = True
+    t.start()
+    return t
+
+
+def test_dropped_bytes_corrupt_checksums_and_garbage_are_survived(make_emulator, connect):
+    faults = Faults(drop_byte_p=0.002, corrupt_p=0.1, garbage_p=0.1)
+    emu = make_emulator(faults=faults, seed=3)
+    robot = connect(emu.url)
+    assert len(robot.sense()) == 7
+    # a lost SIP leaves the driver blind for 100 ms, so the stops are a little less precise
+    assert robot.move(0.6).distance_m == pytest.approx(0.6, abs=0.06)
+    assert math.degrees(robot.rotate(math.radians(90))) == pytest.approx(90, abs=6.0)
+    stats = robot.stats
+    assert stats["bad_checksum"] > 0 and stats["garbage_bytes"] > 0
+    assert robot.fault is None
+    # no damaged packet was taken for data: the odometry is exactly the robot's own
+    time.sleep(0.1)
+    pose, own = robot.odometry(), emu.sim.odometry()
+    assert (pose.x, pose.y) == pytest.approx((own.x, own.y), abs=0.002)
+    assert math.cos(pose.theta - own.theta) > math.cos(math.radians(0.5))
+    assert not emu.motors_running
+
+
+def test_stalled_wheels_end_the_move_with_a_stall_and_stop(make_emulator, connect):
+    emu = make_emulator(faults=Faults(stall=True))
+    robot = connect(emu.url)
+    result = robot.move(1.0)
+    assert result.stalled and abs(result.distance_m) < 0.05
+    turned = robot.rotate(math.radians(90))
+    assert abs(turned) < math.radians(5)
+    assert wait_until(lambda: emu.stops >= 2)
+    assert not emu.motors_running
+
+
+def test_robot_that_stops_answering_mid_move_is_stopped_and_reported(make_emulator, connect):
+    emu = make_emulator()
+    robot = connect(emu.url, answer_timeout_s=0.5)
+    _later(0.15, lambda: setattr(emu.faults, "mute", True))
+    t0 = time.monotonic()
+    with pytest.raises(RobotError, match="stopped answering"):
+        robot.move(3.0)
+    assert time.monotonic() - t0 < 3.0
+    # the driver sent STOP although the robot no longer talks back
+    assert wait_until(lambda: emu.stops >= 1) and not emu.motors_running
+    with pytest.raises(RobotError, match="stopped answering"):
+        robot.sense()
+    robot.close()  # never raises
+    assert wait_until(lambda: emu.closes == 1)
+
+
+def test_disconnect_mid_rotate_over_tcp_is_reported(make_emulator, connect):
+    emu = make_emulator()
+    robot = connect(emu.url, answer_timeout_s=0.5)
+    _later(0.1, emu.disconnect)
+    with pytest.raises(RobotError, match="lost the connection|stopped answering"):
+        robot.rotate(math.radians(720))
+    assert not emu.motors_running
+    robot.close()
+    # the emulator still listens: a new client connects and drives
+    again = connect(emu.url)
+    assert again.move(0.2).distance_m == pytest.approx(0.2, abs=0.01)
+
+
+def test_disconnect_mid_move_over_a_pty_is_reported(make_emulator, connect):
+    emu = make_emulator(pty=True, tcp=False)
+    robot = connect(emu.pty_path, answer_timeout_s=0.5)
+    _later(0.1, emu.disconnect)
+    with pytest.raises(RobotError):
+        robot.move(3.0)
+    assert not emu.motors_running
+    robot.close()
+
+
+def test_silent_robot_fails_to_connect_with_a_clear_error(make_emulator):
+    emu = make_emulator(faults=Faults(mute=True))
+    t0 = time.monotonic()
+    with pytest.raises(RobotError, match="no answer from a Pioneer"):
+        PioneerRobot.connect(emu.url, PioneerConfig(sync_timeout_s=0.2, sync_tries=3))
+    assert time.monotonic() - t0 < 3.0
+
+
+def test_unopenable_port_fails_with_a_clear_error(tmp_path):
+    with pytest.raises(RobotError, match="cannot open"):
+        PioneerRobot.connect(str(tmp_path / "ttyUSB9"))
+    with pytest.raises(RobotError, match="cannot open"):
+        PioneerRobot.connect("socket://127.0.0.1:1")
+
+
+def test_ctrl_c_during_a_move_stops_the_motors(make_emulator, connect):
+    emu = make_emulator()
+    robot = connect(emu.url)
+    _later(0.15, _thread.interrupt_main)
+    with pytest.raises(KeyboardInterrupt):
+        robot.move(3.0)
+    assert wait_until(lambda: emu.stops >= 1) and not emu.motors_running
+    robot.close()
+    cmds = [c for _, c, _ in emu.commands]
+    assert cmds[-2:] == [29, 2]  # STOP, CLOSE
+
+
+def test_watchdog_is_only_a_warning_on_mobilesim(make_emulator, connect):
+    emu = make_emulator(flavour="mobilesim")
+    robot = connect(emu.url, keepalive_s=100.0)
+    robot.vel(50)
+    assert wait_until(lambda: robot.clock_s > 3.0)
+    assert emu.watchdog_trips == 0 and emu.motors_running
+    robot.stop()
