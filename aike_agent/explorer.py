@@ -14,7 +14,13 @@ import numpy as np
 
 from aike_agent.mapping.cleanup import clean_map, crop_known
 from aike_agent.mapping.direction import STEP_M, Direction
-from aike_agent.mapping.gateways import Gateway, find_gateways, gateway_mask, narrow_mask
+from aike_agent.mapping.gateways import (
+    Gateway,
+    find_gateways,
+    gateway_mask,
+    narrow_mask,
+    place_gateways,
+)
 from aike_agent.mapping.local_grid import apply_scan
 from aike_agent.robot.base import Pose, Robot, normalize_angle, scan_full_turn
 from aike_agent.strategies.base import Context, Move, Path, Rescan, Strategy
@@ -152,7 +158,7 @@ class Explorer:
             path.append((pose.x, pose.y))
             trace.append(self._record(steps, label))
         cleaned = crop_known(clean_map(self.grid))
-        gateways = find_gateways(cleaned)
+        gateways = place_gateways(cleaned, find_gateways(cleaned), home)
         return ExplorationResult(
             grid=cleaned,
             raw=self.grid,

@@ -165,3 +165,35 @@ def narrow_mask(grid: OccupancyGrid, smoothing_cells: int = SMOOTHING_CELLS) -> 
     rows = _narrow_rows(grid.data, occ, res, m)
     cols = _narrow_rows(grid.data.T, occ.T, res, m).T
     return rows | cols
+
+
+def place_gateways(
+    grid: OccupancyGrid, gateways: list[Gateway], home: tuple[float, float], probe_m: float = 0.4
+) -> list[Gateway]:
+    """The gateways that lead out of the place around ``home``: one side of the gap lies in
+    the place (free space connected to home without crossing a gap or a narrow passage) and
+    the other does not. A gap with the place on both sides (between a free-standing obstacle
+    and a wall, say) is not a way to another place, nor is a gap with nothing seen beyond."""
+    blocked = gateway_mask(grid, gateways) | narrow_mask(grid)
+    labels, _ = ndimage.label((grid.data == FREE) & ~blocked)
+    hr, hc = grid.world_to_cell(*home)
+    if not grid.in_bounds(hr, hc) or labels[hr, hc] == 0:
+        near = np.argwhere(labels > 0)
+        if len(near) == 0:
+            return []
+        k = int(np.argmin((near[:, 0] - hr) ** 2 + (near[:, 1] - hc) ** 2))
+        hr, hc = int(near[k][0]), int(near[k][1])
+    home_label = labels[hr, hc]
+    out = []
+    for g in gateways:
+        dx, dy = (0.0, probe_m) if g.axis == "x" else (probe_m, 0.0)
+        sides = []
+        for sgn in (-1, 1):
+            r, c = grid.world_to_cell(g.x + sgn * dx, g.y + sgn * dy)
+            if not grid.in_bounds(r, c) or grid.data[r, c] != FREE:
+                sides.append(None)  # unseen or wall: a hole in a wall, not a doorway
+            else:
+                sides.append(bool(labels[r, c] == home_label))
+        if None not in sides and sides[0] != sides[1]:
+            out.append(g)
+    return out
