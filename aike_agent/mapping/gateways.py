@@ -187,7 +187,7 @@ def place_gateways(
     out = []
     for g in gateways:
         dx, dy = (0.0, probe_m) if g.axis == "x" else (probe_m, 0.0)
-        sides = []
+        sides: list[bool | None] = []
         for sgn in (-1, 1):
             r, c = grid.world_to_cell(g.x + sgn * dx, g.y + sgn * dy)
             if not grid.in_bounds(r, c) or grid.data[r, c] != FREE:
