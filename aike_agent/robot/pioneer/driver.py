@@ -326,7 +326,8 @@ class PioneerRobot(Robot):
             self.bad_sips += 1
             log.debug("dropped a SIP: %s", exc)
             return
-        max_mm = min(p.NO_ECHO_MM, self.max_range_m * 1000.0)
+        # within one unit of the maximum is "no echo" (5000 mm is not a whole number of units)
+        max_mm = min(p.NO_ECHO_MM, self.max_range_m * 1000.0) - self.table.range_conv
         with self._cond:
             self._sip_count += 1
             clock = self._sip_count * self.config.sip_period_s
