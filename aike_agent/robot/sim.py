@@ -14,6 +14,7 @@ The simulated clock advances at Pioneer speeds (400 mm/s, 100 deg/s, a sonar cyc
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -41,6 +42,7 @@ MAX_SPEED_MPS = 0.4
 MAX_TURN_RADPS = math.radians(100.0)
 SONAR_CYCLE_S = 0.28  # seven sonars fired in sequence, ~40 ms each
 MOTION_SETTLE_S = 0.4  # accelerate, decelerate and settle before sensing
+TURN_INCREMENT_RAD = math.radians(5.0)
 
 
 @dataclass(frozen=True)
@@ -113,6 +115,10 @@ class SimRobot(Robot):
         self._dist_err = float(sign[0] * self.noise.dist_scale)
         self._turn_err = float(sign[1] * self.noise.turn_scale)
         self._clock = 0.0
+        #: Checked during motion: when it returns True the robot stops at once.
+        self.interrupt: Callable[[], bool] | None = None
+        #: Simulated seconds per wall second (None: as fast as it computes).
+        self.speed: float | None = None
         self._cast_cache: tuple[Pose, np.ndarray, np.ndarray, np.ndarray] | None = None
         offsets = np.linspace(-SONAR_CONE_RAD / 2, SONAR_CONE_RAD / 2, RAYS_PER_CONE)
         self._ray_offsets = offsets
@@ -129,19 +135,28 @@ class SimRobot(Robot):
 
     def sense(self) -> list[SonarReading]:
         """One reading per sonar at the true pose (a full sonar cycle of simulated time)."""
-        self._clock += SONAR_CYCLE_S
+        self._advance(SONAR_CYCLE_S)
         return [SonarReading(i, r, self._clock) for i, r in enumerate(self.sonar_ranges())]
 
     def rotate(self, angle_rad: float) -> float:
-        """Turn in place; the truth turns by the odometry's angle times the turn error."""
+        """Turn in place; the truth turns by the odometry's angle times the turn error.
+        An ``interrupt`` (pause, halt) stops the turn short; returns the odometry's turn."""
         jitter = self.rng.normal(0.0, self.noise.turn_jitter) if self.noise.turn_jitter else 0.0
-        true_turn = angle_rad * (1.0 + self._turn_err + jitter)
-        p = self.true_pose
-        self.true_pose = Pose(p.x, p.y, normalize_angle(p.theta + true_turn))
-        o = self._odo
-        self._odo = Pose(o.x, o.y, normalize_angle(o.theta + angle_rad))
-        self._clock += abs(angle_rad) / MAX_TURN_RADPS + MOTION_SETTLE_S
-        return angle_rad
+        scale = 1.0 + self._turn_err + jitter
+        n = max(1, int(math.ceil(abs(angle_rad) / TURN_INCREMENT_RAD)))
+        done = 0.0
+        for _ in range(n):
+            if self.interrupt is not None and self.interrupt():
+                break
+            inc = angle_rad / n
+            p = self.true_pose
+            self.true_pose = Pose(p.x, p.y, normalize_angle(p.theta + inc * scale))
+            o = self._odo
+            self._odo = Pose(o.x, o.y, normalize_angle(o.theta + inc))
+            done += inc
+            self._advance(abs(inc) / MAX_TURN_RADPS)
+        self._advance(MOTION_SETTLE_S)
+        return done
 
     def move(self, distance_m: float) -> MoveResult:
         """Drive straight; a blocked body stops short and reports a stall."""
@@ -153,20 +168,29 @@ class SimRobot(Robot):
         c, s = math.cos(p.theta), math.sin(p.theta)
         done = 0.0
         stalled = False
+        o = self._odo
+        oc, os_ = math.cos(o.theta), math.sin(o.theta)
         for k in range(1, n + 1):
+            if self.interrupt is not None and self.interrupt():
+                break  # stopped at once, as a STOP command does
             d = true_total * k / n
             if not self._body_fits(p.x + c * d, p.y + s * d):
                 stalled = True
                 break
+            step = abs(d - done)
             done = d
-        self.true_pose = Pose(p.x + c * done, p.y + s * done, p.theta)
-        odo_dist = done / scale
-        o = self._odo
-        self._odo = Pose(
-            o.x + math.cos(o.theta) * odo_dist, o.y + math.sin(o.theta) * odo_dist, o.theta
-        )
-        self._clock += abs(done) / MAX_SPEED_MPS + MOTION_SETTLE_S
-        return MoveResult(odo_dist, stalled)
+            # the pose moves increment by increment, so other robots see it move
+            self.true_pose = Pose(p.x + c * done, p.y + s * done, p.theta)
+            self._odo = Pose(o.x + oc * done / scale, o.y + os_ * done / scale, o.theta)
+            self._advance(step / MAX_SPEED_MPS)
+        self._advance(MOTION_SETTLE_S)
+        return MoveResult(done / scale, stalled)
+
+    def _advance(self, dt_s: float) -> None:
+        """Advance the simulated clock; at a finite ``speed``, also wall time (dt / speed)."""
+        self._clock += dt_s
+        if self.speed is not None and self.speed > 0 and dt_s > 0:
+            time.sleep(dt_s / self.speed)
 
     # --- continuous motion, for the Pioneer emulator --------------------------------------
     def step(self, v_mps: float, w_radps: float, dt_s: float) -> bool:
