@@ -61,6 +61,7 @@ class ExplorationResult:
     gateways: list[Gateway]
     trace: list[StepRecord] = field(default_factory=list)
     stop_reason: str = "done"
+    home: tuple[float, float] = (0.0, 0.0)  # odometry where the mapping began
 
 
 #: Scores a place map's cells (on the explorer's lattice): returns (accuracy, coverage).
@@ -90,7 +91,12 @@ class Explorer:
         self.on_step = on_step
         self.should_stop = should_stop
         n = int(round(PLACE_MAP_M / RESOLUTION_M))
-        self.grid = OccupancyGrid.unknown(n, n, RESOLUTION_M, (-PLACE_MAP_M / 2, -PLACE_MAP_M / 2))
+        # the place map is centred where the robot stands (on the odometry frame's lattice)
+        here = robot.odometry()
+        cx = round(here.x / RESOLUTION_M) * RESOLUTION_M
+        cy = round(here.y / RESOLUTION_M) * RESOLUTION_M
+        origin = (cx - PLACE_MAP_M / 2, cy - PLACE_MAP_M / 2)
+        self.grid = OccupancyGrid.unknown(n, n, RESOLUTION_M, origin)
         self.snapshots: list[np.ndarray] = []
         self._scans = 0
         self._distance = 0.0
@@ -169,6 +175,7 @@ class Explorer:
             gateways=gateways,
             trace=trace,
             stop_reason=reason,
+            home=home,
         )
 
     # --- pieces --------------------------------------------------------------------------

@@ -1,0 +1,80 @@
+"""Place recognition (paper 2.3, navigation mode): where does a partial map lie in a place map?
+
+Both maps are trinary grids at the same resolution, axis-aligned (the paper's orthogonal
+walls, robots that start facing north). The partial map is tried at every translation, and in
+the four quarter turns, over the place map; the score counts the partial map's known cells
+that agree with the place (occupied on occupied, free on free) minus those that contradict it,
+over the partial map's known cells. Correlations use FFTs, so a whole place costs milliseconds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import signal
+
+from shared.grid import FREE, OCCUPIED, OccupancyGrid
+
+
+@dataclass(frozen=True)
+class Match:
+    """The partial map's pose in the place map's frame and how well it fits (-1..1)."""
+
+    dx: float  # add to a partial-map point to get the place-map point (after the rotation)
+    dy: float
+    quarter_turns: int  # counter-clockwise quarter turns applied to the partial map first
+    score: float
+
+
+def _planes(data: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return (data == OCCUPIED).astype(np.float64), (data == FREE).astype(np.float64)
+
+
+def match(partial: OccupancyGrid, place: OccupancyGrid, rotations: bool = True) -> Match:
+    """The best placement of ``partial`` in ``place`` (both on lattices of one resolution)."""
+    if abs(partial.resolution_m - place.resolution_m) > 1e-9:
+        raise ValueError("maps must share a resolution")
+    res = place.resolution_m
+    p_occ, p_free = _planes(place.data)
+    best = Match(0.0, 0.0, 0, -np.inf)
+    for k in range(4 if rotations else 1):
+        data = np.rot90(partial.data, k)
+        q_occ, q_free = _planes(data)
+        n_known = q_occ.sum() + q_free.sum()
+        if n_known == 0:
+            continue
+        # agreement - disagreement for each offset where the partial map lies over the place
+        agree = signal.correlate(p_occ, q_occ, mode="full", method="fft")
+        agree += signal.correlate(p_free, q_free, mode="full", method="fft")
+        clash = signal.correlate(p_occ, q_free, mode="full", method="fft")
+        clash += signal.correlate(p_free, q_occ, mode="full", method="fft")
+        score = (agree - 2.0 * clash) / n_known
+        i, j = np.unravel_index(int(np.argmax(score)), score.shape)
+        if score[i, j] > best.score:
+            # full-mode index (i, j) puts partial cell (0, 0) on place cell (i - h + 1, j - w + 1)
+            h, w = data.shape
+            r0, c0 = i - h + 1, j - w + 1
+            # partial's rotated frame: its lower-left cell centre lies at rotated origin
+            ox, oy = _rotated_origin(partial, k)
+            px, py = place.origin[0] + c0 * res, place.origin[1] + r0 * res
+            best = Match(float(px - ox), float(py - oy), k, float(score[i, j]))
+    return best
+
+
+def _rotated_origin(g: OccupancyGrid, k: int) -> tuple[float, float]:
+    """Lower-left corner of ``g`` after rotating its frame by k quarter turns about (0, 0)."""
+    res = g.resolution_m
+    x0, y0 = g.origin
+    x1, y1 = x0 + g.cols * res, y0 + g.rows * res
+    corners = np.array([(x0, y0), (x1, y0), (x0, y1), (x1, y1)])
+    c, s = np.round(np.cos(k * np.pi / 2)), np.round(np.sin(k * np.pi / 2))
+    rot = corners @ np.array([[c, s], [-s, c]])
+    return float(rot[:, 0].min()), float(rot[:, 1].min())
+
+
+def transform_point(m: Match, x: float, y: float) -> tuple[float, float]:
+    """A partial-map point in the place map's frame."""
+    c = np.round(np.cos(m.quarter_turns * np.pi / 2))
+    s = np.round(np.sin(m.quarter_turns * np.pi / 2))
+    return float(c * x - s * y + m.dx), float(s * x + c * y + m.dy)
