@@ -38,13 +38,12 @@ class _ManyWithMore:
 
     hypothesis-jsonschema 0.23 drives object generation with ``while elements.more()``, which
     Hypothesis 6.150+ no longer offers. This adapter (used only by hypothesis-jsonschema, only
-    in this module, only when the installed Hypothesis lacks ``more``) restores it; with
-    ``observe=False`` it leaves Hypothesis' span bookkeeping alone.
+    in this module, only when the installed Hypothesis lacks ``more``) restores it: each
+    ``more()`` steps the new iterator, so every element still opens and closes its own span.
     """
 
     def __init__(self, data: Any, min_size: int, max_size: float, average_size: float) -> None:
-        self._many = conjecture_utils.many(data, min_size, max_size, average_size,
-                                           observe=False)
+        self._many = conjecture_utils.many(data, min_size, max_size, average_size)
         self._many.__enter__()
         self._it = iter(self._many)
 
