@@ -25,7 +25,7 @@ def _gap_fill_rows(occ: np.ndarray, threshold: int) -> np.ndarray:
     """Cells of each row lying in a run of at most ``threshold`` non-occupied cells that has
     occupied cells at both ends."""
     fill = np.zeros_like(occ)
-    for k in range(1, threshold + 1):
+    for k in range(1, min(threshold, occ.shape[1] - 2) + 1):  # a gap of k needs k + 2 cells
         # a run of exactly k cells between occupied cells at offsets -1 and +k
         left = occ[:, : -(k + 1)]
         right = occ[:, k + 1 :]
