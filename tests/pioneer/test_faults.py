@@ -127,3 +127,29 @@ def test_watchdog_is_only_a_warning_on_mobilesim(make_emulator, connect):
     assert wait_until(lambda: robot.clock_s > 3.0)
     assert emu.watchdog_trips == 0 and emu.motors_running
     robot.stop()
+
+
+def test_stop_from_another_thread_ends_a_running_move(make_emulator, connect):
+    emu = make_emulator()
+    robot = connect(emu.url)
+    _later(0.2, robot.stop)  # e.g. an operator's pause arriving over the websocket
+    result = robot.move(2.0)
+    assert 0.0 < result.distance_m < 1.5 and not result.stalled
+    assert wait_until(lambda: not emu.motors_running) and emu.stops >= 1
+    assert robot.move(0.2).distance_m == pytest.approx(0.2, abs=0.02)  # usable afterwards
+
+
+def test_loopback_port_syncs_with_itself_but_reports_no_sips():
+    # loop:// echoes our own SYNC packets back, like a robot would, but never sends a SIP
+    with pytest.raises(RobotError, match="no SIP after OPEN"):
+        PioneerRobot.connect("loop://", PioneerConfig(answer_timeout_s=0.3))
+
+
+def test_unknown_subclass_falls_back_by_name():
+    robot = PioneerRobot(None, "test://")
+    robot._set_model("robot", "Pioneer", "pion1-custom")
+    assert robot.table.name == "pioneer1" and len(robot.sonars) == 7
+    robot._set_model("MobileSim", "Pioneer", "p3at")
+    assert robot.table.name == "p3dx" and robot.mobilesim and len(robot.sonars) == 16
+    robot._set_model("robot", "Pioneer", "p3dx")
+    assert robot.table.name == "p3dx" and not robot.mobilesim

@@ -128,6 +128,7 @@ class PioneerRobot(Robot):
         self.unknown_packets = 0
         self.keepalives = 0
         self._last_cmd: dict[int, int | None] = {}
+        self._stop_gen = 0  # bumped by stop(): an ongoing move or turn gives up
 
     # --- connecting ----------------------------------------------------------------------------
     @classmethod
@@ -148,8 +149,7 @@ class PioneerRobot(Robot):
         try:
             robot._handshake()
         except BaseException:
-            robot._closing = True
-            robot._shutdown_port()
+            robot.close()  # STOP and CLOSE in case OPEN got through; never raises
             raise
         return robot
 
@@ -298,10 +298,13 @@ class PioneerRobot(Robot):
             if self._closing:
                 continue
             if now - self._last_sip_wall > cfg.answer_timeout_s:
-                self._fail(
-                    f"the robot on {self.url} stopped answering "
-                    f"(no SIP for {cfg.answer_timeout_s:.1f} s); motion stopped"
-                )
+                if self._sip_count == 0:
+                    self._fail(f"{self.url}: synced, but the robot sent no SIP after OPEN")
+                else:
+                    self._fail(
+                        f"the robot on {self.url} stopped answering "
+                        f"(no SIP for {cfg.answer_timeout_s:.1f} s); motion stopped"
+                    )
                 return
             if (
                 now - self._last_tx_wall >= cfg.keepalive_s
@@ -384,7 +387,7 @@ class PioneerRobot(Robot):
         return self._sip_count * self.config.sip_period_s
 
     def odometry(self) -> Pose:
-        self._check()
+        """The latest dead-reckoned pose (still readable after a fault or close)."""
         with self._cond:
             x, y, th = self._odo.pose()
         return Pose(x, y, normalize_angle(th))
@@ -515,7 +518,9 @@ class PioneerRobot(Robot):
         self._send(Command.SIM_EXIT, 0)
 
     def stop(self) -> None:
-        """STOP at once (best effort: never raises)."""
+        """STOP at once (best effort: never raises); a move or turn running in another
+        thread ends at its next SIP."""
+        self._stop_gen += 1
         self._last_cmd.clear()
         try:
             self._send(Command.STOP)
@@ -543,6 +548,7 @@ class PioneerRobot(Robot):
         stall_run = 0
         mark_clock, mark_progress = start.clock_s, 0.0
         snap = start
+        gen = self._stop_gen
         try:
             self._last_cmd.clear()
             while True:
@@ -550,6 +556,9 @@ class PioneerRobot(Robot):
                 done = progress(snap)
                 remaining = target - done
                 if remaining * sign <= cfg.dist_tolerance_mm:
+                    break
+                if self._stop_gen != gen:
+                    log.info("move stopped by stop() after %.0f mm of %.0f", done, target)
                     break
                 stall_run = stall_run + 1 if snap.stalled else 0
                 if stall_run >= cfg.stall_sips:
@@ -595,6 +604,7 @@ class PioneerRobot(Robot):
         budget = abs(target) / top * 2.0 + 3.0
         snap = start
         stall_run = 0
+        gen = self._stop_gen
         try:
             self._last_cmd.clear()
             self._cmd(Command.VEL, 0)
@@ -603,6 +613,9 @@ class PioneerRobot(Robot):
                 turned = math.degrees(snap.theta - start.theta)
                 remaining = target - turned
                 if remaining * sign <= cfg.angle_tolerance_deg:
+                    break
+                if self._stop_gen != gen:
+                    log.info("turn stopped by stop() after %.1f deg of %.1f", turned, target)
                     break
                 stall_run = stall_run + 1 if snap.stalled else 0
                 if stall_run >= cfg.stall_sips:
