@@ -19,13 +19,14 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     """The parser with every subcommand registered by its own module."""
-    from aike_agent import explore_cli
+    from aike_agent import explore_cli, run_cli
     from aike_agent.robot import pioneer_cli
 
     parser = _Parser(prog="aike", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     explore_cli.register(sub)
     pioneer_cli.register(sub)
+    run_cli.register(sub)
     return parser
 
 

@@ -223,6 +223,12 @@ class PikeClient:
         params = {"place_id": place_id} if place_id is not None else None
         return list(self._json("GET", "/gateways", params=params))
 
+    def link_gateway(self, gateway_id: int, place_b: int, x_b: float, y_b: float
+                     ) -> dict[str, Any]:
+        """Say where a doorway leads, while holding its reservation (after crossing it)."""
+        body = {"place_b": place_b, "x_b": x_b, "y_b": y_b}
+        return dict(self._json("PUT", f"/gateways/{gateway_id}", body))
+
     def reserve_gateway(self, gateway_id: int) -> Lease:
         """Reserve a doorway before passing; GatewayBusy (with .holder) when taken."""
         return Lease.from_json(self._json("POST", f"/gateways/{gateway_id}/reservation"))

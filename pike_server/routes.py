@@ -30,6 +30,7 @@ from pike_server.schemas import (
     CommandsPublic,
     ErrorPublic,
     GatewayCreate,
+    GatewayLink,
     GatewayPublic,
     GridIn,
     LeaseGrant,
@@ -197,6 +198,14 @@ def list_gateways(
 ) -> list[GatewayPublic]:
     """Every gateway (or those of one place) with its reservation."""
     return pike.list_gateways(place_id)
+
+
+@router.put("/gateways/{gateway_id}", tags=["gateways"])
+def link_gateway(gateway_id: GatewayId, body: GatewayLink, pike: PikeDep, caller: AgentDep
+                 ) -> GatewayPublic:
+    """Say where a doorway leads (the reservation holder, after crossing it)."""
+    assert caller.agent_id is not None
+    return pike.link_gateway(caller.agent_id, gateway_id, body)
 
 
 @router.post("/gateways/{gateway_id}/reservation", status_code=status.HTTP_201_CREATED,

@@ -184,6 +184,15 @@ class GatewayCreate(In):
     y_b: Coord | None = None
 
 
+class GatewayLink(In):
+    """What lies beyond a doorway, once an agent has crossed it: the place and the doorway's
+    pose in that place's frame."""
+
+    place_b: Id
+    x_b: Coord
+    y_b: Coord
+
+
 class GatewayPublic(Out):
     id: int
     place_a: int

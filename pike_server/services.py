@@ -44,6 +44,7 @@ from pike_server.schemas import (
     CommandPublic,
     CommandsPublic,
     GatewayCreate,
+    GatewayLink,
     GatewayPublic,
     GpsPublic,
     GridIn,
@@ -57,6 +58,8 @@ from pike_server.schemas import (
 )
 from pike_server.settings import Settings
 from shared.errors import (
+    Conflict,
+    Forbidden,
     GatewayBusy,
     Halted,
     InvalidInput,
@@ -119,6 +122,11 @@ class Pike:
         self._operator_key = operator_key
         self._fleet_key = fleet_key
         self._sessions = session_factory(engine)
+        #: token hash -> (agent id, name); agents are never deleted nor given new tokens, so
+        #: this saves a database read per request and is safe across processes.
+        self._tokens: dict[str, tuple[int, str]] = {}
+        #: when this process last recorded each agent's last_seen (at most one write a second).
+        self._touched: dict[int, float] = {}
 
     # --- plumbing -------------------------------------------------------------------------
     @contextmanager
@@ -191,15 +199,18 @@ class Pike:
         if not key.startswith(domain.TOKEN_PREFIX) or len(key) > 200:
             raise NotAuthorized("unknown key or token")
         digest = domain.hash_token(key)
-        now = self.clock()
-        with self._sessions() as s:
-            row = s.execute(
-                select(Agent.id, Agent.name, Agent.last_seen).where(Agent.token_hash == digest)
-            ).first()
-        if row is None:
-            raise NotAuthorized("unknown key or token")
-        agent_id, name, last_seen = row
-        if last_seen is None or now - last_seen > TOUCH_INTERVAL_S:
+        known = self._tokens.get(digest)
+        if known is None:
+            with self._sessions() as s:
+                row = s.execute(
+                    select(Agent.id, Agent.name).where(Agent.token_hash == digest)
+                ).first()
+            if row is None:
+                raise NotAuthorized("unknown key or token")
+            known = self._tokens[digest] = (int(row[0]), str(row[1]))
+        agent_id, name = known
+        last = self._touched.get(agent_id)
+        if last is None or self.clock() - last > TOUCH_INTERVAL_S:
             self.touch(agent_id)
         return Caller("agent", agent_id, name)
 
@@ -213,6 +224,7 @@ class Pike:
             if domain.is_lost(a.last_seen, now, self.settings.agent_timeout_s):
                 self._release_all(s, agent_id, now)
             a.last_seen = now
+        self._touched[agent_id] = now
 
     # --- agents ---------------------------------------------------------------------------
     def register_agent(self, name: str) -> AgentRegistered:
@@ -280,6 +292,7 @@ class Pike:
                 a.status = dict(body.status)
             a.last_seen = now
             public = self._agent_public(a, now)
+        self._touched[agent_id] = now
         self.metrics.state_updates.inc()
         self.hub.event({"type": "agent", "agent": public.model_dump(mode="json")})
         return public
@@ -622,6 +635,35 @@ class Pike:
             s.add(Lease(kind="gateway", resource_id=g.id, holder_id=None, fencing=0,
                         expires_at=0.0, granted_at=0.0))
             public = self._gateway_public(g, None)
+        self.hub.event({"type": "gateway", "gateway": public.model_dump(mode="json")})
+        return public
+
+    def link_gateway(self, agent_id: int, gateway_id: int, body: GatewayLink) -> GatewayPublic:
+        """Record the place beyond a doorway. Only the agent holding the doorway's live
+        reservation may (it has just crossed); a gateway links once (conditional update)."""
+        now = self.clock()
+        with self.tx() as s:
+            g = s.get(Gateway, gateway_id)
+            if g is None:
+                raise NotFound(f"no gateway {gateway_id}")
+            if s.get(Place, body.place_b) is None:
+                raise InvalidInput(f"place {body.place_b} does not exist")
+            if body.place_b == g.place_a:
+                raise InvalidInput("a gateway joins two different places")
+            held = self._leases(s, "gateway", [gateway_id], now).get(gateway_id)
+            if held is None or held.holder != agent_id:
+                raise Forbidden(f"link gateway {gateway_id} while you hold its reservation")
+            done = s.execute(
+                update(Gateway)
+                .where(Gateway.id == gateway_id, Gateway.place_b.is_(None))
+                .values(place_b=body.place_b, x_b=body.x_b, y_b=body.y_b)
+                .returning(Gateway.id),
+                execution_options={"synchronize_session": False},
+            ).first()
+            if done is None:
+                raise Conflict(f"gateway {gateway_id} already leads to a known place")
+            s.refresh(g)
+            public = self._gateway_public(g, held)
         self.hub.event({"type": "gateway", "gateway": public.model_dump(mode="json")})
         return public
 

@@ -31,6 +31,10 @@ def _rows(client: TestClient, pid: int, gid: int, a_id: int) -> list[Row]:
     def name() -> dict[str, Any]:
         return {"name": f"n{next(_n)}"}
 
+    def link_body() -> dict[str, Any]:
+        beyond = client.post("/api/v1/places", json=name(), headers=OP).json()["id"]
+        return {"place_b": beyond, "x_b": 0.5, "y_b": -0.2}
+
     read = {"op": 200, "self": 200, "other": 200}
     agent_only = {"op": 403, "other": 403, "self": 200}
     place = f"/api/v1/places/{pid}"
@@ -58,6 +62,8 @@ def _rows(client: TestClient, pid: int, gid: int, a_id: int) -> list[Row]:
         ("POST", "/api/v1/gateways", lambda: {"place_a": pid, "x": 0, "y": 0, "width": 0.8},
          {"op": 201, "self": 201, "other": 201}),
         ("GET", "/api/v1/gateways", None, read),
+        # only the reservation holder links a doorway to the place beyond
+        ("PUT", f"/api/v1/gateways/{gid}", link_body, {"op": 403, "other": 403, "self": 200}),
         ("POST", f"/api/v1/gateways/{gid}/reservation", None,
          {"op": 403, "other": 409, "self": 201}),
         ("PUT", f"/api/v1/gateways/{gid}/reservation", None,

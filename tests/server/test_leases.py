@@ -177,3 +177,25 @@ def test_leases_of_unknown_objects_are_not_found(client: TestClient) -> None:
         kw = {"json": _grid_body(1)} if url.endswith("maps") else {}
         r = client.request(method, url, headers=a.headers, **kw)  # type: ignore[arg-type]
         assert r.status_code == 404 and r.json()["code"] == "not_found", (method, url)
+
+
+def test_only_the_reservation_holder_links_a_gateway_and_only_once(client: TestClient) -> None:
+    """PUT /gateways/{id} records the place beyond a doorway: the holder of the doorway's
+    reservation may, once; anyone else is refused and the link does not change."""
+    a, b = register(client, "linker"), register(client, "bystander")
+    hall = client.post("/api/v1/places", json={"name": "hall-l"}, headers=a.headers).json()["id"]
+    room = client.post("/api/v1/places", json={"name": "room-l"}, headers=a.headers).json()["id"]
+    gid = client.post("/api/v1/gateways", json={"place_a": hall, "x": 1, "y": 2, "width": 0.9},
+                      headers=a.headers).json()["id"]
+    body = {"place_b": room, "x_b": 0.0, "y_b": -0.7}
+    assert client.put(f"/api/v1/gateways/{gid}", json=body, headers=a.headers).status_code == 403
+    assert client.post(f"/api/v1/gateways/{gid}/reservation", headers=a.headers).status_code == 201
+    r = client.put(f"/api/v1/gateways/{gid}", json=body, headers=b.headers)
+    assert r.status_code == 403 and r.json()["code"] == "forbidden"
+    r = client.put(f"/api/v1/gateways/{gid}", json=body, headers=a.headers)
+    assert r.status_code == 200
+    assert (r.json()["place_b"], r.json()["x_b"], r.json()["y_b"]) == (room, 0.0, -0.7)
+    again = client.put(f"/api/v1/gateways/{gid}", json={**body, "x_b": 9.0}, headers=a.headers)
+    assert again.status_code == 409
+    g = next(x for x in client.get("/api/v1/gateways", headers=a.headers).json() if x["id"] == gid)
+    assert g["x_b"] == 0.0

@@ -1,0 +1,638 @@
+"""The AIKE fleet agent (paper 2.3, 2.4): exploration, refinement and navigation under PIKE.
+
+An agent holds its websocket session, streams its state, and obeys the operator: *pause* stops
+motion at once and holds, *resume* carries on, *halt* stops, releases every lease and
+reservation and leaves the mode. While the server is unreachable for longer than
+``server_grace_s`` the agent holds still; it never crosses a doorway without a reservation.
+
+Frames: each place has its own frame, that of the map first uploaded for it (origin where its
+mapper started). The agent knows where a place's frame lies in its own odometry
+(``home_odom``) for the place it is in; crossing a gateway re-anchors it, because a linked
+gateway carries its pose in both places' frames.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import partial
+from typing import Any
+
+import numpy as np
+
+from aike_agent.client import AgentSession, Lease, PikeClient
+from aike_agent.explorer import ExplorationResult, Explorer
+from aike_agent.mapping.gateways import Gateway
+from aike_agent.mapping.matching import Match, match
+from aike_agent.mapping.planning import astar, free_space, reachable, simplify
+from aike_agent.robot.base import Robot, normalize_angle
+from aike_agent.strategies import make_strategy
+from shared.errors import GatewayBusy, PikeError, PlaceLeased, ServerUnavailable
+from shared.grid import OccupancyGrid
+
+log = logging.getLogger(__name__)
+
+#: Gateways closer than this (m) in one place's frame are one doorway.
+SAME_GATEWAY_M = 0.8
+#: How far before and beyond a doorway's centre the crossing starts and ends.
+APPROACH_M = 0.6
+BEYOND_M = 0.7
+#: Held leases and reservations are renewed this often (the server's TTLs are longer).
+RENEW_EVERY_S = 3.0
+
+
+class HaltedError(Exception):
+    """The operator halted the agent: leave the mode."""
+
+
+@dataclass
+class Control:
+    """The commanded state (running / paused / halted) and server liveness, thread-safe."""
+
+    state: str = "running"
+    server_ok_since: float = field(default_factory=time.monotonic)
+    server_down_since: float | None = None
+    server_grace_s: float = 10.0
+    _cv: threading.Condition = field(default_factory=threading.Condition)
+
+    def set(self, state: str) -> None:
+        with self._cv:
+            self.state = state
+            self._cv.notify_all()
+
+    def server(self, ok: bool) -> None:
+        """Record whether the server answers."""
+        with self._cv:
+            now = time.monotonic()
+            if ok:
+                self.server_down_since = None
+            elif self.server_down_since is None:
+                self.server_down_since = now
+            self._cv.notify_all()
+
+    def _server_lost(self) -> bool:
+        return (
+            self.server_down_since is not None
+            and time.monotonic() - self.server_down_since > self.server_grace_s
+        )
+
+    def interrupt(self) -> bool:
+        """True when motion must stop now (paused, halted, or the server lost too long)."""
+        return self.state != "running" or self._server_lost()
+
+    def checkpoint(self, timeout_s: float | None = None) -> None:
+        """Hold while paused (or the server is lost); raise HaltedError when halted."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        with self._cv:
+            while True:
+                if self.state == "halted":
+                    raise HaltedError()
+                if self.state == "running" and not self._server_lost():
+                    return
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    return
+                self._cv.wait(0.2 if left is None else min(left, 0.2))
+
+
+@dataclass
+class Here:
+    """The place the agent is in and where that place's frame lies in its odometry."""
+
+    place_id: int
+    home_odom: tuple[float, float]
+    entry_gateway: int | None = None
+
+
+class FleetAgent:
+    """One agent: a robot, a PIKE client acting as this agent, and its session."""
+
+    def __init__(
+        self,
+        client: PikeClient,
+        agent_id: int,
+        name: str,
+        robot: Robot,
+        session: AgentSession | None = None,
+        state_period_s: float = 0.5,
+        server_grace_s: float = 10.0,
+        max_steps: int = 150,
+        seed: int = 0,
+        handlers: dict[str, Callable[[FleetAgent, int], None]] | None = None,
+    ) -> None:
+        self.client = client
+        self.agent_id = agent_id
+        self.name = name
+        self.robot = robot
+        self.session = session
+        self.control = Control(server_grace_s=server_grace_s)
+        self.state_period_s = state_period_s
+        self.max_steps = max_steps
+        self.seed = seed
+        self.handlers = handlers or {}
+        self.mode = "idle"
+        self.here: Here | None = None
+        self.held_leases: set[int] = set()
+        self.held_reservations: set[int] = set()
+        self._fencing: dict[int, int] = {}
+        self.events: list[dict[str, Any]] = []
+        self._stop = threading.Event()
+        self._reporter: threading.Thread | None = None
+        if hasattr(robot, "interrupt"):
+            robot.interrupt = self.control.interrupt  # stop motion at once on pause / halt
+
+    # --- commands and state --------------------------------------------------------------
+    def on_message(self, msg: dict[str, Any]) -> None:
+        """The session's callback: commands change the commanded state at once."""
+        if msg.get("type") == "command":
+            state = msg.get("state") or {
+                "pause": "paused",
+                "resume": "running",
+                "halt": "halted",
+            }.get(str(msg.get("command")))
+            if state in ("running", "paused", "halted"):
+                log.info("%s: commanded %s", self.name, state)
+                self.control.set(str(state))
+                if state != "running":
+                    self.robot.stop()
+
+    def start(self) -> None:
+        """Start reporting state (over the session when connected, else over HTTP)."""
+        self._reporter = threading.Thread(
+            target=self._report_loop, daemon=True, name=f"aike-report-{self.name}"
+        )
+        self._reporter.start()
+
+    def stop(self) -> None:
+        """Stop reporting; the robot is stopped."""
+        self._stop.set()
+        self.robot.stop()
+        if self._reporter is not None:
+            self._reporter.join(5.0)
+
+    def pose_in_place(self) -> tuple[float, float, float]:
+        """The pose in the current place's frame."""
+        o = self.robot.odometry()
+        hx, hy = self.here.home_odom if self.here else (0.0, 0.0)
+        return o.x - hx, o.y - hy, o.theta
+
+    def _report_loop(self) -> None:
+        last_renew = time.monotonic()
+        while not self._stop.wait(self.state_period_s):
+            self.report()
+            if time.monotonic() - last_renew >= RENEW_EVERY_S:
+                last_renew = time.monotonic()
+                self.renew_all()
+
+    def renew_all(self) -> None:
+        """Keep held leases and reservations alive while the work goes on."""
+        for pid in list(self.held_leases):
+            self._quiet(partial(self.client.renew_lease, pid))
+        for gid in list(self.held_reservations):
+            self._quiet(partial(self.client.renew_reservation, gid))
+
+    def report(self) -> None:
+        """Send the state once; note whether the server answered."""
+        x, y, th = self.pose_in_place()
+        place = self.here.place_id if self.here else None
+        sent = False
+        if self.session is not None and self.session.connected.is_set():
+            sent = self.session.send_state(self.mode, place_id=place, x=x, y=y, theta=th)
+        if not sent:
+            try:
+                self.client.put_state(self.agent_id, self.mode, place_id=place, x=x, y=y, theta=th)
+                sent = True
+            except PikeError as exc:
+                log.debug("state not delivered: %s", exc)
+        self.control.server(sent)
+
+    # --- the modes -------------------------------------------------------------------------
+    def run(self, mode: str, goal: str | None = None) -> str:
+        """Run one mode to its end; returns how it ended (done / halted / failed: ...)."""
+        self.mode = {"explore": "exploring", "navigate": "navigating", "refine": "refining"}.get(
+            mode, mode
+        )
+        try:
+            if mode == "explore":
+                self.explore_building()
+            elif mode == "refine":
+                self.refine(goal)
+            elif mode == "navigate":
+                if goal is None:
+                    raise ValueError("navigate needs a goal place")
+                self.navigate(goal)
+            else:
+                raise ValueError(f"unknown mode {mode!r}")
+            return "done"
+        except HaltedError:
+            return "halted"
+        finally:
+            self.robot.stop()
+            self.release_all()
+            self.mode = "idle"
+
+    def release_all(self) -> None:
+        """Give back every lease and reservation (halt, end of mode, shutdown)."""
+        for pid in list(self.held_leases):
+            self._quiet(partial(self.client.release_lease, pid))
+            self.held_leases.discard(pid)
+        for gid in list(self.held_reservations):
+            self._quiet(partial(self.client.release_gateway, gid))
+            self.held_reservations.discard(gid)
+
+    @staticmethod
+    def _quiet(fn: Callable[[], object]) -> None:
+        try:
+            fn()
+        except PikeError as exc:
+            log.info("ignored: %s", exc)
+
+    # --- exploration across places -------------------------------------------------------
+    def explore_building(self) -> None:
+        """Map the start place (or find it in the library), then follow unexplored gateways
+        one by one until none is left (paper Figure 3)."""
+        self.here = self.enter_start_place()
+        while True:
+            self.control.checkpoint()
+            target = self.claim_gateway()
+            if target is None:
+                log.info("%s: no unexplored gateway left", self.name)
+                return
+            self.cross_into_new_place(target)
+
+    def enter_start_place(self) -> Here:
+        """Whoever gets the start place's lease maps it; the others wait for its map and
+        localise in it by matching what they see."""
+        place_id = self._place_id_by_name("start") or self._create_place("start")
+        home = self._odom_xy()
+        try:
+            self._lease(place_id)
+        except PlaceLeased:
+            return self._localise_in(place_id)
+        if self.client.maps(place_id):
+            self._release_lease(place_id)
+            return self._localise_in(place_id)
+        here = Here(place_id, home)
+        self.here = here
+        result = self._map_place(here)
+        self._upload(here, result, keep_lease=False)
+        return here
+
+    def _localise_in(self, place_id: int) -> Here:
+        """Wait for the place's first map, then map around and match against it."""
+        while not self.client.maps(place_id):
+            self.control.checkpoint()
+            time.sleep(0.2)
+        stored = self.client.map(place_id)
+        m, probe = self._match_here(stored.grid, steps=6)
+        home = (probe[0] - m.dx, probe[1] - m.dy)
+        log.info("%s: localised in place %d (score %.2f)", self.name, place_id, m.score)
+        self.events.append({"localised": place_id, "score": m.score})
+        return Here(place_id, home)
+
+    def claim_gateway(self) -> dict[str, Any] | None:
+        """Reserve an unexplored gateway of the current place (PIKE's reservation is the
+        claim: whoever holds it maps what lies beyond)."""
+        assert self.here is not None
+        for g in self.client.gateways(self.here.place_id):
+            if g.get("place_b") is not None or g["place_a"] != self.here.place_id:
+                continue
+            try:
+                self.client.reserve_gateway(int(g["id"]))
+            except GatewayBusy:
+                continue
+            # another agent may have crossed it between our list and our reservation
+            fresh = next(x for x in self.client.gateways(self.here.place_id) if x["id"] == g["id"])
+            if fresh.get("place_b") is not None:
+                self._quiet(partial(self.client.release_gateway, int(g["id"])))
+                continue
+            self.held_reservations.add(int(g["id"]))
+            return fresh
+        return None
+
+    def cross_into_new_place(self, g: dict[str, Any]) -> None:
+        """Drive through a reserved gateway, map the place beyond, link the two places."""
+        assert self.here is not None
+        gid = int(g["id"])
+        stored = self.client.map(self.here.place_id)
+        self._cross(stored.grid, (float(g["x"]), float(g["y"])), gid)
+        new_id = self._create_place(f"{self.name}-{gid}")
+        here = Here(new_id, self._odom_xy(), entry_gateway=gid)
+        # the gateway's pose in the new place's frame: the robot stands BEYOND_M past it
+        x, y, th = self.pose_in_place_for(here)
+        gx = x - math.cos(th) * BEYOND_M
+        gy = y - math.sin(th) * BEYOND_M
+        self.client.link_gateway(gid, new_id, gx, gy)
+        self._release_gateway(gid)
+        self.here = here
+        self._lease(new_id)
+        result = self._map_place(here)
+        self._upload(here, result, keep_lease=False, entry=(gx, gy))
+
+    def pose_in_place_for(self, here: Here) -> tuple[float, float, float]:
+        o = self.robot.odometry()
+        return o.x - here.home_odom[0], o.y - here.home_odom[1], o.theta
+
+    # --- refinement ------------------------------------------------------------------------
+    def refine(self, goal: str | None) -> None:
+        """Take a place's token, re-map it, upload a new version with the fencing number,
+        release; when refused, wait for the token (a given place) or try another."""
+        places = self.client.places()
+        if goal is not None:
+            candidates = [p for p in places if p["name"] == goal or str(p["id"]) == goal]
+            if not candidates:
+                raise ValueError(f"no place named {goal!r}")
+        else:
+            candidates = places
+        for p in candidates:
+            pid = int(p["id"])
+            while True:
+                self.control.checkpoint()
+                try:
+                    self._lease(pid)
+                    break
+                except PlaceLeased:
+                    if goal is None:
+                        pid = -1
+                        break
+                    time.sleep(0.5)
+            if pid < 0:
+                continue
+            here = self.here if self.here and self.here.place_id == pid else None
+            if here is None:
+                here = self._localise_in_held(pid)
+            self.here = here
+            result = self._map_place(here)
+            self._upload(here, result, keep_lease=False)
+            return
+        raise ValueError("every place is being refined by another agent")
+
+    def _localise_in_held(self, place_id: int) -> Here:
+        m, probe = self._match_here(self.client.map(place_id).grid, steps=4)
+        return Here(place_id, (probe[0] - m.dx, probe[1] - m.dy))
+
+    def _match_here(self, place: OccupancyGrid, steps: int) -> tuple[Match, tuple[float, float]]:
+        """Map a little around the robot and match it against ``place``. Returns the match
+        and the odometry point that is the partial map's origin (place point = partial
+        point + (dx, dy), so that point lies at (dx, dy) in the place's frame)."""
+        probe = Here(-1, self._odom_xy())
+        partial = self._map_place(probe, max_steps=steps)
+        return match(partial.raw_place_frame, place, rotations=False), probe.home_odom
+
+    # --- navigation ------------------------------------------------------------------------
+    def navigate(self, goal: str) -> None:
+        """Localise, plan over the place graph, traverse gateway by gateway (reserving each),
+        and check the place after each gateway."""
+        places = {int(p["id"]): p for p in self.client.places()}
+        goal_ids = [pid for pid, p in places.items() if p["name"] == goal or str(pid) == goal]
+        if not goal_ids:
+            raise ValueError(f"no place named {goal!r}")
+        self.here = self.here or self.localise(places)
+        gateways = self.client.gateways()
+        route = plan_route(self.here.place_id, goal_ids[0], gateways)
+        if route is None:
+            raise ValueError(f"no known route to {goal!r}")
+        for g, into in route:
+            self.control.checkpoint()
+            flags = places.get(self.here.place_id, {}).get("flags") or []
+            for flag in flags:
+                if flag in self.handlers:
+                    self.handlers[flag](self, self.here.place_id)
+            at_a = int(g["place_a"]) == self.here.place_id
+            gx, gy = (float(g["x"]), float(g["y"])) if at_a else (float(g["x_b"]), float(g["y_b"]))
+            ex, ey = (float(g["x_b"]), float(g["y_b"])) if at_a else (float(g["x"]), float(g["y"]))
+            gid = int(g["id"])
+            while True:
+                self.control.checkpoint()
+                try:
+                    self.client.reserve_gateway(gid)
+                    break
+                except GatewayBusy:
+                    time.sleep(0.3)
+            self.held_reservations.add(gid)
+            stored = self.client.map(self.here.place_id)
+            self._cross(stored.grid, (gx, gy), gid)
+            # re-anchor: the robot stands BEYOND_M past the gateway in the new place
+            o = self.robot.odometry()
+            px = ex + math.cos(o.theta) * BEYOND_M
+            py = ey + math.sin(o.theta) * BEYOND_M
+            self.here = Here(into, (o.x - px, o.y - py), entry_gateway=gid)
+            self._release_gateway(gid)
+
+    def localise(self, places: dict[int, dict[str, Any]]) -> Here:
+        """Map part of the place around and match it against every place in the library."""
+        probe = Here(-1, self._odom_xy())
+        partial = self._map_place(probe, max_steps=6).raw_place_frame
+        best: tuple[float, int, float, float] | None = None
+        for pid in places:
+            try:
+                stored = self.client.map(pid)
+            except PikeError:
+                continue
+            m = match(partial, stored.grid, rotations=False)
+            if best is None or m.score > best[0]:
+                best = (m.score, pid, m.dx, m.dy)
+        if best is None:
+            raise ValueError("the library holds no maps to localise in")
+        score, pid, dx, dy = best
+        self.events.append({"localised": pid, "score": score})
+        return Here(pid, (probe.home_odom[0] - dx, probe.home_odom[1] - dy))
+
+    # --- pieces ----------------------------------------------------------------------------
+    def _odom_xy(self) -> tuple[float, float]:
+        o = self.robot.odometry()
+        return (o.x, o.y)
+
+    def _map_place(self, here: Here, max_steps: int | None = None) -> PlaceResult:
+        """Explore the place around the robot (stopping at its gateways)."""
+        explorer = Explorer(
+            self.robot,
+            make_strategy("aike"),
+            max_steps=max_steps or self.max_steps,
+            seed=self.seed,
+            should_stop=self._should_stop,
+        )
+        result = explorer.run()
+        self.control.checkpoint()  # a halt during the run ends the mode here
+        return PlaceResult(result, here)
+
+    def _should_stop(self) -> bool:
+        try:
+            self.control.checkpoint()
+        except HaltedError:
+            return True
+        return False
+
+    def _upload(
+        self,
+        here: Here,
+        result: PlaceResult,
+        keep_lease: bool,
+        entry: tuple[float, float] | None = None,
+    ) -> None:
+        """Upload the place map under its lease and register its gateways (not the one we
+        came in through, nor one already known)."""
+        pid = here.place_id
+        fencing = self._fencing[pid] if pid in self.held_leases else self._lease(pid).fencing
+        self.client.post_map(pid, result.grid_place_frame, fencing)
+        known = [
+            (float(g["x"]), float(g["y"]))
+            if int(g["place_a"]) == pid
+            else (float(g.get("x_b") or 0.0), float(g.get("y_b") or 0.0))
+            for g in self.client.gateways(pid)
+        ]
+        if entry is not None:
+            known.append(entry)
+        for gw in result.gateways_place_frame:
+            if any(math.hypot(gw.x - kx, gw.y - ky) < SAME_GATEWAY_M for kx, ky in known):
+                continue
+            self.client.create_gateway(pid, gw.x, gw.y, gw.width)
+            known.append((gw.x, gw.y))
+        if not keep_lease:
+            self._release_lease(pid)
+
+    def _lease(self, place_id: int) -> Lease:
+        lease = self.client.acquire_lease(place_id)
+        self.held_leases.add(place_id)
+        self._fencing[place_id] = lease.fencing
+        return lease
+
+    def _release_lease(self, place_id: int) -> None:
+        self._quiet(lambda: self.client.release_lease(place_id))
+        self.held_leases.discard(place_id)
+
+    def _release_gateway(self, gid: int) -> None:
+        self._quiet(lambda: self.client.release_gateway(gid))
+        self.held_reservations.discard(gid)
+
+    def _place_id_by_name(self, name: str) -> int | None:
+        for p in self.client.places():
+            if p["name"] == name:
+                return int(p["id"])
+        return None
+
+    def _create_place(self, name: str) -> int:
+        try:
+            return int(self.client.create_place(name)["id"])
+        except PikeError:
+            found = self._place_id_by_name(name)
+            if found is None:
+                raise
+            return found
+
+    def _cross(self, grid: OccupancyGrid, gateway_xy: tuple[float, float], gid: int) -> None:
+        """Drive to the near side of a reserved gateway, then through it. The side is the one
+        the robot can reach; the direction is across the doorway."""
+        assert self.here is not None
+        assert gid in self.held_reservations, "never cross without a reservation"
+        x, y, _ = self.pose_in_place()
+        gx, gy = gateway_xy
+        space = free_space(grid)
+        start = grid.world_to_cell(x, y)
+        # the crossing runs across the doorway: try both axes, both sides
+        best: tuple[float, tuple[float, float], tuple[float, float]] | None = None
+        reach = reachable(space, start) if grid.in_bounds(*start) else np.zeros_like(space)
+        for ux, uy in ((0.0, 1.0), (1.0, 0.0)):
+            for sgn in (-1.0, 1.0):
+                ax, ay = gx - sgn * ux * APPROACH_M, gy - sgn * uy * APPROACH_M
+                bx, by = gx + sgn * ux * BEYOND_M, gy + sgn * uy * BEYOND_M
+                ar, ac = grid.world_to_cell(ax, ay)
+                if not grid.in_bounds(ar, ac) or not reach[ar, ac]:
+                    continue
+                d = math.hypot(ax - x, ay - y)
+                if best is None or d < best[0]:
+                    best = (d, (ax, ay), (bx, by))
+        if best is None:
+            raise ValueError(f"cannot reach gateway {gid}")
+        _, (ax, ay), (bx, by) = best
+        cells = astar(reach, start, grid.world_to_cell(ax, ay)) or []
+        for r, c in simplify(cells, reach)[1:]:
+            self._drive_place(*grid.cell_to_world(r, c))
+        self._drive_place(ax, ay)
+        self._drive_place(bx, by)
+
+    def _drive_place(self, tx: float, ty: float) -> None:
+        """Drive to (tx, ty) in the current place's frame, holding on pause."""
+        for _ in range(20):
+            self.control.checkpoint()
+            x, y, th = self.pose_in_place()
+            dist = math.hypot(tx - x, ty - y)
+            if dist < 0.05:
+                return
+            turn = normalize_angle(math.atan2(ty - y, tx - x) - th)
+            if abs(turn) > 1e-3:
+                self.robot.rotate(turn)
+                if self.control.interrupt():
+                    continue
+            res = self.robot.move(dist)
+            if res.stalled:
+                time.sleep(0.2)  # someone in the way: wait and try again
+        raise ValueError(f"could not reach ({tx:.2f}, {ty:.2f})")
+
+
+@dataclass
+class PlaceResult:
+    """An exploration result expressed in a place's frame."""
+
+    result: ExplorationResult
+    here: Here
+
+    @property
+    def grid_place_frame(self) -> OccupancyGrid:
+        g = self.result.grid
+        hx, hy = self.here.home_odom
+        return OccupancyGrid(g.data, g.resolution_m, (g.origin[0] - hx, g.origin[1] - hy))
+
+    @property
+    def raw_place_frame(self) -> OccupancyGrid:
+        from aike_agent.mapping.cleanup import crop_known
+
+        g = crop_known(self.result.raw)
+        hx, hy = self.here.home_odom
+        return OccupancyGrid(g.data, g.resolution_m, (g.origin[0] - hx, g.origin[1] - hy))
+
+    @property
+    def gateways_place_frame(self) -> list[Gateway]:
+        hx, hy = self.here.home_odom
+        return [Gateway(g.x - hx, g.y - hy, g.width, g.axis) for g in self.result.gateways]
+
+
+def plan_route(
+    start: int, goal: int, gateways: list[dict[str, Any]]
+) -> list[tuple[dict[str, Any], int]] | None:
+    """Breadth-first route over the place graph: (gateway, place entered) pairs."""
+    if start == goal:
+        return []
+    edges: dict[int, list[tuple[dict[str, Any], int]]] = {}
+    for g in gateways:
+        a, b = g.get("place_a"), g.get("place_b")
+        if a is None or b is None or g.get("x_b") is None:
+            continue
+        edges.setdefault(int(a), []).append((g, int(b)))
+        edges.setdefault(int(b), []).append((g, int(a)))
+    prev: dict[int, tuple[int, dict[str, Any]]] = {}
+    q = deque([start])
+    seen = {start}
+    while q:
+        p = q.popleft()
+        if p == goal:
+            route = []
+            while p != start:
+                src, g = prev[p]
+                route.append((g, p))
+                p = src
+            return route[::-1]
+        for g, nxt in edges.get(p, []):
+            if nxt not in seen:
+                seen.add(nxt)
+                prev[nxt] = (p, g)
+                q.append(nxt)
+    return None
+
+
+__all__ = ["Control", "FleetAgent", "HaltedError", "ServerUnavailable", "plan_route"]
