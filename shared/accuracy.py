@@ -32,22 +32,35 @@ class Truth:
 def rasterize(
     world: World, resolution_m: float, origin: tuple[float, float], shape: tuple[int, int]
 ) -> np.ndarray:
-    """Occupied cells of ``world`` on the lattice (origin, resolution, shape); outside = wall."""
+    """Occupied cells of ``world`` on the lattice (origin, resolution, shape): a cell is
+    occupied when any world pixel that overlaps it is occupied; outside the world is wall."""
     rows, cols = shape
-    k = max(1, int(round(resolution_m / world.resolution_m)))
-    sub = resolution_m / k
-    # sample k x k points per cell
-    offs = (np.arange(k) + 0.5) * sub
-    xs = origin[0] + (np.arange(cols)[:, None] * resolution_m + offs[None, :]).ravel()
-    ys = origin[1] + (np.arange(rows)[:, None] * resolution_m + offs[None, :]).ravel()
-    ci = np.floor((xs - world.origin[0]) / world.resolution_m).astype(np.int64)
-    ri = np.floor((ys - world.origin[1]) / world.resolution_m).astype(np.int64)
     wr, wc = world.occupied.shape
-    col_ok = (ci >= 0) & (ci < wc)
-    row_ok = (ri >= 0) & (ri < wr)
-    occ = world.occupied[np.clip(ri, 0, wr - 1)[:, None], np.clip(ci, 0, wc - 1)[None, :]]
-    occ = occ | ~row_ok[:, None] | ~col_ok[None, :]
-    return occ.reshape(rows, k, cols, k).any(axis=(1, 3))
+    wres = world.resolution_m
+    eps = 1e-9
+
+    def spans(o: float, wo: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+        lo = o + np.arange(n) * resolution_m
+        first = np.floor((lo - wo) / wres + eps).astype(np.int64)
+        last = np.ceil((lo + resolution_m - wo) / wres - eps).astype(np.int64) - 1
+        return first, last
+
+    c0, c1 = spans(origin[0], world.origin[0], cols)
+    r0, r1 = spans(origin[1], world.origin[1], rows)
+    # a summed-area table answers "any occupied pixel in this rectangle" per cell
+    sat = np.zeros((wr + 1, wc + 1), dtype=np.int64)
+    sat[1:, 1:] = world.occupied.astype(np.int64).cumsum(0).cumsum(1)
+    cr0, cr1 = np.clip(r0, 0, wr), np.clip(r1 + 1, 0, wr)
+    cc0, cc1 = np.clip(c0, 0, wc), np.clip(c1 + 1, 0, wc)
+    total = (
+        sat[cr1[:, None], cc1[None, :]]
+        - sat[cr0[:, None], cc1[None, :]]
+        - sat[cr1[:, None], cc0[None, :]]
+        + sat[cr0[:, None], cc0[None, :]]
+    )
+    outside_r = (r0 < 0) | (r1 >= wr)
+    outside_c = (c0 < 0) | (c1 >= wc)
+    return (total > 0) | outside_r[:, None] | outside_c[None, :]
 
 
 def place_mask(occupied: np.ndarray, start_rc: tuple[int, int], resolution_m: float) -> np.ndarray:

@@ -274,7 +274,13 @@ class SimRobot(Robot):
         rows, cols = self._clearance.shape
         if not (0 <= r < rows and 0 <= c < cols):
             return False
-        if self._clearance[r, c] < PIONEER1_RADIUS_M:
+        clear = self._clearance[r, c]
+        if clear < PIONEER1_RADIUS_M - self.world.resolution_m:
+            return False
+        # near a wall the cell-centre distance is only a cell's width right: check exactly
+        if clear < PIONEER1_RADIUS_M + self.world.resolution_m and not self.world.clearance_ok(
+            x, y, PIONEER1_RADIUS_M
+        ):
             return False
         if self.others is not None:
             for ox, oy, orad in self.others():
