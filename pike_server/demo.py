@@ -1,0 +1,216 @@
+"""``pike demo``: the server on SQLite and N simulated agents exploring one shared world.
+
+Also the in-process pieces the end-to-end tests use: ``ServerThread`` (a real uvicorn on
+127.0.0.1 in a thread) and ``DemoFleet`` (agents, each in its own thread, sharing one
+``SharedWorld`` so they see each other).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import signal
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import uvicorn
+from fastapi import FastAPI
+
+from pike_server.cli import CliError, err, out, register_subcommand
+
+log = logging.getLogger(__name__)
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port nobody listens on now."""
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+class ServerThread:
+    """uvicorn serving ``app`` on ``host:port`` in a daemon thread."""
+
+    def __init__(self, app: FastAPI, host: str = "127.0.0.1", port: int | None = None) -> None:
+        self.app = app
+        self.host = host
+        self.port = port or free_port(host)
+        self._server: uvicorn.Server | None = None
+        self._thread: threading.Thread | None = None
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}"
+
+    def start(self, timeout_s: float = 10.0) -> ServerThread:
+        config = uvicorn.Config(self.app, host=self.host, port=self.port, log_level="warning",
+                                ws="websockets-sansio", lifespan="on")
+        self._server = uvicorn.Server(config)
+        self._thread = threading.Thread(target=self._server.run, daemon=True, name="pike-http")
+        self._thread.start()
+        deadline = time.monotonic() + timeout_s
+        while not self._server.started:
+            if time.monotonic() > deadline or not self._thread.is_alive():
+                raise RuntimeError(f"the server did not start on {self.url}")
+            time.sleep(0.05)
+        return self
+
+    def stop(self) -> None:
+        if self._server is not None:
+            self._server.should_exit = True
+        if self._thread is not None:
+            self._thread.join(10.0)
+
+
+@dataclass
+class DemoFleet:
+    """Simulated agents sharing one world, run in threads against a PIKE server."""
+
+    url: str
+    fleet_key: str
+    world_name: str = "office"
+    count: int = 3
+    speed: float | None = None
+    noise: str = "realistic"
+    max_steps: int = 150
+    agents: list[Any] = field(default_factory=list)
+    outcomes: dict[str, str] = field(default_factory=dict)
+    _threads: list[threading.Thread] = field(default_factory=list)
+
+    def start(self) -> DemoFleet:
+        """Register the agents and start them exploring."""
+        from aike_agent.agent import FleetAgent
+        from aike_agent.client import AgentSession, PikeClient
+        from aike_agent.robot.shared_world import SharedWorld
+        from shared.rosmap import load_world
+
+        world = load_world(self.world_name)
+        self.shared = SharedWorld(world)
+        for k, start in enumerate(demo_starts(world, self.count)):
+            name = f"aike-{k + 1}"
+            robot = self.shared.add(name, start, noise=self.noise, seed=k)
+            robot.speed = self.speed
+            client = PikeClient(self.url)
+            reg = client.register(name, self.fleet_key)
+            agent = FleetAgent(client, reg.id, name, robot, max_steps=self.max_steps, seed=k)
+            agent.session = AgentSession(self.url, reg.id, reg.token,
+                                         on_message=agent.on_message).start()
+            agent.start()
+            self.agents.append(agent)
+            t = threading.Thread(target=self._run, args=(agent,), daemon=True, name=name)
+            self._threads.append(t)
+        for t in self._threads:
+            t.start()
+        return self
+
+    def _run(self, agent: Any) -> None:
+        try:
+            self.outcomes[agent.name] = agent.run("explore")
+        except Exception as exc:  # noqa: BLE001 - one agent failing must not stop the demo
+            log.exception("%s failed", agent.name)
+            self.outcomes[agent.name] = f"failed: {exc}"
+
+    def join(self, timeout_s: float | None = None) -> bool:
+        """Wait for every agent to finish; False when some still run after the timeout."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        for t in self._threads:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            t.join(left)
+        return not any(t.is_alive() for t in self._threads)
+
+    def stop(self) -> None:
+        """Halt every agent, wait for them, close their sessions."""
+        for a in self.agents:
+            a.control.set("halted")
+        self.join(15.0)
+        for a in self.agents:
+            a.stop()
+            if a.session is not None:
+                a.session.stop()
+            a.client.close()
+
+
+def demo_starts(world: Any, count: int) -> list[tuple[float, float]]:
+    """The world's start and further starts along its free space, 1 m apart."""
+    x0, y0 = world.default_start
+    starts = []
+    k = 0
+    while len(starts) < count and k < 40:
+        x = x0 + k * 1.0
+        if world.clearance_ok(x, y0, 0.45):
+            starts.append((x, y0))
+        k += 1
+    return starts
+
+
+def _configure(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--world", default="office", help="built-in name or map file (office)")
+    p.add_argument("--agents", type=int, default=3)
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--speed", default="20", help="simulated seconds per second, or max")
+    p.add_argument("--database-url", help="SQLAlchemy URL (default: SQLite in the data dir)")
+    p.add_argument("--data-dir", help="PIKE data directory (PIKE_DATA_DIR)")
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from pike_server.app import create_app
+    from pike_server.settings import Settings
+    from pike_server.settings import resolve_keys as keys_of
+
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
+    if not 1 <= args.agents <= 10:
+        raise CliError("--agents must be 1 to 10", 2)
+    speed: float | None
+    if args.speed == "max":
+        speed = None
+    else:
+        try:
+            speed = float(args.speed)
+        except ValueError:
+            raise CliError(f"--speed must be a number or max, got {args.speed!r}", 2) from None
+        if not (speed > 0 and math.isfinite(speed)):
+            raise CliError("--speed must be positive", 2)
+    overrides: dict[str, Any] = {}
+    if args.database_url:
+        overrides["database_url"] = args.database_url
+    if args.data_dir:
+        overrides["data_dir"] = Path(args.data_dir)
+    settings = Settings(**overrides)
+    operator_key, fleet_key = keys_of(settings)
+    app = create_app(settings)
+    server = ServerThread(app, args.host, args.port)
+    try:
+        server.start()
+    except (RuntimeError, OSError) as exc:
+        raise CliError(f"cannot serve on {args.host}:{args.port}: {exc}") from None
+    fleet = DemoFleet(server.url, fleet_key, args.world, args.agents, speed).start()
+    out.print(f"PIKE demo: {args.agents} agents exploring [bold]{args.world}[/]")
+    out.print(f"  API       {server.url}/api/v1   (docs: {server.url}/docs)")
+    out.print(f"  agents    pike --url {server.url} agents")
+    out.print(f"  places    pike --url {server.url} places")
+    out.print(f"  operator key in {settings.data_dir / 'keys.json'}; Ctrl-C stops everything")
+    del operator_key
+    stopping = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_a: stopping.set())
+    try:
+        while not stopping.is_set() and not fleet.join(0.5):
+            pass
+        if not stopping.is_set():
+            out.print(f"exploration finished: {fleet.outcomes}; Ctrl-C to stop the server")
+            stopping.wait()
+    except KeyboardInterrupt:
+        err.print("stopping ...")
+    finally:
+        fleet.stop()
+        server.stop()
+    return 0
+
+
+register_subcommand("demo", "the server and simulated agents exploring a world", _configure,
+                    _demo)
