@@ -198,17 +198,18 @@ async def run_ws(url: str, agents: list[tuple[int, str]], seconds: float
     return [x for lat, _ in results for x in lat], sum(e for _, e in results)
 
 
-def bench_backend(backend: str, database_url: str, seconds: float) -> list[Result]:
+def bench_backend(backend: str, database_url: str, seconds: float,
+                  sizes: tuple[int, ...] = SIZES) -> list[Result]:
     out: list[Result] = []
     with tempfile.TemporaryDirectory() as tmp, pike_serve(database_url, Path(tmp)) as url:
         agents: list[tuple[int, str]] = []
         with httpx.Client(base_url=url, timeout=10) as c:
-            for i in range(max(SIZES)):
+            for i in range(max(sizes)):
                 r = c.post("/api/v1/agents", json={"name": f"bench{i}"},
                            headers={"Authorization": f"Bearer {FLEET_KEY}"})
                 r.raise_for_status()
                 agents.append((r.json()["id"], r.json()["token"]))
-        for n in SIZES:
+        for n in sizes:
             for kind in ("noop", "http", "ws"):
                 subset = agents[:n]
                 if kind == "ws":
@@ -291,16 +292,21 @@ def write_report(results: list[Result], path: Path, seconds: float) -> None:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seconds", type=float, default=3.0)
+    parser.add_argument("--sizes", default=",".join(map(str, SIZES)),
+                        help="comma-separated agent counts")
+    parser.add_argument("--sqlite-only", action="store_true")
     parser.add_argument("--postgres-url", default=os.environ.get("PIKE_TEST_POSTGRES_URL"))
     parser.add_argument("--out", default=str(Path(__file__).parent.parent / "docs" /
                                              "SERVER_BENCH.md"))
     args = parser.parse_args()
+    sizes = tuple(int(x) for x in args.sizes.split(","))
     results: list[Result] = []
     with tempfile.TemporaryDirectory() as tmp:
-        results += bench_backend("sqlite", f"sqlite:///{tmp}/bench.sqlite3", args.seconds)
-    if args.postgres_url:
+        results += bench_backend("sqlite", f"sqlite:///{tmp}/bench.sqlite3", args.seconds,
+                                 sizes)
+    if args.postgres_url and not args.sqlite_only:
         with postgres_db(args.postgres_url) as url:
-            results += bench_backend("postgres", url, args.seconds)
+            results += bench_backend("postgres", url, args.seconds, sizes)
     else:
         print("no --postgres-url / PIKE_TEST_POSTGRES_URL: Postgres skipped")
     write_report(results, Path(args.out), args.seconds)

@@ -138,7 +138,7 @@ class DemoFleet:
 def demo_starts(world: Any, count: int) -> list[tuple[float, float]]:
     """The world's start and further starts along its free space, 1 m apart."""
     x0, y0 = world.default_start
-    starts = []
+    starts: list[tuple[float, float]] = []
     k = 0
     while len(starts) < count and k < 40:
         x = x0 + k * 1.0

@@ -6,6 +6,7 @@ from typing import Annotated
 
 from fastapi import Depends, Path, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from starlette.concurrency import run_in_threadpool
 
 from pike_server.schemas import MAX_ID
 from pike_server.services import Caller, Pike
@@ -14,7 +15,12 @@ from shared.errors import Forbidden, NotAuthorized
 _bearer = HTTPBearer(auto_error=False, description="operator key, fleet key or agent token")
 
 
-def get_pike(request: Request) -> Pike:
+# The dependencies are coroutines: they do no blocking I/O (authentication only reaches for the
+# database in a worker thread, at most once a second per agent), and a sync dependency would
+# cost a thread-pool hop per request.
+
+
+async def get_pike(request: Request) -> Pike:
     """The app's service layer."""
     pike: Pike = request.app.state.pike
     return pike
@@ -23,38 +29,41 @@ def get_pike(request: Request) -> Pike:
 PikeDep = Annotated[Pike, Depends(get_pike)]
 
 
-def get_caller(
+async def get_caller(
     pike: PikeDep,
     cred: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> Caller:
     """401 unless the bearer is the operator key, the fleet key or an agent's token."""
     if cred is None or not cred.credentials:
         raise NotAuthorized("send Authorization: Bearer <key or token>")
-    return pike.authenticate(cred.credentials)
+    caller = pike.authenticate_fast(cred.credentials)
+    if caller is None:
+        caller = await run_in_threadpool(pike.authenticate, cred.credentials)
+    return caller
 
 
 CallerDep = Annotated[Caller, Depends(get_caller)]
 
 
-def require_operator(caller: CallerDep) -> Caller:
+async def require_operator(caller: CallerDep) -> Caller:
     if not caller.is_operator:
         raise Forbidden("this route is for the operator key")
     return caller
 
 
-def require_fleet(caller: CallerDep) -> Caller:
+async def require_fleet(caller: CallerDep) -> Caller:
     if caller.role != "fleet":
         raise Forbidden("agents are registered with the fleet key")
     return caller
 
 
-def require_agent(caller: CallerDep) -> Caller:
+async def require_agent(caller: CallerDep) -> Caller:
     if caller.role != "agent":
         raise Forbidden("this route is for an agent's own token")
     return caller
 
 
-def require_agent_or_operator(caller: CallerDep) -> Caller:
+async def require_agent_or_operator(caller: CallerDep) -> Caller:
     if caller.role not in ("agent", "operator"):
         raise Forbidden("this route is for agents and the operator")
     return caller

@@ -67,6 +67,10 @@ class Hub:
         with self._lock:
             self._operators.discard(sub)
 
+    def has_event_feeds(self) -> bool:
+        """Whether any operator feed listens (lets hot paths skip building an event)."""
+        return bool(self._operators)
+
     def connected_agents(self) -> set[int]:
         with self._lock:
             return set(self._agents)

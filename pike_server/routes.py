@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Response, status
+from starlette.concurrency import run_in_threadpool
 
 from pike_server import render
 from pike_server.deps import (
@@ -71,11 +72,11 @@ def get_agent(agent_id: AgentId, pike: PikeDep, caller: ReaderDep) -> AgentPubli
 
 
 @router.put("/agents/{agent_id}/state", tags=["agents"])
-def put_state(agent_id: AgentId, body: AgentStateIn, pike: PikeDep, caller: AgentDep
-              ) -> AgentPublic:
+async def put_state(agent_id: AgentId, body: AgentStateIn, pike: PikeDep, caller: AgentDep
+                    ) -> AgentPublic:
     """The agent reports its mode, place and pose (only about itself)."""
     require_self(caller, agent_id)
-    return pike.put_state(agent_id, body)
+    return await run_in_threadpool(pike.put_state, agent_id, body)
 
 
 @router.post("/agents/{agent_id}/commands", status_code=status.HTTP_202_ACCEPTED,

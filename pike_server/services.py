@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import base64
 import binascii
+import hmac
 import logging
 import zlib
 from collections.abc import Iterator
@@ -188,16 +189,27 @@ class Pike:
         }
 
     # --- who is asking --------------------------------------------------------------------
-    def authenticate(self, key: str) -> Caller:
-        """The caller behind a bearer key or token; NotAuthorized when it is none of ours."""
-        import hmac
-
+    def authenticate_fast(self, key: str) -> Caller | None:
+        """The caller if it can be told without the database (None: ask ``authenticate``)."""
         if hmac.compare_digest(key.encode(), self._operator_key.encode()):
             return Caller("operator")
         if hmac.compare_digest(key.encode(), self._fleet_key.encode()):
             return Caller("fleet")
         if not key.startswith(domain.TOKEN_PREFIX) or len(key) > 200:
             raise NotAuthorized("unknown key or token")
+        known = self._tokens.get(domain.hash_token(key))
+        if known is None:
+            return None
+        last = self._touched.get(known[0])
+        if last is None or self.clock() - last > TOUCH_INTERVAL_S:
+            return None
+        return Caller("agent", known[0], known[1])
+
+    def authenticate(self, key: str) -> Caller:
+        """The caller behind a bearer key or token; NotAuthorized when it is none of ours."""
+        fast = self.authenticate_fast(key)
+        if fast is not None:
+            return fast
         digest = domain.hash_token(key)
         known = self._tokens.get(digest)
         if known is None:
@@ -209,9 +221,7 @@ class Pike:
                 raise NotAuthorized("unknown key or token")
             known = self._tokens[digest] = (int(row[0]), str(row[1]))
         agent_id, name = known
-        last = self._touched.get(agent_id)
-        if last is None or self.clock() - last > TOUCH_INTERVAL_S:
-            self.touch(agent_id)
+        self.heard_from(agent_id)
         return Caller("agent", agent_id, name)
 
     def touch(self, agent_id: int) -> None:
@@ -273,29 +283,46 @@ class Pike:
             return self._agent_public(a, now)
 
     def put_state(self, agent_id: int, body: AgentStateIn) -> AgentPublic:
-        """Record what the agent reports about itself, and that it was heard from."""
+        """Record what the agent reports about itself, and that it was heard from.
+
+        The hot path (10 Hz per agent): one UPDATE ... RETURNING. Whether a long-silent agent's
+        leases lapse first is ``heard_from``'s job, which every caller runs before this.
+        """
         now = self.clock()
-        with self.tx() as s:
-            if body.place_id is not None and s.get(Place, body.place_id) is None:
-                raise InvalidInput(f"place_id {body.place_id} does not exist")
-            a = s.get(Agent, agent_id, with_for_update={"key_share": True})
-            if a is None:
-                raise NotFound(f"no agent {agent_id}")
-            if domain.is_lost(a.last_seen, now, self.settings.agent_timeout_s):
-                self._release_all(s, agent_id, now)
-            a.mode = body.mode
-            a.place_id = body.place_id
-            a.x, a.y, a.theta = body.x, body.y, body.theta
-            if body.battery is not None:
-                a.battery = body.battery
-            if body.status is not None:
-                a.status = dict(body.status)
-            a.last_seen = now
-            public = self._agent_public(a, now)
+        values: dict[str, Any] = {"mode": body.mode, "place_id": body.place_id, "x": body.x,
+                                  "y": body.y, "theta": body.theta, "last_seen": now}
+        if body.battery is not None:
+            values["battery"] = body.battery
+        if body.status is not None:
+            values["status"] = dict(body.status)
+        try:
+            with self.tx() as s:
+                row = s.execute(
+                    update(Agent).where(Agent.id == agent_id).values(**values)
+                    .returning(*Agent.__table__.c),
+                    execution_options={"synchronize_session": False},
+                ).first()
+        except IntegrityError:
+            raise InvalidInput(f"place_id {body.place_id} does not exist") from None
+        if row is None:
+            raise NotFound(f"no agent {agent_id}")
         self._touched[agent_id] = now
+        public = self._agent_public(row, now)  # type: ignore[arg-type]
         self.metrics.state_updates.inc()
-        self.hub.event({"type": "agent", "agent": public.model_dump(mode="json")})
+        if self.hub.has_event_feeds():
+            self.hub.event({"type": "agent", "agent": public.model_dump(mode="json")})
         return public
+
+    def report_state(self, agent_id: int, body: AgentStateIn) -> AgentPublic:
+        """A state report from an already authenticated session."""
+        self.heard_from(agent_id)
+        return self.put_state(agent_id, body)
+
+    def heard_from(self, agent_id: int) -> None:
+        """``touch`` at most once a second per agent and process (saves a write per request)."""
+        last = self._touched.get(agent_id)
+        if last is None or self.clock() - last > TOUCH_INTERVAL_S:
+            self.touch(agent_id)
 
     def _release_all(self, s: Session, agent_id: int, now: float) -> None:
         s.execute(
