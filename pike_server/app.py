@@ -18,7 +18,7 @@ from pike_server.metrics import Metrics, MetricsMiddleware
 from pike_server.routes import router
 from pike_server.schemas import Health
 from pike_server.services import Pike
-from pike_server.settings import Settings, resolve_keys
+from pike_server.settings import Settings, mask_url, resolve_keys
 from pike_server.ws import ws_router
 from shared.errors import ServerUnavailable
 
@@ -46,7 +46,8 @@ def create_app(settings: Settings | None = None, *, clock: Clock = time.time) ->
     engine = db.make_engine(settings.effective_database_url)
     if settings.apply_migrations:
         db.upgrade(engine)
-    log.info("PIKE %s settings: %s", __version__, settings.masked())
+    log.info("PIKE %s on %s; settings: %s", __version__,
+             mask_url(settings.effective_database_url), settings.masked())
     met = Metrics()
     pike = Pike(settings, engine, clock, Hub(), met, operator_key, fleet_key)
 

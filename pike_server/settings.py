@@ -48,6 +48,8 @@ class Settings(BaseSettings):
     reservation_ttl_s: float = Field(default=15.0, gt=0, le=3600)
     #: how often a websocket session looks in the database for changes made by other processes.
     poll_interval_s: float = Field(default=1.0, gt=0, le=60)
+    #: an operator event feed without events gets a fresh snapshot this often.
+    events_resync_s: float = Field(default=5.0, gt=0, le=3600)
     max_body_bytes: int = Field(default=8 * 1024 * 1024, gt=1024, le=1 << 30)
     max_map_cells: int = Field(default=4_000_000, gt=0, le=100_000_000)
     max_map_side: int = Field(default=4000, gt=0, le=100_000)

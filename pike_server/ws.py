@@ -14,7 +14,9 @@ Commands and map versions also live in the database, and the session polls it ev
 ``poll_interval_s``, so changes made through another server process reach the agent too.
 
 Operator events ``WS /api/v1/events`` (operator key): a ``snapshot`` first, then every change
-made through this server process (a fresh snapshot if the reader falls behind).
+made through this server process at once; a fresh ``snapshot`` when the reader falls behind and
+after ``events_resync_s`` without events (which brings in changes made through other
+processes).
 """
 
 from __future__ import annotations
@@ -196,7 +198,12 @@ async def agent_session(websocket: WebSocket, agent_id: int) -> None:
 async def _events_writer(pike: Pike, sub: Subscriber, send: _Sender) -> None:
     await send(await run_in_threadpool(pike.snapshot))
     while True:
-        msg = await sub.queue.get()
+        try:
+            msg = await asyncio.wait_for(sub.queue.get(), pike.settings.events_resync_s)
+        except TimeoutError:
+            # Changes made through another server process reach this feed as a fresh snapshot.
+            await send(await run_in_threadpool(pike.snapshot))
+            continue
         if sub.overflowed:
             sub.overflowed = False
             while not sub.queue.empty():

@@ -199,3 +199,29 @@ def test_only_the_reservation_holder_links_a_gateway_and_only_once(client: TestC
     assert again.status_code == 409
     g = next(x for x in client.get("/api/v1/gateways", headers=a.headers).json() if x["id"] == gid)
     assert g["x_b"] == 0.0
+
+
+def test_two_apps_on_one_database_never_grant_twice(settings: object, clock: FakeClock) -> None:
+    """Two app instances (two engines, two connection pools) share the database only."""
+    from pike_server.app import create_app
+
+    apps = [create_app(settings, clock=clock) for _ in range(2)]  # type: ignore[arg-type]
+    try:
+        with TestClient(apps[0]) as c0, TestClient(apps[1]) as c1:
+            clients = [c0, c1]
+            agents = [register(clients[i % 2], f"two{i}") for i in range(16)]
+            for rnd in range(3):
+                pid = new_place(c0, f"shared{rnd}")
+                barrier = threading.Barrier(len(agents))
+
+                def claim(i: int, pid: int = pid, barrier: threading.Barrier = barrier) -> int:
+                    barrier.wait(10)
+                    return clients[i % 2].post(f"/api/v1/places/{pid}/lease",
+                                               headers=agents[i].headers).status_code
+
+                with ThreadPoolExecutor(len(agents)) as pool:
+                    codes = list(pool.map(claim, range(len(agents))))
+                assert codes.count(201) == 1 and codes.count(409) == len(agents) - 1, codes
+    finally:
+        for app in apps:
+            app.state.pike.engine.dispose()

@@ -150,3 +150,11 @@ def test_client_session_reconnects_and_sees_commands_across_restarts(app: FastAP
                 session.stop()
     finally:
         server.stop()
+
+
+def test_idle_event_feed_gets_a_fresh_snapshot(client: TestClient) -> None:
+    client.app.state.pike.settings.events_resync_s = 0.2  # type: ignore[attr-defined]
+    with client.websocket_connect("/api/v1/events", headers=OP) as ws:
+        assert ws.receive_json()["type"] == "snapshot"
+        register(client, "late")  # made "elsewhere": here it also arrives as an event
+        assert _next(ws, "snapshot")["agents"][0]["name"] == "late"
