@@ -12,8 +12,10 @@ import pytest
 
 from aike_agent.cli import main
 
-EXPLORE_STEPS = 4
-TIME_SCALE = "25"
+# a partial run (a full run takes about two minutes); part-way, accuracy
+# varies by about +-0.06 between random draws, so the tolerance is 0.1
+EXPLORE_STEPS = 8
+TIME_SCALE = "40"
 
 
 def _aike(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
@@ -81,7 +83,7 @@ def test_explore_through_the_emulator_matches_the_in_process_simulator(
         summary = json.loads(out.stdout)
         assert summary["steps"] == EXPLORE_STEPS
         # the same accuracy as in process, up to the noise of a different random draw
-        assert summary["accuracy"] == pytest.approx(in_process_accuracy, abs=0.08)
+        assert summary["accuracy"] == pytest.approx(in_process_accuracy, abs=0.1)
         assert (tmp_path / "map.pgm").exists() and (tmp_path / "trace.json").exists()
     finally:
         assert sim.stop() == 0  # SIGTERM stops the emulator cleanly
