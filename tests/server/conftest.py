@@ -52,7 +52,10 @@ FLEET = {"Authorization": f"Bearer {FLEET_KEY}"}
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    here = Path(__file__).parent
     for item in items:
+        if here not in item.path.parents:
+            continue  # only this directory's tests
         for spec in DEPENDENCY_WARNINGS:
             item.add_marker(pytest.mark.filterwarnings(spec))
 
