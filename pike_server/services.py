@@ -76,8 +76,9 @@ from shared.grid import GridError, OccupancyGrid
 log = logging.getLogger(__name__)
 
 LeaseKind = Literal["place", "gateway"]
-#: how stale last_seen may get before an agent's request refreshes it (saves a write per read).
-TOUCH_INTERVAL_S = 1.0
+#: how stale last_seen may get before an agent's request refreshes it (saves a write per
+#: request; well below any sensible agent timeout).
+TOUCH_INTERVAL_S = 5.0
 
 
 @dataclass(frozen=True)
@@ -285,8 +286,8 @@ class Pike:
     def put_state(self, agent_id: int, body: AgentStateIn) -> AgentPublic:
         """Record what the agent reports about itself, and that it was heard from.
 
-        The hot path (10 Hz per agent): one UPDATE ... RETURNING. Whether a long-silent agent's
-        leases lapse first is ``heard_from``'s job, which every caller runs before this.
+        The hot path (10 Hz per agent): one transaction, a conditional lapse of the leases of
+        an agent that was lost, then one UPDATE ... RETURNING.
         """
         now = self.clock()
         values: dict[str, Any] = {"mode": body.mode, "place_id": body.place_id, "x": body.x,
@@ -297,6 +298,17 @@ class Pike:
             values["status"] = dict(body.status)
         try:
             with self.tx() as s:
+                # An agent back from being lost finds its leases lapsed (same statement count
+                # as a separate touch would cost, but in the same transaction).
+                silent = select(Agent.id).where(
+                    Agent.id == agent_id,
+                    or_(Agent.last_seen.is_(None), Agent.last_seen < self._cutoff(now)),
+                )
+                s.execute(
+                    update(Lease).where(Lease.holder_id.in_(silent))
+                    .values(holder_id=None, expires_at=now),
+                    execution_options={"synchronize_session": False},
+                )
                 row = s.execute(
                     update(Agent).where(Agent.id == agent_id).values(**values)
                     .returning(*Agent.__table__.c),
@@ -315,11 +327,10 @@ class Pike:
 
     def report_state(self, agent_id: int, body: AgentStateIn) -> AgentPublic:
         """A state report from an already authenticated session."""
-        self.heard_from(agent_id)
         return self.put_state(agent_id, body)
 
     def heard_from(self, agent_id: int) -> None:
-        """``touch`` at most once a second per agent and process (saves a write per request)."""
+        """``touch`` at most every TOUCH_INTERVAL_S per agent and process."""
         last = self._touched.get(agent_id)
         if last is None or self.clock() - last > TOUCH_INTERVAL_S:
             self.touch(agent_id)

@@ -122,3 +122,19 @@ def test_halt_releases_leases_and_blocks_new_ones_until_resumed(client: TestClie
     assert client.get(f"/api/v1/agents/{a.id}", headers=OP).json()["mode"] == "idle"
     client.post(f"/api/v1/agents/{a.id}/commands", json={"command": "resume"}, headers=OP)
     assert client.post(f"/api/v1/places/{pid}/lease", headers=a.headers).status_code == 201
+
+
+def test_state_report_after_being_lost_finds_leases_lapsed(client: TestClient,
+                                                           clock: FakeClock) -> None:
+    client.app.state.pike.settings.lease_ttl_s = 300  # type: ignore[attr-defined]
+    a = register(client, "alpha")
+    pid = new_place(client, "hall")
+    assert client.post(f"/api/v1/places/{pid}/lease", headers=a.headers).status_code == 201
+    clock.advance(31)  # lost (timeout 30 s) long before the token's TTL runs out
+    pike = client.app.state.pike  # type: ignore[attr-defined]
+    from pike_server.schemas import AgentStateIn
+
+    pike.report_state(a.id, AgentStateIn(mode="idle"))  # e.g. over its websocket session
+    assert client.get("/api/v1/leases", headers=OP).json() == []
+    r = client.put(f"/api/v1/places/{pid}/lease", headers=a.headers)
+    assert r.status_code == 409 and r.json()["code"] == "lease_expired"
