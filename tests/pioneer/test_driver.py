@@ -199,3 +199,17 @@ def test_context_manager_closes(make_emulator):
     with PioneerRobot.connect(emu.url) as robot:
         robot.sense()
     assert wait_until(lambda: emu.closes == 1)
+
+
+def test_odometry_through_the_emulator_survives_counter_wraps(make_emulator, connect):
+    # raw counters start just below the 15-bit wrap and the heading near +-180 degrees
+    emu = make_emulator(start=(1.0, 3.0), raw_origin=(32700, 32760, 510))
+    robot = connect(emu.url)
+    assert robot.rotate(math.radians(-90)) == pytest.approx(math.radians(-90), abs=0.03)
+    total = 0.0
+    for _ in range(2):
+        total += robot.move(1.8).distance_m  # each crosses a wrap (1.66 m on a Pioneer 1)
+    pose, own = robot.odometry(), emu.sim.odometry()
+    assert total == pytest.approx(3.6, abs=0.02)
+    assert (pose.x, pose.y) == pytest.approx((own.x, own.y), abs=0.002)
+    assert emu.sim.true_pose.x == pytest.approx(4.6, abs=0.03)

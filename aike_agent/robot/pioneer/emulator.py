@@ -444,11 +444,14 @@ class PioneerEmulator:
             return self._v != 0.0 or self._w != 0.0 or (commanded and self.motors_enabled)
 
     def _raw_pose(self) -> tuple[float, float, float]:
-        """The robot's own odometry: mm, mm, rad, x forward at the start (or the last SETO)."""
+        """The robot's own odometry (mm, mm, rad) since the start or the last SETO: the
+        heading starts at the raw origin's heading, and positions integrate along it."""
         o, ref = self.sim.odometry(), self._odo_ref
+        th0 = self._raw_origin[2] * self.table.angle_conv
         dx, dy = (o.x - ref.x) * 1000.0, (o.y - ref.y) * 1000.0
-        c, s = math.cos(-ref.theta), math.sin(-ref.theta)
-        return c * dx - s * dy, s * dx + c * dy, o.theta - ref.theta
+        rot = th0 - ref.theta
+        c, s = math.cos(rot), math.sin(rot)
+        return c * dx - s * dy, s * dx + c * dy, th0 + o.theta - ref.theta
 
     def _tick(self) -> None:
         """Advance one SIP period of simulated time and send a SIP to every open link."""
@@ -526,11 +529,11 @@ class PioneerEmulator:
     def _sip(self) -> bytes:
         t = self.table
         x_mm, y_mm, th = self._raw_pose()
-        ox, oy, oth = self._raw_origin
+        ox, oy, _ = self._raw_origin
         x_raw = (round(x_mm / t.dist_conv) + ox) & 0x7FFF
         y_raw = (round(y_mm / t.dist_conv) + oy) & 0x7FFF
         half = t.angle_units // 2
-        th_raw = (round(th / t.angle_conv) + oth + half) % t.angle_units - half
+        th_raw = (round(th / t.angle_conv) + half) % t.angle_units - half
         w_rad = math.radians(self._w)
         left = self._v - w_rad * TRACK_MM / 2.0
         right = self._v + w_rad * TRACK_MM / 2.0
