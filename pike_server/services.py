@@ -407,17 +407,20 @@ class Pike:
             ).first()
             if row is None:
                 raise NotFound(f"no agent {agent_id}")
+            # Per watched place, the newest version via the (place_id, version) unique index:
+            # cheap however long the map library grows.
             latest = (
-                select(MapVersion.place_id, func.max(MapVersion.version).label("v"))
-                .group_by(MapVersion.place_id)
-                .subquery()
+                select(func.max(MapVersion.version))
+                .where(MapVersion.place_id == MapWatch.place_id)
+                .correlate(MapWatch)
+                .scalar_subquery()
             )
-            newer = s.execute(
-                select(MapWatch.place_id, latest.c.v)
-                .join(latest, latest.c.place_id == MapWatch.place_id)
-                .where(MapWatch.agent_id == agent_id, latest.c.v > MapWatch.seen_version)
+            watched = s.execute(
+                select(MapWatch.place_id, MapWatch.seen_version, latest)
+                .where(MapWatch.agent_id == agent_id)
             ).tuples().all()
-        return SessionPoll(row[0], row[1], [(int(p), int(v)) for p, v in newer])
+        newer = [(int(p), int(v)) for p, seen, v in watched if v is not None and v > seen]
+        return SessionPoll(row[0], row[1], newer)
 
     # --- places and maps ------------------------------------------------------------------
     def _place_public(self, s: Session, p: Place, now: float) -> PlacePublic:

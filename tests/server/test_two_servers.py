@@ -156,3 +156,15 @@ def test_a_command_posted_to_one_server_reaches_a_session_on_the_other(two_serve
             op.command(reg.id, "pause")
             msg = session.wait_for(lambda m: m.get("state") == "paused", timeout_s=10)
             assert msg["version"] == 1
+            # Map news crosses processes too: fetched through one, written through the other.
+            with PikeClient(two_servers[1]) as writer, PikeClient(two_servers[1],
+                                                                   reg.token) as reader:
+                writer.register("writer", FLEET_KEY)
+                place = writer.create_place("annex")
+                lease = writer.acquire_lease(place["id"])
+                grid = OccupancyGrid.unknown(3, 3)
+                writer.post_map(place["id"], grid, lease.fencing)
+                assert reader.map(place["id"]).version == 1
+                writer.post_map(place["id"], grid, lease.fencing)
+            news = session.wait_for(lambda m: m.get("type") == "map_updated", timeout_s=10)
+            assert (news["place_id"], news["version"]) == (place["id"], 2)
