@@ -8,7 +8,8 @@ answer raises ``ServerUnavailable``. Pass ``http=`` (any ``httpx.Client``, e.g. 
 
 ``AgentSession`` keeps the agent's websocket open in a background thread, reconnecting with
 backoff; it hands every server message (``command``, ``map_updated``, ...) to ``on_message``
-and remembers the latest commanded state, which the server re-sends on every reconnect.
+and remembers the latest commanded state, which the server re-sends on every reconnect. A quiet
+session pings every ``heartbeat_s`` so the server does not mark the agent lost.
 """
 
 from __future__ import annotations
@@ -283,6 +284,7 @@ class AgentSession:
         connect: Connect | None = None,
         open_timeout_s: float = 5.0,
         backoff_s: tuple[float, float] = (0.1, 5.0),
+        heartbeat_s: float = 10.0,
     ) -> None:
         self.url = ws_url(base_url, f"{API}/agents/{agent_id}/session")
         self.agent_id = agent_id
@@ -291,6 +293,9 @@ class AgentSession:
         self._connect = connect
         self._open_timeout_s = open_timeout_s
         self._backoff_s = backoff_s
+        #: a quiet session pings this often, so the server keeps the agent "running", not lost.
+        self._heartbeat_s = heartbeat_s
+        self._last_sent = 0.0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._ws: Any = None
@@ -334,9 +339,10 @@ class AgentSession:
             return False
         try:
             ws.send(json.dumps(msg))
-            return True
         except Exception:
             return False
+        self._last_sent = time.monotonic()
+        return True
 
     def send_state(self, mode: str, *, place_id: int | None = None, x: float | None = None,
                    y: float | None = None, theta: float | None = None,
@@ -412,7 +418,10 @@ class AgentSession:
         self.connects += 1
         self.connected.set()
         try:
+            self._last_sent = time.monotonic()
             while not self._stop.is_set():
+                if time.monotonic() - self._last_sent > self._heartbeat_s:
+                    self.send({"type": "ping"})
                 try:
                     raw = ws.recv(timeout=0.5)
                 except TimeoutError:

@@ -143,7 +143,10 @@ def _db(args: argparse.Namespace) -> int:
     from pike_server import db
 
     settings = _settings(args)
-    engine = db.make_engine(settings.effective_database_url)
+    try:
+        engine = db.make_engine(settings.effective_database_url)
+    except SQLAlchemyError as exc:
+        raise CliError(f"bad database URL: {str(exc).splitlines()[0]}", 2) from None
     try:
         if args.action == "upgrade":
             db.upgrade(engine)

@@ -112,7 +112,7 @@ async def _agent_reader(websocket: WebSocket, pike: Pike, agent_id: int, send: _
                 if seq is not None:
                     await send({"type": "ack", "seq": seq})
             elif kind == "ping":
-                await run_in_threadpool(pike.touch, agent_id)
+                await run_in_threadpool(pike.heard_from, agent_id)
                 await send({"type": "pong", "seq": seq})
             else:
                 raise InvalidInput(f"unknown message type {kind!r}")

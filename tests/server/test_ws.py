@@ -12,7 +12,7 @@ from starlette.websockets import WebSocketDisconnect
 
 from aike_agent.client import AgentSession, PikeClient
 from shared.grid import OccupancyGrid
-from tests.server.conftest import OP, ThreadServer, new_place, register
+from tests.server.conftest import OP, FakeClock, ThreadServer, new_place, register
 
 
 def _next(ws: Any, kind: str, limit: int = 20) -> dict[str, Any]:
@@ -158,3 +158,20 @@ def test_idle_event_feed_gets_a_fresh_snapshot(client: TestClient) -> None:
         assert ws.receive_json()["type"] == "snapshot"
         register(client, "late")  # made "elsewhere": here it also arrives as an event
         assert _next(ws, "snapshot")["agents"][0]["name"] == "late"
+
+
+def test_quiet_client_session_heartbeats_keep_the_agent_alive(app: FastAPI,
+                                                              clock: FakeClock) -> None:
+    server = ThreadServer(app).start()
+    try:
+        with PikeClient(server.url) as fleet:
+            reg = fleet.register("quiet", "test-fleet-key-0123456789")
+        with AgentSession(server.url, reg.id, reg.token, heartbeat_s=0.1) as session:
+            session.wait_for(lambda m: m.get("type") == "command")
+            clock.advance(25)
+            for _ in range(2):  # at least one ping handled after the clock moved
+                session.wait_for(lambda m: m.get("type") == "pong", timeout_s=5)
+            clock.advance(25)  # 50 s after registration, but heard from 25 s ago
+            assert app.state.pike.get_agent(reg.id).state == "running"
+    finally:
+        server.stop()
