@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
-import warnings
-
 import numpy as np
 import pytest
 
@@ -12,19 +9,6 @@ from aike_agent.robot.pioneer import PioneerConfig, PioneerRobot
 from aike_agent.robot.pioneer.emulator import PioneerEmulator
 from aike_agent.robot.sim import SimRobot
 from shared.world import World
-
-
-@pytest.fixture(autouse=True, scope="session")
-def _quiet_schemathesis_import():
-    """The schemathesis pytest plugin imports its hypothesis module lazily inside the first
-    test call, and that import warns (jsonschema deprecations), failing the run under
-    ``filterwarnings = error``. Import it once here, with those warnings silenced."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        with contextlib.suppress(ImportError):
-            import schemathesis._hypothesis  # noqa: F401
-    yield
-
 
 TIME_SCALE = 5.0
 
