@@ -399,11 +399,13 @@ class PioneerRobot(Robot):
 
     @property
     def battery_v(self) -> float | None:
+        """Battery voltage from the latest SIP (None before the first)."""
         sip = self._last_sip
         return None if sip is None else sip.battery_v
 
     @property
     def stalled(self) -> bool:
+        """Whether the latest SIP reports a stalled wheel."""
         sip = self._last_sip
         return bool(sip and sip.stalled)
 

@@ -353,10 +353,12 @@ class SIP:
 
     @property
     def left_stalled(self) -> bool:
+        """Stall bit of the left wheel."""
         return bool(self.stall_bumpers & 0x01)
 
     @property
     def right_stalled(self) -> bool:
+        """Stall bit of the right wheel."""
         return bool(self.stall_bumpers & 0x0100)
 
     @property
@@ -494,6 +496,7 @@ class Odometer:
 
     @property
     def started(self) -> bool:
+        """Whether a first SIP has set the baseline."""
         return self._last is not None
 
     def pose(self) -> tuple[float, float, float]:
