@@ -173,8 +173,10 @@ class PikeClient:
             body["features"] = dict(features)
         return dict(self._json("POST", "/places", body))
 
-    def places(self) -> list[dict[str, Any]]:
-        return list(self._json("GET", "/places"))
+    def places(self, name: str | None = None) -> list[dict[str, Any]]:
+        """Every place, or the one with this name ([] when there is none)."""
+        params = {"name": name} if name is not None else None
+        return list(self._json("GET", "/places", params=params))
 
     def place(self, place_id: int) -> dict[str, Any]:
         return dict(self._json("GET", f"/places/{place_id}"))

@@ -101,9 +101,13 @@ def create_place(body: PlaceCreate, pike: PikeDep, caller: ReaderDep) -> PlacePu
 
 
 @router.get("/places", tags=["places"])
-def list_places(pike: PikeDep, _caller: ReaderDep) -> list[PlacePublic]:
-    """Every place with its newest map version and its refinement token."""
-    return pike.list_places()
+def list_places(
+    pike: PikeDep,
+    _caller: ReaderDep,
+    name: Annotated[str | None, Query(min_length=1, max_length=100)] = None,
+) -> list[PlacePublic]:
+    """Every place (or the one named) with its newest map version and refinement token."""
+    return pike.list_places(name)
 
 
 @router.get("/places/{place_id}", tags=["places"])

@@ -462,10 +462,13 @@ class Pike:
         self.hub.event({"type": "place", "place": public.model_dump(mode="json")})
         return public
 
-    def list_places(self) -> list[PlacePublic]:
+    def list_places(self, name: str | None = None) -> list[PlacePublic]:
         now = self.clock()
         with self._sessions() as s:
-            places = s.scalars(select(Place).order_by(Place.id)).all()
+            q = select(Place).order_by(Place.id)
+            if name is not None:
+                q = q.where(Place.name == name)
+            places = s.scalars(q).all()
             latest = dict(
                 s.execute(
                     select(MapVersion.place_id, func.max(MapVersion.version)).group_by(

@@ -140,6 +140,9 @@ def test_places_have_gps_flags_features_and_unique_names(client: TestClient) -> 
     assert got["gps"] == {"lat": 40.0, "lon": -105.2} and got["flags"] == ["elevator"]
     assert got["latest_version"] is None and got["lease"] is None
     assert client.post("/api/v1/places", json=body, headers=OP).json()["code"] == "name_taken"
+    named = client.get("/api/v1/places", params={"name": "lift-1"}, headers=a.headers).json()
+    assert [p["id"] for p in named] == [got["id"]]
+    assert client.get("/api/v1/places", params={"name": "nowhere"}, headers=OP).json() == []
     bad = {"name": "x", "gps": {"lat": 91, "lon": 0}}
     assert client.post("/api/v1/places", json=bad, headers=OP).status_code == 422
     assert client.post("/api/v1/places", json={"name": "y", "flags": ["f"] * 17},
