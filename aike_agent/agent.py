@@ -28,12 +28,15 @@ import numpy as np
 from aike_agent.client import AgentSession, Lease, PikeClient
 from aike_agent.explorer import ExplorationResult, Explorer
 from aike_agent.mapping.gateways import Gateway
+from aike_agent.mapping.local_grid import LOCAL_SIZE_M, apply_scan
 from aike_agent.mapping.matching import Match, match
 from aike_agent.mapping.planning import astar, free_space, reachable, simplify
-from aike_agent.robot.base import Robot, normalize_angle
+from aike_agent.robot.base import Robot, ScanRay, normalize_angle, scan_full_turn
+from aike_agent.robot.corrected import CorrectedRobot
 from aike_agent.strategies import make_strategy
+from aike_agent.strategies.base import anchor_cell
 from shared.errors import GatewayBusy, PikeError, PlaceLeased, ServerUnavailable
-from shared.grid import OccupancyGrid
+from shared.grid import OCCUPIED, OccupancyGrid
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +45,16 @@ SAME_GATEWAY_M = 0.8
 #: How far before and beyond a doorway's centre the crossing starts and ends.
 APPROACH_M = 0.6
 BEYOND_M = 0.7
+#: How far a pose correction may reach, and how good a match it needs.
+RELOCALISE_WINDOW_M = 0.8
+RELOCALISE_MIN_SCORE = 0.5
+RELOCALISE_HEADINGS_RAD = tuple(math.radians(d) for d in (-4, -3, -2, -1, 0, 1, 2, 3, 4))
+HEADING_PRIOR_PER_RAD = 1.0
+#: Before a leg longer than this the pose is corrected first.
+RELOCALISE_EVERY_M = 1.5
+#: Sideways offsets tried, in turn, when a doorway's jamb is in the way.
+CROSSING_OFFSETS_M = (0.0, 0.12, -0.12, 0.24, -0.24, 0.36, -0.36)
+DRIVE_ATTEMPTS = 20
 #: Held leases and reservations are renewed this often (the server's TTLs are longer).
 RENEW_EVERY_S = 3.0
 
@@ -128,7 +141,7 @@ class FleetAgent:
         self.client = client
         self.agent_id = agent_id
         self.name = name
-        self.robot = robot
+        self.robot = CorrectedRobot(robot)
         self.session = session
         self.control = Control(server_grace_s=server_grace_s)
         self.state_period_s = state_period_s
@@ -140,11 +153,13 @@ class FleetAgent:
         self.held_leases: set[int] = set()
         self.held_reservations: set[int] = set()
         self._fencing: dict[int, int] = {}
+        self.skipped: set[int] = set()
+        self._shortest_ttl = math.inf  # of the leases granted: renewals come thrice per TTL
         self.events: list[dict[str, Any]] = []
         self._stop = threading.Event()
         self._reporter: threading.Thread | None = None
         if hasattr(robot, "interrupt"):
-            robot.interrupt = self.control.interrupt  # stop motion at once on pause / halt
+            robot.interrupt = self.control.interrupt  # stop motion at once on pause or halt
 
     # --- commands and state --------------------------------------------------------------
     def on_message(self, msg: dict[str, Any]) -> None:
@@ -185,7 +200,7 @@ class FleetAgent:
         last_renew = time.monotonic()
         while not self._stop.wait(self.state_period_s):
             self.report()
-            if time.monotonic() - last_renew >= RENEW_EVERY_S:
+            if time.monotonic() - last_renew >= min(RENEW_EVERY_S, self._shortest_ttl / 3):
                 last_renew = time.monotonic()
                 self.renew_all()
 
@@ -255,15 +270,80 @@ class FleetAgent:
     # --- exploration across places -------------------------------------------------------
     def explore_building(self) -> None:
         """Map the start place (or find it in the library), then follow unexplored gateways
-        one by one until none is left (paper Figure 3)."""
+        one by one, going through known places to reach them, until none is left (paper
+        Figure 3). A gateway another agent holds is its work; one that cannot be crossed is
+        skipped."""
         self.here = self.enter_start_place()
         while True:
             self.control.checkpoint()
-            target = self.claim_gateway()
-            if target is None:
+            plan = self.next_unexplored()
+            if plan is None:
+                if self._others_still_mapping():
+                    time.sleep(0.5)  # what they find may leave work for us
+                    continue
                 log.info("%s: no unexplored gateway left", self.name)
                 return
-            self.cross_into_new_place(target)
+            route, g = plan
+            try:
+                self.traverse(route)
+            except ValueError as exc:
+                log.warning("%s: cannot get to gateway %s: %s", self.name, g["id"], exc)
+                self.skipped.add(int(g["id"]))
+                continue
+            fresh = self.claim(g)
+            if fresh is None:
+                continue
+            try:
+                self.cross_into_new_place(fresh)
+            except ValueError as exc:
+                log.warning("%s: gateway %s is not passable: %s", self.name, g["id"], exc)
+                self.skipped.add(int(g["id"]))
+                self._release_gateway(int(g["id"]))
+
+    def next_unexplored(self) -> tuple[list[tuple[dict[str, Any], int]], dict[str, Any]] | None:
+        """The nearest unexplored gateway (fewest places to cross) that nobody else holds."""
+        assert self.here is not None
+        gateways = self.client.gateways()
+        best: tuple[int, float, list[tuple[dict[str, Any], int]], dict[str, Any]] | None = None
+        x, y, _ = self.pose_in_place()
+        for g in gateways:
+            gid = int(g["id"])
+            if g.get("place_b") is not None or gid in self.skipped:
+                continue
+            held = g.get("reservation")
+            if held and held.get("holder") not in (None, self.agent_id):
+                continue
+            route = plan_route(self.here.place_id, int(g["place_a"]), gateways)
+            if route is None:
+                continue
+            d = math.hypot(float(g["x"]) - x, float(g["y"]) - y) if not route else 0.0
+            key = (len(route), d)
+            if best is None or key < (best[0], best[1]):
+                best = (len(route), d, route, g)
+        return None if best is None else (best[2], best[3])
+
+    def _others_still_mapping(self) -> bool:
+        """Whether another agent holds a place's token or an unexplored doorway now."""
+        for lease in self.client.leases():
+            if lease.get("holder") not in (None, self.agent_id):
+                return True
+        return False
+
+    def claim(self, g: dict[str, Any]) -> dict[str, Any] | None:
+        """Reserve an unexplored gateway: PIKE's reservation is the claim, whoever holds it
+        maps what lies beyond. None when another agent got there first."""
+        gid = int(g["id"])
+        try:
+            grant = self.client.reserve_gateway(gid)
+        except GatewayBusy:
+            return None
+        self._shortest_ttl = min(self._shortest_ttl, grant.ttl_s)
+        self.held_reservations.add(gid)
+        fresh = next((x for x in self.client.gateways() if int(x["id"]) == gid), None)
+        if fresh is None or fresh.get("place_b") is not None:
+            self._release_gateway(gid)  # crossed by someone between our look and our claim
+            return None
+        return fresh
 
     def enter_start_place(self) -> Here:
         """Whoever gets the start place's lease maps it; the others wait for its map and
@@ -295,48 +375,25 @@ class FleetAgent:
         self.events.append({"localised": place_id, "score": m.score})
         return Here(place_id, home)
 
-    def claim_gateway(self) -> dict[str, Any] | None:
-        """Reserve an unexplored gateway of the current place (PIKE's reservation is the
-        claim: whoever holds it maps what lies beyond)."""
-        assert self.here is not None
-        for g in self.client.gateways(self.here.place_id):
-            if g.get("place_b") is not None or g["place_a"] != self.here.place_id:
-                continue
-            try:
-                self.client.reserve_gateway(int(g["id"]))
-            except GatewayBusy:
-                continue
-            # another agent may have crossed it between our list and our reservation
-            fresh = next(x for x in self.client.gateways(self.here.place_id) if x["id"] == g["id"])
-            if fresh.get("place_b") is not None:
-                self._quiet(partial(self.client.release_gateway, int(g["id"])))
-                continue
-            self.held_reservations.add(int(g["id"]))
-            return fresh
-        return None
-
     def cross_into_new_place(self, g: dict[str, Any]) -> None:
         """Drive through a reserved gateway, map the place beyond, link the two places."""
         assert self.here is not None
         gid = int(g["id"])
         stored = self.client.map(self.here.place_id)
-        self._cross(stored.grid, (float(g["x"]), float(g["y"])), gid)
+        door = (float(g["x"]), float(g["y"]))
+        self._cross(stored.grid, door, gid)
+        # the new place's frame starts where the robot stands; the doorway lies where it was
+        # relative to the robot in the old frame (the frames share their axes)
+        x_old, y_old, _ = self.pose_in_place()
         new_id = self._create_place(f"{self.name}-{gid}")
         here = Here(new_id, self._odom_xy(), entry_gateway=gid)
-        # the gateway's pose in the new place's frame: the robot stands BEYOND_M past it
-        x, y, th = self.pose_in_place_for(here)
-        gx = x - math.cos(th) * BEYOND_M
-        gy = y - math.sin(th) * BEYOND_M
+        gx, gy = door[0] - x_old, door[1] - y_old
         self.client.link_gateway(gid, new_id, gx, gy)
         self._release_gateway(gid)
         self.here = here
         self._lease(new_id)
         result = self._map_place(here)
         self._upload(here, result, keep_lease=False, entry=(gx, gy))
-
-    def pose_in_place_for(self, here: Here) -> tuple[float, float, float]:
-        o = self.robot.odometry()
-        return o.x - here.home_odom[0], o.y - here.home_odom[1], o.theta
 
     # --- refinement ------------------------------------------------------------------------
     def refine(self, goal: str | None) -> None:
@@ -397,9 +454,20 @@ class FleetAgent:
         route = plan_route(self.here.place_id, goal_ids[0], gateways)
         if route is None:
             raise ValueError(f"no known route to {goal!r}")
+        self.traverse(route, places)
+
+    def traverse(
+        self,
+        route: list[tuple[dict[str, Any], int]],
+        places: dict[int, dict[str, Any]] | None = None,
+    ) -> None:
+        """Cross linked gateways one by one: reserve (waiting while another agent holds it),
+        cross, re-anchor in the place entered, release. A flagged place's handler runs before
+        the agent leaves it."""
         for g, into in route:
             self.control.checkpoint()
-            flags = places.get(self.here.place_id, {}).get("flags") or []
+            assert self.here is not None
+            flags = (places or {}).get(self.here.place_id, {}).get("flags") or []
             for flag in flags:
                 if flag in self.handlers:
                     self.handlers[flag](self, self.here.place_id)
@@ -410,19 +478,22 @@ class FleetAgent:
             while True:
                 self.control.checkpoint()
                 try:
-                    self.client.reserve_gateway(gid)
+                    grant = self.client.reserve_gateway(gid)
+                    self._shortest_ttl = min(self._shortest_ttl, grant.ttl_s)
                     break
                 except GatewayBusy:
                     time.sleep(0.3)
             self.held_reservations.add(gid)
-            stored = self.client.map(self.here.place_id)
-            self._cross(stored.grid, (gx, gy), gid)
-            # re-anchor: the robot stands BEYOND_M past the gateway in the new place
-            o = self.robot.odometry()
-            px = ex + math.cos(o.theta) * BEYOND_M
-            py = ey + math.sin(o.theta) * BEYOND_M
-            self.here = Here(into, (o.x - px, o.y - py), entry_gateway=gid)
-            self._release_gateway(gid)
+            try:
+                stored = self.client.map(self.here.place_id)
+                self._cross(stored.grid, (gx, gy), gid)
+                # re-anchor: where the robot stands relative to the doorway carries over
+                x_old, y_old, _ = self.pose_in_place()
+                px, py = ex + (x_old - gx), ey + (y_old - gy)
+                o = self.robot.odometry()
+                self.here = Here(into, (o.x - px, o.y - py), entry_gateway=gid)
+            finally:
+                self._release_gateway(gid)
 
     def localise(self, places: dict[int, dict[str, Any]]) -> Here:
         """Map part of the place around and match it against every place in the library."""
@@ -498,6 +569,7 @@ class FleetAgent:
 
     def _lease(self, place_id: int) -> Lease:
         lease = self.client.acquire_lease(place_id)
+        self._shortest_ttl = min(self._shortest_ttl, lease.ttl_s)
         self.held_leases.add(place_id)
         self._fencing[place_id] = lease.fencing
         return lease
@@ -533,16 +605,16 @@ class FleetAgent:
         x, y, _ = self.pose_in_place()
         gx, gy = gateway_xy
         space = free_space(grid)
-        start = grid.world_to_cell(x, y)
-        # the crossing runs across the doorway: try both axes, both sides
+        start = anchor_cell(space, grid.world_to_cell(x, y), grid) or grid.world_to_cell(x, y)
+        # the crossing runs across the doorway's wall, from the side the robot can reach
         best: tuple[float, tuple[float, float], tuple[float, float]] | None = None
         reach = reachable(space, start) if grid.in_bounds(*start) else np.zeros_like(space)
-        for ux, uy in ((0.0, 1.0), (1.0, 0.0)):
+        for ux, uy in (crossing_axis(grid, gx, gy),):
             for sgn in (-1.0, 1.0):
                 ax, ay = gx - sgn * ux * APPROACH_M, gy - sgn * uy * APPROACH_M
                 bx, by = gx + sgn * ux * BEYOND_M, gy + sgn * uy * BEYOND_M
-                ar, ac = grid.world_to_cell(ax, ay)
-                if not grid.in_bounds(ar, ac) or not reach[ar, ac]:
+                cell = anchor_cell(reach, grid.world_to_cell(ax, ay), grid)
+                if cell is None:
                     continue
                 d = math.hypot(ax - x, ay - y)
                 if best is None or d < best[0]:
@@ -552,18 +624,81 @@ class FleetAgent:
         _, (ax, ay), (bx, by) = best
         cells = astar(reach, start, grid.world_to_cell(ax, ay)) or []
         for r, c in simplify(cells, reach)[1:]:
-            self._drive_place(*grid.cell_to_world(r, c))
+            wx, wy = grid.cell_to_world(r, c)
+            # long legs go in pieces, the pose corrected against the map before each
+            while True:
+                px, py, _ = self.pose_in_place()
+                d = math.hypot(wx - px, wy - py)
+                if d <= RELOCALISE_EVERY_M:
+                    break
+                f = RELOCALISE_EVERY_M / d
+                self._drive_place(px + (wx - px) * f, py + (wy - py) * f)
+                self.relocalise(grid)
+            self._drive_place(wx, wy)
         self._drive_place(ax, ay)
-        self._drive_place(bx, by)
+        # dead reckoning drifts while a place is explored: look around and correct the pose
+        # against the place's map before threading the doorway
+        self.relocalise(grid)
+        # then feel the way through: a bump on a jamb (a stall) backs off and tries a little
+        # to the side, as a careful driver does
+        ux, uy = (bx - ax), (by - ay)
+        norm = math.hypot(ux, uy)
+        ux, uy = ux / norm, uy / norm
+        for lateral in CROSSING_OFFSETS_M:
+            lx, ly = -uy * lateral, ux * lateral
+            if not self._drive_place(ax + lx, ay + ly, give_up_on_stall=True):
+                continue
+            if self._drive_place(bx + lx, by + ly, give_up_on_stall=True):
+                return
+            self._drive_place(ax + lx, ay + ly, give_up_on_stall=True)  # back out, retry
+        raise ValueError(f"gateway {gid}: blocked at every offset")
 
-    def _drive_place(self, tx: float, ty: float) -> None:
-        """Drive to (tx, ty) in the current place's frame, holding on pause."""
-        for _ in range(20):
+    def relocalise(self, grid: OccupancyGrid, window_m: float = RELOCALISE_WINDOW_M) -> float:
+        """A full-turn scan here, matched against the place map near the believed pose and
+        over small heading errors; a good match corrects the robot's dead reckoning (position
+        and heading). Returns the match score."""
+        assert self.here is not None
+        rays = scan_full_turn(self.robot)
+        o = self.robot.odometry()
+        res = grid.resolution_m
+        n = int(round(LOCAL_SIZE_M / res)) + 4
+        cx, cy = round(o.x / res) * res, round(o.y / res) * res
+        hx, hy = self.here.home_odom
+        best: tuple[float, float, float, float] | None = None
+        for dth in RELOCALISE_HEADINGS_RAD:
+            c, s = math.cos(dth), math.sin(dth)
+            turned = [
+                ScanRay(
+                    o.x + c * (r.x - o.x) - s * (r.y - o.y),
+                    o.y + s * (r.x - o.x) + c * (r.y - o.y),
+                    normalize_angle(r.bearing + dth),
+                    r.range_m,
+                )
+                for r in rays
+            ]
+            local = OccupancyGrid.unknown(n, n, res, (cx - n * res / 2, cy - n * res / 2))
+            apply_scan(local, o.x, o.y, turned)
+            partial = OccupancyGrid(local.data, res, (local.origin[0] - hx, local.origin[1] - hy))
+            m = match(partial, grid, rotations=False, near=(0.0, 0.0), window_m=window_m)
+            score = m.score - HEADING_PRIOR_PER_RAD * abs(dth)
+            if best is None or score > best[0]:
+                best = (score, m.dx, m.dy, dth)
+        assert best is not None
+        score, dx, dy, dth = best
+        if score >= RELOCALISE_MIN_SCORE:
+            self.robot.correct(dx, dy, dth)
+        return score
+
+    def _drive_place(self, tx: float, ty: float, give_up_on_stall: bool = False) -> bool:
+        """Drive to (tx, ty) in the current place's frame, holding on pause. A stall (a wall,
+        or another robot in the way) waits and retries, or with ``give_up_on_stall`` returns
+        False at once."""
+        for _ in range(DRIVE_ATTEMPTS):
             self.control.checkpoint()
             x, y, th = self.pose_in_place()
             dist = math.hypot(tx - x, ty - y)
             if dist < 0.05:
-                return
+                return True
             turn = normalize_angle(math.atan2(ty - y, tx - x) - th)
             if abs(turn) > 1e-3:
                 self.robot.rotate(turn)
@@ -571,7 +706,12 @@ class FleetAgent:
                     continue
             res = self.robot.move(dist)
             if res.stalled:
+                self.robot.move(-0.1)
+                if give_up_on_stall:
+                    return False
                 time.sleep(0.2)  # someone in the way: wait and try again
+        if give_up_on_stall:
+            return False
         raise ValueError(f"could not reach ({tx:.2f}, {ty:.2f})")
 
 
@@ -600,6 +740,24 @@ class PlaceResult:
     def gateways_place_frame(self) -> list[Gateway]:
         hx, hy = self.here.home_odom
         return [Gateway(g.x - hx, g.y - hy, g.width, g.axis) for g in self.result.gateways]
+
+
+def crossing_axis(grid: OccupancyGrid, gx: float, gy: float) -> tuple[float, float]:
+    """The unit direction across the doorway at (gx, gy): perpendicular to the wall that
+    holds it, i.e. to the line through the doorway where the map has more wall."""
+    res = grid.resolution_m
+    ts = np.arange(0.45, 1.2, res)
+    best, axis = -1, (0.0, 1.0)
+    for ux, uy in ((0.0, 1.0), (1.0, 0.0)):
+        px, py = -uy, ux  # along the wall
+        walls = 0
+        for t in np.concatenate([ts, -ts]):
+            r, c = grid.world_to_cell(gx + px * t, gy + py * t)
+            if grid.in_bounds(r, c) and grid.data[r, c] == OCCUPIED:
+                walls += 1
+        if walls > best:
+            best, axis = walls, (ux, uy)
+    return axis
 
 
 def plan_route(

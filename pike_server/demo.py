@@ -48,8 +48,14 @@ class ServerThread:
         return f"http://{self.host}:{self.port}"
 
     def start(self, timeout_s: float = 10.0) -> ServerThread:
-        config = uvicorn.Config(self.app, host=self.host, port=self.port, log_level="warning",
-                                ws="websockets-sansio", lifespan="on")
+        config = uvicorn.Config(
+            self.app,
+            host=self.host,
+            port=self.port,
+            log_level="warning",
+            ws="websockets-sansio",
+            lifespan="on",
+        )
         self._server = uvicorn.Server(config)
         self._thread = threading.Thread(target=self._server.run, daemon=True, name="pike-http")
         self._thread.start()
@@ -78,6 +84,7 @@ class DemoFleet:
     speed: float | None = None
     noise: str = "realistic"
     max_steps: int = 150
+    seed: int = 0
     agents: list[Any] = field(default_factory=list)
     outcomes: dict[str, str] = field(default_factory=dict)
     _threads: list[threading.Thread] = field(default_factory=list)
@@ -93,13 +100,14 @@ class DemoFleet:
         self.shared = SharedWorld(world)
         for k, start in enumerate(demo_starts(world, self.count)):
             name = f"aike-{k + 1}"
-            robot = self.shared.add(name, start, noise=self.noise, seed=k)
+            robot = self.shared.add(name, start, noise=self.noise, seed=k + self.seed)
             robot.speed = self.speed
             client = PikeClient(self.url)
             reg = client.register(name, self.fleet_key)
             agent = FleetAgent(client, reg.id, name, robot, max_steps=self.max_steps, seed=k)
-            agent.session = AgentSession(self.url, reg.id, reg.token,
-                                         on_message=agent.on_message).start()
+            agent.session = AgentSession(
+                self.url, reg.id, reg.token, on_message=agent.on_message
+            ).start()
             agent.start()
             self.agents.append(agent)
             t = threading.Thread(target=self._run, args=(agent,), daemon=True, name=name)
@@ -212,5 +220,4 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
-register_subcommand("demo", "the server and simulated agents exploring a world", _configure,
-                    _demo)
+register_subcommand("demo", "the server and simulated agents exploring a world", _configure, _demo)

@@ -31,8 +31,17 @@ def _planes(data: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return (data == OCCUPIED).astype(np.float64), (data == FREE).astype(np.float64)
 
 
-def match(partial: OccupancyGrid, place: OccupancyGrid, rotations: bool = True) -> Match:
-    """The best placement of ``partial`` in ``place`` (both on lattices of one resolution)."""
+def match(
+    partial: OccupancyGrid,
+    place: OccupancyGrid,
+    rotations: bool = True,
+    near: tuple[float, float] | None = None,
+    window_m: float = 0.5,
+    prior_per_m: float = 0.2,
+) -> Match:
+    """The best placement of ``partial`` in ``place`` (both on lattices of one resolution);
+    with ``near``, only offsets within ``window_m`` of it (tracking a known pose), each
+    costing ``prior_per_m`` of score per metre (L1) away from it."""
     if abs(partial.resolution_m - place.resolution_m) > 1e-9:
         raise ValueError("maps must share a resolution")
     res = place.resolution_m
@@ -50,13 +59,22 @@ def match(partial: OccupancyGrid, place: OccupancyGrid, rotations: bool = True) 
         clash = signal.correlate(p_occ, q_free, mode="full", method="fft")
         clash += signal.correlate(p_free, q_occ, mode="full", method="fft")
         score = (agree - 2.0 * clash) / n_known
+        h, w = data.shape
+        # partial's rotated frame: its lower-left corner lies at the rotated origin
+        ox, oy = _rotated_origin(partial, k)
+        if near is not None:
+            # full-mode index (i, j) puts partial cell (0, 0) on place cell (i - h + 1, j - w + 1)
+            dys = place.origin[1] + (np.arange(score.shape[0]) - h + 1) * res - oy
+            dxs = place.origin[0] + (np.arange(score.shape[1]) - w + 1) * res - ox
+            far = (np.abs(dys - near[1])[:, None] > window_m) | (
+                np.abs(dxs - near[0])[None, :] > window_m
+            )
+            # an ambiguous fit (along a corridor, say) keeps the prior: distance costs score
+            dist = np.hypot(dys - near[1], 0)[:, None] + np.abs(dxs - near[0])[None, :]
+            score = np.where(far, -np.inf, score - prior_per_m * dist)
         i, j = np.unravel_index(int(np.argmax(score)), score.shape)
         if score[i, j] > best.score:
-            # full-mode index (i, j) puts partial cell (0, 0) on place cell (i - h + 1, j - w + 1)
-            h, w = data.shape
             r0, c0 = i - h + 1, j - w + 1
-            # partial's rotated frame: its lower-left cell centre lies at rotated origin
-            ox, oy = _rotated_origin(partial, k)
             px, py = place.origin[0] + c0 * res, place.origin[1] + r0 * res
             best = Match(float(px - ox), float(py - oy), k, float(score[i, j]))
     return best

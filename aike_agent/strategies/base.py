@@ -74,7 +74,7 @@ class Strategy(ABC):
         """The next thing to do at this pose."""
 
 
-def _anchor(
+def anchor_cell(
     space: np.ndarray, cell: tuple[int, int], grid: OccupancyGrid
 ) -> tuple[int, int] | None:
     """``cell`` if the body fits there, else the nearest cell of ``space`` within 0.4 m."""
@@ -93,7 +93,7 @@ def place_region(ctx: Context) -> np.ndarray:
     """The cells of the place being mapped: where the body fits, connected to the start
     without crossing a gateway or a narrow passage."""
     space = free_space(ctx.grid, ctx.blocked)
-    home = _anchor(space, ctx.grid.world_to_cell(*ctx.home), ctx.grid)
+    home = anchor_cell(space, ctx.grid.world_to_cell(*ctx.home), ctx.grid)
     if home is None:
         return np.zeros_like(space)
     return reachable(space, home)
@@ -118,7 +118,7 @@ def frontier_path(ctx: Context, nearest_by_path: bool = False) -> Path | None:
     grid = ctx.grid
     region = place_region(ctx)
     space = free_space(grid)
-    start = _anchor(space, grid.world_to_cell(ctx.x, ctx.y), grid)
+    start = anchor_cell(space, grid.world_to_cell(ctx.x, ctx.y), grid)
     if start is None:
         return None
     reach = reachable(space, start)

@@ -1,0 +1,256 @@
+"""The fleet agent against a real PIKE server in a thread (SQLite, 127.0.0.1): commands obeyed
+at once, refinement versions, leases of a dead agent lapsing, route planning, dead-reckoning
+corrections, place matching."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from aike_agent.agent import Control, FleetAgent, HaltedError, plan_route
+from aike_agent.client import AgentSession, PikeClient
+from aike_agent.mapping.matching import match, transform_point
+from aike_agent.robot.base import Pose
+from aike_agent.robot.corrected import CorrectedRobot
+from aike_agent.robot.shared_world import SharedWorld
+from aike_agent.robot.sim import SimRobot
+from pike_server.app import create_app
+from pike_server.demo import ServerThread
+from pike_server.settings import Settings
+from shared.grid import OccupancyGrid
+from shared.rosmap import load_world
+
+OP_KEY = "op-key-for-agent-tests-0123456789abcdef"
+FLEET_KEY = "fleet-key-for-agent-tests-0123456789ab"
+
+
+@pytest.fixture
+def server(tmp_path: Path) -> Iterator[ServerThread]:
+    settings = Settings(
+        data_dir=tmp_path,
+        operator_key=OP_KEY,
+        fleet_key=FLEET_KEY,
+        dev=True,
+        lease_ttl_s=2.0,
+        reservation_ttl_s=2.0,
+    )
+    srv = ServerThread(create_app(settings)).start()
+    yield srv
+    srv.stop()
+
+
+def _agent(server: ServerThread, name: str, robot: SimRobot, session: bool = True) -> FleetAgent:
+    client = PikeClient(server.url)
+    reg = client.register(name, FLEET_KEY)
+    agent = FleetAgent(client, reg.id, name, robot, state_period_s=0.1)
+    if session:
+        agent.session = AgentSession(
+            server.url, reg.id, reg.token, on_message=agent.on_message
+        ).start()
+        assert agent.session.connected.wait(5.0)
+    agent.start()
+    return agent
+
+
+def _close(agent: FleetAgent) -> None:
+    agent.stop()
+    if agent.session is not None:
+        agent.session.stop()
+    agent.client.close()
+
+
+def _wait(pred: object, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not pred():  # type: ignore[operator]
+        assert time.monotonic() < deadline, "condition not met in time"
+        time.sleep(0.02)
+
+
+def test_pause_stops_motion_at_once_resume_continues_halt_releases(server: ServerThread) -> None:
+    world = load_world("gateway")
+    robot = SimRobot(world, world.default_start, seed=1)
+    robot.speed = 8.0  # simulated seconds per wall second: the agent is mid-motion often
+    agent = _agent(server, "mover", robot)
+    received: dict[str, Pose] = {}
+    handler = agent.on_message
+
+    def on_message(msg: dict[str, object]) -> None:
+        if msg.get("type") == "command":
+            received["pose"] = robot.true_pose  # where the robot was as the command arrived
+        handler(msg)
+
+    assert agent.session is not None
+    agent.session._on_message = on_message  # noqa: SLF001 - observe delivery in the test
+    op = PikeClient(server.url, OP_KEY)
+    outcome: dict[str, str] = {}
+    t = threading.Thread(target=lambda: outcome.setdefault("r", agent.run("explore")))
+    t.start()
+    try:
+        _wait(lambda: robot.clock_s > 20.0)
+        op.command(agent.agent_id, "pause")
+        _wait(lambda: agent.control.state == "paused", 5.0)
+        at_command = received["pose"]
+        time.sleep(0.5)  # let the current motion increment finish
+        pose, clock = robot.true_pose, robot.clock_s
+        # stopped within 0.5 s of simulated motion after the command arrived (0.4 m/s, 100 deg/s)
+        assert math.hypot(pose.x - at_command.x, pose.y - at_command.y) <= 0.5 * 0.4 + 1e-6
+        turned = abs((pose.theta - at_command.theta + math.pi) % (2 * math.pi) - math.pi)
+        assert turned <= math.radians(50) + 1e-6
+        time.sleep(1.0)
+        assert robot.true_pose == pose, "a paused robot must not move"
+        op.command(agent.agent_id, "resume")
+        _wait(lambda: robot.clock_s > clock + 5.0, 20.0)
+        op.command(agent.agent_id, "halt")
+        t.join(30.0)
+        assert outcome.get("r") == "halted"
+        assert agent.held_leases == set() and agent.held_reservations == set()
+        assert all(lease.get("holder") != agent.agent_id for lease in op.leases())
+    finally:
+        agent.control.set("halted")
+        t.join(30.0)
+        _close(agent)
+        op.close()
+
+
+def test_exploration_uploads_the_place_and_refinement_adds_a_version(server: ServerThread) -> None:
+    world = load_world("gateway")
+    robot = SimRobot(world, world.default_start, seed=2)
+    agent = _agent(server, "mapper", robot, session=False)
+    op = PikeClient(server.url, OP_KEY)
+    try:
+        here = agent.enter_start_place()
+        versions = op.maps(here.place_id)
+        assert [v["version"] for v in versions] == [1]
+        first = op.map(here.place_id, 1)
+        assert agent.run("refine", "start") == "done"
+        versions = op.maps(here.place_id)
+        assert [v["version"] for v in versions] == [1, 2]
+        # the old version is kept exactly as it was
+        again = op.map(here.place_id, 1)
+        assert np.array_equal(again.grid.data, first.grid.data)
+        assert op.map(here.place_id).version == 2
+        assert agent.held_leases == set()
+    finally:
+        _close(agent)
+        op.close()
+
+
+def test_a_dead_agents_lease_lapses_and_another_takes_the_work(server: ServerThread) -> None:
+    shared = SharedWorld(load_world("gateway"))
+    a = shared.add("a", (1.0, 1.0), seed=3)
+    b = shared.add("b", (2.5, 1.0), seed=4)
+    dead = _agent(server, "dead", a, session=False)
+    dead.stop()  # no more renewals: as if the process was killed
+    place = dead.client.create_place("room")["id"]
+    dead.client.acquire_lease(place)
+    other = _agent(server, "heir", b, session=False)
+    try:
+        t0 = time.monotonic()
+        lease = None
+        while lease is None:
+            try:
+                lease = other.client.acquire_lease(place)
+            except Exception:  # noqa: BLE001 - PlaceLeased until the TTL passes
+                assert time.monotonic() - t0 < 10.0
+                time.sleep(0.1)
+        assert time.monotonic() - t0 >= 1.0  # it was held until it lapsed
+    finally:
+        _close(other)
+        dead.client.close()
+
+
+def test_control_pause_blocks_resume_frees_halt_raises() -> None:
+    c = Control()
+    assert not c.interrupt()
+    c.set("paused")
+    assert c.interrupt()
+    t0 = time.monotonic()
+    c.checkpoint(timeout_s=0.2)  # still paused: returns at the timeout
+    assert time.monotonic() - t0 >= 0.19
+    threading.Timer(0.1, c.set, args=("running",)).start()
+    c.checkpoint(timeout_s=5.0)
+    assert c.state == "running"
+    c.set("halted")
+    with pytest.raises(HaltedError):
+        c.checkpoint()
+
+
+def test_a_lost_server_holds_the_agent_after_the_grace_period() -> None:
+    c = Control(server_grace_s=0.1)
+    c.server(False)
+    assert not c.interrupt()
+    time.sleep(0.15)
+    assert c.interrupt()
+    c.server(True)
+    assert not c.interrupt()
+
+
+def test_plan_route_goes_through_linked_gateways_only() -> None:
+    g = [
+        {"id": 1, "place_a": 1, "place_b": 2, "x": 0, "y": 0, "x_b": 0, "y_b": 0},
+        {"id": 2, "place_a": 2, "place_b": 3, "x": 0, "y": 0, "x_b": 0, "y_b": 0},
+        {"id": 3, "place_a": 1, "place_b": None, "x": 0, "y": 0, "x_b": None, "y_b": None},
+        {"id": 4, "place_a": 3, "place_b": 4, "x": 0, "y": 0, "x_b": 0, "y_b": 0},
+    ]
+    route = plan_route(1, 4, g)
+    assert route is not None
+    assert [(gw["id"], into) for gw, into in route] == [(1, 2), (2, 3), (4, 4)]
+    assert plan_route(4, 1, g) is not None  # either way through a gateway
+    assert plan_route(1, 1, g) == []
+    assert plan_route(1, 5, g) is None
+
+
+def test_corrected_odometry_moves_and_turns_the_belief() -> None:
+    world = load_world("gateway")
+    inner = SimRobot(world, world.default_start, noise="none")
+    robot = CorrectedRobot(inner)
+    inner.move(0.5)
+    assert robot.odometry() == inner.odometry()
+    robot.correct(0.1, -0.2, math.radians(5))
+    p = robot.odometry()
+    assert (p.x, p.y) == pytest.approx((0.1, 0.3))
+    assert p.theta == pytest.approx(math.pi / 2 + math.radians(5))
+    # motion after the correction is seen through it: north becomes 5 degrees west of north
+    inner.move(1.0)
+    q = robot.odometry()
+    assert q.x - p.x == pytest.approx(-math.sin(math.radians(5)), abs=1e-6)
+    assert q.y - p.y == pytest.approx(math.cos(math.radians(5)), abs=1e-6)
+    assert isinstance(robot.true_pose, Pose)  # the simulator's truth shows through
+
+
+@pytest.mark.parametrize("turns", [0, 1, 2, 3])
+def test_matching_finds_where_a_piece_of_a_place_lies(turns: int) -> None:
+    rng = np.random.default_rng(turns)
+    data = rng.choice([0.0, 0.5, 1.0], size=(50, 70)).astype(np.float32)
+    place = OccupancyGrid(data, 0.1, (-2.0, -1.5))
+    piece = data[12:32, 30:52]
+    partial = OccupancyGrid(np.rot90(piece, -turns).copy(), 0.1, (0.3, -0.4))
+    m = match(partial, place)
+    assert m.score == pytest.approx(1.0)
+    assert m.quarter_turns == turns
+    # the centre of the piece's first cell lands on the place cell it was cut from
+    r, c = {
+        0: (0, 0),
+        1: (piece.shape[1] - 1, 0),
+        2: (piece.shape[0] - 1, piece.shape[1] - 1),
+        3: (0, piece.shape[0] - 1),
+    }[turns]
+    x, y = partial.cell_to_world(r, c)
+    assert transform_point(m, x, y) == pytest.approx(place.cell_to_world(12, 30), abs=1e-6)
+
+
+def test_matching_near_a_pose_stays_in_its_window() -> None:
+    rng = np.random.default_rng(9)
+    data = rng.choice([0.0, 0.5, 1.0], size=(40, 60)).astype(np.float32)
+    place = OccupancyGrid(data, 0.1, (0.0, 0.0))
+    partial = OccupancyGrid(data[10:25, 20:35].copy(), 0.1, (0.0, 0.0))
+    free = match(partial, place, rotations=False)
+    assert (free.dx, free.dy) == pytest.approx((2.0, 1.0))
+    near = match(partial, place, rotations=False, near=(0.0, 0.0), window_m=0.5)
+    assert abs(near.dx) <= 0.5 + 1e-9 and abs(near.dy) <= 0.5 + 1e-9
