@@ -285,7 +285,7 @@ def write_report(results: list[Result], path: Path, seconds: float) -> None:
         "server process runs at ~90 % of a core. A state update costs about 1.2 ms (SQLite) / "
         "2.5 ms (Postgres) of database work in-process; the HTTP route adds routing, "
         "authentication, validation and serialisation on top, which is why the websocket "
-        "session carries 2-4x more updates per second than PUT /state. For more agents run "
+        "session carries about 1.5-3x more updates per second than PUT /state. For more agents run "
         "several `pike serve` processes on one Postgres (the lease invariants hold across "
         "them) behind a load balancer, and prefer the websocket session for state.",
         "",
