@@ -46,10 +46,11 @@ SAME_GATEWAY_M = 0.8
 APPROACH_M = 0.6
 BEYOND_M = 0.7
 #: How far a pose correction may reach, and how good a match it needs.
-RELOCALISE_WINDOW_M = 0.8
+RELOCALISE_WINDOW_M = 0.6
 RELOCALISE_MIN_SCORE = 0.5
 RELOCALISE_HEADINGS_RAD = tuple(math.radians(d) for d in (-4, -3, -2, -1, 0, 1, 2, 3, 4))
 HEADING_PRIOR_PER_RAD = 1.0
+RELOCALISE_MIN_GAIN = 0.08
 #: Before a leg longer than this the pose is corrected first.
 RELOCALISE_EVERY_M = 1.5
 #: Sideways offsets tried, in turn, when a doorway's jamb is in the way.
@@ -665,6 +666,7 @@ class FleetAgent:
         cx, cy = round(o.x / res) * res, round(o.y / res) * res
         hx, hy = self.here.home_odom
         best: tuple[float, float, float, float] | None = None
+        here_score = -math.inf
         for dth in RELOCALISE_HEADINGS_RAD:
             c, s = math.cos(dth), math.sin(dth)
             turned = [
@@ -683,9 +685,14 @@ class FleetAgent:
             score = m.score - HEADING_PRIOR_PER_RAD * abs(dth)
             if best is None or score > best[0]:
                 best = (score, m.dx, m.dy, dth)
+            if dth == 0.0:
+                stay = match(partial, grid, rotations=False, near=(0.0, 0.0), window_m=res / 2)
+                here_score = stay.score
         assert best is not None
         score, dx, dy, dth = best
-        if score >= RELOCALISE_MIN_SCORE:
+        # move the belief only for a clearly better fit: in a corridor, or near a doorway
+        # that shows the next place, a shifted fit can look as good as the true one
+        if score >= RELOCALISE_MIN_SCORE and score - here_score >= RELOCALISE_MIN_GAIN:
             self.robot.correct(dx, dy, dth)
         return score
 
