@@ -6,8 +6,10 @@ import logging
 import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from importlib import resources
 
 from fastapi import FastAPI, Response
+from fastapi.responses import HTMLResponse
 
 from pike_server import __version__, db
 from pike_server.deps import PikeDep
@@ -39,6 +41,12 @@ def metrics(pike: PikeDep) -> Response:
     return Response(pike.metrics.render(), media_type="text/plain; version=0.0.4")
 
 
+def dashboard() -> HTMLResponse:
+    """The operator's live page (it asks for the operator key, then follows /api/v1/events)."""
+    page = resources.files("pike_server").joinpath("static/dashboard.html").read_text("utf-8")
+    return HTMLResponse(page)
+
+
 def create_app(settings: Settings | None = None, *, clock: Clock = time.time) -> FastAPI:
     """The app for ``settings`` (default: from ``PIKE_*``); migrates the schema first."""
     settings = settings or Settings()
@@ -67,6 +75,8 @@ def create_app(settings: Settings | None = None, *, clock: Clock = time.time) ->
     install_error_handlers(app)
     app.include_router(router)
     app.include_router(ws_router)
+    app.add_api_route("/", dashboard, methods=["GET"], include_in_schema=False,
+                      response_class=HTMLResponse)
     app.add_api_route("/healthz", healthz, methods=["GET"], tags=["meta"])
     app.add_api_route("/metrics", metrics, methods=["GET"], tags=["meta"],
                       response_class=Response)

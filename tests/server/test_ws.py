@@ -175,3 +175,9 @@ def test_quiet_client_session_heartbeats_keep_the_agent_alive(app: FastAPI,
             assert app.state.pike.get_agent(reg.id).state == "running"
     finally:
         server.stop()
+
+
+def test_dashboard_page_is_served_and_holds_no_data(client: TestClient) -> None:
+    r = client.get("/")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+    assert "PIKE" in r.text and "/api/v1/events" in r.text
