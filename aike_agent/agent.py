@@ -31,7 +31,7 @@ from aike_agent.mapping.gateways import Gateway
 from aike_agent.mapping.local_grid import LOCAL_SIZE_M, apply_scan
 from aike_agent.mapping.matching import Match, match
 from aike_agent.mapping.planning import astar, free_space, reachable, simplify
-from aike_agent.robot.base import Robot, ScanRay, normalize_angle, scan_full_turn
+from aike_agent.robot.base import Robot, RobotError, ScanRay, normalize_angle, scan_full_turn
 from aike_agent.robot.corrected import CorrectedRobot
 from aike_agent.strategies import make_strategy
 from aike_agent.strategies.base import anchor_cell
@@ -155,6 +155,7 @@ class FleetAgent:
         self.held_reservations: set[int] = set()
         self._fencing: dict[int, int] = {}
         self.skipped: set[int] = set()
+        self.fault: str | None = None
         self._shortest_ttl = math.inf  # of the leases granted: renewals come thrice per TTL
         self.events: list[dict[str, Any]] = []
         self._stop = threading.Event()
@@ -216,12 +217,17 @@ class FleetAgent:
         """Send the state once; note whether the server answered."""
         x, y, th = self.pose_in_place()
         place = self.here.place_id if self.here else None
+        status = {"fault": self.fault} if self.fault else None
         sent = False
         if self.session is not None and self.session.connected.is_set():
-            sent = self.session.send_state(self.mode, place_id=place, x=x, y=y, theta=th)
+            sent = self.session.send_state(
+                self.mode, place_id=place, x=x, y=y, theta=th, status=status
+            )
         if not sent:
             try:
-                self.client.put_state(self.agent_id, self.mode, place_id=place, x=x, y=y, theta=th)
+                self.client.put_state(
+                    self.agent_id, self.mode, place_id=place, x=x, y=y, theta=th, status=status
+                )
                 sent = True
             except PikeError as exc:
                 log.debug("state not delivered: %s", exc)
@@ -247,6 +253,12 @@ class FleetAgent:
             return "done"
         except HaltedError:
             return "halted"
+        except RobotError as exc:
+            # the robot failed (no answer, a fault it reported): motion is stopped; say so
+            log.error("%s: robot fault: %s", self.name, exc)
+            self.fault = str(exc)
+            self.report()
+            return f"failed: robot fault: {exc}"
         finally:
             self.robot.stop()
             self.release_all()

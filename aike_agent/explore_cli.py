@@ -59,6 +59,7 @@ def parse_start(text: str | None) -> tuple[float, float] | None:
 def cmd_explore(args: argparse.Namespace) -> int:
     """Run one exploration and write map.pgm/.yaml/.png, acquisition.png and trace.json."""
     from aike_agent.mapping.cleanup import centroid
+    from aike_agent.robot.base import RobotError
     from aike_agent.trial import run_trial
     from shared.render import render_acquisition_png, render_map_png
     from shared.rosmap import load_world, write_ros_map
@@ -116,6 +117,9 @@ def cmd_explore(args: argparse.Namespace) -> int:
         )
     except WorldError as exc:
         raise UsageError(str(exc)) from None
+    except RobotError as exc:
+        sys.stderr.write(f"aike explore: robot fault: {exc} (the robot was stopped)\n")
+        return 1
     finally:
         if progress:
             progress.close()

@@ -16,7 +16,7 @@ import pytest
 from aike_agent.agent import Control, FleetAgent, HaltedError, plan_route
 from aike_agent.client import AgentSession, PikeClient
 from aike_agent.mapping.matching import match, transform_point
-from aike_agent.robot.base import Pose
+from aike_agent.robot.base import MoveResult, Pose, RobotError
 from aike_agent.robot.corrected import CorrectedRobot
 from aike_agent.robot.shared_world import SharedWorld
 from aike_agent.robot.sim import SimRobot
@@ -254,3 +254,31 @@ def test_matching_near_a_pose_stays_in_its_window() -> None:
     assert (free.dx, free.dy) == pytest.approx((2.0, 1.0))
     near = match(partial, place, rotations=False, near=(0.0, 0.0), window_m=0.5)
     assert abs(near.dx) <= 0.5 + 1e-9 and abs(near.dy) <= 0.5 + 1e-9
+
+
+class _FailingRobot(SimRobot):
+    """A simulated robot whose wheels stop answering after a few moves."""
+
+    moves = 0
+
+    def move(self, distance_m: float) -> MoveResult:
+        self.moves += 1
+        if self.moves > 3:
+            raise RobotError("no SIP from the robot for 2 s")
+        return super().move(distance_m)
+
+
+def test_a_robot_fault_ends_the_mode_and_is_reported_to_pike(server: ServerThread) -> None:
+    world = load_world("gateway")
+    robot = _FailingRobot(world, world.default_start, seed=5)
+    agent = _agent(server, "faulty", robot, session=False)
+    op = PikeClient(server.url, OP_KEY)
+    try:
+        outcome = agent.run("explore")
+        assert outcome.startswith("failed: robot fault")
+        assert agent.held_leases == set() and agent.held_reservations == set()
+        shown = op.agent(agent.agent_id)
+        assert "no SIP" in str(shown.get("status"))
+    finally:
+        _close(agent)
+        op.close()

@@ -23,7 +23,6 @@ from scipy import ndimage
 
 from aike_agent.robot.base import (
     PIONEER1_RADIUS_M,
-    PIONEER1_SONARS,
     SONAR_CONE_RAD,
     SONAR_MAX_RANGE_M,
     SONAR_MIN_RANGE_M,
@@ -31,6 +30,7 @@ from aike_agent.robot.base import (
     Pose,
     Robot,
     SonarReading,
+    SonarSpec,
     normalize_angle,
 )
 from shared.world import World, WorldError
@@ -119,7 +119,9 @@ class SimRobot(Robot):
         self.interrupt: Callable[[], bool] | None = None
         #: Simulated seconds per wall second (None: as fast as it computes).
         self.speed: float | None = None
-        self._cast_cache: tuple[Pose, np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._cast_cache: (
+            tuple[tuple[Pose, tuple[SonarSpec, ...]], np.ndarray, np.ndarray, np.ndarray] | None
+        ) = None
         offsets = np.linspace(-SONAR_CONE_RAD / 2, SONAR_CONE_RAD / 2, RAYS_PER_CONE)
         self._ray_offsets = offsets
         step = res * 0.98  # under a cell: a step crosses at most one row and one column
@@ -215,12 +217,13 @@ class SimRobot(Robot):
         return stalled
 
     # --- sensing ---------------------------------------------------------------------------
-    def sonar_ranges(self) -> list[float | None]:
-        """One noisy reading per sonar at the current true pose (None: no echo)."""
-        echo, axis_hit, _ = self._cast()
+    def sonar_ranges(self, specs: tuple[SonarSpec, ...] | None = None) -> list[float | None]:
+        """One noisy reading per sonar at the current true pose (None: no echo); ``specs``
+        casts another ring (a P2/P3's) than this robot's own."""
+        echo, axis_hit, _ = self._cast(specs or self.sonars)
         nz = self.noise
         out: list[float | None] = []
-        for i in range(len(PIONEER1_SONARS)):
+        for i in range(len(echo)):
             r = float(echo[i])
             if not math.isfinite(r):
                 # no echoing ray: silence or a long multipath reading
@@ -244,13 +247,13 @@ class SimRobot(Robot):
                 out.append(max(r, SONAR_MIN_RANGE_M))
         return out
 
-    def _cast(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _cast(self, specs: tuple[SonarSpec, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Noise-free cone geometry at the true pose: nearest echo per sonar, axis hit range,
         and each ray's first hit range (cached while the robot stands still)."""
-        if self._cast_cache is not None and self._cast_cache[0] == self.true_pose:
+        key = (self.true_pose, specs)
+        if self._cast_cache is not None and self._cast_cache[0] == key:
             return self._cast_cache[1], self._cast_cache[2], self._cast_cache[3]
         p = self.true_pose
-        specs = PIONEER1_SONARS
         c, s = math.cos(p.theta), math.sin(p.theta)
         sx = np.array([p.x + c * sp.x_m - s * sp.y_m for sp in specs])
         sy = np.array([p.y + s * sp.x_m + c * sp.y_m for sp in specs])
@@ -265,7 +268,7 @@ class SimRobot(Robot):
             for ox, oy, orad in self.others():
                 d = disc_hits(sx, sy, ang, ox, oy, orad)
                 echo = np.minimum(echo, d.min(axis=1))
-        self._cast_cache = (p, echo, axis, hit)
+        self._cast_cache = (key, echo, axis, hit)
         return echo, axis, hit
 
     def _body_fits(self, x: float, y: float) -> bool:

@@ -34,15 +34,12 @@ from typing import Any
 import numpy as np
 
 from aike_agent.robot.base import (
-    PIONEER1_SONARS,
-    SONAR_MAX_RANGE_M,
-    SONAR_MIN_RANGE_M,
     SonarSpec,
     normalize_angle,
 )
 from aike_agent.robot.pioneer import protocol as p
 from aike_agent.robot.pioneer.protocol import Command, ConversionTable
-from aike_agent.robot.sim import RAYS_PER_CONE, SimRobot, cast_rays
+from aike_agent.robot.sim import SimRobot
 
 log = logging.getLogger(__name__)
 
@@ -142,8 +139,8 @@ class PioneerEmulator:
         self.closes = 0
         self.sips_sent = 0
         self.bad_commands = 0
-        self.commands: collections.deque[tuple[float, int, int | bytes | None]] = (
-            collections.deque(maxlen=20000)
+        self.commands: collections.deque[tuple[float, int, int | bytes | None]] = collections.deque(
+            maxlen=20000
         )
         self.exit_requested = threading.Event()
         # transport
@@ -489,8 +486,9 @@ class PioneerEmulator:
             return
         if self.motors_running:
             if self.mobilesim:
-                log.warning("watchdog: no command for %.1f s (MobileSim only warns)",
-                            self.watchdog_s)
+                log.warning(
+                    "watchdog: no command for %.1f s (MobileSim only warns)", self.watchdog_s
+                )
                 self._last_cmd_time = self.sim_time_s
                 return
             log.warning("watchdog: no command for %.1f s: motors stopped", self.watchdog_s)
@@ -522,9 +520,7 @@ class PioneerEmulator:
         self._w = _approach(self._w, w_target, self._rot_accel * dt)
 
     def _sonar_ranges(self) -> list[float | None]:
-        if self.specs is PIONEER1_SONARS:
-            return self.sim.sonar_ranges()
-        return _cast_ring(self.sim, self.specs, self._rng)
+        return self.sim.sonar_ranges(self.specs)
 
     def _sip(self) -> bytes:
         t = self.table
@@ -581,31 +577,6 @@ def _approach(value: float, target: float, step: float) -> float:
     if value < target:
         return min(target, value + step)
     return max(target, value - step)
-
-
-def _cast_ring(
-    sim: SimRobot, specs: tuple[SonarSpec, ...], rng: np.random.Generator
-) -> list[float | None]:
-    """Sonar ranges for a ring other than the Pioneer 1's (a P2/P3), with the sim's noise."""
-    pose = sim.true_pose
-    c, s = math.cos(pose.theta), math.sin(pose.theta)
-    sx = np.array([pose.x + c * sp.x_m - s * sp.y_m for sp in specs])
-    sy = np.array([pose.y + s * sp.x_m + c * sp.y_m for sp in specs])
-    heads = np.array([pose.theta + sp.heading_rad for sp in specs])
-    offsets = np.linspace(-math.radians(15.0), math.radians(15.0), RAYS_PER_CONE)
-    res = sim.world.resolution_m
-    samples = np.arange(res / 2, SONAR_MAX_RANGE_M + res / 2, res / 2)
-    hit, echoes = cast_rays(sim.world, sx, sy, heads[:, None] + offsets[None, :], samples)
-    best = np.where(echoes, hit, np.inf).min(axis=1)
-    nz = sim.noise
-    out: list[float | None] = []
-    for r in best:
-        if not math.isfinite(r) or (nz.dropout_p and rng.random() < nz.dropout_p):
-            out.append(None)
-            continue
-        r = float(r) + float(rng.normal(0.0, nz.range_frac * r + nz.range_abs_m))
-        out.append(None if r >= SONAR_MAX_RANGE_M else max(r, SONAR_MIN_RANGE_M))
-    return out
 
 
 __all__ = ["Faults", "PioneerEmulator"]
