@@ -29,7 +29,6 @@ from aike_agent.client import AgentSession, Lease, PikeClient
 from aike_agent.explorer import ExplorationResult, Explorer
 from aike_agent.mapping.gateways import Gateway
 from aike_agent.mapping.local_grid import LOCAL_SIZE_M, apply_scan
-from aike_agent.mapping.matching import Match, match
 from aike_agent.mapping.planning import astar, free_space, reachable, simplify
 from aike_agent.robot.base import Robot, RobotError, ScanRay, normalize_angle, scan_full_turn
 from aike_agent.robot.corrected import CorrectedRobot
@@ -37,6 +36,7 @@ from aike_agent.strategies import make_strategy
 from aike_agent.strategies.base import anchor_cell
 from shared.errors import GatewayBusy, PikeError, PlaceLeased, ServerUnavailable
 from shared.grid import OCCUPIED, OccupancyGrid
+from shared.matching import Match, match
 
 log = logging.getLogger(__name__)
 

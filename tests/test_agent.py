@@ -15,7 +15,6 @@ import pytest
 
 from aike_agent.agent import Control, FleetAgent, HaltedError, plan_route
 from aike_agent.client import AgentSession, PikeClient
-from aike_agent.mapping.matching import match, transform_point
 from aike_agent.robot.base import MoveResult, Pose, RobotError
 from aike_agent.robot.corrected import CorrectedRobot
 from aike_agent.robot.shared_world import SharedWorld
@@ -24,6 +23,7 @@ from pike_server.app import create_app
 from pike_server.demo import ServerThread
 from pike_server.settings import Settings
 from shared.grid import OccupancyGrid
+from shared.matching import match, transform_point
 from shared.rosmap import load_world
 
 OP_KEY = "op-key-for-agent-tests-0123456789abcdef"
