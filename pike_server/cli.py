@@ -333,8 +333,12 @@ def _load_plugins() -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every registered subcommand."""
-    if not _SUBCOMMANDS:
+    # Built-ins first (a plugin may already have registered itself by being imported).
+    if "serve" not in _SUBCOMMANDS:
+        plugins = dict(_SUBCOMMANDS)
+        _SUBCOMMANDS.clear()
         _builtin_commands()
+        _SUBCOMMANDS.update(plugins)
         _load_plugins()
     parser = argparse.ArgumentParser(prog="pike", description="PIKE: coordinate AIKE agents.")
     parser.add_argument("--url", help=f"server URL (PIKE_URL; default {DEFAULT_URL})")

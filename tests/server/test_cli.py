@@ -99,3 +99,18 @@ def test_cli_db_upgrade_reports_the_revision(db_url: str, tmp_path: Path,
     code, out, _ = _pike(capsys, "db", "upgrade", "--database-url", db_url, "--data-dir",
                          str(tmp_path))
     assert code == 0 and "revision 0001" in out
+
+
+def test_a_plugin_imported_first_does_not_hide_the_builtin_commands() -> None:
+    from pike_server import cli
+
+    saved = dict(cli._SUBCOMMANDS)
+    try:
+        cli._SUBCOMMANDS.clear()
+        cli.register_subcommand("extra", "a plugin", lambda p: None, lambda a: 0)
+        parser = cli.build_parser()
+        assert parser.parse_args(["agents"]).command == "agents"
+        assert parser.parse_args(["extra"]).command == "extra"
+    finally:
+        cli._SUBCOMMANDS.clear()
+        cli._SUBCOMMANDS.update(saved)
