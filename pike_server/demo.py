@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import uvicorn
 from fastapi import FastAPI
 
@@ -85,8 +86,10 @@ class DemoFleet:
     noise: str = "realistic"
     max_steps: int = 150
     seed: int = 0
+    stagger_s: float = 0.5
     agents: list[Any] = field(default_factory=list)
     outcomes: dict[str, str] = field(default_factory=dict)
+    starts: dict[str, tuple[float, float]] = field(default_factory=dict)
     _threads: list[threading.Thread] = field(default_factory=list)
 
     def start(self) -> DemoFleet:
@@ -100,6 +103,7 @@ class DemoFleet:
         self.shared = SharedWorld(world)
         for k, start in enumerate(demo_starts(world, self.count)):
             name = f"aike-{k + 1}"
+            self.starts[name] = start
             robot = self.shared.add(name, start, noise=self.noise, seed=k + self.seed)
             robot.speed = self.speed
             client = PikeClient(self.url)
@@ -112,8 +116,10 @@ class DemoFleet:
             self.agents.append(agent)
             t = threading.Thread(target=self._run, args=(agent,), daemon=True, name=name)
             self._threads.append(t)
-        for t in self._threads:
+        for k, t in enumerate(self._threads):
             t.start()
+            if k == 0:
+                time.sleep(self.stagger_s)  # robots are switched on one after the other
         return self
 
     def _run(self, agent: Any) -> None:
@@ -144,15 +150,27 @@ class DemoFleet:
 
 
 def demo_starts(world: Any, count: int) -> list[tuple[float, float]]:
-    """The world's start and further starts along its free space, 1 m apart."""
-    x0, y0 = world.default_start
-    starts: list[tuple[float, float]] = []
-    k = 0
-    while len(starts) < count and k < 40:
-        x = x0 + k * 1.0
-        if world.clearance_ok(x, y0, 0.45):
-            starts.append((x, y0))
-        k += 1
+    """The world's start for the first robot; the others stand at the far end of the same
+    place (robots are obstacles to each other's sonars, so the one who maps the place
+    first should find the others out of its way)."""
+    from scipy import ndimage
+
+    first = world.default_start
+    res = world.resolution_m
+    clear = ndimage.distance_transform_edt(~world.occupied) * res
+    labels, _ = ndimage.label(clear >= 0.55)  # doorways (< 1.1 m) split places apart
+    r, c = world.cell_of(*first)
+    rows, cols = np.nonzero(labels == labels[r, c])
+    xs = world.origin[0] + (cols + 0.5) * res
+    ys = world.origin[1] + (rows + 0.5) * res
+    order = np.argsort(-np.hypot(xs - first[0], ys - first[1]))
+    starts = [first]
+    for k in order:
+        if len(starts) >= count:
+            break
+        x, y = float(xs[k]), float(ys[k])
+        if all(math.hypot(x - sx, y - sy) >= 0.7 for sx, sy in starts):
+            starts.append((round(x, 2), round(y, 2)))
     return starts
 
 

@@ -26,6 +26,7 @@ from pike_server.schemas import (
     AgentPublic,
     AgentRegistered,
     AgentStateIn,
+    BuildingMapPublic,
     CommandIn,
     CommandPublic,
     CommandsPublic,
@@ -186,6 +187,35 @@ def latest_png(place_id: PlaceId, pike: PikeDep, caller: ReaderDep) -> Response:
 def get_map(place_id: PlaceId, version: Version, pike: PikeDep, caller: ReaderDep) -> MapPublic:
     """One version, as posted."""
     return pike.get_map(place_id, version, caller.agent_id)[0]
+
+
+# --- the building map -----------------------------------------------------------------------------
+@router.get("/map", tags=["maps"])
+def building_map(pike: PikeDep, _caller: ReaderDep) -> BuildingMapPublic:
+    """The place maps merged into one building map (the root place's frame)."""
+    return pike.building_map()[0]
+
+
+@router.get("/map.png", tags=["maps"], response_class=Response,
+            responses={200: {"content": {"image/png": {}}}})
+def building_map_png(pike: PikeDep, _caller: ReaderDep) -> Response:
+    """The building map as a PNG."""
+    return Response(render.to_png(pike.building_map()[1]), media_type="image/png")
+
+
+@router.get("/map.pgm", tags=["maps"], response_class=Response,
+            responses={200: {"content": {"image/x-portable-graymap": {}}}})
+def building_map_pgm(pike: PikeDep, _caller: ReaderDep) -> Response:
+    """The building map as a ROS map_server PGM (trinary)."""
+    return Response(render.to_pgm(pike.building_map()[1]), media_type="image/x-portable-graymap")
+
+
+@router.get("/map.yaml", tags=["maps"], response_class=Response,
+            responses={200: {"content": {"application/yaml": {}}}})
+def building_map_yaml(pike: PikeDep, _caller: ReaderDep) -> Response:
+    """The map_server YAML for ``map.pgm``."""
+    return Response(render.to_yaml(pike.building_map()[1], "map.pgm"),
+                    media_type="application/yaml")
 
 
 # --- gateways -------------------------------------------------------------------------------------

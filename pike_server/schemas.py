@@ -173,6 +173,25 @@ class MapPublic(MapInfo):
     data: str
 
 
+class PlaceOffset(Out):
+    place_id: int
+    version: int
+    x: float
+    y: float
+
+
+class BuildingMapPublic(Out):
+    """The merged building map in the root place's frame, a nav_msgs-style grid."""
+
+    root_place: int
+    places: list[PlaceOffset]
+    resolution: float
+    origin: list[float]
+    width: int
+    height: int
+    data: str
+
+
 # --- gateways ---------------------------------------------------------------------------------
 class GatewayCreate(In):
     place_a: Id

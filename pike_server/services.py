@@ -42,6 +42,7 @@ from pike_server.schemas import (
     AgentPublic,
     AgentRegistered,
     AgentStateIn,
+    BuildingMapPublic,
     CommandPublic,
     CommandsPublic,
     GatewayCreate,
@@ -55,9 +56,11 @@ from pike_server.schemas import (
     MapInfo,
     MapPublic,
     PlaceCreate,
+    PlaceOffset,
     PlacePublic,
 )
 from pike_server.settings import Settings
+from shared import merge
 from shared.errors import (
     Conflict,
     Forbidden,
@@ -124,6 +127,7 @@ class Pike:
         self._operator_key = operator_key
         self._fleet_key = fleet_key
         self._sessions = session_factory(engine)
+        self._building_cache: tuple[Any, BuildingMapPublic, OccupancyGrid] | None = None
         #: token hash -> (agent id, name); agents are never deleted nor given new tokens, so
         #: this saves a database read per request and is safe across processes.
         self._tokens: dict[str, tuple[int, str]] = {}
@@ -634,6 +638,53 @@ class Pike:
         cells = np.frombuffer(raw, dtype=np.int8).reshape(m.height, m.width)
         grid = OccupancyGrid.from_int8(cells, m.resolution, (m.origin_x, m.origin_y), m.yaw)
         public = MapPublic(**self._map_info(m, author), data=base64.b64encode(raw).decode("ascii"))
+        return public, grid
+
+    def building_map(self) -> tuple[BuildingMapPublic, OccupancyGrid]:
+        """Every place's map merged into one (paper 2.4): laid out through linked gateways,
+        refined by grid matching; a place mapped by several agents is their maps fused
+        (each author's newest version). Recomputed only when a version or a link lands."""
+        with self._sessions() as s:
+            rows = s.execute(
+                select(MapVersion).order_by(MapVersion.place_id, MapVersion.version)
+            ).scalars().all()
+            gateways = [
+                {"place_a": g.place_a, "place_b": g.place_b, "x": g.x, "y": g.y,
+                 "x_b": g.x_b, "y_b": g.y_b}
+                for g in s.scalars(select(Gateway).order_by(Gateway.id))
+            ]
+        if not rows:
+            raise NotFound("no place has a map yet")
+        key = (tuple(m.id for m in rows), tuple(tuple(sorted(g.items())) for g in gateways))
+        cached = self._building_cache
+        if cached is not None and cached[0] == key:
+            return cached[1], cached[2]
+        newest: dict[tuple[int, int | None], MapVersion] = {}
+        for m in rows:
+            newest[(m.place_id, m.author_id)] = m  # ordered by version: the last one wins
+        per_place: dict[int, list[OccupancyGrid]] = {}
+        versions: dict[int, int] = {}
+        for (pid, _author), m in newest.items():
+            cells = np.frombuffer(zlib.decompress(m.cells), dtype=np.int8).reshape(
+                m.height, m.width)
+            per_place.setdefault(pid, []).append(
+                OccupancyGrid.from_int8(cells, m.resolution, (m.origin_x, m.origin_y)))
+            versions[pid] = max(versions.get(pid, 0), m.version)
+        maps = {pid: merge.fuse([(g, (0.0, 0.0)) for g in grids])
+                for pid, grids in per_place.items()}
+        root = min(maps)
+        grid, offsets = merge.building_map(maps, gateways, root, merge.refine_by_matching())
+        public = BuildingMapPublic(
+            root_place=root,
+            places=[PlaceOffset(place_id=pid, version=versions[pid], x=ox, y=oy)
+                    for pid, (ox, oy) in sorted(offsets.items())],
+            resolution=grid.resolution_m,
+            origin=[grid.origin[0], grid.origin[1], 0.0],
+            width=grid.cols,
+            height=grid.rows,
+            data=base64.b64encode(grid.to_int8().tobytes()).decode("ascii"),
+        )
+        self._building_cache = (key, public, grid)
         return public, grid
 
     def _watch(self, agent_id: int, place_id: int, version: int) -> None:

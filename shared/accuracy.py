@@ -106,6 +106,7 @@ class Scorer:
         shape: tuple[int, int],
         start_world: tuple[float, float],
         search: int = 2,
+        building: bool = False,
     ) -> None:
         self.resolution_m = resolution_m
         self.origin = origin
@@ -123,7 +124,11 @@ class Scorer:
         sc = int(np.floor((start_world[0] - world_origin[0]) / res))
         if not (0 <= sr < big[0] and 0 <= sc < big[1]):
             raise ValueError("the start lies outside the scoring lattice")
-        interior = place_mask(occ, (sr, sc), res)
+        if building:  # every free cell connected to the start: all places together
+            labels, _ = ndimage.label(~occ)
+            interior = labels == labels[sr, sc]
+        else:
+            interior = place_mask(occ, (sr, sc), res)
         ring = occ & ndimage.binary_dilation(interior, structure=EIGHT)
         base = interior | ring
         rr, cc = np.nonzero(base)
@@ -170,17 +175,22 @@ class Scorer:
 
 
 def accuracy(
-    grid: OccupancyGrid, world: World, start_world: tuple[float, float], search: int = 2
+    grid: OccupancyGrid,
+    world: World,
+    start_world: tuple[float, float],
+    search: int = 2,
+    building: bool = False,
 ) -> tuple[float, float]:
     """(accuracy, coverage) of ``grid`` (robot frame, origin at the start) against ``world``,
-    at the best translation within ``search`` cells."""
+    at the best translation within ``search`` cells; ``building`` scores against every place
+    connected to the start (a merged building map) instead of the start's place."""
     margin = int(np.ceil(max(world.width_m, world.height_m) / grid.resolution_m))
     origin = (
         grid.origin[0] - margin * grid.resolution_m,
         grid.origin[1] - margin * grid.resolution_m,
     )
     shape = (grid.rows + 2 * margin, grid.cols + 2 * margin)
-    scorer = Scorer(world, grid.resolution_m, origin, shape, start_world, search)
+    scorer = Scorer(world, grid.resolution_m, origin, shape, start_world, search, building)
     data = np.full(shape, 0.5, dtype=np.float32)
     data[margin : margin + grid.rows, margin : margin + grid.cols] = grid.data
     return scorer.score(data, scorer.best_shift(data))

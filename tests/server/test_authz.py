@@ -72,6 +72,10 @@ def _rows(client: TestClient, pid: int, gid: int, a_id: int) -> list[Row]:
          {"op": 403, "other": 204, "self": 204}),
         ("DELETE", f"{place}/lease", None, {"op": 403, "other": 204, "self": 204}),
         ("GET", "/api/v1/leases", None, read),
+        ("GET", "/api/v1/map", None, read),
+        ("GET", "/api/v1/map.png", None, read),
+        ("GET", "/api/v1/map.pgm", None, read),
+        ("GET", "/api/v1/map.yaml", None, read),
         ("GET", "/healthz", None, dict.fromkeys(WHO, 200)),
         ("GET", "/metrics", None, dict.fromkeys(WHO, 200)),
     ]
