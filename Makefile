@@ -2,7 +2,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean
+.PHONY: demo explore-demo test lint bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -11,6 +11,9 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
+	$(VENV)/bin/pike demo
+
+explore-demo: $(STAMP)
 	$(VENV)/bin/aike explore --world complex --out demo-out
 	@echo "Pictures: demo-out/map.png and demo-out/acquisition.png; map: demo-out/map.yaml"
 

@@ -282,3 +282,44 @@ def test_a_robot_fault_ends_the_mode_and_is_reported_to_pike(server: ServerThrea
     finally:
         _close(agent)
         op.close()
+
+
+def test_aike_run_registers_keeps_its_token_and_explores(server: ServerThread, tmp_path: Path
+                                                         ) -> None:
+    """``aike run`` as a user runs it: the first start registers with the fleet key and keeps
+    the token (mode 0600); the next start needs no key; the mode runs to its end."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    state = tmp_path / "state"
+    base = [sys.executable, "-m", "aike_agent.cli", "run", "--server", server.url,
+            "--name", "runner", "--robot", "sim:gateway", "--mode", "explore",
+            "--state-dir", str(state)]
+    env = {k: v for k, v in os.environ.items() if k != "PIKE_FLEET_KEY"}
+    first = subprocess.run([*base, "--fleet-key", FLEET_KEY], capture_output=True, text=True,
+                           timeout=240, env=env)
+    assert first.returncode == 0, first.stderr
+    cred = state / "runner.json"
+    assert cred.stat().st_mode & 0o777 == 0o600
+    saved = json.loads(cred.read_text())
+    assert saved["name"] == "runner" and saved["token"]
+    op = PikeClient(server.url, OP_KEY)
+    try:
+        places = op.places()
+        assert places[0]["name"] == "start"  # and the space beyond its doorway, once crossed
+        assert all(op.maps(p["id"]) for p in places)
+        again = subprocess.run([*base[:-6], "--robot", "sim:gateway", "--mode", "refine",
+                                "--goal", "start", "--state-dir", str(state)],
+                               capture_output=True, text=True, timeout=240, env=env)
+        assert again.returncode == 0, again.stderr
+        assert len(op.maps(op.places()[0]["id"])) == 2
+        assert len(op.agents()) == 1  # the same agent, not a second registration
+    finally:
+        op.close()
+    no_key = subprocess.run([*base[:6], "--name", "stranger", "--robot", "sim:gateway",
+                             "--mode", "explore", "--state-dir", str(state)],
+                            capture_output=True, text=True, timeout=60, env=env)
+    assert no_key.returncode == 2
+    assert "fleet-key" in no_key.stderr and "Traceback" not in no_key.stderr
