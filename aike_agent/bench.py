@@ -9,8 +9,6 @@ from different starts. Writes ``RESULTS.md`` and pictures into the output folder
 from __future__ import annotations
 
 import datetime as dt
-import os
-import platform
 import statistics
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +19,7 @@ from scipy import ndimage
 from aike_agent.mapping.cleanup import recentre
 from aike_agent.trial import Trial, run_trial
 from shared.grid import UNKNOWN, OccupancyGrid
+from shared.machine import describe as machine
 from shared.render import render_acquisition_png, render_map_png
 from shared.rosmap import load_world
 from shared.world import World
@@ -107,19 +106,6 @@ def _agreement(a: OccupancyGrid, b: OccupancyGrid, search: int = 2) -> float:
             if known.any():
                 best = max(best, float(((pa == sb) & known).sum() / known.sum()))
     return best
-
-
-def machine() -> str:
-    """One line describing this machine."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, {platform.system()}"
 
 
 def bench_paper(out: Path, seeds: int = 3, quick: bool = False, n_starts: int = 3) -> list[Run]:

@@ -20,7 +20,6 @@ import argparse
 import asyncio
 import json
 import os
-import platform
 import secrets
 import socket
 import subprocess
@@ -37,6 +36,8 @@ import httpx
 import websockets
 from sqlalchemy import create_engine, text
 from sqlalchemy.engine import make_url
+
+from shared.machine import describe
 
 RATE_HZ = 10.0
 OPERATOR_KEY = "bench-operator-key-0123456789"
@@ -223,25 +224,12 @@ def bench_backend(backend: str, database_url: str, seconds: float,
     return out
 
 
-def _machine() -> str:
-    model = "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return (f"{os.cpu_count()} cores ({model}), Python {platform.python_version()}, "
-            f"{platform.system()} {platform.release()}")
-
-
 def write_report(results: list[Result], path: Path, seconds: float) -> None:
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     lines = [
         "# PIKE server benchmark",
         "",
-        f"Measured {datetime.now(UTC):%Y-%m-%d %H:%M} UTC on {_machine()} (load average at the "
+        f"Measured {datetime.now(UTC):%Y-%m-%d %H:%M} UTC on {describe()} (load average at the "
         f"end: {load}; other work shared the machine, so rows vary by tens of percent from run "
         "to run); "
         "the load generator (one asyncio process, httpx / websockets) and the server "
