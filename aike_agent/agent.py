@@ -648,22 +648,24 @@ class FleetAgent:
                 self._drive_place(px + (wx - px) * f, py + (wy - py) * f)
                 self.relocalise(grid)
             self._drive_place(wx, wy)
-        self._drive_place(ax, ay)
-        # dead reckoning drifts while a place is explored: look around and correct the pose
-        # against the place's map before threading the doorway
-        self.relocalise(grid)
-        # then feel the way through: a bump on a jamb (a stall) backs off and tries a little
-        # to the side, as a careful driver does
         ux, uy = (bx - ax), (by - ay)
         norm = math.hypot(ux, uy)
         ux, uy = ux / norm, uy / norm
-        for lateral in CROSSING_OFFSETS_M:
-            lx, ly = -uy * lateral, ux * lateral
-            if not self._drive_place(ax + lx, ay + ly, give_up_on_stall=True):
-                continue
-            if self._drive_place(bx + lx, by + ly, give_up_on_stall=True):
-                return
-            self._drive_place(ax + lx, ay + ly, give_up_on_stall=True)  # back out, retry
+        for window in (RELOCALISE_WINDOW_M, 2 * RELOCALISE_WINDOW_M):
+            self._drive_place(ax, ay, give_up_on_stall=True)
+            # dead reckoning drifts while a place is explored: look around and correct the
+            # pose against the place's map before threading the doorway (wider, if the
+            # first try failed)
+            self.relocalise(grid, window)
+            # then feel the way through: a bump on a jamb (a stall) backs off and tries a
+            # little to the side, as a careful driver does
+            for lateral in CROSSING_OFFSETS_M:
+                lx, ly = -uy * lateral, ux * lateral
+                if not self._drive_place(ax + lx, ay + ly, give_up_on_stall=True):
+                    continue
+                if self._drive_place(bx + lx, by + ly, give_up_on_stall=True):
+                    return
+                self._drive_place(ax + lx, ay + ly, give_up_on_stall=True)  # back out
         raise ValueError(f"gateway {gid}: blocked at every offset")
 
     def relocalise(self, grid: OccupancyGrid, window_m: float = RELOCALISE_WINDOW_M) -> float:
