@@ -51,6 +51,9 @@ RELOCALISE_MIN_SCORE = 0.5
 RELOCALISE_HEADINGS_RAD = tuple(math.radians(d) for d in (-4, -3, -2, -1, 0, 1, 2, 3, 4))
 HEADING_PRIOR_PER_RAD = 1.0
 RELOCALISE_MIN_GAIN = 0.08
+#: A place whose map fits what the robot sees at least this well is the place it believes.
+PLACE_CHECK_SCORE = 0.55
+NAVIGATION_ATTEMPTS = 3
 #: Before a leg longer than this the pose is corrected first.
 RELOCALISE_EVERY_M = 1.5
 #: Sideways offsets tried, in turn, when a doorway's jamb is in the way.
@@ -462,12 +465,27 @@ class FleetAgent:
         goal_ids = [pid for pid, p in places.items() if p["name"] == goal or str(pid) == goal]
         if not goal_ids:
             raise ValueError(f"no place named {goal!r}")
-        self.here = self.here or self.localise(places)
         gateways = self.client.gateways()
-        route = plan_route(self.here.place_id, goal_ids[0], gateways)
-        if route is None:
-            raise ValueError(f"no known route to {goal!r}")
-        self.traverse(route, places)
+        for _attempt in range(NAVIGATION_ATTEMPTS):
+            self.here = self.here or self.localise(places)
+            if self.here.place_id == goal_ids[0] and self._place_checks():
+                return
+            route = plan_route(self.here.place_id, goal_ids[0], gateways)
+            if route is None:
+                raise ValueError(f"no known route to {goal!r}")
+            self.traverse(route, places)
+            if self._place_checks():
+                return
+            # the place beyond the last gateway is not the one the map says: lost; look again
+            log.info("%s: lost after the route; localising again", self.name)
+            self.here = None
+        raise ValueError(f"could not make sure of reaching {goal!r}")
+
+    def _place_checks(self) -> bool:
+        """Whether what the robot sees here fits the map of the place it believes it is in."""
+        assert self.here is not None
+        stored = self.client.map(self.here.place_id)
+        return self.relocalise(stored.grid) >= PLACE_CHECK_SCORE
 
     def traverse(
         self,
@@ -511,7 +529,9 @@ class FleetAgent:
     def localise(self, places: dict[int, dict[str, Any]]) -> Here:
         """Map part of the place around and match it against every place in the library."""
         probe = Here(-1, self._odom_xy())
-        partial = self._map_place(probe, max_steps=6).raw_place_frame
+        # the whole place: a corner of a room, or a stretch of a corridor, is too alike to
+        # others to tell where one is
+        partial = self._map_place(probe).raw_place_frame
         best: tuple[float, int, float, float] | None = None
         for pid in places:
             try:
