@@ -158,7 +158,9 @@ def cmd_explore(args: argparse.Namespace) -> int:
         "wall_time_s": round(trial.wall_time_s, 3),
         "accuracy": None if trial.accuracy is None else round(trial.accuracy, 4),
         "coverage": None if trial.coverage is None else round(trial.coverage, 4),
-        "gateways": [{"x": g.x, "y": g.y, "width": g.width} for g in (gw for gw in gws_plain(res))],
+        "gateways": [
+            {k: v for k, v in g.as_dict().items() if k in ("x", "y", "width")} for g in res.gateways
+        ],
         "stop_reason": res.stop_reason,
         "out": str(out),
     }
@@ -179,11 +181,6 @@ def cmd_explore(args: argparse.Namespace) -> int:
             "(map.yaml, map.pgm, map.png, acquisition.png, trace.json)"
         )
     return 0
-
-
-def gws_plain(res: Any) -> list[Any]:
-    """The gateways rounded for JSON."""
-    return [type("G", (), g.as_dict()) for g in res.gateways]
 
 
 class _Progress:
