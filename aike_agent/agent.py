@@ -694,41 +694,10 @@ class FleetAgent:
         and heading). Returns the match score."""
         assert self.here is not None
         rays = scan_full_turn(self.robot)
-        o = self.robot.odometry()
-        res = grid.resolution_m
-        n = int(round(LOCAL_SIZE_M / res)) + 4
-        cx, cy = round(o.x / res) * res, round(o.y / res) * res
-        hx, hy = self.here.home_odom
-        best: tuple[float, float, float, float] | None = None
-        here_score = -math.inf
-        for dth in RELOCALISE_HEADINGS_RAD:
-            c, s = math.cos(dth), math.sin(dth)
-            turned = [
-                ScanRay(
-                    o.x + c * (r.x - o.x) - s * (r.y - o.y),
-                    o.y + s * (r.x - o.x) + c * (r.y - o.y),
-                    normalize_angle(r.bearing + dth),
-                    r.range_m,
-                )
-                for r in rays
-            ]
-            local = OccupancyGrid.unknown(n, n, res, (cx - n * res / 2, cy - n * res / 2))
-            apply_scan(local, o.x, o.y, turned)
-            partial = OccupancyGrid(local.data, res, (local.origin[0] - hx, local.origin[1] - hy))
-            m = match(partial, grid, rotations=False, near=(0.0, 0.0), window_m=window_m)
-            score = m.score - HEADING_PRIOR_PER_RAD * abs(dth)
-            if best is None or score > best[0]:
-                best = (score, m.dx, m.dy, dth)
-            if dth == 0.0:
-                stay = match(partial, grid, rotations=False, near=(0.0, 0.0), window_m=res / 2)
-                here_score = stay.score
-        assert best is not None
-        score, dx, dy, dth = best
-        # move the belief only for a clearly better fit: in a corridor, or near a doorway
-        # that shows the next place, a shifted fit can look as good as the true one
-        if score >= RELOCALISE_MIN_SCORE and score - here_score >= RELOCALISE_MIN_GAIN:
-            self.robot.correct(dx, dy, dth)
-        return score
+        fix = scan_correction(self.robot, rays, grid, self.here.home_odom, window_m)
+        if fix.accepted:
+            self.robot.correct(fix.dx, fix.dy, fix.dtheta)
+        return fix.score
 
     def _drive_place(self, tx: float, ty: float, give_up_on_stall: bool = False) -> bool:
         """Drive to (tx, ty) in the current place's frame, holding on pause. A stall (a wall,
@@ -754,6 +723,77 @@ class FleetAgent:
         if give_up_on_stall:
             return False
         raise ValueError(f"could not reach ({tx:.2f}, {ty:.2f})")
+
+
+@dataclass(frozen=True)
+class Correction:
+    """How far a scan says the belief is off, and whether that is worth acting on."""
+
+    score: float
+    dx: float
+    dy: float
+    dtheta: float
+    accepted: bool
+
+
+def turn_rays(
+    rays: list[ScanRay], ox: float, oy: float, dtheta: float, dx: float = 0.0, dy: float = 0.0
+) -> list[ScanRay]:
+    """The rays turned by ``dtheta`` about (ox, oy), then shifted by (dx, dy)."""
+    c, s = math.cos(dtheta), math.sin(dtheta)
+    return [
+        ScanRay(
+            ox + c * (r.x - ox) - s * (r.y - oy) + dx,
+            oy + s * (r.x - ox) + c * (r.y - oy) + dy,
+            normalize_angle(r.bearing + dtheta),
+            r.range_m,
+        )
+        for r in rays
+    ]
+
+
+def scan_correction(
+    robot: Robot,
+    rays: list[ScanRay],
+    grid: OccupancyGrid,
+    frame_origin: tuple[float, float],
+    window_m: float,
+) -> Correction:
+    """Match one full-turn scan (odometry frame) against ``grid`` (whose frame lies at
+    ``frame_origin`` in odometry) over small heading errors and translations within
+    ``window_m``. Accepted only for a clearly better fit than staying put: in a corridor or
+    near a doorway that shows the next place, a shifted fit can look as good as the true one."""
+    o = robot.odometry()
+    res = grid.resolution_m
+    n = int(round(LOCAL_SIZE_M / res)) + 4
+    cx, cy = round(o.x / res) * res, round(o.y / res) * res
+    hx, hy = frame_origin
+    # the part of the map that can overlap: keeps each correlation small
+    reach = LOCAL_SIZE_M / 2 + window_m + 0.5
+    r0, c0 = grid.world_to_cell(o.x - hx - reach, o.y - hy - reach)
+    r1, c1 = grid.world_to_cell(o.x - hx + reach, o.y - hy + reach)
+    r0, c0 = max(r0, 0), max(c0, 0)
+    r1, c1 = min(r1 + 1, grid.rows), min(c1 + 1, grid.cols)
+    if r1 <= r0 or c1 <= c0:
+        return Correction(-math.inf, 0.0, 0.0, 0.0, False)
+    area = OccupancyGrid(
+        grid.data[r0:r1, c0:c1], res, (grid.origin[0] + c0 * res, grid.origin[1] + r0 * res)
+    )
+    best = Correction(-math.inf, 0.0, 0.0, 0.0, False)
+    stay_score = -math.inf
+    for dth in RELOCALISE_HEADINGS_RAD:
+        local = OccupancyGrid.unknown(n, n, res, (cx - n * res / 2, cy - n * res / 2))
+        apply_scan(local, o.x, o.y, turn_rays(rays, o.x, o.y, dth))
+        partial = OccupancyGrid(local.data, res, (local.origin[0] - hx, local.origin[1] - hy))
+        m = match(partial, area, rotations=False, near=(0.0, 0.0), window_m=window_m)
+        score = m.score - HEADING_PRIOR_PER_RAD * abs(dth)
+        if score > best.score:
+            best = Correction(score, m.dx, m.dy, dth, False)
+        if dth == 0.0:
+            stay = match(partial, area, rotations=False, near=(0.0, 0.0), window_m=res / 2)
+            stay_score = stay.score
+    accepted = best.score >= RELOCALISE_MIN_SCORE and best.score - stay_score >= RELOCALISE_MIN_GAIN
+    return Correction(best.score, best.dx, best.dy, best.dtheta, accepted)
 
 
 @dataclass
