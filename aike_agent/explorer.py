@@ -135,7 +135,15 @@ class Explorer:
             # then grows with the place, not with the map's allocation
             view = crop_known(self.grid, margin=VIEW_MARGIN_CELLS)
             ctx = Context(
-                view, pose.x, pose.y, previous, self._blocked(view), visited, home, self.rng
+                view,
+                pose.x,
+                pose.y,
+                previous,
+                self._blocked(view),
+                visited=visited,
+                home=home,
+                trail=path,
+                rng=self.rng,
             )
             action = self.strategy.next_action(ctx)
             if action is None:

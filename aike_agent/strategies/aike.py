@@ -14,6 +14,7 @@ from aike_agent.strategies.base import (
     Strategy,
     frontier_path,
     in_place,
+    leave_or_return,
 )
 
 #: A move to a location scanned this many times already counts as no move.
@@ -34,7 +35,7 @@ class AikeStrategy(Strategy):
 
     def next_action(self, ctx: Context) -> Action:
         if not in_place(ctx):
-            return frontier_path(ctx)  # strayed through a doorway: back into the place
+            return leave_or_return(ctx)  # strayed through a doorway: back into the place
         move = determine_move_direction(ctx.grid, ctx.x, ctx.y, ctx.previous, ctx.blocked)
         if move is not None and self._revisits(ctx, move) >= MAX_REVISITS:
             # Figure 7 only forbids going straight back; a loop of moves over mapped cells

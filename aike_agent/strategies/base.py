@@ -36,6 +36,7 @@ class Context:
     blocked: np.ndarray  # cells the robot must not enter (gateways of the place)
     visited: list[tuple[float, float]] = field(default_factory=list)
     home: tuple[float, float] = (0.0, 0.0)  # where the mapping of this place began
+    trail: list[tuple[float, float]] = field(default_factory=list)  # scan poses, in order
     rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
 
 
@@ -108,6 +109,24 @@ def in_place(ctx: Context, region: np.ndarray | None = None) -> bool:
         return False
     near = region[max(r - 2, 0) : r + 3, max(c - 2, 0) : c + 3]
     return bool(near.any())
+
+
+def back_into_place(ctx: Context) -> Path | None:
+    """The way the robot came, retraced to the last scan pose inside its place: for a robot
+    that strayed through a doorway the map shows too narrow to plan through again."""
+    region = place_region(ctx)
+    back: list[tuple[float, float]] = []
+    for x, y in reversed(ctx.trail):
+        back.append((x, y))
+        r, c = ctx.grid.world_to_cell(x, y)
+        if ctx.grid.in_bounds(r, c) and region[max(r - 2, 0) : r + 3, max(c - 2, 0) : c + 3].any():
+            return Path(tuple(back))
+    return None
+
+
+def leave_or_return(ctx: Context) -> Path | None:
+    """Outside its place: plan back to a frontier of the place, or retrace the way in."""
+    return frontier_path(ctx) or back_into_place(ctx)
 
 
 def frontier_path(ctx: Context, nearest_by_path: bool = False) -> Path | None:

@@ -4,7 +4,15 @@ the directions the robot can drive; it stops when no reachable frontier is left.
 from __future__ import annotations
 
 from aike_agent.mapping.direction import ORDER, direction_info
-from aike_agent.strategies.base import Action, Context, Move, Strategy, frontier_path, in_place
+from aike_agent.strategies.base import (
+    Action,
+    Context,
+    Move,
+    Strategy,
+    frontier_path,
+    in_place,
+    leave_or_return,
+)
 
 
 class RandomStrategy(Strategy):
@@ -14,7 +22,7 @@ class RandomStrategy(Strategy):
 
     def next_action(self, ctx: Context) -> Action:
         if not in_place(ctx):
-            return frontier_path(ctx)
+            return leave_or_return(ctx)
         options = [
             d for d in ORDER if direction_info(ctx.grid, ctx.x, ctx.y, d, ctx.blocked).in_range
         ]
