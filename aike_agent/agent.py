@@ -34,7 +34,7 @@ from aike_agent.robot.base import Robot, RobotError, ScanRay, normalize_angle, s
 from aike_agent.robot.corrected import CorrectedRobot
 from aike_agent.strategies import make_strategy
 from aike_agent.strategies.base import anchor_cell
-from shared.errors import GatewayBusy, PikeError, PlaceLeased, ServerUnavailable
+from shared.errors import GatewayBusy, PikeError, PlaceLeased
 from shared.grid import OCCUPIED, OccupancyGrid
 from shared.matching import Match, match
 
@@ -339,11 +339,11 @@ class FleetAgent:
         return None if best is None else (best[2], best[3])
 
     def _others_still_mapping(self) -> bool:
-        """Whether another agent holds a place's token or an unexplored doorway now."""
-        for lease in self.client.leases():
-            if lease.get("holder") not in (None, self.agent_id):
-                return True
-        return False
+        """Whether another agent holds a place's token or a doorway now (what it maps may
+        leave work for us). Places and gateways show their holders to every agent."""
+        held = [p.get("lease") for p in self.client.places()]
+        held += [g.get("reservation") for g in self.client.gateways()]
+        return any(h and h.get("holder") not in (None, self.agent_id) for h in held)
 
     def claim(self, g: dict[str, Any]) -> dict[str, Any] | None:
         """Reserve an unexplored gateway: PIKE's reservation is the claim, whoever holds it
@@ -874,4 +874,4 @@ def plan_route(
     return None
 
 
-__all__ = ["Control", "FleetAgent", "HaltedError", "ServerUnavailable", "plan_route"]
+__all__ = ["Control", "FleetAgent", "HaltedError", "plan_route"]

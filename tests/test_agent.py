@@ -284,8 +284,9 @@ def test_a_robot_fault_ends_the_mode_and_is_reported_to_pike(server: ServerThrea
         op.close()
 
 
-def test_aike_run_registers_keeps_its_token_and_explores(server: ServerThread, tmp_path: Path
-                                                         ) -> None:
+def test_aike_run_registers_keeps_its_token_and_explores(
+    server: ServerThread, tmp_path: Path
+) -> None:
     """``aike run`` as a user runs it: the first start registers with the fleet key and keeps
     the token (mode 0600); the next start needs no key; the mode runs to its end."""
     import json
@@ -294,12 +295,26 @@ def test_aike_run_registers_keeps_its_token_and_explores(server: ServerThread, t
     import sys
 
     state = tmp_path / "state"
-    base = [sys.executable, "-m", "aike_agent.cli", "run", "--server", server.url,
-            "--name", "runner", "--robot", "sim:gateway", "--mode", "explore",
-            "--state-dir", str(state)]
+    base = [
+        sys.executable,
+        "-m",
+        "aike_agent.cli",
+        "run",
+        "--server",
+        server.url,
+        "--name",
+        "runner",
+        "--robot",
+        "sim:gateway",
+        "--mode",
+        "explore",
+        "--state-dir",
+        str(state),
+    ]
     env = {k: v for k, v in os.environ.items() if k != "PIKE_FLEET_KEY"}
-    first = subprocess.run([*base, "--fleet-key", FLEET_KEY], capture_output=True, text=True,
-                           timeout=240, env=env)
+    first = subprocess.run(
+        [*base, "--fleet-key", FLEET_KEY], capture_output=True, text=True, timeout=240, env=env
+    )
     assert first.returncode == 0, first.stderr
     cred = state / "runner.json"
     assert cred.stat().st_mode & 0o777 == 0o600
@@ -310,16 +325,65 @@ def test_aike_run_registers_keeps_its_token_and_explores(server: ServerThread, t
         places = op.places()
         assert places[0]["name"] == "start"  # and the space beyond its doorway, once crossed
         assert all(op.maps(p["id"]) for p in places)
-        again = subprocess.run([*base[:-6], "--robot", "sim:gateway", "--mode", "refine",
-                                "--goal", "start", "--state-dir", str(state)],
-                               capture_output=True, text=True, timeout=240, env=env)
+        again = subprocess.run(
+            [
+                *base[:-6],
+                "--robot",
+                "sim:gateway",
+                "--mode",
+                "refine",
+                "--goal",
+                "start",
+                "--state-dir",
+                str(state),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=240,
+            env=env,
+        )
         assert again.returncode == 0, again.stderr
         assert len(op.maps(op.places()[0]["id"])) == 2
         assert len(op.agents()) == 1  # the same agent, not a second registration
     finally:
         op.close()
-    no_key = subprocess.run([*base[:6], "--name", "stranger", "--robot", "sim:gateway",
-                             "--mode", "explore", "--state-dir", str(state)],
-                            capture_output=True, text=True, timeout=60, env=env)
+    no_key = subprocess.run(
+        [
+            *base[:6],
+            "--name",
+            "stranger",
+            "--robot",
+            "sim:gateway",
+            "--mode",
+            "explore",
+            "--state-dir",
+            str(state),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=env,
+    )
     assert no_key.returncode == 2
     assert "fleet-key" in no_key.stderr and "Traceback" not in no_key.stderr
+
+
+def test_an_agent_without_work_sees_others_still_mapping(server: ServerThread) -> None:
+    """Agents see only their own leases in /leases, yet must know that another agent is still
+    mapping (and may find more doorways): places and gateways show their holders."""
+    shared = SharedWorld(load_world("gateway"))
+    idle = _agent(server, "idle", shared.add("i", (1.0, 1.0), seed=6), session=False)
+    busy = _agent(server, "busy", shared.add("b", (2.5, 1.0), seed=7), session=False)
+    try:
+        assert not idle._others_still_mapping()  # noqa: SLF001
+        place = busy.client.create_place("hall")["id"]
+        busy.client.acquire_lease(place)
+        assert idle._others_still_mapping()  # noqa: SLF001
+        busy.client.release_lease(place)
+        gid = busy.client.create_gateway(place, 1.0, 1.0, 0.9)["id"]
+        busy.client.reserve_gateway(gid)
+        assert idle._others_still_mapping()  # noqa: SLF001
+        assert not busy._others_still_mapping()  # noqa: SLF001 - its own holds do not count
+    finally:
+        _close(idle)
+        _close(busy)
