@@ -10,8 +10,10 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import signal
 import socket
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -207,6 +209,9 @@ def _demo(args: argparse.Namespace) -> int:
         overrides["database_url"] = args.database_url
     if args.data_dir:
         overrides["data_dir"] = Path(args.data_dir)
+    elif not os.environ.get("PIKE_DATA_DIR") and not os.environ.get("PIKE_DATABASE_URL"):
+        # a demo starts from an empty library unless told where to keep one
+        overrides["data_dir"] = Path(tempfile.mkdtemp(prefix="pike-demo-"))
     settings = Settings(**overrides)
     operator_key, fleet_key = keys_of(settings)
     app = create_app(settings)

@@ -122,3 +122,71 @@ def test_three_agents_explore_office_into_places_joined_at_its_doors(server: Ser
         watch.stop()
         fleet.stop()
         op.close()
+
+
+def test_pike_demo_prints_where_to_look_and_stops_cleanly_on_ctrl_c(tmp_path: Path) -> None:
+    """``pike demo`` (what ``make demo`` runs): server and agents start, the URLs are printed,
+    the API answers, and Ctrl-C (SIGINT) stops everything with exit status 0."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from pike_server.demo import free_port
+
+    port = free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PIKE_")}
+    env["PIKE_DATA_DIR"] = str(tmp_path)
+    env["PYTHONUNBUFFERED"] = "1"
+    proc = subprocess.Popen(
+        [
+            str(Path(sys.executable).parent / "pike"),
+            "demo",
+            "--port",
+            str(port),
+            "--speed",
+            "max",
+            "--agents",
+            "2",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+    )
+    lines: list[str] = []
+
+    def read() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            lines.append(line)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and "Ctrl-C" not in "".join(lines):
+            assert proc.poll() is None, "".join(lines)
+            time.sleep(0.1)
+        text = "".join(lines)
+        assert f"http://127.0.0.1:{port}/api/v1" in text and "/docs" in text, text
+        op = PikeClient(
+            f"http://127.0.0.1:{port}",
+            __import__("json").loads((tmp_path / "keys.json").read_text())["operator_key"],
+        )
+        try:
+            assert len(op.agents()) == 2
+        finally:
+            op.close()
+        proc.send_signal(signal.SIGINT)
+        proc.wait(60.0)
+        reader.join(10.0)
+        rest = "".join(lines)
+        assert proc.returncode == 0, rest
+        assert "Traceback" not in rest
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10.0)
+        if proc.stdout is not None:
+            proc.stdout.close()
