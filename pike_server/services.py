@@ -634,9 +634,7 @@ class Pike:
         m, author = row
         if watcher is not None:
             self._watch(watcher, place_id, m.version)
-        raw = zlib.decompress(m.cells)
-        cells = np.frombuffer(raw, dtype=np.int8).reshape(m.height, m.width)
-        grid = OccupancyGrid.from_int8(cells, m.resolution, (m.origin_x, m.origin_y), m.yaw)
+        raw, grid = _decode(m)
         public = MapPublic(**self._map_info(m, author), data=base64.b64encode(raw).decode("ascii"))
         return public, grid
 
@@ -665,10 +663,7 @@ class Pike:
         per_place: dict[int, list[OccupancyGrid]] = {}
         versions: dict[int, int] = {}
         for (pid, _author), m in newest.items():
-            cells = np.frombuffer(zlib.decompress(m.cells), dtype=np.int8).reshape(
-                m.height, m.width)
-            per_place.setdefault(pid, []).append(
-                OccupancyGrid.from_int8(cells, m.resolution, (m.origin_x, m.origin_y)))
+            per_place.setdefault(pid, []).append(_decode(m)[1])
             versions[pid] = max(versions.get(pid, 0), m.version)
         maps = {pid: merge.fuse([(g, (0.0, 0.0)) for g in grids])
                 for pid, grids in per_place.items()}
@@ -937,3 +932,9 @@ class Pike:
         with self.engine.connect() as conn:
             conn.execute(text("SELECT 1"))
 
+
+def _decode(m: MapVersion) -> tuple[bytes, OccupancyGrid]:
+    """A stored version's raw int8 cells and its grid."""
+    raw = zlib.decompress(m.cells)
+    cells = np.frombuffer(raw, dtype=np.int8).reshape(m.height, m.width)
+    return raw, OccupancyGrid.from_int8(cells, m.resolution, (m.origin_x, m.origin_y), m.yaw)
