@@ -123,7 +123,6 @@ class Here:
 
     place_id: int
     home_odom: tuple[float, float]
-    entry_gateway: int | None = None
 
 
 class FleetAgent:
@@ -402,7 +401,7 @@ class FleetAgent:
         # relative to the robot in the old frame (the frames share their axes)
         x_old, y_old, _ = self.pose_in_place()
         new_id = self._create_place(f"{self.name}-{gid}")
-        here = Here(new_id, self._odom_xy(), entry_gateway=gid)
+        here = Here(new_id, self._odom_xy())
         gx, gy = door[0] - x_old, door[1] - y_old
         self.client.link_gateway(gid, new_id, gx, gy)
         self._release_gateway(gid)
@@ -522,7 +521,7 @@ class FleetAgent:
                 x_old, y_old, _ = self.pose_in_place()
                 px, py = ex + (x_old - gx), ey + (y_old - gy)
                 o = self.robot.odometry()
-                self.here = Here(into, (o.x - px, o.y - py), entry_gateway=gid)
+                self.here = Here(into, (o.x - px, o.y - py))
             finally:
                 self._release_gateway(gid)
 

@@ -457,8 +457,7 @@ class Pike:
                 )
                 s.add(p)
                 s.flush()
-                s.add(Lease(kind="place", resource_id=p.id, holder_id=None, fencing=0,
-                            expires_at=0.0, granted_at=0.0))
+                s.add(_unheld("place", p.id))
                 s.flush()
                 public = self._place_public(s, p, now)
         except IntegrityError:
@@ -722,8 +721,7 @@ class Pike:
             )
             s.add(g)
             s.flush()
-            s.add(Lease(kind="gateway", resource_id=g.id, holder_id=None, fencing=0,
-                        expires_at=0.0, granted_at=0.0))
+            s.add(_unheld("gateway", g.id))
             public = self._gateway_public(g, None)
         self.hub.event({"type": "gateway", "gateway": public.model_dump(mode="json")})
         return public
@@ -938,3 +936,9 @@ def _decode(m: MapVersion) -> tuple[bytes, OccupancyGrid]:
     raw = zlib.decompress(m.cells)
     cells = np.frombuffer(raw, dtype=np.int8).reshape(m.height, m.width)
     return raw, OccupancyGrid.from_int8(cells, m.resolution, (m.origin_x, m.origin_y), m.yaw)
+
+
+def _unheld(kind: LeaseKind, resource_id: int) -> Lease:
+    """The lease row a new place or gateway starts with: nobody holds it, fencing 0."""
+    return Lease(kind=kind, resource_id=resource_id, holder_id=None, fencing=0,
+                 expires_at=0.0, granted_at=0.0)

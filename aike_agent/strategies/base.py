@@ -7,7 +7,6 @@ one module with a ``Strategy`` subclass registered in ``aike_agent.strategies``.
 
 from __future__ import annotations
 
-import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
@@ -203,7 +202,3 @@ def _nearest_by_path(
                     q.append((nr, nc))
     return None
 
-
-def heading_to(x: float, y: float, tx: float, ty: float) -> float:
-    """Bearing from (x, y) to (tx, ty), radians CCW from east."""
-    return math.atan2(ty - y, tx - x)
