@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from aike_agent.client import AgentSession, Lease, PikeClient
+from aike_agent.doorway import feel_along_wall
 from aike_agent.explorer import ExplorationResult, Explorer
 from aike_agent.mapping.gateways import Gateway
 from aike_agent.mapping.local_grid import LOCAL_SIZE_M, apply_scan
@@ -56,6 +57,10 @@ PLACE_CHECK_SCORE = 0.55
 NAVIGATION_ATTEMPTS = 3
 #: Before a leg longer than this the pose is corrected first.
 RELOCALISE_EVERY_M = 1.5
+#: The run along a doorway's wall starts this far before the doorway, and ends as far beyond.
+FEEL_BEFORE_M = 1.0
+#: An opening felt farther than this from where the map has the doorway is another one.
+FEEL_MAX_SLIP_M = 0.6
 #: Sideways offsets tried, in turn, when a doorway's jamb is in the way.
 CROSSING_OFFSETS_M = (0.0, 0.12, -0.12, 0.24, -0.24, 0.36, -0.36)
 DRIVE_ATTEMPTS = 20
@@ -654,10 +659,43 @@ class FleetAgent:
         if best is None:
             raise ValueError(f"cannot reach gateway {gid}")
         _, (ax, ay), (bx, by) = best
-        cells = astar(reach, start, grid.world_to_cell(ax, ay)) or []
+        ux, uy = (bx - ax), (by - ay)
+        norm = math.hypot(ux, uy)
+        ux, uy = ux / norm, uy / norm
+        # feel along the doorway's wall for the opening: it puts the robot square before the
+        # doorway whatever dead reckoning says; failing that, match a scan against the map
+        found = self._feel_for_door(grid, reach, (gx, gy), (ux, uy))
+        if not found:
+            self._go_to(grid, reach, (ax, ay))
+        windows = (None,) if found else (RELOCALISE_WINDOW_M,)
+        for window in (*windows, 2 * RELOCALISE_WINDOW_M):
+            self._drive_place(ax, ay, give_up_on_stall=True)
+            if window is not None:
+                self.relocalise(grid, window)
+            # then go through: a bump on a jamb (a stall) backs off and tries a little to the
+            # side, as a careful driver does
+            for lateral in CROSSING_OFFSETS_M:
+                lx, ly = -uy * lateral, ux * lateral
+                if not self._drive_place(ax + lx, ay + ly, give_up_on_stall=True):
+                    continue
+                if self._drive_place(bx + lx, by + ly, give_up_on_stall=True):
+                    return
+                self._drive_place(ax + lx, ay + ly, give_up_on_stall=True)  # back out
+        raise ValueError(f"gateway {gid}: blocked at every offset")
+
+    def _go_to(
+        self,
+        grid: OccupancyGrid,
+        reach: np.ndarray,
+        target: tuple[float, float],
+    ) -> None:
+        """Drive a planned path through the known place (``reach``: where the body fits) to
+        ``target``; long legs go in pieces, the pose corrected against the map before each."""
+        x, y, _ = self.pose_in_place()
+        start = anchor_cell(reach, grid.world_to_cell(x, y), grid) or grid.world_to_cell(x, y)
+        cells = astar(reach, start, grid.world_to_cell(*target)) or []
         for r, c in simplify(cells, reach)[1:]:
             wx, wy = grid.cell_to_world(r, c)
-            # long legs go in pieces, the pose corrected against the map before each
             while True:
                 px, py, _ = self.pose_in_place()
                 d = math.hypot(wx - px, wy - py)
@@ -667,25 +705,50 @@ class FleetAgent:
                 self._drive_place(px + (wx - px) * f, py + (wy - py) * f)
                 self.relocalise(grid)
             self._drive_place(wx, wy)
-        ux, uy = (bx - ax), (by - ay)
-        norm = math.hypot(ux, uy)
-        ux, uy = ux / norm, uy / norm
-        for window in (RELOCALISE_WINDOW_M, 2 * RELOCALISE_WINDOW_M):
-            self._drive_place(ax, ay, give_up_on_stall=True)
-            # dead reckoning drifts while a place is explored: look around and correct the
-            # pose against the place's map before threading the doorway (wider, if the
-            # first try failed)
-            self.relocalise(grid, window)
-            # then feel the way through: a bump on a jamb (a stall) backs off and tries a
-            # little to the side, as a careful driver does
-            for lateral in CROSSING_OFFSETS_M:
-                lx, ly = -uy * lateral, ux * lateral
-                if not self._drive_place(ax + lx, ay + ly, give_up_on_stall=True):
-                    continue
-                if self._drive_place(bx + lx, by + ly, give_up_on_stall=True):
-                    return
-                self._drive_place(ax + lx, ay + ly, give_up_on_stall=True)  # back out
-        raise ValueError(f"gateway {gid}: blocked at every offset")
+
+    def _feel_for_door(
+        self,
+        grid: OccupancyGrid,
+        reach: np.ndarray,
+        door: tuple[float, float],
+        axis: tuple[float, float],
+    ) -> bool:
+        """Drive along the doorway's wall, ``APPROACH_M`` off it, reading the side sonar
+        (``aike_agent.doorway``), and correct the belief along the wall by where the opening
+        is. False when there is no room for the run or no opening showed."""
+        gx, gy = door
+        ux, uy = axis
+        ax, ay = gx - ux * APPROACH_M, gy - uy * APPROACH_M
+        for sgn in (1.0, -1.0):  # the wall on the robot's left, then on its right
+            vx, vy = sgn * uy, -sgn * ux
+            sx, sy = ax - vx * FEEL_BEFORE_M, ay - vy * FEEL_BEFORE_M
+            run = np.arange(0.0, 2 * FEEL_BEFORE_M + 1e-9, grid.resolution_m)
+            cells = [grid.world_to_cell(sx + vx * t, sy + vy * t) for t in run]
+            if not all(grid.in_bounds(r, c) and reach[r, c] for r, c in cells):
+                continue
+            self._go_to(grid, reach, (sx, sy))
+            if not self._drive_place(sx, sy, give_up_on_stall=True):
+                continue
+            _, _, th = self.pose_in_place()
+            self.robot.rotate(normalize_angle(math.atan2(vy, vx) - th))
+            px, py, _ = self.pose_in_place()
+            expected = (gx - px) * vx + (gy - py) * vy
+            found = feel_along_wall(
+                self.robot,
+                2 * FEEL_BEFORE_M,
+                expected,
+                left=sgn > 0,
+                keep_going=lambda: not self.control.interrupt(),
+            )
+            self.control.checkpoint()
+            if found is None or abs(found - expected) > FEEL_MAX_SLIP_M:
+                log.info("%s: no opening felt at the doorway (%s)", self.name, found)
+                return False
+            slip = expected - found
+            self.robot.correct(vx * slip, vy * slip)
+            self.events.append({"felt_door": door, "slip": slip})
+            return True
+        return False
 
     def relocalise(self, grid: OccupancyGrid, window_m: float = RELOCALISE_WINDOW_M) -> float:
         """A full-turn scan here, matched against the place map near the believed pose and

@@ -22,7 +22,9 @@ from aike_agent.mapping.gateways import (
     place_gateways,
 )
 from aike_agent.mapping.local_grid import apply_scan
-from aike_agent.robot.base import Pose, Robot, normalize_angle, scan_full_turn
+from aike_agent.mapping.wall_odometry import slip_between, wall_coordinates
+from aike_agent.robot.base import Pose, Robot, ScanRay, normalize_angle, scan_full_turn
+from aike_agent.robot.corrected import CorrectedRobot
 from aike_agent.strategies.base import Context, Move, Path, Rescan, Strategy
 from shared.grid import OCCUPIED, OccupancyGrid
 
@@ -68,6 +70,11 @@ class ExplorationResult:
 ScoreFn = Callable[[np.ndarray], tuple[float, float]]
 
 
+#: How much of a heading error one move shows is corrected at once (one move's estimate is
+#: noisy; the error it tracks builds up slowly).
+HEADING_GAIN = 0.5
+
+
 class Explorer:
     """Runs a strategy on a robot until the place is mapped or the step budget is spent."""
 
@@ -81,8 +88,14 @@ class Explorer:
         truth_pose: Callable[[], Pose] | None = None,
         on_step: Callable[[StepRecord], None] | None = None,
         should_stop: Callable[[], bool] | None = None,
+        wall_odometry: bool = True,
     ) -> None:
+        # wall odometry corrects the belief as the robot goes: it needs a correctable robot
+        if wall_odometry and not isinstance(robot, CorrectedRobot):
+            robot = CorrectedRobot(robot)
         self.robot = robot
+        self.wall_odometry = wall_odometry
+        self._walls: tuple[list[float | None], tuple[float, float]] | None = None
         self.strategy = strategy
         self.max_steps = max_steps
         self.rng = np.random.default_rng(seed)
@@ -98,7 +111,6 @@ class Explorer:
         origin = (cx - PLACE_MAP_M / 2, cy - PLACE_MAP_M / 2)
         self.grid = OccupancyGrid.unknown(n, n, RESOLUTION_M, origin)
         self.snapshots: list[np.ndarray] = []
-        self._scans = 0
         self._distance = 0.0
 
     @staticmethod
@@ -190,10 +202,34 @@ class Explorer:
     def _map_here(self) -> None:
         """A full turn in place (alternating direction, so the turn error cancels) and one
         MapPlace mapping pass with it."""
-        rays = scan_full_turn(self.robot, clockwise=bool(self._scans % 2))
-        self._scans += 1
+        rays = scan_full_turn(self.robot)
+        if self.wall_odometry:
+            rays = self._track(rays)
         pose = self.robot.odometry()
         apply_scan(self.grid, pose.x, pose.y, rays)
+
+    def _track(self, rays: list[ScanRay]) -> list[ScanRay]:
+        """Wall odometry: correct the belief by the slip the walls show since the last scan,
+        and return the scan under the corrected belief."""
+        assert isinstance(self.robot, CorrectedRobot)
+        walls = wall_coordinates(rays)
+        pose = self.robot.odometry()
+        if self._walls is not None:
+            before, (bx, by) = self._walls
+            slip = slip_between(before, walls, (pose.x - bx, pose.y - by))
+            if slip is not None:
+                dth = -HEADING_GAIN * slip.dtheta if slip.dtheta is not None else 0.0
+                self.robot.correct(-slip.dx, -slip.dy, dth)
+                rays = [
+                    ScanRay(r.x - slip.dx, r.y - slip.dy, r.bearing, r.range_m) for r in rays
+                ]
+                walls = [
+                    None if w is None else w - (slip.dx if k % 2 == 0 else slip.dy)
+                    for k, w in enumerate(walls)
+                ]
+                pose = self.robot.odometry()
+        self._walls = (walls, (pose.x, pose.y))
+        return rays
 
     @staticmethod
     def _blocked(view: OccupancyGrid) -> np.ndarray:

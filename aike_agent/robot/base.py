@@ -82,6 +82,8 @@ class Robot(ABC):
     sonars: tuple[SonarSpec, ...] = PIONEER1_SONARS
     radius_m: float = PIONEER1_RADIUS_M
     max_range_m: float = SONAR_MAX_RANGE_M
+    #: The direction of the last full-turn scan: the next turns the other way.
+    last_scan_clockwise: bool = True
 
     @abstractmethod
     def sense(self) -> list[SonarReading]:
@@ -136,10 +138,15 @@ def normalize_angle(a: float) -> float:
 
 
 def scan_full_turn(
-    robot: Robot, steps: int = 24, readings: int = 3, clockwise: bool = False
+    robot: Robot, steps: int = 24, readings: int = 3, clockwise: bool | None = None
 ) -> list[ScanRay]:
     """The paper's scan (section 3): a full turn in place, keeping per sonar and heading the
-    lowest valid of ``readings`` readings. Returns rays in the odometry frame."""
+    lowest valid of ``readings`` readings. Returns rays in the odometry frame. Unless told,
+    each scan turns the other way from the robot's last, so a turn scale error cancels
+    instead of building up a heading error scan after scan."""
+    if clockwise is None:
+        clockwise = not robot.last_scan_clockwise
+    robot.last_scan_clockwise = clockwise
     rays: list[ScanRay] = []
     step = (-1.0 if clockwise else 1.0) * 2.0 * math.pi / steps
     for _ in range(steps):

@@ -1,0 +1,96 @@
+"""Finding a doorway with the sonars before going through it.
+
+Dead reckoning brings the robot to a doorway give or take a few decimetres along the wall, and
+a Pioneer is only half a metre wide: a doorway is found by looking, as a person feels along a
+wall in the dark. The robot drives along the doorway's wall with its side sonar square to it.
+A square-on wall always echoes (a sonar misses a wall only at a glancing angle); the beam reads
+far while its whole cone passes through the opening. The cone narrows the run of far readings
+by the same amount at both jambs, so the run's middle is the doorway's centre.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+from aike_agent.robot.base import Robot
+
+#: How far apart along the wall the side sonar is read.
+STEP_M = 0.06
+#: An echo this much farther than the wall came through the opening.
+THROUGH_M = 0.5
+#: Readings nearer than this are the wall beside the robot.
+WALL_MAX_M = 1.5
+#: The run of far readings needs this many readings to be an opening.
+MIN_FAR = 2
+
+
+def side_sonar(robot: Robot, left: bool) -> int:
+    """The index of the sonar pointing most squarely to the robot's left (or right)."""
+    want = math.pi / 2 if left else -math.pi / 2
+    return min(robot.sonars, key=lambda s: abs(s.heading_rad - want)).index
+
+
+def feel_along_wall(
+    robot: Robot,
+    run_m: float,
+    expected_along_m: float,
+    left: bool,
+    keep_going: Callable[[], bool] | None = None,
+) -> float | None:
+    """Drive straight ahead up to ``run_m``, reading the side sonar on the wall's side, and
+    find the opening in the wall whose centre is nearest ``expected_along_m`` (measured along
+    the drive from where the robot started). Returns the opening's centre in the same measure
+    (the sonar's own offset taken into account), or None when no opening was bounded by wall
+    on both sides. Stops early once an opening has been passed; a stall ends the drive."""
+    idx = side_sonar(robot, left)
+    forward = robot.sonars[idx].x_m
+    start = robot.odometry()
+    c, s = math.cos(start.theta), math.sin(start.theta)
+    samples: list[tuple[float, float | None]] = []
+
+    def along() -> float:
+        p = robot.odometry()
+        return (p.x - start.x) * c + (p.y - start.y) * s + forward
+
+    def read() -> None:
+        rd = robot.sense()[idx]
+        samples.append((along(), rd.range_m))
+
+    read()
+    while along() - forward < run_m:
+        if keep_going is not None and not keep_going():
+            break
+        if robot.move(STEP_M).stalled:
+            break
+        read()
+        centre = _opening(samples, expected_along_m)
+        if centre is not None and along() > centre + 0.5:
+            break  # the opening is behind us and closed by wall
+    return _opening(samples, expected_along_m)
+
+
+def _opening(samples: list[tuple[float, float | None]], expected: float) -> float | None:
+    """The centre of the bounded run of far readings nearest ``expected``."""
+    near = [r for _, r in samples if r is not None and r < WALL_MAX_M]
+    if not near:
+        return None
+    wall = sorted(near)[len(near) // 2]
+    far = [r is None or r > wall + THROUGH_M for _, r in samples]
+    best: float | None = None
+    k = 0
+    while k < len(samples):
+        if not far[k]:
+            k += 1
+            continue
+        j = k
+        while j + 1 < len(samples) and far[j + 1]:
+            j += 1
+        if k > 0 and j + 1 < len(samples) and j - k + 1 >= MIN_FAR:
+            lo = (samples[k - 1][0] + samples[k][0]) / 2
+            hi = (samples[j][0] + samples[j + 1][0]) / 2
+            mid = (lo + hi) / 2
+            if best is None or abs(mid - expected) < abs(best - expected):
+                best = mid
+        k = j + 1
+    return best
