@@ -55,6 +55,9 @@ RELOCALISE_MIN_GAIN = 0.08
 #: A place whose map fits what the robot sees at least this well is the place it believes.
 PLACE_CHECK_SCORE = 0.55
 NAVIGATION_ATTEMPTS = 3
+#: Exploration steps mapped around the robot before matching it against a place's map: a
+#: corridor's end looks like much else until enough of it is seen.
+LOCALISE_STEPS = 20
 #: Before a leg longer than this the pose is corrected first.
 RELOCALISE_EVERY_M = 1.5
 #: The run along a doorway's wall starts this far before the doorway, and ends as far beyond.
@@ -64,8 +67,18 @@ FEEL_MAX_SLIP_M = 0.6
 #: Sideways offsets tried, in turn, when a doorway's jamb is in the way.
 CROSSING_OFFSETS_M = (0.0, 0.12, -0.12, 0.24, -0.24, 0.36, -0.36)
 DRIVE_ATTEMPTS = 20
+#: Stalls on one leg before planning around the other robots, and how often to do that.
+STALLS_BEFORE_DETOUR = 4
+DETOURS = 2
+#: How far around another robot's reported position a path keeps off (the robot's centre:
+#: both bodies' radii, a little more).
+OTHER_ROBOT_M = 0.55
 #: Held leases and reservations are renewed this often (the server's TTLs are longer).
 RENEW_EVERY_S = 3.0
+
+
+class Blocked(ValueError):
+    """The way stays blocked (another robot, most likely)."""
 
 
 class HaltedError(Exception):
@@ -389,7 +402,7 @@ class FleetAgent:
             self.control.checkpoint()
             time.sleep(0.2)
         stored = self.client.map(place_id)
-        m, probe = self._match_here(stored.grid, steps=6)
+        m, probe = self._match_here(stored.grid, steps=LOCALISE_STEPS)
         home = (probe[0] - m.dx, probe[1] - m.dy)
         log.info("%s: localised in place %d (score %.2f)", self.name, place_id, m.score)
         self.events.append({"localised": place_id, "score": m.score})
@@ -459,7 +472,10 @@ class FleetAgent:
         point + (dx, dy), so that point lies at (dx, dy) in the place's frame)."""
         probe = Here(-1, self._odom_xy())
         partial = self._map_place(probe, max_steps=steps)
-        return match(partial.raw_place_frame, place, rotations=False), probe.home_odom
+        # the robot stands in the place's free space (not in a wall, nor where nobody saw)
+        o = self.robot.odometry()
+        here = (o.x - probe.home_odom[0], o.y - probe.home_odom[1])
+        return match(partial.raw_place_frame, place, free_at=here), probe.home_odom
 
     # --- navigation ------------------------------------------------------------------------
     def navigate(self, goal: str) -> None:
@@ -691,20 +707,64 @@ class FleetAgent:
     ) -> None:
         """Drive a planned path through the known place (``reach``: where the body fits) to
         ``target``; long legs go in pieces, the pose corrected against the map before each."""
-        x, y, _ = self.pose_in_place()
-        start = anchor_cell(reach, grid.world_to_cell(x, y), grid) or grid.world_to_cell(x, y)
-        cells = astar(reach, start, grid.world_to_cell(*target)) or []
-        for r, c in simplify(cells, reach)[1:]:
-            wx, wy = grid.cell_to_world(r, c)
-            while True:
-                px, py, _ = self.pose_in_place()
-                d = math.hypot(wx - px, wy - py)
-                if d <= RELOCALISE_EVERY_M:
-                    break
-                f = RELOCALISE_EVERY_M / d
-                self._drive_place(px + (wx - px) * f, py + (wy - py) * f)
-                self.relocalise(grid)
-            self._drive_place(wx, wy)
+        space = reach
+        for detour in range(DETOURS + 1):
+            x, y, _ = self.pose_in_place()
+            start = anchor_cell(space, grid.world_to_cell(x, y), grid) or grid.world_to_cell(x, y)
+            cells = astar(space, start, grid.world_to_cell(*target))
+            if cells is None and space is not reach:
+                time.sleep(1.0)  # no way round them now: give them time to move on
+                space = reach
+                cells = astar(space, start, grid.world_to_cell(*target))
+            if cells is None:
+                raise ValueError(f"no path to ({target[0]:.2f}, {target[1]:.2f})")
+            try:
+                for r, c in simplify(cells, space)[1:]:
+                    self._drive_leg(grid, grid.cell_to_world(r, c), last=detour == DETOURS)
+                return
+            except Blocked:
+                if detour == DETOURS:
+                    tx, ty = target
+                    raise ValueError(f"could not reach ({tx:.2f}, {ty:.2f})") from None
+                # another robot in the way (they are not on the map): plan around where the
+                # others say they are
+                log.info("%s: blocked on the way; planning around the others", self.name)
+                space = reach & ~self._others_mask(grid)
+
+    def _drive_leg(self, grid: OccupancyGrid, to: tuple[float, float], last: bool) -> None:
+        """One straight leg, in pieces with the pose corrected before each; Blocked when it
+        keeps stalling (unless ``last``: then it keeps trying as long as ``_drive_place``)."""
+        wx, wy = to
+        attempts = DRIVE_ATTEMPTS if last else STALLS_BEFORE_DETOUR
+        while True:
+            px, py, _ = self.pose_in_place()
+            d = math.hypot(wx - px, wy - py)
+            if d <= RELOCALISE_EVERY_M:
+                break
+            f = RELOCALISE_EVERY_M / d
+            if not self._drive_place(px + (wx - px) * f, py + (wy - py) * f, attempts=attempts):
+                raise Blocked()
+            self.relocalise(grid)
+        if not self._drive_place(wx, wy, attempts=attempts):
+            raise Blocked()
+
+    def _others_mask(self, grid: OccupancyGrid) -> np.ndarray:
+        """Cells near where the other agents in this place report they are."""
+        assert self.here is not None
+        mask = np.zeros(grid.data.shape, dtype=bool)
+        try:
+            agents = self.client.agents()
+        except PikeError:
+            return mask
+        rows, cols = np.indices(grid.data.shape)
+        for a in agents:
+            if a["id"] == self.agent_id or a.get("place_id") != self.here.place_id:
+                continue
+            if a.get("x") is None or a.get("y") is None:
+                continue
+            r, c = grid.world_to_cell(float(a["x"]), float(a["y"]))
+            mask |= np.hypot(rows - r, cols - c) * grid.resolution_m < OTHER_ROBOT_M
+        return mask
 
     def _feel_for_door(
         self,
@@ -715,7 +775,7 @@ class FleetAgent:
     ) -> bool:
         """Drive along the doorway's wall, ``APPROACH_M`` off it, reading the side sonar
         (``aike_agent.doorway``), and correct the belief along the wall by where the opening
-        is. False when there is no room for the run or no opening showed."""
+        is. False when there is no room for the run; ValueError when no opening showed."""
         gx, gy = door
         ux, uy = axis
         ax, ay = gx - ux * APPROACH_M, gy - uy * APPROACH_M
@@ -733,7 +793,7 @@ class FleetAgent:
             self.robot.rotate(normalize_angle(math.atan2(vy, vx) - th))
             px, py, _ = self.pose_in_place()
             expected = (gx - px) * vx + (gy - py) * vy
-            found = feel_along_wall(
+            found, whole = feel_along_wall(
                 self.robot,
                 2 * FEEL_BEFORE_M,
                 expected,
@@ -741,9 +801,12 @@ class FleetAgent:
                 keep_going=lambda: not self.control.interrupt(),
             )
             self.control.checkpoint()
+            if not whole and found is None:
+                return False  # cut short (a robot in the way?): no evidence either way
             if found is None or abs(found - expected) > FEEL_MAX_SLIP_M:
-                log.info("%s: no opening felt at the doorway (%s)", self.name, found)
-                return False
+                # the wall runs on where the map has an opening: a gap in the sonar map, not a
+                # doorway (a real doorway felt along its whole wall shows)
+                raise ValueError(f"no doorway felt at ({gx:.2f}, {gy:.2f})")
             slip = expected - found
             self.robot.correct(vx * slip, vy * slip)
             self.events.append({"felt_door": door, "slip": slip})
@@ -761,11 +824,17 @@ class FleetAgent:
             self.robot.correct(fix.dx, fix.dy, fix.dtheta)
         return fix.score
 
-    def _drive_place(self, tx: float, ty: float, give_up_on_stall: bool = False) -> bool:
+    def _drive_place(
+        self,
+        tx: float,
+        ty: float,
+        give_up_on_stall: bool = False,
+        attempts: int | None = None,
+    ) -> bool:
         """Drive to (tx, ty) in the current place's frame, holding on pause. A stall (a wall,
         or another robot in the way) waits and retries, or with ``give_up_on_stall`` returns
-        False at once."""
-        for _ in range(DRIVE_ATTEMPTS):
+        False at once. After ``attempts`` stalls it returns False (without: raises)."""
+        for _ in range(attempts or DRIVE_ATTEMPTS):
             self.control.checkpoint()
             x, y, th = self.pose_in_place()
             dist = math.hypot(tx - x, ty - y)
@@ -782,7 +851,7 @@ class FleetAgent:
                 if give_up_on_stall:
                     return False
                 time.sleep(0.2)  # someone in the way: wait and try again
-        if give_up_on_stall:
+        if give_up_on_stall or attempts is not None:
             return False
         raise ValueError(f"could not reach ({tx:.2f}, {ty:.2f})")
 

@@ -37,12 +37,14 @@ def feel_along_wall(
     expected_along_m: float,
     left: bool,
     keep_going: Callable[[], bool] | None = None,
-) -> float | None:
+) -> tuple[float | None, bool]:
     """Drive straight ahead up to ``run_m``, reading the side sonar on the wall's side, and
     find the opening in the wall whose centre is nearest ``expected_along_m`` (measured along
     the drive from where the robot started). Returns the opening's centre in the same measure
     (the sonar's own offset taken into account), or None when no opening was bounded by wall
-    on both sides. Stops early once an opening has been passed; a stall ends the drive."""
+    on both sides; and whether the drive went its whole way (a stall, on a robot in the way,
+    or ``keep_going`` turning false ends it early). Stops early once an opening has been
+    passed."""
     idx = side_sonar(robot, left)
     forward = robot.sonars[idx].x_m
     start = robot.odometry()
@@ -60,14 +62,14 @@ def feel_along_wall(
     read()
     while along() - forward < run_m:
         if keep_going is not None and not keep_going():
-            break
+            return _opening(samples, expected_along_m), False
         if robot.move(STEP_M).stalled:
-            break
+            return _opening(samples, expected_along_m), False
         read()
         centre = _opening(samples, expected_along_m)
         if centre is not None and along() > centre + 0.5:
             break  # the opening is behind us and closed by wall
-    return _opening(samples, expected_along_m)
+    return _opening(samples, expected_along_m), True
 
 
 def _opening(samples: list[tuple[float, float | None]], expected: float) -> float | None:

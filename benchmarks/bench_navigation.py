@@ -110,6 +110,7 @@ def main() -> None:
         op.close()
         srv.stop()
     wins = sum(1 for r in rows if r[4])
+    false_arrivals = sum(1 for r in rows if r[3] == "done" and not r[4])
     lines = [
         "# Navigation to a named place",
         "",
@@ -119,7 +120,9 @@ def main() -> None:
         "pose in a mapped place and navigates to another. Success: the true pose ends in the "
         "goal's room.",
         "",
-        f"**{wins} of {len(rows)} trials reached the goal.**",
+        f"**{wins} of {len(rows)} trials reached the goal.** "
+        f"{false_arrivals} ended `done` in another room than the goal's: the agent took a "
+        "look-alike room for the one it believed it was in.",
         "",
         "| trial | from | goal | outcome | reached |",
         "|---|---|---|---|---|",

@@ -38,12 +38,18 @@ def match(
     near: tuple[float, float] | None = None,
     window_m: float = 0.5,
     prior_per_m: float = 0.2,
+    free_at: tuple[float, float] | None = None,
 ) -> Match:
     """The best placement of ``partial`` in ``place`` (both on lattices of one resolution);
     with ``near``, only offsets within ``window_m`` of it (tracking a known pose), each
-    costing ``prior_per_m`` of score per metre (L1) away from it."""
+    costing ``prior_per_m`` of score per metre (L1) away from it. With ``free_at`` (a point
+    of the partial map's frame: where the robot stands), only placements that put that point
+    on or beside the place's free space (the robot is not inside a wall, nor out where the
+    place was never seen); quarter turns are then not tried."""
     if abs(partial.resolution_m - place.resolution_m) > 1e-9:
         raise ValueError("maps must share a resolution")
+    if free_at is not None:
+        rotations = False
     res = place.resolution_m
     p_occ, p_free = _planes(place.data)
     best = Match(0.0, 0.0, 0, -np.inf)
@@ -72,12 +78,43 @@ def match(
             # an ambiguous fit (along a corridor, say) keeps the prior: distance costs score
             dist = np.hypot(dys - near[1], 0)[:, None] + np.abs(dxs - near[0])[None, :]
             score = np.where(far, -np.inf, score - prior_per_m * dist)
+        if free_at is not None:
+            score = np.where(_lands_free(partial, place, free_at, score.shape), score, -np.inf)
+        if not np.isfinite(score).any():
+            continue
         i, j = np.unravel_index(int(np.argmax(score)), score.shape)
         if score[i, j] > best.score:
             r0, c0 = i - h + 1, j - w + 1
             px, py = place.origin[0] + c0 * res, place.origin[1] + r0 * res
             best = Match(float(px - ox), float(py - oy), k, float(score[i, j]))
     return best
+
+
+#: How near the place's free space ``free_at`` must land (cells).
+FREE_AT_CELLS = 3
+
+
+def _lands_free(
+    partial: OccupancyGrid, place: OccupancyGrid, point: tuple[float, float], shape: tuple[int, ...]
+) -> np.ndarray:
+    """For each full-mode correlation offset: whether ``point`` of the partial map lands
+    within ``FREE_AT_CELLS`` of a free cell of the place."""
+    from scipy import ndimage
+
+    res = place.resolution_m
+    h, w = partial.data.shape
+    pr = int(np.floor((point[1] - partial.origin[1]) / res))
+    pc = int(np.floor((point[0] - partial.origin[0]) / res))
+    near_free = ndimage.binary_dilation(place.data == FREE, iterations=FREE_AT_CELLS)
+    near_free &= place.data != OCCUPIED
+    rows = np.arange(shape[0]) - h + 1 + pr
+    cols = np.arange(shape[1]) - w + 1 + pc
+    ok_r = (rows >= 0) & (rows < place.rows)
+    ok_c = (cols >= 0) & (cols < place.cols)
+    out = np.zeros(shape, dtype=bool)
+    sub = near_free[np.clip(rows, 0, place.rows - 1)][:, np.clip(cols, 0, place.cols - 1)]
+    out[:] = sub & ok_r[:, None] & ok_c[None, :]
+    return out
 
 
 def _rotated_origin(g: OccupancyGrid, k: int) -> tuple[float, float]:

@@ -59,8 +59,8 @@ def test_feeling_along_the_wall_finds_the_doorway(door_x: float, late: float) ->
     # corridor's north wall 0.75 m off it
     x0 = door_x - 1.0 + late
     robot = SimRobot(OFFICE, (x0, 0.95), seed=int(door_x), heading=0.0)
-    found = feel_along_wall(robot, 2.0, 1.0, left=True)
-    assert found is not None
+    found, whole = feel_along_wall(robot, 2.0, 1.0, left=True)
+    assert found is not None and whole
     # measured by odometry from the start: the distance scale error is part of it
     assert found == pytest.approx(door_x - x0, abs=0.06)
     assert robot.true_pose.x < door_x + 0.9  # it stopped once the doorway was behind it
@@ -69,7 +69,7 @@ def test_feeling_along_the_wall_finds_the_doorway(door_x: float, late: float) ->
 def test_no_opening_in_a_plain_wall() -> None:
     # the corridor's north wall between the first two doors has none
     robot = SimRobot(OFFICE, (3.3, 0.95), seed=0, heading=0.0)
-    assert feel_along_wall(robot, 0.9, 0.5, left=True) is None
+    assert feel_along_wall(robot, 0.9, 0.5, left=True) == (None, True)
 
 
 def test_the_explorer_keeps_the_heading_belief_near_the_truth() -> None:
