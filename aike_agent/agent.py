@@ -471,7 +471,8 @@ class FleetAgent:
         and the odometry point that is the partial map's origin (place point = partial
         point + (dx, dy), so that point lies at (dx, dy) in the place's frame)."""
         probe = Here(-1, self._odom_xy())
-        partial = self._map_place(probe, max_steps=steps)
+        # another robot standing by looks like a narrow passage: look past it
+        partial = self._map_place(probe, max_steps=steps, stay_in_place=False)
         # the robot stands in the place's free space (not in a wall, nor where nobody saw)
         o = self.robot.odometry()
         here = (o.x - probe.home_odom[0], o.y - probe.home_odom[1])
@@ -572,14 +573,18 @@ class FleetAgent:
         o = self.robot.odometry()
         return (o.x, o.y)
 
-    def _map_place(self, here: Here, max_steps: int | None = None) -> PlaceResult:
-        """Explore the place around the robot (stopping at its gateways)."""
+    def _map_place(
+        self, here: Here, max_steps: int | None = None, stay_in_place: bool = True
+    ) -> PlaceResult:
+        """Explore the place around the robot (stopping at its gateways; or, to look around
+        before localising, going where there is room)."""
         explorer = Explorer(
             self.robot,
             make_strategy("aike"),
             max_steps=max_steps or self.max_steps,
             seed=self.seed,
             should_stop=self._should_stop,
+            stay_in_place=stay_in_place,
         )
         result = explorer.run()
         self.control.checkpoint()  # a halt during the run ends the mode here

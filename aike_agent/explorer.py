@@ -89,12 +89,14 @@ class Explorer:
         on_step: Callable[[StepRecord], None] | None = None,
         should_stop: Callable[[], bool] | None = None,
         wall_odometry: bool = True,
+        stay_in_place: bool = True,
     ) -> None:
         # wall odometry corrects the belief as the robot goes: it needs a correctable robot
         if wall_odometry and not isinstance(robot, CorrectedRobot):
             robot = CorrectedRobot(robot)
         self.robot = robot
         self.wall_odometry = wall_odometry
+        self.stay_in_place = stay_in_place
         self._walls: tuple[list[float | None], tuple[float, float]] | None = None
         self.strategy = strategy
         self.max_steps = max_steps
@@ -151,7 +153,7 @@ class Explorer:
                 pose.x,
                 pose.y,
                 previous,
-                self._blocked(view),
+                self._blocked(view) if self.stay_in_place else np.zeros(view.data.shape, bool),
                 visited=visited,
                 home=home,
                 trail=path,

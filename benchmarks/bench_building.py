@@ -88,8 +88,10 @@ def main() -> None:
             f"| {n} | {m['sim_min']:.1f} | {m['wall_s']:.1f} | {m['places']:.1f} | "
             f"{m['linked']:.1f} | {m['accuracy']:.3f} | {m['coverage']:.3f} |"
         )
-    lines += ["", "Places are missed when an agent fails to thread a doorway (sonar dead "
-              "reckoning drift; see the README), not for lack of time."]
+    lines += ["", "With several agents, places are missed mostly because an agent that starts "
+              "in the mapped corridor localises in it wrongly (sonar maps of a corridor look "
+              "alike along it), then fails its doorways and gets in the others' way; see the "
+              "README."]
     Path(args.out).write_text("\n".join(lines) + "\n")
 
 

@@ -152,9 +152,10 @@ class DemoFleet:
 
 
 def demo_starts(world: Any, count: int) -> list[tuple[float, float]]:
-    """The world's start for the first robot; the others stand at the far end of the same
-    place (robots are obstacles to each other's sonars, so the one who maps the place
-    first should find the others out of its way)."""
+    """The world's start for the first robot; the others stand close behind it, as robots
+    dropped off together do: on the side away from the bulk of the place, so the first one
+    maps the place without them in its way, and in the part it maps first, so they can then
+    recognise where they are in its map."""
     from scipy import ndimage
 
     first = world.default_start
@@ -162,18 +163,32 @@ def demo_starts(world: Any, count: int) -> list[tuple[float, float]]:
     clear = ndimage.distance_transform_edt(~world.occupied) * res
     labels, _ = ndimage.label(clear >= 0.55)  # doorways (< 1.1 m) split places apart
     r, c = world.cell_of(*first)
-    rows, cols = np.nonzero(labels == labels[r, c])
+    place = labels == labels[r, c]
+    # standing room: clear of walls, in (or just beside) the first robot's place
+    near_place = ndimage.binary_dilation(place, iterations=int(round(0.2 / res)))
+    rows, cols = np.nonzero(near_place & (clear >= STAND_CLEAR_M))
     xs = world.origin[0] + (cols + 0.5) * res
     ys = world.origin[1] + (rows + 0.5) * res
-    order = np.argsort(-np.hypot(xs - first[0], ys - first[1]))
+    prow, pcol = np.nonzero(place)
+    bulk = (
+        world.origin[0] + (pcol.mean() + 0.5) * res - first[0],
+        world.origin[1] + (prow.mean() + 0.5) * res - first[1],
+    )
+    behind = (xs - first[0]) * bulk[0] + (ys - first[1]) * bulk[1] <= 0
+    order = np.argsort(np.hypot(xs - first[0], ys - first[1]) - 100.0 * behind)
     starts = [first]
     for k in order:
         if len(starts) >= count:
             break
         x, y = float(xs[k]), float(ys[k])
-        if all(math.hypot(x - sx, y - sy) >= 0.7 for sx, sy in starts):
+        if all(math.hypot(x - sx, y - sy) >= STAND_APART_M for sx, sy in starts):
             starts.append((round(x, 2), round(y, 2)))
     return starts
+
+
+#: Where the demo's robots stand: clear of walls by this, and this far apart.
+STAND_CLEAR_M = 0.35
+STAND_APART_M = 0.6
 
 
 def _configure(p: argparse.ArgumentParser) -> None:
