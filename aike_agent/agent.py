@@ -546,6 +546,12 @@ class FleetAgent:
                 self.here = Here(into, (o.x - px, o.y - py))
             finally:
                 self._release_gateway(gid)
+            # the re-anchoring carries the errors of both places' maps: look around and
+            # correct the pose against the map of the place entered
+            try:
+                self.relocalise(self.client.map(into).grid)
+            except PikeError as exc:
+                log.info("%s: no map to check the pose against: %s", self.name, exc)
 
     def localise(self, places: dict[int, dict[str, Any]]) -> Here:
         """Map part of the place around and match it against every place in the library."""
@@ -791,7 +797,10 @@ class FleetAgent:
             cells = [grid.world_to_cell(sx + vx * t, sy + vy * t) for t in run]
             if not all(grid.in_bounds(r, c) and reach[r, c] for r, c in cells):
                 continue
-            self._go_to(grid, reach, (sx, sy))
+            try:
+                self._go_to(grid, reach, (sx, sy))
+            except ValueError:
+                return False  # the map and the belief disagree here: leave it to the fallback
             if not self._drive_place(sx, sy, give_up_on_stall=True):
                 continue
             _, _, th = self.pose_in_place()
