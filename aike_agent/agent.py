@@ -31,6 +31,7 @@ from aike_agent.explorer import ExplorationResult, Explorer
 from aike_agent.mapping.gateways import Gateway
 from aike_agent.mapping.local_grid import LOCAL_SIZE_M, apply_scan
 from aike_agent.mapping.planning import astar, free_space, reachable, simplify
+from aike_agent.mapping.wall_odometry import map_walls, slip_between, wall_coordinates
 from aike_agent.robot.base import Robot, RobotError, ScanRay, normalize_angle, scan_full_turn
 from aike_agent.robot.corrected import CorrectedRobot
 from aike_agent.strategies import make_strategy
@@ -52,6 +53,8 @@ RELOCALISE_MIN_SCORE = 0.5
 RELOCALISE_HEADINGS_RAD = tuple(math.radians(d) for d in (-4, -3, -2, -1, 0, 1, 2, 3, 4))
 HEADING_PRIOR_PER_RAD = 1.0
 RELOCALISE_MIN_GAIN = 0.08
+#: A wall seen this near to where the map has it is that wall (the belief is that far off).
+MAP_WALL_M = 0.5
 #: A place whose map fits what the robot sees at least this well is the place it believes.
 PLACE_CHECK_SCORE = 0.55
 NAVIGATION_ATTEMPTS = 3
@@ -737,9 +740,11 @@ class FleetAgent:
                 if detour == DETOURS:
                     tx, ty = target
                     raise ValueError(f"could not reach ({tx:.2f}, {ty:.2f})") from None
-                # another robot in the way (they are not on the map): plan around where the
-                # others say they are
-                log.info("%s: blocked on the way; planning around the others", self.name)
+                # a wall where the belief says there is none (the pose is off), or another
+                # robot in the way (robots are not on the map): correct the pose against the
+                # map, and plan around where the others say they are
+                log.info("%s: blocked on the way; looking around, planning again", self.name)
+                self.relocalise(grid)
                 space = reach & ~self._others_mask(grid)
 
     def _drive_leg(self, grid: OccupancyGrid, to: tuple[float, float], last: bool) -> None:
@@ -833,6 +838,18 @@ class FleetAgent:
         and heading). Returns the match score."""
         assert self.here is not None
         rays = scan_full_turn(self.robot)
+        # the walls square to the axes first: where the scan sees them against where the map
+        # has them (no ambiguity along a room; along a corridor only near its ends)
+        x, y, _ = self.pose_in_place()
+        hx, hy = self.here.home_odom
+        seen = [
+            None if w is None else w - (hx if k % 2 == 0 else hy)
+            for k, w in enumerate(wall_coordinates(rays))
+        ]
+        slip = slip_between(map_walls(grid, x, y), seen, (0.0, 0.0), same_wall_m=MAP_WALL_M)
+        if slip is not None:
+            self.robot.correct(-slip.dx, -slip.dy)
+            rays = [ScanRay(r.x - slip.dx, r.y - slip.dy, r.bearing, r.range_m) for r in rays]
         fix = scan_correction(self.robot, rays, grid, self.here.home_odom, window_m)
         if fix.accepted:
             self.robot.correct(fix.dx, fix.dy, fix.dtheta)

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from aike_agent.robot.base import ScanRay, normalize_angle
+from shared.grid import OCCUPIED, UNKNOWN, OccupancyGrid
 
 #: Beams within this of an axis count as pointing along it.
 AXIS_TOL_RAD = math.radians(3.0)
@@ -82,15 +83,17 @@ def slip_between(
     before: list[float | None],
     after: list[float | None],
     moved: tuple[float, float],
+    same_wall_m: float = SAME_WALL_M,
 ) -> Slip | None:
     """The belief's slip from the walls seen ``before`` and ``after`` a move of ``moved``
-    (believed, odometry frame). None when no axis shows the same wall twice."""
+    (believed, odometry frame). None when no axis shows the same wall twice (walls more
+    than ``same_wall_m`` apart are not the same)."""
     per_axis: list[float | None] = []
     for axis in range(2):  # x from east/west walls, y from north/south
         diffs = [
             a - b
             for b, a in ((before[axis], after[axis]), (before[axis + 2], after[axis + 2]))
-            if a is not None and b is not None and abs(a - b) <= SAME_WALL_M
+            if a is not None and b is not None and abs(a - b) <= same_wall_m
         ]
         if not diffs or (len(diffs) == 2 and abs(diffs[0] - diffs[1]) > AXIS_AGREE_M):
             per_axis.append(None)
@@ -110,3 +113,24 @@ def slip_between(
             cross = mx * (ey or 0.0) - my * (ex or 0.0)
             dtheta = cross / (dist * dist)  # belief heading minus true heading
     return Slip(ex or 0.0, ey or 0.0, dtheta)
+
+
+def map_walls(grid: OccupancyGrid, x: float, y: float) -> list[float | None]:
+    """Per axis (east, north, west, south): where a map has the first wall seen from (x, y)
+    along that axis (the wall cell's middle, as ``wall_coordinates`` gives a scan's), or None
+    when the map shows none within ``MAX_WALL_M`` (or unknown space comes first)."""
+    res = grid.resolution_m
+    r0, c0 = grid.world_to_cell(x, y)
+    out: list[float | None] = []
+    for ux, uy in AXES:
+        found: float | None = None
+        for k in range(1, int(MAX_WALL_M / res) + 1):
+            r, c = r0 + int(uy) * k, c0 + int(ux) * k
+            if not grid.in_bounds(r, c) or grid.data[r, c] == UNKNOWN:
+                break
+            if grid.data[r, c] == OCCUPIED:
+                wx, wy = grid.cell_to_world(r, c)
+                found = wx if ux else wy
+                break
+        out.append(found)
+    return out
