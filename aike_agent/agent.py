@@ -61,6 +61,8 @@ NAVIGATION_ATTEMPTS = 3
 #: Exploration steps mapped around the robot before matching it against a place's map: a
 #: corridor's end looks like much else until enough of it is seen.
 LOCALISE_STEPS = 20
+#: Robots set down together stand within this of the first one.
+START_NEAR_M = 2.0
 #: Before a leg longer than this the pose is corrected first.
 RELOCALISE_EVERY_M = 1.5
 #: The run along a doorway's wall starts this far before the doorway, and ends as far beyond.
@@ -405,7 +407,21 @@ class FleetAgent:
             self.control.checkpoint()
             time.sleep(0.2)
         stored = self.client.map(place_id)
-        m, probe = self._match_here(stored.grid, steps=LOCALISE_STEPS)
+        # robots that start together look around one at a time (the place's token says
+        # whose turn it is): one moving among the others sees them as walls everywhere
+        while True:
+            self.control.checkpoint()
+            try:
+                self._lease(place_id)
+                break
+            except PlaceLeased:
+                time.sleep(0.3)
+        try:
+            # a fleet is set down together: whoever waits for the start place's first map
+            # stands near where its mapper began, the place frame's origin
+            m, probe = self._match_here(stored.grid, steps=LOCALISE_STEPS, near=(0.0, 0.0))
+        finally:
+            self._release_lease(place_id)
         home = (probe[0] - m.dx, probe[1] - m.dy)
         log.info("%s: localised in place %d (score %.2f)", self.name, place_id, m.score)
         self.events.append({"localised": place_id, "score": m.score})
@@ -469,17 +485,29 @@ class FleetAgent:
         m, probe = self._match_here(self.client.map(place_id).grid, steps=4)
         return Here(place_id, (probe[0] - m.dx, probe[1] - m.dy))
 
-    def _match_here(self, place: OccupancyGrid, steps: int) -> tuple[Match, tuple[float, float]]:
+    def _match_here(
+        self, place: OccupancyGrid, steps: int, near: tuple[float, float] | None = None
+    ) -> tuple[Match, tuple[float, float]]:
         """Map a little around the robot and match it against ``place``. Returns the match
         and the odometry point that is the partial map's origin (place point = partial
-        point + (dx, dy), so that point lies at (dx, dy) in the place's frame)."""
+        point + (dx, dy), so that point lies at (dx, dy) in the place's frame). With ``near``:
+        the robot is known to have started within ``START_NEAR_M`` of that place point."""
         probe = Here(-1, self._odom_xy())
-        # another robot standing by looks like a narrow passage: look past it
-        partial = self._map_place(probe, max_steps=steps, stay_in_place=False)
+        partial = self._map_place(probe, max_steps=steps)
         # the robot stands in the place's free space (not in a wall, nor where nobody saw)
         o = self.robot.odometry()
         here = (o.x - probe.home_odom[0], o.y - probe.home_odom[1])
-        return match(partial.raw_place_frame, place, free_at=here), probe.home_odom
+        if near is None:
+            return match(partial.raw_place_frame, place, free_at=here), probe.home_odom
+        m = match(
+            partial.raw_place_frame,
+            place,
+            free_at=here,
+            near=near,
+            window_m=START_NEAR_M,
+            prior_per_m=0.02,
+        )
+        return m, probe.home_odom
 
     # --- navigation ------------------------------------------------------------------------
     def navigate(self, goal: str) -> None:

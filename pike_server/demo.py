@@ -187,7 +187,7 @@ def demo_starts(world: Any, count: int) -> list[tuple[float, float]]:
 
 
 #: Where the demo's robots stand: clear of walls by this, and this far apart.
-STAND_CLEAR_M = 0.35
+STAND_CLEAR_M = 0.45
 STAND_APART_M = 0.6
 
 

@@ -5,7 +5,7 @@ origin: [-0.5, -4.2, 0.0]
 negate: 0
 occupied_thresh: 0.65
 free_thresh: 0.196
-start: [1.0, 0.8]
+start: [2.0, 0.8]
 doors:
 - [2.6, 1.7, 0.9, true]
 - [5.0, 1.7, 0.8, true]
