@@ -80,7 +80,8 @@ def office() -> tuple[FloorPlan, tuple[float, float]]:
     ):
         plan.free(x0, -WALL_M - 3.5, x1, -WALL_M)
         plan.door_h(door_x, -WALL_M, width)
-    return plan, (1.0, 0.8)
+    # 2 m into the corridor: room behind for robots set down with the first (``pike demo``)
+    return plan, (2.0, 0.8)
 
 
 WORLDS = {
