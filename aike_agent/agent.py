@@ -30,14 +30,14 @@ from aike_agent.doorway import feel_along_wall
 from aike_agent.explorer import ExplorationResult, Explorer
 from aike_agent.mapping.gateways import Gateway
 from aike_agent.mapping.local_grid import LOCAL_SIZE_M, apply_scan
-from aike_agent.mapping.planning import astar, free_space, reachable, simplify
+from aike_agent.mapping.planning import CLEARANCE_M, astar, free_space, reachable, simplify
 from aike_agent.mapping.wall_odometry import map_walls, slip_between, wall_coordinates
 from aike_agent.robot.base import Robot, RobotError, ScanRay, normalize_angle, scan_full_turn
 from aike_agent.robot.corrected import CorrectedRobot
 from aike_agent.strategies import make_strategy
 from aike_agent.strategies.base import anchor_cell
 from shared.errors import GatewayBusy, PikeError, PlaceLeased
-from shared.grid import OCCUPIED, OccupancyGrid
+from shared.grid import FREE, OCCUPIED, OccupancyGrid
 from shared.matching import Match, match
 
 log = logging.getLogger(__name__)
@@ -163,6 +163,7 @@ class FleetAgent:
         max_steps: int = 150,
         seed: int = 0,
         handlers: dict[str, Callable[[FleetAgent, int], None]] | None = None,
+        start_pose: tuple[float, float] | None = None,
     ) -> None:
         self.client = client
         self.agent_id = agent_id
@@ -174,6 +175,10 @@ class FleetAgent:
         self.max_steps = max_steps
         self.seed = seed
         self.handlers = handlers or {}
+        #: Where the robot stands in the start place's frame when the operator knows it
+        #: (robots set down at a dock of known layout, facing north): then the start place's
+        #: frame is the dock's, whoever maps it, and nobody needs to localise in it.
+        self.start_pose = start_pose
         self.mode = "idle"
         self.here: Here | None = None
         self.held_leases: set[int] = set()
@@ -385,16 +390,19 @@ class FleetAgent:
 
     def enter_start_place(self) -> Here:
         """Whoever gets the start place's lease maps it; the others wait for its map and
-        localise in it by matching what they see."""
+        localise in it by matching what they see (or, given ``start_pose``, know where they
+        are in it)."""
         place_id = self._place_id_by_name("start") or self._create_place("start")
         home = self._odom_xy()
+        if self.start_pose is not None:
+            home = (home[0] - self.start_pose[0], home[1] - self.start_pose[1])
         try:
             self._lease(place_id)
         except PlaceLeased:
-            return self._localise_in(place_id)
+            return self._localise_in(place_id) if self.start_pose is None else Here(place_id, home)
         if self.client.maps(place_id):
             self._release_lease(place_id)
-            return self._localise_in(place_id)
+            return self._localise_in(place_id) if self.start_pose is None else Here(place_id, home)
         here = Here(place_id, home)
         self.here = here
         result = self._map_place(here)
@@ -699,6 +707,7 @@ class FleetAgent:
         assert gid in self.held_reservations, "never cross without a reservation"
         x, y, _ = self.pose_in_place()
         gx, gy = gateway_xy
+        grid = self._standing_room(grid)
         space = free_space(grid)
         start = anchor_cell(space, grid.world_to_cell(x, y), grid) or grid.world_to_cell(x, y)
         # the crossing runs across the doorway's wall, from the side the robot can reach
@@ -740,6 +749,17 @@ class FleetAgent:
                     return
                 self._drive_place(ax + lx, ay + ly, give_up_on_stall=True)  # back out
         raise ValueError(f"gateway {gid}: blocked at every offset")
+
+    def _standing_room(self, grid: OccupancyGrid) -> OccupancyGrid:
+        """The map with the robot's own footprint free: where it stands is free, whatever
+        the map says (another robot may have mapped it standing there, as an obstacle)."""
+        x, y, _ = self.pose_in_place()
+        out = grid.copy()
+        rows, cols = np.indices(out.data.shape)
+        r, c = out.world_to_cell(x, y)
+        reach = (self.robot.radius_m + CLEARANCE_M) / out.resolution_m
+        out.data[np.hypot(rows - r, cols - c) <= reach] = FREE
+        return out
 
     def _go_to(
         self,

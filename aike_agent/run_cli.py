@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import signal
 import sys
@@ -29,6 +30,13 @@ def register(sub: Any) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--noise", default="realistic", choices=["realistic", "none"])
     p.add_argument("--state-dir", help="where the agent keeps its token (AIKE_STATE_DIR)")
+    p.add_argument(
+        "--start-pose",
+        metavar="X,Y",
+        help="where the robot stands in the start place's frame, facing north (robots set "
+        "down at a dock of known layout); without it, a robot that finds the start place "
+        "mapped localises in it by matching",
+    )
     p.set_defaults(func=cmd_run)
 
 
@@ -75,6 +83,17 @@ def credentials(
     return reg.id, reg.token
 
 
+def parse_xy(text: str, what: str) -> tuple[float, float]:
+    """``X,Y`` in metres."""
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(f"{what}: give X,Y in metres, not {text!r}") from None
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise UsageError(f"{what}: give X,Y in metres, not {text!r}")
+    return x, y
+
+
 def parse_sim_robot(spec: str) -> tuple[str, tuple[float, float] | None]:
     """``WORLD[@X,Y]``."""
     world, _, at = spec.partition("@")
@@ -82,11 +101,7 @@ def parse_sim_robot(spec: str) -> tuple[str, tuple[float, float] | None]:
         raise UsageError("--robot sim: needs a world, e.g. sim:office@1,0.8")
     if not at:
         return world, None
-    try:
-        x, y = (float(v) for v in at.split(","))
-    except ValueError:
-        raise UsageError(f"--robot sim:{spec}: the start must be @X,Y in metres") from None
-    return world, (x, y)
+    return world, parse_xy(at, f"--robot sim:{spec}: the start")
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -99,6 +114,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from shared.world import WorldError
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    start_pose = parse_xy(args.start_pose, "--start-pose") if args.start_pose else None
     robot: Robot
     if args.robot.startswith("sim:"):
         from aike_agent.robot.sim import SimRobot
@@ -133,7 +149,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     except PikeError as exc:
         raise UsageError(f"cannot register with {args.server}: {exc}") from None
     client.token = token
-    agent = FleetAgent(client, agent_id, args.name, robot, seed=args.seed)
+    agent = FleetAgent(
+        client, agent_id, args.name, robot, seed=args.seed, start_pose=start_pose
+    )
     session = AgentSession(args.server, agent_id, token, on_message=agent.on_message)
     agent.session = session
 

@@ -48,8 +48,7 @@ def one_run(agents: int, seed: int) -> dict[str, float]:
             linked = sum(1 for g in op.gateways() if g["place_b"] is not None)
             building = op._json("GET", "/map")  # noqa: SLF001
             grid = OccupancyGrid.from_wire(building)
-            mapper = op.maps(building["root_place"])[0]["author"]
-            acc, cov = accuracy(grid, load_world("office"), fleet.starts[mapper], building=True)
+            acc, cov = accuracy(grid, load_world("office"), fleet.frame_origin, building=True)
         finally:
             op.close()
             sim = max(r.clock_s for r in fleet.shared.robots.values())

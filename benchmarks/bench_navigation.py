@@ -76,8 +76,7 @@ def main() -> None:
         fleet.stop()
         op = PikeClient(srv.url, OP)
         building = op._json("GET", "/map")  # noqa: SLF001
-        mapper = op.maps(building["root_place"])[0]["author"]
-        sx, sy = fleet.starts[mapper]
+        sx, sy = fleet.frame_origin
         # where each place's frame origin lies in the world: its room
         place_room = {p["place_id"]: room(p["x"] + sx, p["y"] + sy) for p in building["places"]}
         names = {p["id"]: p["name"] for p in op.places()}

@@ -110,7 +110,18 @@ class DemoFleet:
             robot.speed = self.speed
             client = PikeClient(self.url)
             reg = client.register(name, self.fleet_key)
-            agent = FleetAgent(client, reg.id, name, robot, max_steps=self.max_steps, seed=k)
+            # the robots are set down together: each knows where it stands relative to the
+            # first (the dock's layout), so the start place's frame is the first one's start
+            first = self.starts["aike-1"]
+            agent = FleetAgent(
+                client,
+                reg.id,
+                name,
+                robot,
+                max_steps=self.max_steps,
+                seed=k,
+                start_pose=(start[0] - first[0], start[1] - first[1]),
+            )
             agent.session = AgentSession(
                 self.url, reg.id, reg.token, on_message=agent.on_message
             ).start()
@@ -123,6 +134,11 @@ class DemoFleet:
             if k == 0:
                 time.sleep(self.stagger_s)  # robots are switched on one after the other
         return self
+
+    @property
+    def frame_origin(self) -> tuple[float, float]:
+        """Where the start place's frame lies in the world: the first robot's start."""
+        return self.starts["aike-1"]
 
     def _run(self, agent: Any) -> None:
         try:

@@ -93,9 +93,8 @@ def test_three_agents_explore_office_into_places_joined_at_its_doors(server: Ser
 
         building = op._json("GET", "/map")  # noqa: SLF001 - the JSON route as served
         grid = OccupancyGrid.from_wire(building)
-        root = building["root_place"]
-        mapper = op.maps(root)[0]["author"]
-        start = fleet.starts[mapper]
+        # the start place's frame is the dock's: the first robot's start, whoever mapped it
+        start = fleet.frame_origin
         offsets = {p["place_id"]: (p["x"], p["y"]) for p in building["places"]}
         # every linked gateway lies at one of the world's doors, each door joined once
         joined = []
