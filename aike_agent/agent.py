@@ -69,6 +69,8 @@ RELOCALISE_EVERY_M = 1.5
 FEEL_BEFORE_M = 1.0
 #: An opening felt farther than this from where the map has the doorway is another one.
 FEEL_MAX_SLIP_M = 0.6
+#: The doorway a place was entered by is shut this far past its jambs while it is mapped.
+CLOSED_DOOR_MARGIN_M = 0.3
 #: Sideways offsets tried, in turn, when a doorway's jamb is in the way.
 CROSSING_OFFSETS_M = (0.0, 0.12, -0.12, 0.24, -0.24, 0.36, -0.36)
 DRIVE_ATTEMPTS = 20
@@ -441,7 +443,7 @@ class FleetAgent:
         gid = int(g["id"])
         stored = self.client.map(self.here.place_id)
         door = (float(g["x"]), float(g["y"]))
-        self._cross(stored.grid, door, gid)
+        ux, uy = self._cross(stored.grid, door, gid)
         # the new place's frame starts where the robot stands; the doorway lies where it was
         # relative to the robot in the old frame (the frames share their axes)
         x_old, y_old, _ = self.pose_in_place()
@@ -452,7 +454,12 @@ class FleetAgent:
         self._release_gateway(gid)
         self.here = here
         self._lease(new_id)
-        result = self._map_place(here)
+        # the doorway behind leads to a mapped place: shut it while mapping this one
+        hx, hy = here.home_odom
+        half = float(g.get("width") or 1.0) / 2 + CLOSED_DOOR_MARGIN_M
+        dx, dy = gx + hx, gy + hy
+        behind = (dx + uy * half, dy - ux * half, dx - uy * half, dy + ux * half)
+        result = self._map_place(here, closed=[behind])
         self._upload(here, result, keep_lease=False, entry=(gx, gy))
 
     # --- refinement ------------------------------------------------------------------------
@@ -619,7 +626,11 @@ class FleetAgent:
         return (o.x, o.y)
 
     def _map_place(
-        self, here: Here, max_steps: int | None = None, stay_in_place: bool = True
+        self,
+        here: Here,
+        max_steps: int | None = None,
+        stay_in_place: bool = True,
+        closed: list[tuple[float, float, float, float]] | None = None,
     ) -> PlaceResult:
         """Explore the place around the robot (stopping at its gateways; or, to look around
         before localising, going where there is room)."""
@@ -630,6 +641,7 @@ class FleetAgent:
             seed=self.seed,
             should_stop=self._should_stop,
             stay_in_place=stay_in_place,
+            closed=closed,
         )
         result = explorer.run()
         self.control.checkpoint()  # a halt during the run ends the mode here
@@ -700,9 +712,11 @@ class FleetAgent:
                 raise
             return found
 
-    def _cross(self, grid: OccupancyGrid, gateway_xy: tuple[float, float], gid: int) -> None:
+    def _cross(
+        self, grid: OccupancyGrid, gateway_xy: tuple[float, float], gid: int
+    ) -> tuple[float, float]:
         """Drive to the near side of a reserved gateway, then through it. The side is the one
-        the robot can reach; the direction is across the doorway."""
+        the robot can reach; the direction is across the doorway, and is returned."""
         assert self.here is not None
         assert gid in self.held_reservations, "never cross without a reservation"
         x, y, _ = self.pose_in_place()
@@ -746,7 +760,7 @@ class FleetAgent:
                 if not self._drive_place(ax + lx, ay + ly, give_up_on_stall=True):
                     continue
                 if self._drive_place(bx + lx, by + ly, give_up_on_stall=True):
-                    return
+                    return ux, uy
                 self._drive_place(ax + lx, ay + ly, give_up_on_stall=True)  # back out
         raise ValueError(f"gateway {gid}: blocked at every offset")
 

@@ -90,6 +90,7 @@ class Explorer:
         should_stop: Callable[[], bool] | None = None,
         wall_odometry: bool = True,
         stay_in_place: bool = True,
+        closed: list[tuple[float, float, float, float]] | None = None,
     ) -> None:
         # wall odometry corrects the belief as the robot goes: it needs a correctable robot
         if wall_odometry and not isinstance(robot, CorrectedRobot):
@@ -97,6 +98,9 @@ class Explorer:
         self.robot = robot
         self.wall_odometry = wall_odometry
         self.stay_in_place = stay_in_place
+        #: Segments (x0, y0, x1, y1; odometry frame) the robot treats as walls: the doorway
+        #: it came in by, which leads to a place already mapped.
+        self.closed = list(closed or [])
         self._walls: tuple[list[float | None], tuple[float, float]] | None = None
         self.strategy = strategy
         self.max_steps = max_steps
@@ -233,11 +237,18 @@ class Explorer:
         self._walls = (walls, (pose.x, pose.y))
         return rays
 
-    @staticmethod
-    def _blocked(view: OccupancyGrid) -> np.ndarray:
-        """The gateways and narrow passages found so far: the robot stays inside its place."""
+    def _blocked(self, view: OccupancyGrid) -> np.ndarray:
+        """The gateways and narrow passages found so far, and the doorways closed from the
+        start: the robot stays inside its place."""
         cleaned = clean_map(view)
-        return gateway_mask(view, find_gateways(cleaned)) | narrow_mask(cleaned)
+        mask = gateway_mask(view, find_gateways(cleaned)) | narrow_mask(cleaned)
+        res = view.resolution_m
+        for x0, y0, x1, y1 in self.closed:
+            n = int(math.ceil(math.hypot(x1 - x0, y1 - y0) / (res / 2))) + 1
+            for t in np.linspace(0.0, 1.0, n):
+                r, c = view.world_to_cell(x0 + (x1 - x0) * t, y0 + (y1 - y0) * t)
+                mask[max(r - 1, 0) : r + 1, max(c - 1, 0) : c + 1] = True
+        return mask
 
     def _drive_to(self, tx: float, ty: float) -> bool:
         """Turn toward (tx, ty) and drive there by odometry. On a stall the obstacle the body
