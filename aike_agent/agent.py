@@ -540,7 +540,13 @@ class FleetAgent:
             route = plan_route(self.here.place_id, goal_ids[0], gateways)
             if route is None:
                 raise ValueError(f"no known route to {goal!r}")
-            self.traverse(route, places)
+            try:
+                self.traverse(route, places)
+            except ValueError as exc:
+                # a doorway not where the map has it: most likely not in the place believed
+                log.info("%s: %s; localising again", self.name, exc)
+                self.here = None
+                continue
             if self._place_checks():
                 return
             # the place beyond the last gateway is not the one the map says: lost; look again
@@ -584,7 +590,7 @@ class FleetAgent:
             self.held_reservations.add(gid)
             try:
                 stored = self.client.map(self.here.place_id)
-                self._cross(stored.grid, (gx, gy), gid)
+                self._cross(stored.grid, (gx, gy), gid, known=True)
                 # re-anchor: where the robot stands relative to the doorway carries over
                 x_old, y_old, _ = self.pose_in_place()
                 px, py = ex + (x_old - gx), ey + (y_old - gy)
@@ -713,7 +719,7 @@ class FleetAgent:
             return found
 
     def _cross(
-        self, grid: OccupancyGrid, gateway_xy: tuple[float, float], gid: int
+        self, grid: OccupancyGrid, gateway_xy: tuple[float, float], gid: int, known: bool = False
     ) -> tuple[float, float]:
         """Drive to the near side of a reserved gateway, then through it. The side is the one
         the robot can reach; the direction is across the doorway, and is returned."""
@@ -745,7 +751,7 @@ class FleetAgent:
         ux, uy = ux / norm, uy / norm
         # feel along the doorway's wall for the opening: it puts the robot square before the
         # doorway whatever dead reckoning says; failing that, match a scan against the map
-        found = self._feel_for_door(grid, reach, (gx, gy), (ux, uy))
+        found = self._feel_for_door(grid, reach, (gx, gy), (ux, uy), known=known)
         if not found:
             self._go_to(grid, reach, (ax, ay))
         windows = (None,) if found else (RELOCALISE_WINDOW_M,)
@@ -850,10 +856,12 @@ class FleetAgent:
         reach: np.ndarray,
         door: tuple[float, float],
         axis: tuple[float, float],
+        known: bool = False,
     ) -> bool:
         """Drive along the doorway's wall, ``APPROACH_M`` off it, reading the side sonar
         (``aike_agent.doorway``), and correct the belief along the wall by where the opening
-        is. False when there is no room for the run; ValueError when no opening showed."""
+        is. False when there is no room for the run; when no opening showed, ValueError
+        (or False for a ``known`` doorway, one crossed before)."""
         gx, gy = door
         ux, uy = axis
         ax, ay = gx - ux * APPROACH_M, gy - uy * APPROACH_M
@@ -885,6 +893,8 @@ class FleetAgent:
             if not whole and found is None:
                 return False  # cut short (a robot in the way?): no evidence either way
             if found is None or abs(found - expected) > FEEL_MAX_SLIP_M:
+                if known:
+                    return False  # crossed before: the belief is off, not the doorway
                 # the wall runs on where the map has an opening: a gap in the sonar map, not a
                 # doorway (a real doorway felt along its whole wall shows)
                 raise ValueError(f"no doorway felt at ({gx:.2f}, {gy:.2f})")

@@ -387,3 +387,41 @@ def test_an_agent_without_work_sees_others_still_mapping(server: ServerThread) -
     finally:
         _close(idle)
         _close(busy)
+
+
+def test_a_bad_start_pose_is_one_clear_line(tmp_path: Path) -> None:
+    import os
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "aike_agent.cli", "run", "--server", "http://127.0.0.1:9",
+           "--name", "docked", "--robot", "sim:gateway", "--mode", "explore",
+           "--start-pose", "one,two", "--state-dir", str(tmp_path)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=60, env=dict(os.environ))
+    assert done.returncode == 2
+    assert "--start-pose" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_a_docked_agent_knows_where_it_stands_in_the_start_place(server: ServerThread) -> None:
+    # the first robot maps the start place; the second, set down 1.5 m east of the first
+    # (the dock's layout), takes its pose in that place from the layout, not from matching
+    world = load_world("gateway")
+    shared = SharedWorld(world)
+    first_at = world.default_start
+    assert first_at is not None
+    second_at = (first_at[0] + 1.5, first_at[1])
+    first = _agent(server, "dock-1", shared.add("dock-1", first_at, seed=1))
+    first.start_pose = (0.0, 0.0)
+    first.max_steps = 8
+    second = _agent(server, "dock-2", shared.add("dock-2", second_at, seed=2))
+    second.start_pose = (1.5, 0.0)
+    try:
+        first.here = first.enter_start_place()
+        second.here = second.enter_start_place()
+        assert second.here.place_id == first.here.place_id
+        x, y, _ = second.pose_in_place()
+        assert (x, y) == pytest.approx((1.5, 0.0), abs=1e-6)
+        assert not any("localised" in e for e in second.events)  # no matching was needed
+    finally:
+        _close(first)
+        _close(second)

@@ -85,9 +85,9 @@ def test_three_agents_explore_office_into_places_joined_at_its_doors(server: Ser
         places = op.places()
         gateways = op.gateways()
         linked = [g for g in gateways if g["place_b"] is not None]
-        # the start place and at least two rooms beyond its doors
-        assert len(places) >= 3, places
-        assert len(linked) >= 2, gateways
+        # the corridor and most of its six rooms, each room joined at its door
+        assert len(places) >= 5, places
+        assert len(linked) >= 4, gateways
         for p in places:
             assert op.maps(p["id"]), f"place {p['name']} has no map"
 
@@ -112,11 +112,11 @@ def test_three_agents_explore_office_into_places_joined_at_its_doors(server: Ser
         # covered as far as the fleet got (measured; the issue's 0.85 needs every room)
         place_acc, _ = accuracy(grid, world, start)
         building_acc, building_cov = accuracy(grid, world, start, building=True)
-        del building_cov
-        # measured over repeated runs: start place 0.75-0.82, building 0.55-0.67 with four
-        # or five of seven places mapped; the bounds leave room for the threads' timing
+        # measured over repeated runs: building 0.75-0.88 with six or seven of seven places
+        # mapped; the bounds leave room for the threads' timing
         assert place_acc >= 0.7, place_acc
-        assert building_acc >= 0.45, building_acc
+        assert building_acc >= 0.65, (building_acc, building_cov)
+        assert building_cov >= 0.75, (building_acc, building_cov)
     finally:
         watch.stop()
         fleet.stop()
