@@ -793,11 +793,15 @@ class FleetAgent:
         for detour in range(DETOURS + 1):
             x, y, _ = self.pose_in_place()
             start = anchor_cell(space, grid.world_to_cell(x, y), grid) or grid.world_to_cell(x, y)
-            cells = astar(space, start, grid.world_to_cell(*target))
+            # a target a little off the body's free space (by the map) counts as its
+            # nearest cell there
+            goal = anchor_cell(space, grid.world_to_cell(*target), grid)
+            cells = astar(space, start, goal) if goal is not None else None
             if cells is None and space is not reach:
                 time.sleep(1.0)  # no way round them now: give them time to move on
                 space = reach
-                cells = astar(space, start, grid.world_to_cell(*target))
+                goal = anchor_cell(space, grid.world_to_cell(*target), grid)
+                cells = astar(space, start, goal) if goal is not None else None
             if cells is None:
                 raise ValueError(f"no path to ({target[0]:.2f}, {target[1]:.2f})")
             try:

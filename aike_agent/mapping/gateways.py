@@ -15,7 +15,7 @@ import numpy as np
 from scipy import ndimage
 
 from aike_agent.mapping.cleanup import SMOOTHING_CELLS
-from shared.grid import FREE, OCCUPIED, OccupancyGrid
+from shared.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 
 MIN_WIDTH_M = 0.5
 MAX_WIDTH_M = 1.1
@@ -172,8 +172,9 @@ def place_gateways(
 ) -> list[Gateway]:
     """The gateways that lead out of the place around ``home``: one side of the gap lies in
     the place (free space connected to home without crossing a gap or a narrow passage) and
-    the other does not. A gap with the place on both sides (between a free-standing obstacle
-    and a wall, say) is not a way to another place, nor is a gap with nothing seen beyond."""
+    the other does not (free space of another place, or space not seen yet). A gap with the
+    place on both sides (between a free-standing obstacle and a wall, say) is not a way to
+    another place, nor is one with a wall behind it."""
     blocked = gateway_mask(grid, gateways) | narrow_mask(grid)
     labels, _ = ndimage.label((grid.data == FREE) & ~blocked)
     hr, hc = grid.world_to_cell(*home)
@@ -187,13 +188,18 @@ def place_gateways(
     out = []
     for g in gateways:
         dx, dy = (0.0, probe_m) if g.axis == "x" else (probe_m, 0.0)
-        sides: list[bool | None] = []
+        sides: list[str] = []
         for sgn in (-1, 1):
             r, c = grid.world_to_cell(g.x + sgn * dx, g.y + sgn * dy)
-            if not grid.in_bounds(r, c) or grid.data[r, c] != FREE:
-                sides.append(None)  # unseen or wall: a hole in a wall, not a doorway
+            if not grid.in_bounds(r, c) or grid.data[r, c] == UNKNOWN:
+                sides.append("unseen")
+            elif grid.data[r, c] == OCCUPIED:
+                sides.append("wall")
             else:
-                sides.append(bool(labels[r, c] == home_label))
-        if None not in sides and sides[0] != sides[1]:
+                sides.append("place" if labels[r, c] == home_label else "beyond")
+        # the place on one side; on the other, space beyond or space not seen yet (a sonar
+        # rarely sees far through a doorway it passes at an angle; an agent checks by
+        # feeling for the opening before it crosses)
+        if sorted(sides) in (["beyond", "place"], ["place", "unseen"]):
             out.append(g)
     return out
