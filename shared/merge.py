@@ -6,7 +6,8 @@ Places are laid out breadth-first from a root place through linked gateways, eac
 then refined by grid matching against what is already laid (a small window around the
 gateway's estimate), and the maps fused cell by cell: a wall seen in any map stays a wall
 (occupancy is persistent, as in the paper), free space seen in any map is free, the rest is
-unknown.
+unknown. Each place speaks for its own part (``own_part``): what its mapper glimpsed of the
+next place through a doorway only fills in where no place's own map says anything.
 """
 
 from __future__ import annotations
@@ -91,16 +92,53 @@ def building_map(
         raise ValueError("no place maps to merge")
     root = min(maps) if root is None else root
     offsets = place_offsets(list(maps), gateways, root)
-    laid: list[tuple[OccupancyGrid, tuple[float, float]]] = [(maps[root], (0.0, 0.0))]
-    for pid in sorted(offsets, key=lambda p: (p != root, p)):
-        if pid == root:
-            continue
+    own = {pid: own_part(maps[pid]) for pid in offsets}
+    order = sorted(offsets, key=lambda p: (p != root, p))
+    laid: list[tuple[OccupancyGrid, tuple[float, float]]] = []
+    for pid in order:
         est = offsets[pid]
-        if refine is not None:
-            est = refine(maps[pid], fuse(laid), est)
+        if refine is not None and laid:
+            est = refine(own[pid], fuse(laid), est)
             offsets[pid] = est
-        laid.append((maps[pid], est))
-    return fuse(laid), offsets
+        laid.append((own[pid], est))
+    # each place speaks for its own part; what one glimpsed of another place through a
+    # doorway fills in only where no place's own map says anything (own parts keep their
+    # maps' lattices, so both fusions share one)
+    mine = fuse(laid)
+    glimpses = fuse([(maps[pid], offsets[pid]) for pid in order])
+    data = np.where(mine.data != UNKNOWN, mine.data, glimpses.data).astype(np.float32)
+    return OccupancyGrid(data, mine.resolution_m, mine.origin), offsets
+
+
+#: A place's own part: free space at least this far from walls, joined to where its mapper
+#: began (doorways are narrower), and the cells out to this much beyond it (its walls).
+OWN_CORE_M = 0.5
+OWN_RING_M = 0.25
+
+
+def own_part(grid: OccupancyGrid) -> OccupancyGrid:
+    """The part of a place map that is the place itself, on the map's own lattice: what its
+    mapper saw through doorways of other places is unknown here. The place is the free space
+    around the frame's origin (where its mapper began) that stays ``OWN_CORE_M`` clear of
+    walls, widened by ``OWN_CORE_M + OWN_RING_M`` to take in the walls around it. A map with
+    no such space near its origin is kept whole."""
+    from scipy import ndimage
+
+    res = grid.resolution_m
+    clear = ndimage.distance_transform_edt(grid.data != OCCUPIED) * res
+    core = (grid.data == FREE) & (clear >= OWN_CORE_M)
+    labels, n = ndimage.label(core)
+    r, c = grid.world_to_cell(0.0, 0.0)
+    if n == 0 or not grid.in_bounds(r, c):
+        return grid
+    dist, (ir, ic) = ndimage.distance_transform_edt(labels == 0, return_indices=True)
+    if dist[r, c] * res > 2 * OWN_CORE_M:
+        return grid
+    mine = labels == labels[ir[r, c], ic[r, c]]
+    keep = ndimage.distance_transform_edt(~mine) * res <= OWN_CORE_M + OWN_RING_M
+    return OccupancyGrid(
+        np.where(keep, grid.data, UNKNOWN).astype(grid.data.dtype), res, grid.origin
+    )
 
 
 def refine_by_matching(window_m: float = 0.4) -> Refine:
