@@ -29,30 +29,10 @@ from pike_server.app import create_app  # noqa: E402
 from pike_server.demo import DemoFleet, ServerThread  # noqa: E402
 from pike_server.settings import Settings  # noqa: E402
 from shared.machine import describe  # noqa: E402
-from shared.rosmap import load_world, world_doors  # noqa: E402
+from shared.rosmap import load_world, room_labels, world_doors  # noqa: E402
 
 OP = "op-key-for-the-navigation-benchmark-0001"
 FLEET = "fleet-key-for-the-navigation-benchmark-1"
-
-
-def room_labels(world: object) -> tuple[np.ndarray, object]:
-    """Free space of the world cut at its doors: one label per room (and the corridor)."""
-    occ = world.occupied.copy()  # type: ignore[attr-defined]
-    res = world.resolution_m  # type: ignore[attr-defined]
-    for d in world_doors("office"):
-        half = d.width / 2 + res
-        xs = np.arange(d.x - half, d.x + half, res / 2)
-        ys = np.arange(d.y - 0.2, d.y + 0.2, res / 2)
-        if not d.horizontal:
-            xs = np.arange(d.x - 0.2, d.x + 0.2, res / 2)
-            ys = np.arange(d.y - half, d.y + half, res / 2)
-        for x in xs:
-            for y in ys:
-                r, c = world.cell_of(x, y)  # type: ignore[attr-defined]
-                if 0 <= r < occ.shape[0] and 0 <= c < occ.shape[1]:
-                    occ[r, c] = True
-    labels, _ = ndimage.label(~occ)
-    return labels, world
 
 
 def main() -> None:
@@ -62,7 +42,7 @@ def main() -> None:
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
     world = load_world("office")
-    labels, _ = room_labels(world)
+    labels = room_labels(world, world_doors("office"))
 
     def room(x: float, y: float) -> int:
         r, c = world.cell_of(x, y)

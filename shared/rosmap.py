@@ -542,3 +542,25 @@ def world_doors(spec: str | os.PathLike[str]) -> list[Door]:
         msg = f"{source}: 'doors' must be a list of [x, y, width, horizontal]"
         raise MapFileError(msg) from None
     return out
+
+
+def room_labels(world: World, doors: list[Door]) -> np.ndarray:
+    """The world's free space cut at its ``doors``: one label per room (or corridor), 0 for
+    walls, on the world's own pixels (``world.cell_of``). For checking what a fleet mapped
+    against the building's rooms."""
+    from scipy import ndimage
+
+    occ = world.occupied.copy()
+    res = world.resolution_m
+    for d in doors:
+        half = d.width / 2 + res
+        along = np.arange(-half, half, res / 2)
+        across = np.arange(-0.2, 0.2, res / 2)
+        for a in along:
+            for b in across:
+                x, y = (d.x + a, d.y + b) if d.horizontal else (d.x + b, d.y + a)
+                r, c = world.cell_of(x, y)
+                if 0 <= r < occ.shape[0] and 0 <= c < occ.shape[1]:
+                    occ[r, c] = True
+    labels, _ = ndimage.label(~occ)
+    return labels

@@ -19,7 +19,7 @@ from pike_server.demo import DemoFleet, ServerThread
 from pike_server.settings import Settings
 from shared.accuracy import accuracy
 from shared.grid import OccupancyGrid
-from shared.rosmap import load_world, world_doors
+from shared.rosmap import load_world, room_labels, world_doors
 
 OP_KEY = "op-key-for-building-tests-0123456789ab"
 FLEET_KEY = "fleet-key-for-building-tests-012345678"
@@ -60,6 +60,11 @@ class DoorwayWatch:
         self._thread.join(5.0)
 
 
+def _sides(door: tuple[float, float, float, bool]) -> list[tuple[float, float]]:
+    """Two points half a metre either side of a doorway, across it."""
+    return [(0.0, -0.5), (0.0, 0.5)] if door[3] else [(-0.5, 0.0), (0.5, 0.0)]
+
+
 @pytest.fixture
 def server(tmp_path: Path) -> Iterator[ServerThread]:
     settings = Settings(data_dir=tmp_path, operator_key=OP_KEY, fleet_key=FLEET_KEY, dev=True)
@@ -85,38 +90,48 @@ def test_three_agents_explore_office_into_places_joined_at_its_doors(server: Ser
         places = op.places()
         gateways = op.gateways()
         linked = [g for g in gateways if g["place_b"] is not None]
-        # the corridor and most of its six rooms, each room joined at its door
-        assert len(places) >= 5, places
-        assert len(linked) >= 4, gateways
         for p in places:
             assert op.maps(p["id"]), f"place {p['name']} has no map"
 
         building = op._json("GET", "/map")  # noqa: SLF001 - the JSON route as served
         grid = OccupancyGrid.from_wire(building)
         # the start place's frame is the dock's: the first robot's start, whoever mapped it
-        start = fleet.frame_origin
+        sx, sy = fleet.frame_origin
         offsets = {p["place_id"]: (p["x"], p["y"]) for p in building["places"]}
-        # every linked gateway lies at one of the world's doors, each door joined once
+        rooms = room_labels(world, world_doors("office"))
+
+        def room_at(x: float, y: float) -> int:
+            r, c = world.cell_of(x + sx, y + sy)
+            return int(rooms[r, c])
+
+        # every room (and the corridor) became a place: a place's frame begins in each
+        place_room = {pid: room_at(x, y) for pid, (x, y) in offsets.items()}
+        door_rooms = [
+            {room_at(d[0] + dx - sx, d[1] + dy - sy) for dx, dy in _sides(d)} for d in doors
+        ]
+        all_rooms = set().union(*door_rooms)
+        assert len(all_rooms) == 7 and 0 not in all_rooms
+        assert set(place_room.values()) >= all_rooms, (place_room, all_rooms)
+        # the gateways join them as the world's doors do: each door joined once, between
+        # the places of the two rooms it connects
         joined = []
         for g in linked:
             ox, oy = offsets[g["place_a"]]
-            wx, wy = g["x"] + ox + start[0], g["y"] + oy + start[1]
+            wx, wy = g["x"] + ox + sx, g["y"] + oy + sy
             near = min(
                 range(len(doors)), key=lambda k: math.hypot(doors[k][0] - wx, doors[k][1] - wy)
             )
-            # doors are at least 2.4 m apart: 0.8 m still names one without doubt
-            assert math.hypot(doors[near][0] - wx, doors[near][1] - wy) < 0.8, (g, wx, wy)
+            # doors are at least 2.4 m apart: 0.5 m names one without doubt
+            assert math.hypot(doors[near][0] - wx, doors[near][1] - wy) < 0.5, (g, wx, wy)
+            assert {place_room[g["place_a"]], place_room[g["place_b"]]} == door_rooms[near], g
             joined.append(near)
-        assert len(joined) == len(set(joined))
-        # the merged map: the start place as good as one agent maps it alone, the building
-        # covered as far as the fleet got (measured; the issue's 0.85 needs every room)
-        place_acc, _ = accuracy(grid, world, start)
-        building_acc, building_cov = accuracy(grid, world, start, building=True)
-        # measured over repeated runs: building 0.75-0.88 with six or seven of seven places
-        # mapped; the bounds leave room for the threads' timing
+        assert sorted(joined) == list(range(len(doors))), joined
+        # the merged map, by the paper's metric against the whole building
+        place_acc, _ = accuracy(grid, world, (sx, sy))
+        building_acc, building_cov = accuracy(grid, world, (sx, sy), building=True)
+        # measured over repeated runs: 0.857-0.870 (docs/BUILDING_BENCH.md)
+        assert building_acc >= 0.85, (building_acc, building_cov)
         assert place_acc >= 0.7, place_acc
-        assert building_acc >= 0.65, (building_acc, building_cov)
-        assert building_cov >= 0.75, (building_acc, building_cov)
     finally:
         watch.stop()
         fleet.stop()
