@@ -15,6 +15,7 @@ import argparse
 import logging
 import sys
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -35,12 +36,29 @@ OP = "op-key-for-the-navigation-benchmark-0001"
 FLEET = "fleet-key-for-the-navigation-benchmark-1"
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--trials", type=int, default=10)
-    ap.add_argument("--out", default="docs/NAVIGATION.md")
-    args = ap.parse_args()
-    logging.basicConfig(level=logging.ERROR)
+#: One trial's result: (trial, from place, goal place, outcome, reached the goal's room).
+Row = tuple[int, str, str, str, bool]
+
+
+def build_library(url: str, fleet_key: str) -> tuple[float, float]:
+    """One agent explores the office through the server at ``url``; returns where the start
+    place's frame lies in the world."""
+    fleet = DemoFleet(url, fleet_key, "office", 1).start()
+    fleet.join(600.0)
+    fleet.stop()
+    return fleet.frame_origin
+
+
+def run_trials(
+    url: str,
+    op_key: str,
+    fleet_key: str,
+    trials: int,
+    frame_origin: tuple[float, float],
+    handlers: dict[str, Callable[[FleetAgent, int], None]] | None = None,
+) -> list[Row]:
+    """Seeded trials: each puts a new robot at a random pose in a random mapped place and
+    navigates to another; reached when the true pose ends in the goal's room."""
     world = load_world("office")
     labels = room_labels(world, world_doors("office"))
 
@@ -48,46 +66,58 @@ def main() -> None:
         r, c = world.cell_of(x, y)
         return int(labels[r, c])
 
-    with tempfile.TemporaryDirectory() as d:
-        settings = Settings(data_dir=Path(d), operator_key=OP, fleet_key=FLEET, dev=True)
-        srv = ServerThread(create_app(settings)).start()
-        fleet = DemoFleet(srv.url, FLEET, "office", 1).start()
-        fleet.join(600.0)
-        fleet.stop()
-        op = PikeClient(srv.url, OP)
+    op = PikeClient(url, op_key)
+    try:
         building = op._json("GET", "/map")  # noqa: SLF001
-        sx, sy = fleet.frame_origin
+        sx, sy = frame_origin
         # where each place's frame origin lies in the world: its room
         place_room = {p["place_id"]: room(p["x"] + sx, p["y"] + sy) for p in building["places"]}
         names = {p["id"]: p["name"] for p in op.places()}
-        rng = np.random.default_rng(0)
-        rows = []
-        clear = ndimage.distance_transform_edt(~world.occupied) * world.resolution_m
-        for k in range(args.trials):
-            pids = sorted(place_room)
-            here, goal = rng.choice(pids, size=2, replace=False)
-            cand = np.argwhere((labels == place_room[here]) & (clear >= 0.5))
-            r, c = cand[rng.integers(len(cand))]
-            start = (world.origin[0] + (c + 0.5) * world.resolution_m,
-                     world.origin[1] + (r + 0.5) * world.resolution_m)
-            robot = SimRobot(world, start, seed=100 + k)
-            client = PikeClient(srv.url)
-            reg = client.register(f"nav-{k}", FLEET)
-            agent = FleetAgent(client, reg.id, f"nav-{k}", robot, seed=k)
-            agent.start()
-            try:
-                outcome = agent.run("navigate", names[int(goal)])
-            except Exception as exc:  # noqa: BLE001 - a failed trial is a result
-                outcome = f"error: {exc}"
-            finally:
-                agent.stop()
-                client.close()
-            t = robot.true_pose
-            ok = room(t.x, t.y) == place_room[int(goal)]
-            rows.append((k, names[int(here)], names[int(goal)], outcome, ok))
-            print(rows[-1])
+    finally:
         op.close()
-        srv.stop()
+    rng = np.random.default_rng(0)
+    rows: list[Row] = []
+    clear = ndimage.distance_transform_edt(~world.occupied) * world.resolution_m
+    for k in range(trials):
+        pids = sorted(place_room)
+        here, goal = rng.choice(pids, size=2, replace=False)
+        cand = np.argwhere((labels == place_room[here]) & (clear >= 0.5))
+        r, c = cand[rng.integers(len(cand))]
+        start = (world.origin[0] + (c + 0.5) * world.resolution_m,
+                 world.origin[1] + (r + 0.5) * world.resolution_m)
+        robot = SimRobot(world, start, seed=100 + k)
+        client = PikeClient(url)
+        reg = client.register(f"nav-{k}", fleet_key)
+        agent = FleetAgent(client, reg.id, f"nav-{k}", robot, seed=k, handlers=handlers)
+        agent.start()
+        try:
+            outcome = agent.run("navigate", names[int(goal)])
+        except Exception as exc:  # noqa: BLE001 - a failed trial is a result
+            outcome = f"error: {exc}"
+        finally:
+            agent.stop()
+            client.close()
+        t = robot.true_pose
+        ok = room(t.x, t.y) == place_room[int(goal)]
+        rows.append((k, names[int(here)], names[int(goal)], outcome, ok))
+        print(rows[-1])
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--trials", type=int, default=10)
+    ap.add_argument("--out", default="docs/NAVIGATION.md")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.ERROR)
+    with tempfile.TemporaryDirectory() as d:
+        settings = Settings(data_dir=Path(d), operator_key=OP, fleet_key=FLEET, dev=True)
+        srv = ServerThread(create_app(settings)).start()
+        try:
+            origin = build_library(srv.url, FLEET)
+            rows = run_trials(srv.url, OP, FLEET, args.trials, origin)
+        finally:
+            srv.stop()
     wins = sum(1 for r in rows if r[4])
     false_arrivals = sum(1 for r in rows if r[3] == "done" and not r[4])
     lines = [
