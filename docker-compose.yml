@@ -45,15 +45,18 @@ services:
   agent-1:
     <<: *agent
     command: ["aike", "run", "--server", "http://server:8000", "--name", "aike-1",
-              "--robot", "sim:office@1.0,0.8", "--mode", "explore", "--speed", "20"]
+              "--robot", "sim:office@2.0,0.8", "--start-pose=0,0", "--mode", "explore",
+              "--speed", "20"]
   agent-2:
     <<: *agent
     command: ["aike", "run", "--server", "http://server:8000", "--name", "aike-2",
-              "--robot", "sim:office@13.48,1.08", "--mode", "explore", "--speed", "20"]
+              "--robot", "sim:office@1.43,0.62", "--start-pose=-0.57,-0.18", "--mode",
+              "explore", "--speed", "20"]
   agent-3:
     <<: *agent
     command: ["aike", "run", "--server", "http://server:8000", "--name", "aike-3",
-              "--robot", "sim:office@13.03,0.53", "--mode", "explore", "--speed", "20"]
+              "--robot", "sim:office@1.18,1.17", "--start-pose=-0.82,0.37", "--mode",
+              "explore", "--speed", "20"]
 
 volumes:
   pgdata:

@@ -87,10 +87,11 @@ def main() -> None:
             f"| {n} | {m['sim_min']:.1f} | {m['wall_s']:.1f} | {m['places']:.1f} | "
             f"{m['linked']:.1f} | {m['accuracy']:.3f} | {m['coverage']:.3f} |"
         )
-    lines += ["", "With several agents, places are missed mostly because an agent that starts "
-              "in the mapped corridor localises in it wrongly (sonar maps of a corridor look "
-              "alike along it), then fails its doorways and gets in the others' way; see the "
-              "README."]
+    lines += ["", "Places are missed when an agent cannot get back out of a room (it keeps "
+              "failing to find the doorway from inside) or skips a doorway it could not feel; "
+              "alone, that ends the exploration early, while with more agents another one "
+              "takes the work on. The agents are set down together at one end of the "
+              "corridor and know the dock's layout (`--start-pose`)."]
     Path(args.out).write_text("\n".join(lines) + "\n")
 
 
