@@ -527,8 +527,13 @@ class FleetAgent:
     # --- navigation ------------------------------------------------------------------------
     def navigate(self, goal: str) -> None:
         """Localise, plan over the place graph, traverse gateway by gateway (reserving each),
-        and check the place after each gateway."""
+        and check the place after each gateway. In an unknown building (no place mapped
+        yet) the agent explores it first, then looks for the goal among what it mapped."""
         places = {int(p["id"]): p for p in self.client.places()}
+        if not any(self.client.maps(pid) for pid in places):
+            log.info("%s: nothing mapped yet: exploring first", self.name)
+            self.explore_building()
+            places = {int(p["id"]): p for p in self.client.places()}
         goal_ids = [pid for pid, p in places.items() if p["name"] == goal or str(pid) == goal]
         if not goal_ids:
             raise ValueError(f"no place named {goal!r}")

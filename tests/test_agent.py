@@ -425,3 +425,17 @@ def test_a_docked_agent_knows_where_it_stands_in_the_start_place(server: ServerT
     finally:
         _close(first)
         _close(second)
+
+
+def test_navigating_in_an_unknown_building_explores_it_first(server: ServerThread) -> None:
+    # nothing is mapped: the agent explores (the start place and what lies beyond its
+    # doorway), then goes to the goal, which is now a place of the library
+    world = load_world("gateway")
+    agent = _agent(server, "newcomer", SimRobot(world, seed=4))
+    agent.max_steps = 40
+    try:
+        assert agent.run("navigate", "start") == "done"
+        assert agent.client.maps(agent._place_id_by_name("start"))  # noqa: SLF001
+        assert agent.here is not None and agent.here.place_id == agent._place_id_by_name("start")  # noqa: SLF001
+    finally:
+        _close(agent)
