@@ -780,10 +780,7 @@ class FleetAgent:
         the map says (another robot may have mapped it standing there, as an obstacle)."""
         x, y, _ = self.pose_in_place()
         out = grid.copy()
-        rows, cols = np.indices(out.data.shape)
-        r, c = out.world_to_cell(x, y)
-        reach = (self.robot.radius_m + CLEARANCE_M) / out.resolution_m
-        out.data[np.hypot(rows - r, cols - c) <= reach] = FREE
+        out.data[disc(out, x, y, self.robot.radius_m + CLEARANCE_M)] = FREE
         return out
 
     def _go_to(
@@ -849,14 +846,12 @@ class FleetAgent:
             agents = self.client.agents()
         except PikeError:
             return mask
-        rows, cols = np.indices(grid.data.shape)
         for a in agents:
             if a["id"] == self.agent_id or a.get("place_id") != self.here.place_id:
                 continue
             if a.get("x") is None or a.get("y") is None:
                 continue
-            r, c = grid.world_to_cell(float(a["x"]), float(a["y"]))
-            mask |= np.hypot(rows - r, cols - c) * grid.resolution_m < OTHER_ROBOT_M
+            mask |= disc(grid, float(a["x"]), float(a["y"]), OTHER_ROBOT_M)
         return mask
 
     def _feel_for_door(
@@ -1064,6 +1059,13 @@ class PlaceResult:
     def gateways_place_frame(self) -> list[Gateway]:
         hx, hy = self.here.home_odom
         return [Gateway(g.x - hx, g.y - hy, g.width, g.axis) for g in self.result.gateways]
+
+
+def disc(grid: OccupancyGrid, x: float, y: float, radius_m: float) -> np.ndarray:
+    """The cells of ``grid`` whose centres lie within ``radius_m`` of (x, y)."""
+    rows, cols = np.indices(grid.data.shape)
+    r, c = grid.world_to_cell(x, y)
+    return np.asarray(np.hypot(rows - r, cols - c) * grid.resolution_m <= radius_m)
 
 
 def crossing_axis(grid: OccupancyGrid, gx: float, gy: float) -> tuple[float, float]:

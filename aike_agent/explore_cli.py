@@ -43,17 +43,20 @@ def register(sub: Any) -> None:
     b.set_defaults(func=cmd_bench)
 
 
-def parse_start(text: str | None) -> tuple[float, float] | None:
-    """``X,Y`` in metres, or None."""
-    if text is None:
-        return None
+def parse_xy(text: str, what: str) -> tuple[float, float]:
+    """``X,Y`` in metres (``what`` names the option in the error)."""
     try:
         x, y = (float(v) for v in text.split(","))
     except ValueError:
-        raise UsageError(f"--start must be X,Y in metres, got {text!r}") from None
+        raise UsageError(f"{what}: give X,Y in metres, not {text!r}") from None
     if not (math.isfinite(x) and math.isfinite(y)):
-        raise UsageError(f"--start must be finite, got {text!r}")
+        raise UsageError(f"{what}: give X,Y in metres, not {text!r}")
     return x, y
+
+
+def parse_start(text: str | None) -> tuple[float, float] | None:
+    """``--start X,Y`` in metres, or None."""
+    return None if text is None else parse_xy(text, "--start")
 
 
 def cmd_explore(args: argparse.Namespace) -> int:

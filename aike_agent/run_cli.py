@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import os
 import signal
 import sys
@@ -13,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from aike_agent.errors import UsageError
+from aike_agent.explore_cli import parse_xy
 
 log = logging.getLogger(__name__)
 
@@ -81,17 +81,6 @@ def credentials(
         json.dump({"server": server, "name": name, "id": reg.id, "token": reg.token}, f)
     tmp.replace(path)
     return reg.id, reg.token
-
-
-def parse_xy(text: str, what: str) -> tuple[float, float]:
-    """``X,Y`` in metres."""
-    try:
-        x, y = (float(v) for v in text.split(","))
-    except ValueError:
-        raise UsageError(f"{what}: give X,Y in metres, not {text!r}") from None
-    if not (math.isfinite(x) and math.isfinite(y)):
-        raise UsageError(f"{what}: give X,Y in metres, not {text!r}")
-    return x, y
 
 
 def parse_sim_robot(spec: str) -> tuple[str, tuple[float, float] | None]:
