@@ -31,8 +31,20 @@ from aike_agent.explorer import ExplorationResult, Explorer
 from aike_agent.mapping.gateways import Gateway
 from aike_agent.mapping.local_grid import LOCAL_SIZE_M, apply_scan
 from aike_agent.mapping.planning import CLEARANCE_M, astar, free_space, reachable, simplify
-from aike_agent.mapping.wall_odometry import map_walls, slip_between, wall_coordinates
-from aike_agent.robot.base import Robot, RobotError, ScanRay, normalize_angle, scan_full_turn
+from aike_agent.mapping.wall_odometry import (
+    map_walls,
+    shift_walls,
+    slip_between,
+    wall_coordinates,
+)
+from aike_agent.robot.base import (
+    Robot,
+    RobotError,
+    ScanRay,
+    normalize_angle,
+    scan_full_turn,
+    turn_rays,
+)
 from aike_agent.robot.corrected import CorrectedRobot
 from aike_agent.strategies import make_strategy
 from aike_agent.strategies.base import anchor_cell
@@ -400,10 +412,12 @@ class FleetAgent:
             home = (home[0] - self.start_pose[0], home[1] - self.start_pose[1])
         try:
             self._lease(place_id)
+            mapped = bool(self.client.maps(place_id))
+            if mapped:
+                self._release_lease(place_id)
         except PlaceLeased:
-            return self._localise_in(place_id) if self.start_pose is None else Here(place_id, home)
-        if self.client.maps(place_id):
-            self._release_lease(place_id)
+            mapped = True  # another agent maps it now
+        if mapped:
             return self._localise_in(place_id) if self.start_pose is None else Here(place_id, home)
         here = Here(place_id, home)
         self.here = here
@@ -512,17 +526,10 @@ class FleetAgent:
         # the robot stands in the place's free space (not in a wall, nor where nobody saw)
         o = self.robot.odometry()
         here = (o.x - probe.home_odom[0], o.y - probe.home_odom[1])
-        if near is None:
-            return match(partial.raw_place_frame, place, free_at=here), probe.home_odom
-        m = match(
-            partial.raw_place_frame,
-            place,
-            free_at=here,
-            near=near,
-            window_m=START_NEAR_M,
-            prior_per_m=0.02,
+        prior: dict[str, Any] = (
+            {} if near is None else {"near": near, "window_m": START_NEAR_M, "prior_per_m": 0.02}
         )
-        return m, probe.home_odom
+        return match(partial.raw_place_frame, place, free_at=here, **prior), probe.home_odom
 
     # --- navigation ------------------------------------------------------------------------
     def navigate(self, goal: str) -> None:
@@ -640,18 +647,16 @@ class FleetAgent:
         self,
         here: Here,
         max_steps: int | None = None,
-        stay_in_place: bool = True,
         closed: list[tuple[float, float, float, float]] | None = None,
     ) -> PlaceResult:
-        """Explore the place around the robot (stopping at its gateways; or, to look around
-        before localising, going where there is room)."""
+        """Explore the place around the robot (stopping at its gateways, and at the
+        ``closed`` doorways)."""
         explorer = Explorer(
             self.robot,
             make_strategy("aike"),
             max_steps=max_steps or self.max_steps,
             seed=self.seed,
             should_stop=self._should_stop,
-            stay_in_place=stay_in_place,
             closed=closed,
         )
         result = explorer.run()
@@ -793,17 +798,11 @@ class FleetAgent:
         ``target``; long legs go in pieces, the pose corrected against the map before each."""
         space = reach
         for detour in range(DETOURS + 1):
-            x, y, _ = self.pose_in_place()
-            start = anchor_cell(space, grid.world_to_cell(x, y), grid) or grid.world_to_cell(x, y)
-            # a target a little off the body's free space (by the map) counts as its
-            # nearest cell there
-            goal = anchor_cell(space, grid.world_to_cell(*target), grid)
-            cells = astar(space, start, goal) if goal is not None else None
+            cells = self._plan(grid, space, target)
             if cells is None and space is not reach:
                 time.sleep(1.0)  # no way round them now: give them time to move on
                 space = reach
-                goal = anchor_cell(space, grid.world_to_cell(*target), grid)
-                cells = astar(space, start, goal) if goal is not None else None
+                cells = self._plan(grid, space, target)
             if cells is None:
                 raise ValueError(f"no path to ({target[0]:.2f}, {target[1]:.2f})")
             try:
@@ -820,6 +819,16 @@ class FleetAgent:
                 log.info("%s: blocked on the way; looking around, planning again", self.name)
                 self.relocalise(grid)
                 space = reach & ~self._others_mask(grid)
+
+    def _plan(
+        self, grid: OccupancyGrid, space: np.ndarray, target: tuple[float, float]
+    ) -> list[tuple[int, int]] | None:
+        """Cells from the robot to ``target`` through ``space``; a target a little off the
+        body's free space (by the map) counts as its nearest cell there."""
+        x, y, _ = self.pose_in_place()
+        start = anchor_cell(space, grid.world_to_cell(x, y), grid) or grid.world_to_cell(x, y)
+        goal = anchor_cell(space, grid.world_to_cell(*target), grid)
+        return astar(space, start, goal) if goal is not None else None
 
     def _drive_leg(self, grid: OccupancyGrid, to: tuple[float, float], last: bool) -> None:
         """One straight leg, in pieces with the pose corrected before each; Blocked when it
@@ -918,14 +927,11 @@ class FleetAgent:
         # has them (no ambiguity along a room; along a corridor only near its ends)
         x, y, _ = self.pose_in_place()
         hx, hy = self.here.home_odom
-        seen = [
-            None if w is None else w - (hx if k % 2 == 0 else hy)
-            for k, w in enumerate(wall_coordinates(rays))
-        ]
+        seen = shift_walls(wall_coordinates(rays), hx, hy)
         slip = slip_between(map_walls(grid, x, y), seen, (0.0, 0.0), same_wall_m=MAP_WALL_M)
         if slip is not None:
             self.robot.correct(-slip.dx, -slip.dy)
-            rays = [ScanRay(r.x - slip.dx, r.y - slip.dy, r.bearing, r.range_m) for r in rays]
+            rays = turn_rays(rays, 0.0, 0.0, 0.0, -slip.dx, -slip.dy)
         fix = scan_correction(self.robot, rays, grid, self.here.home_odom, window_m)
         if fix.accepted:
             self.robot.correct(fix.dx, fix.dy, fix.dtheta)
@@ -972,22 +978,6 @@ class Correction:
     dy: float
     dtheta: float
     accepted: bool
-
-
-def turn_rays(
-    rays: list[ScanRay], ox: float, oy: float, dtheta: float, dx: float = 0.0, dy: float = 0.0
-) -> list[ScanRay]:
-    """The rays turned by ``dtheta`` about (ox, oy), then shifted by (dx, dy)."""
-    c, s = math.cos(dtheta), math.sin(dtheta)
-    return [
-        ScanRay(
-            ox + c * (r.x - ox) - s * (r.y - oy) + dx,
-            oy + s * (r.x - ox) + c * (r.y - oy) + dy,
-            normalize_angle(r.bearing + dtheta),
-            r.range_m,
-        )
-        for r in rays
-    ]
 
 
 def scan_correction(

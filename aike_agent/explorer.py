@@ -22,8 +22,15 @@ from aike_agent.mapping.gateways import (
     place_gateways,
 )
 from aike_agent.mapping.local_grid import apply_scan
-from aike_agent.mapping.wall_odometry import slip_between, wall_coordinates
-from aike_agent.robot.base import Pose, Robot, ScanRay, normalize_angle, scan_full_turn
+from aike_agent.mapping.wall_odometry import shift_walls, slip_between, wall_coordinates
+from aike_agent.robot.base import (
+    Pose,
+    Robot,
+    ScanRay,
+    normalize_angle,
+    scan_full_turn,
+    turn_rays,
+)
 from aike_agent.robot.corrected import CorrectedRobot
 from aike_agent.strategies.base import Context, Move, Path, Rescan, Strategy
 from shared.grid import OCCUPIED, OccupancyGrid
@@ -89,7 +96,6 @@ class Explorer:
         on_step: Callable[[StepRecord], None] | None = None,
         should_stop: Callable[[], bool] | None = None,
         wall_odometry: bool = True,
-        stay_in_place: bool = True,
         closed: list[tuple[float, float, float, float]] | None = None,
     ) -> None:
         # wall odometry corrects the belief as the robot goes: it needs a correctable robot
@@ -97,7 +103,6 @@ class Explorer:
             robot = CorrectedRobot(robot)
         self.robot = robot
         self.wall_odometry = wall_odometry
-        self.stay_in_place = stay_in_place
         #: Segments (x0, y0, x1, y1; odometry frame) the robot treats as walls: the doorway
         #: it came in by, which leads to a place already mapped.
         self.closed = list(closed or [])
@@ -157,7 +162,7 @@ class Explorer:
                 pose.x,
                 pose.y,
                 previous,
-                self._blocked(view) if self.stay_in_place else np.zeros(view.data.shape, bool),
+                self._blocked(view),
                 visited=visited,
                 home=home,
                 trail=path,
@@ -226,13 +231,8 @@ class Explorer:
             if slip is not None:
                 dth = -HEADING_GAIN * slip.dtheta if slip.dtheta is not None else 0.0
                 self.robot.correct(-slip.dx, -slip.dy, dth)
-                rays = [
-                    ScanRay(r.x - slip.dx, r.y - slip.dy, r.bearing, r.range_m) for r in rays
-                ]
-                walls = [
-                    None if w is None else w - (slip.dx if k % 2 == 0 else slip.dy)
-                    for k, w in enumerate(walls)
-                ]
+                rays = turn_rays(rays, 0.0, 0.0, 0.0, -slip.dx, -slip.dy)
+                walls = shift_walls(walls, slip.dx, slip.dy)
                 pose = self.robot.odometry()
         self._walls = (walls, (pose.x, pose.y))
         return rays

@@ -112,7 +112,7 @@ class DemoFleet:
             reg = client.register(name, self.fleet_key)
             # the robots are set down together: each knows where it stands relative to the
             # first (the dock's layout), so the start place's frame is the first one's start
-            first = self.starts["aike-1"]
+            first = self.frame_origin
             agent = FleetAgent(
                 client,
                 reg.id,

@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import signal
+from scipy import ndimage, signal
 
 from shared.grid import FREE, OCCUPIED, OccupancyGrid
 
@@ -99,8 +99,6 @@ def _lands_free(
 ) -> np.ndarray:
     """For each full-mode correlation offset: whether ``point`` of the partial map lands
     within ``FREE_AT_CELLS`` of a free cell of the place."""
-    from scipy import ndimage
-
     res = place.resolution_m
     h, w = partial.data.shape
     pr = int(np.floor((point[1] - partial.origin[1]) / res))

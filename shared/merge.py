@@ -17,6 +17,7 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
+from scipy import ndimage
 
 from shared.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 
@@ -122,8 +123,6 @@ def own_part(grid: OccupancyGrid) -> OccupancyGrid:
     around the frame's origin (where its mapper began) that stays ``OWN_CORE_M`` clear of
     walls, widened by ``OWN_CORE_M + OWN_RING_M`` to take in the walls around it. A map with
     no such space near its origin is kept whole."""
-    from scipy import ndimage
-
     res = grid.resolution_m
     clear = ndimage.distance_transform_edt(grid.data != OCCUPIED) * res
     core = (grid.data == FREE) & (clear >= OWN_CORE_M)

@@ -70,6 +70,12 @@ def wall_coordinates(rays: list[ScanRay]) -> list[float | None]:
     return out
 
 
+def shift_walls(walls: list[float | None], dx: float, dy: float) -> list[float | None]:
+    """Wall coordinates (as ``wall_coordinates`` gives them) with (dx, dy) taken off: in a
+    frame whose origin lies at (dx, dy)."""
+    return [None if w is None else w - (dx if k % 2 == 0 else dy) for k, w in enumerate(walls)]
+
+
 @dataclass(frozen=True)
 class Slip:
     """How much the belief slipped between two scans: position (dx, dy) and heading."""

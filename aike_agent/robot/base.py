@@ -137,6 +137,22 @@ def normalize_angle(a: float) -> float:
     return a - math.pi
 
 
+def turn_rays(
+    rays: list[ScanRay], ox: float, oy: float, dtheta: float, dx: float = 0.0, dy: float = 0.0
+) -> list[ScanRay]:
+    """The rays turned by ``dtheta`` about (ox, oy), then shifted by (dx, dy)."""
+    c, s = math.cos(dtheta), math.sin(dtheta)
+    return [
+        ScanRay(
+            ox + c * (r.x - ox) - s * (r.y - oy) + dx,
+            oy + s * (r.x - ox) + c * (r.y - oy) + dy,
+            normalize_angle(r.bearing + dtheta),
+            r.range_m,
+        )
+        for r in rays
+    ]
+
+
 def scan_full_turn(
     robot: Robot, steps: int = 24, readings: int = 3, clockwise: bool | None = None
 ) -> list[ScanRay]:
