@@ -91,7 +91,8 @@ def main() -> None:
               "failing to find the doorway from inside) or skips a doorway it could not feel; "
               "alone, that ends the exploration early, while with more agents another one "
               "takes the work on. The agents are set down together at one end of the "
-              "corridor and know the dock's layout (`--start-pose`)."]
+              "corridor and know the dock's layout (`--start-pose`). With several agents "
+              "the numbers vary from run to run with the threads' timing."]
     Path(args.out).write_text("\n".join(lines) + "\n")
 
 
