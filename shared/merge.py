@@ -140,16 +140,25 @@ def own_part(grid: OccupancyGrid) -> OccupancyGrid:
     )
 
 
-def refine_by_matching(window_m: float = 0.4) -> Refine:
-    """A ``Refine`` that corrects a placement by grid matching within ``window_m``."""
+#: How much better (in match score) a placement found by matching must be than the gateways'
+#: estimate to replace it. Neighbouring places share little more than the two faces of a
+#: wall, and matching likes to lay those faces on each other: a shift by the wall's thickness
+#: scores a few hundredths better than the truth. Over repeated office runs a margin of 0.05
+#: cost 0.005 to 0.02 of building accuracy against the gateways' own estimates, 0.2 nothing;
+#: it still catches a link that is off by much more (a robot that crossed lost).
+REFINE_MARGIN = 0.2
+
+
+def refine_by_matching(window_m: float = 0.4, margin: float = REFINE_MARGIN) -> Refine:
+    """A ``Refine`` that corrects a placement by grid matching within ``window_m``, when the
+    grids agree better elsewhere by more than ``margin``."""
     from shared.matching import match
 
     def refine(
         part: OccupancyGrid, base: OccupancyGrid, est: tuple[float, float]
     ) -> tuple[float, float]:
         m = match(part, base, rotations=False, near=est, window_m=window_m)
-        # keep the gateways' estimate unless the grids clearly agree better elsewhere
         here = match(part, base, rotations=False, near=est, window_m=part.resolution_m / 2)
-        return (m.dx, m.dy) if m.score - here.score > 0.05 else est
+        return (m.dx, m.dy) if m.score - here.score > margin else est
 
     return refine

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from shared.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
-from shared.merge import building_map, fuse, own_part, place_offsets
+from shared.matching import match
+from shared.merge import building_map, fuse, own_part, place_offsets, refine_by_matching
 
 RES = 0.1
 
@@ -84,3 +85,24 @@ def test_each_place_speaks_for_its_own_part_and_glimpses_fill_the_rest() -> None
     both = fuse([(hall, (0.0, 0.0)), (room, (0.0, 2.5))])
     r, c = both.world_to_cell(0.0, 1.5)
     assert both.data[r, c] == OCCUPIED
+
+
+def test_refinement_keeps_a_good_link_that_matching_would_pull_onto_the_wall() -> None:
+    # the hall's north face (y 1.0-1.1) and the room's south face (y 1.1-1.2) are the two
+    # faces of one wall; the gateways place the room right, 2.5 m north
+    hall = box_map(-3.0, -1.0, 3.0, 1.0, door_x=0.0)
+    room = box_map(-1.0, -1.3, 1.0, 1.5)
+    part, base = own_part(room), fuse([(own_part(hall), (0.0, 0.0))])
+    # matching alone prefers the faces laid on each other, a cell too far south
+    assert match(part, base, rotations=False, near=(0.0, 2.5), window_m=0.4).dy == (
+        pytest.approx(2.4)
+    )
+    assert refine_by_matching()(part, base, (0.0, 2.5)) == (0.0, 2.5)
+
+
+def test_refinement_corrects_a_link_that_is_clearly_off() -> None:
+    hall = box_map(-3.0, -1.0, 3.0, 1.0, door_x=0.0)
+    # a second map of the same hall, its frame believed 0.3 m east and 0.2 m north of the
+    # truth: the grids agree far better where it belongs
+    dx, dy = refine_by_matching()(own_part(hall), hall, (0.3, 0.2))
+    assert (dx, dy) == (pytest.approx(0.0, abs=1e-6), pytest.approx(0.0, abs=1e-6))
