@@ -28,6 +28,7 @@ import numpy as np
 from aike_agent.client import AgentSession, Lease, PikeClient
 from aike_agent.doorway import feel_along_wall
 from aike_agent.explorer import ExplorationResult, Explorer
+from aike_agent.mapping.cleanup import crop_known
 from aike_agent.mapping.gateways import Gateway
 from aike_agent.mapping.local_grid import LOCAL_SIZE_M, apply_scan
 from aike_agent.mapping.planning import CLEARANCE_M, astar, free_space, reachable, simplify
@@ -49,8 +50,9 @@ from aike_agent.robot.corrected import CorrectedRobot
 from aike_agent.strategies import make_strategy
 from aike_agent.strategies.base import anchor_cell
 from shared.errors import GatewayBusy, PikeError, PlaceLeased
-from shared.grid import FREE, OCCUPIED, OccupancyGrid
+from shared.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 from shared.matching import Match, match
+from shared.merge import fill_unknown
 
 log = logging.getLogger(__name__)
 
@@ -418,28 +420,71 @@ class FleetAgent:
         except PlaceLeased:
             mapped = True  # another agent maps it now
         if mapped:
-            return self._localise_in(place_id) if self.start_pose is None else Here(place_id, home)
+            if self.start_pose is None:
+                return self._localise_in(place_id)
+            self.here = Here(place_id, home)
+            self._survey_dock(place_id)
+            return self.here
         here = Here(place_id, home)
         self.here = here
         result = self._map_place(here)
         self._upload(here, result, keep_lease=False)
         return here
 
-    def _localise_in(self, place_id: int) -> Here:
-        """Wait for the place's first map, then map around and match against it."""
+    def _await_turn(self, place_id: int) -> None:
+        """Wait for the place's first map, then for its token: robots that start together
+        look around one at a time (one moving among the others sees them as walls)."""
         while not self.client.maps(place_id):
             self.control.checkpoint()
             time.sleep(0.2)
-        stored = self.client.map(place_id)
-        # robots that start together look around one at a time (the place's token says
-        # whose turn it is): one moving among the others sees them as walls everywhere
         while True:
             self.control.checkpoint()
             try:
                 self._lease(place_id)
-                break
+                return
             except PlaceLeased:
                 time.sleep(0.3)
+
+    def _survey_dock(self, place_id: int) -> None:
+        """A docked robot's look around before it leaves. The start place was mapped with the
+        other robots standing behind its mapper: they hid the floor they stand on and what
+        lies behind them. One full-turn scan from the known dock pose fills in what the map
+        does not know (it changes no known cell; what lies near another robot is left out,
+        a robot is not a wall), uploaded as this agent's version of the place."""
+        self._await_turn(place_id)
+        try:
+            stored = self.client.map(place_id).grid
+            seen = self._scan_on(stored, scan_full_turn(self.robot))
+            x, y, _ = self.pose_in_place()
+            seen.data[self._others_mask(seen, self.robot.radius_m + seen.resolution_m)] = UNKNOWN
+            seen.data[disc(seen, x, y, self.robot.radius_m)] = FREE  # where it stands
+            survey = fill_unknown(stored, seen)
+            gained = int((survey.data != UNKNOWN).sum() - (stored.data != UNKNOWN).sum())
+            if gained > 0:
+                self.client.post_map(place_id, crop_known(survey), self._fencing[place_id])
+            self.events.append({"surveyed": place_id, "cells": gained})
+        finally:
+            self._release_lease(place_id)
+
+    def _scan_on(self, grid: OccupancyGrid, rays: list[ScanRay]) -> OccupancyGrid:
+        """A scan (odometry frame) mapped on its own, around the robot, on ``grid``'s lattice
+        and in its frame (the current place's)."""
+        assert self.here is not None
+        o = self.robot.odometry()
+        res = grid.resolution_m
+        n = int(round(LOCAL_SIZE_M / res)) + 4
+        hx, hy = self.here.home_odom
+        c0 = round((o.x - hx - n * res / 2 - grid.origin[0]) / res)
+        r0 = round((o.y - hy - n * res / 2 - grid.origin[1]) / res)
+        x0, y0 = grid.origin[0] + c0 * res, grid.origin[1] + r0 * res
+        local = OccupancyGrid.unknown(n, n, res, (x0 + hx, y0 + hy))
+        apply_scan(local, o.x, o.y, rays)
+        return OccupancyGrid(local.data, res, (x0, y0))
+
+    def _localise_in(self, place_id: int) -> Here:
+        """Wait for the place's first map, then map around and match against it."""
+        self._await_turn(place_id)
+        stored = self.client.map(place_id)
         try:
             # a fleet is set down together: whoever waits for the start place's first map
             # stands near where its mapper began, the place frame's origin
@@ -847,8 +892,9 @@ class FleetAgent:
         if not self._drive_place(wx, wy, attempts=attempts):
             raise Blocked()
 
-    def _others_mask(self, grid: OccupancyGrid) -> np.ndarray:
-        """Cells near where the other agents in this place report they are."""
+    def _others_mask(self, grid: OccupancyGrid, radius_m: float = OTHER_ROBOT_M) -> np.ndarray:
+        """Cells within ``radius_m`` of where the other agents in this place report they
+        are."""
         assert self.here is not None
         mask = np.zeros(grid.data.shape, dtype=bool)
         try:
@@ -860,7 +906,7 @@ class FleetAgent:
                 continue
             if a.get("x") is None or a.get("y") is None:
                 continue
-            mask |= disc(grid, float(a["x"]), float(a["y"]), OTHER_ROBOT_M)
+            mask |= disc(grid, float(a["x"]), float(a["y"]), radius_m)
         return mask
 
     def _feel_for_door(
@@ -1039,8 +1085,6 @@ class PlaceResult:
 
     @property
     def raw_place_frame(self) -> OccupancyGrid:
-        from aike_agent.mapping.cleanup import crop_known
-
         g = crop_known(self.result.raw)
         hx, hy = self.here.home_odom
         return OccupancyGrid(g.data, g.resolution_m, (g.origin[0] - hx, g.origin[1] - hy))

@@ -105,10 +105,18 @@ def building_map(
     # each place speaks for its own part; what one glimpsed of another place through a
     # doorway fills in only where no place's own map says anything (own parts keep their
     # maps' lattices, so both fusions share one)
-    mine = fuse(laid)
     glimpses = fuse([(maps[pid], offsets[pid]) for pid in order])
-    data = np.where(mine.data != UNKNOWN, mine.data, glimpses.data).astype(np.float32)
-    return OccupancyGrid(data, mine.resolution_m, mine.origin), offsets
+    return fill_unknown(fuse(laid), glimpses), offsets
+
+
+def fill_unknown(base: OccupancyGrid, extra: OccupancyGrid) -> OccupancyGrid:
+    """``base`` (both maps in one frame, on one lattice) with the cells it does not know
+    taken from ``extra``; the result covers both."""
+    blank = OccupancyGrid(np.full_like(extra.data, UNKNOWN), extra.resolution_m, extra.origin)
+    under = fuse([(base, (0.0, 0.0)), (blank, (0.0, 0.0))])
+    over = fuse([(base, (0.0, 0.0)), (extra, (0.0, 0.0))])  # the same box: the same lattice
+    data = np.where(under.data != UNKNOWN, under.data, over.data).astype(np.float32)
+    return OccupancyGrid(data, under.resolution_m, under.origin)
 
 
 #: A place's own part: free space at least this far from walls, joined to where its mapper

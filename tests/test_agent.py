@@ -22,7 +22,7 @@ from aike_agent.robot.sim import SimRobot
 from pike_server.app import create_app
 from pike_server.demo import ServerThread
 from pike_server.settings import Settings
-from shared.grid import OccupancyGrid
+from shared.grid import FREE, UNKNOWN, OccupancyGrid
 from shared.matching import match, transform_point
 from shared.rosmap import load_world
 
@@ -422,6 +422,22 @@ def test_a_docked_agent_knows_where_it_stands_in_the_start_place(server: ServerT
         x, y, _ = second.pose_in_place()
         assert (x, y) == pytest.approx((1.5, 0.0), abs=1e-6)
         assert not any("localised" in e for e in second.events)  # no matching was needed
+        # before it leaves, the second looks around from the dock: its version of the
+        # place fills in what the first map did not know and changes nothing it did
+        pid = first.here.place_id
+        v1 = second.client.map(pid, 1)
+        v2 = second.client.map(pid, 2)
+        assert v2.author == "dock-2"
+        known = np.argwhere(v1.grid.data != UNKNOWN)
+        assert len(known) and (v2.grid.data != UNKNOWN).sum() > len(known)
+        for r, c in known:
+            px, py = v1.grid.cell_to_world(r, c)
+            r2, c2 = v2.grid.world_to_cell(px, py)
+            assert v2.grid.data[r2, c2] == v1.grid.data[r, c]
+        r2, c2 = v2.grid.world_to_cell(1.5, 0.0)
+        assert v2.grid.data[r2, c2] == FREE  # where it stands
+        assert [e["cells"] for e in second.events if "surveyed" in e][0] > 0
+        assert not second.held_leases  # the place's token goes back
     finally:
         _close(first)
         _close(second)
