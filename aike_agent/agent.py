@@ -80,9 +80,12 @@ START_NEAR_M = 2.0
 #: Before a leg longer than this the pose is corrected first.
 RELOCALISE_EVERY_M = 1.5
 #: The run along a doorway's wall starts this far before the doorway, and ends as far beyond.
-FEEL_BEFORE_M = 1.0
-#: An opening felt farther than this from where the map has the doorway is another one.
-FEEL_MAX_SLIP_M = 0.6
+#: Along a corridor, where only its ends pin the belief down, a robot far from both can be
+#: off by 0.8 m by the time it feels for a doorway.
+FEEL_BEFORE_M = 1.5
+#: An opening felt farther than this from where the map has the doorway is another one
+#: (doorways along one wall stand 2 m and more apart, centre to centre).
+FEEL_MAX_SLIP_M = 0.95
 #: The doorway a place was entered by is shut this far past its jambs while it is mapped.
 CLOSED_DOOR_MARGIN_M = 0.3
 #: Sideways offsets tried, in turn, when a doorway's jamb is in the way.

@@ -1,10 +1,12 @@
 """Building exploration with 1, 2 and 3 agents: the built-in office, a PIKE server on SQLite in
 a thread, simulated agents sharing one world at full speed.
 
-Usage: python benchmarks/bench_building.py [--seeds 2] [--out docs/BUILDING_BENCH.md]
+Usage: python benchmarks/bench_building.py [--seeds 4] [--out docs/BUILDING_BENCH.md]
 Reports simulated robot time (the longest-running agent's clock: what the fleet's exploration
 would take on real Pioneers), wall time, places and linked gateways, and the merged map's
 accuracy over the whole building (the paper's metric, every place connected to the start).
+Runs with several agents differ with the threads' timing even on one seed, so each row gives
+the mean and the range over the runs.
 """
 
 from __future__ import annotations
@@ -60,7 +62,7 @@ def one_run(agents: int, seed: int) -> dict[str, float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--seeds", type=int, default=4)
     ap.add_argument("--out", default="docs/BUILDING_BENCH.md")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
@@ -68,24 +70,28 @@ def main() -> None:
     for n in (1, 2, 3):
         runs = [one_run(n, s) for s in range(args.seeds)]
         mean = {k: statistics.mean(r[k] for r in runs) for k in runs[0]}
-        rows.append((n, mean))
-        print(n, mean)
+        spread = {k: (min(r[k] for r in runs), max(r[k] for r in runs)) for k in runs[0]}
+        rows.append((n, mean, spread))
+        print(n, mean, spread)
     lines = [
         "# Building exploration: 1, 2 and 3 agents",
         "",
         f"Measured by `python benchmarks/bench_building.py --seeds {args.seeds}` on: {machine()}.",
         "The built-in `office` (a corridor and six rooms, seven places), realistic noise, agents "
         "sharing one simulated world at full speed against a PIKE server on SQLite. Simulated "
-        "time is the longest agent clock (real Pioneer time); means over the seeds.",
+        "time is the longest agent clock (real Pioneer time); means over the runs, the range "
+        "(lowest to highest) in brackets.",
         "",
         "| agents | simulated time (min) | wall time (s) | places mapped (of 7) | gateways linked "
         "(of 6) | building accuracy | building coverage |",
         "|---|---|---|---|---|---|---|",
     ]
-    for n, m in rows:
+    for n, m, sp in rows:
         lines.append(
-            f"| {n} | {m['sim_min']:.1f} | {m['wall_s']:.1f} | {m['places']:.1f} | "
-            f"{m['linked']:.1f} | {m['accuracy']:.3f} | {m['coverage']:.3f} |"
+            f"| {n} | {m['sim_min']:.1f} | {m['wall_s']:.1f} | {m['places']:.1f} "
+            f"({sp['places'][0]:.0f}-{sp['places'][1]:.0f}) | {m['linked']:.1f} | "
+            f"{m['accuracy']:.3f} ({sp['accuracy'][0]:.3f}-{sp['accuracy'][1]:.3f}) | "
+            f"{m['coverage']:.3f} |"
         )
     lines += ["", "Places are missed when an agent cannot get back out of a room (it keeps "
               "failing to find the doorway from inside) or skips a doorway it could not feel; "

@@ -455,3 +455,37 @@ def test_navigating_in_an_unknown_building_explores_it_first(server: ServerThrea
         assert agent.here is not None and agent.here.place_id == agent._place_id_by_name("start")  # noqa: SLF001
     finally:
         _close(agent)
+
+
+@pytest.mark.parametrize("off", [-0.75, 0.75])
+def test_a_doorway_is_found_with_the_belief_far_off_along_the_corridor(
+    server: ServerThread, off: float
+) -> None:
+    # the office corridor, mapped as it is (the truth on the map lattice); the robot
+    # believes it stands 0.75 m east or west of where it does, as one far from both ends of a
+    # corridor can. Feeling along the wall for the 1 m doorway at x = 10.4 (north wall)
+    # finds it and puts the belief right along the wall.
+    from aike_agent.agent import APPROACH_M, FEEL_BEFORE_M, Here
+    from shared.accuracy import rasterize
+    from shared.grid import OCCUPIED
+
+    world = load_world("office")
+    door = (10.4, 1.7)
+    believed = (door[0] - FEEL_BEFORE_M, door[1] - APPROACH_M)  # where the run begins
+    robot = SimRobot(world, (believed[0] + off, believed[1]), seed=5, heading=0.0)
+    agent = _agent(server, "feeler-east" if off > 0 else "feeler-west", robot, session=False)
+    try:
+        # the place frame is the world's; odometry starts at the robot's believed pose
+        agent.here = Here(1, (-believed[0], -believed[1]))
+        shape = (int(world.height_m / 0.1), int(world.width_m / 0.1))
+        occ = rasterize(world, 0.1, world.origin, shape)
+        grid = OccupancyGrid(np.where(occ, OCCUPIED, FREE).astype(np.float32), 0.1, world.origin)
+        reach = ~occ
+        assert agent._feel_for_door(grid, reach, door, (0.0, 1.0))  # noqa: SLF001
+        x, _, _ = agent.pose_in_place()
+        assert x == pytest.approx(robot.true_pose.x, abs=0.1)
+        # (measured along the run, whichever way it went)
+        slip = [e for e in agent.events if "felt_door" in e][0]["slip"]
+        assert abs(slip) == pytest.approx(abs(off), abs=0.15)
+    finally:
+        _close(agent)
