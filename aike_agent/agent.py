@@ -91,6 +91,8 @@ CLOSED_DOOR_MARGIN_M = 0.3
 #: Sideways offsets tried, in turn, when a doorway's jamb is in the way.
 CROSSING_OFFSETS_M = (0.0, 0.12, -0.12, 0.24, -0.24, 0.36, -0.36)
 DRIVE_ATTEMPTS = 20
+#: An agent gives up on a gateway it failed to reach or cross this many times.
+GATEWAY_TRIES = 2
 #: Stalls on one leg before planning around the other robots, and how often to do that.
 STALLS_BEFORE_DETOUR = 4
 DETOURS = 2
@@ -203,7 +205,8 @@ class FleetAgent:
         self.held_leases: set[int] = set()
         self.held_reservations: set[int] = set()
         self._fencing: dict[int, int] = {}
-        self.skipped: set[int] = set()
+        #: Gateways this agent failed to reach or cross, and how often.
+        self.failures: dict[int, int] = {}
         self.fault: str | None = None
         self._shortest_ttl = math.inf  # of the leases granted: renewals come thrice per TTL
         self.events: list[dict[str, Any]] = []
@@ -333,8 +336,9 @@ class FleetAgent:
     def explore_building(self) -> None:
         """Map the start place (or find it in the library), then follow unexplored gateways
         one by one, going through known places to reach them, until none is left (paper
-        Figure 3). A gateway another agent holds is its work; one that cannot be crossed is
-        skipped."""
+        Figure 3). A gateway another agent holds is its work; one that could not be reached
+        or crossed is tried again after the others (the belief may have been off), and
+        skipped after ``GATEWAY_TRIES`` failures."""
         self.here = self.enter_start_place()
         while True:
             self.control.checkpoint()
@@ -350,7 +354,7 @@ class FleetAgent:
                 self.traverse(route)
             except ValueError as exc:
                 log.warning("%s: cannot get to gateway %s: %s", self.name, g["id"], exc)
-                self.skipped.add(int(g["id"]))
+                self._failed(int(g["id"]))
                 continue
             fresh = self.claim(g)
             if fresh is None:
@@ -359,18 +363,24 @@ class FleetAgent:
                 self.cross_into_new_place(fresh)
             except ValueError as exc:
                 log.warning("%s: gateway %s is not passable: %s", self.name, g["id"], exc)
-                self.skipped.add(int(g["id"]))
+                self._failed(int(g["id"]))
                 self._release_gateway(int(g["id"]))
 
+    def _failed(self, gateway_id: int) -> None:
+        self.failures[gateway_id] = self.failures.get(gateway_id, 0) + 1
+
     def next_unexplored(self) -> tuple[list[tuple[dict[str, Any], int]], dict[str, Any]] | None:
-        """The nearest unexplored gateway (fewest places to cross) that nobody else holds."""
+        """The nearest unexplored gateway (fewest places to cross) that nobody else holds,
+        those this agent has failed at last."""
         assert self.here is not None
         gateways = self.client.gateways()
-        best: tuple[int, float, list[tuple[dict[str, Any], int]], dict[str, Any]] | None = None
+        Route = list[tuple[dict[str, Any], int]]
+        best: tuple[tuple[int, int, float], Route, dict[str, Any]] | None = None
         x, y, _ = self.pose_in_place()
         for g in gateways:
             gid = int(g["id"])
-            if g.get("place_b") is not None or gid in self.skipped:
+            tries = self.failures.get(gid, 0)
+            if g.get("place_b") is not None or tries >= GATEWAY_TRIES:
                 continue
             held = g.get("reservation")
             if held and held.get("holder") not in (None, self.agent_id):
@@ -379,10 +389,10 @@ class FleetAgent:
             if route is None:
                 continue
             d = math.hypot(float(g["x"]) - x, float(g["y"]) - y) if not route else 0.0
-            key = (len(route), d)
-            if best is None or key < (best[0], best[1]):
-                best = (len(route), d, route, g)
-        return None if best is None else (best[2], best[3])
+            key = (tries, len(route), d)
+            if best is None or key < best[0]:
+                best = (key, route, g)
+        return None if best is None else (best[1], best[2])
 
     def _others_still_mapping(self) -> bool:
         """Whether another agent holds a place's token or a doorway now (what it maps may

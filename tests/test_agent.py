@@ -489,3 +489,32 @@ def test_a_doorway_is_found_with_the_belief_far_off_along_the_corridor(
         assert abs(slip) == pytest.approx(abs(off), abs=0.15)
     finally:
         _close(agent)
+
+
+def test_a_gateway_failed_at_is_tried_again_after_the_others_then_given_up(
+    server: ServerThread,
+) -> None:
+    from aike_agent.agent import GATEWAY_TRIES, Here
+
+    assert GATEWAY_TRIES == 2
+    agent = _agent(server, "retrier", SimRobot(load_world("gateway"), seed=1), session=False)
+    try:
+        pid = agent._create_place("retry-hall")  # noqa: SLF001
+        near = agent.client.create_gateway(pid, 0.5, 0.0, 0.9)["id"]
+        far = agent.client.create_gateway(pid, 3.0, 0.0, 0.9)["id"]
+        agent.here = Here(pid, agent._odom_xy())  # noqa: SLF001
+
+        def next_id() -> int | None:
+            plan = agent.next_unexplored()
+            return None if plan is None else int(plan[1]["id"])
+
+        assert next_id() == near
+        agent._failed(near)  # noqa: SLF001 - the nearer one failed once: the other first
+        assert next_id() == far
+        agent._failed(far)  # noqa: SLF001
+        agent._failed(far)  # noqa: SLF001 - twice: given up
+        assert next_id() == near
+        agent._failed(near)  # noqa: SLF001
+        assert next_id() is None
+    finally:
+        _close(agent)
