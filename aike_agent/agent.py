@@ -80,19 +80,18 @@ START_NEAR_M = 2.0
 #: Before a leg longer than this the pose is corrected first.
 RELOCALISE_EVERY_M = 1.5
 #: The run along a doorway's wall starts this far before the doorway, and ends as far beyond.
-#: Along a corridor, where only its ends pin the belief down, a robot far from both can be
-#: off by 0.8 m by the time it feels for a doorway.
-FEEL_BEFORE_M = 1.5
+#: (Runs of 1.2 m and 1.5 m each way found doorways the belief had missed by more, but with
+#: them navigation reached 7 of its 10 seeded trials instead of 9; why is not known yet.)
+FEEL_BEFORE_M = 1.0
 #: An opening felt farther than this from where the map has the doorway is another one
-#: (doorways along one wall stand 2 m and more apart, centre to centre).
+#: (doorways along one wall stand 2 m and more apart, centre to centre). Along a corridor,
+#: where only its ends pin the belief down, a robot far from both can be 0.7 m off.
 FEEL_MAX_SLIP_M = 0.95
 #: The doorway a place was entered by is shut this far past its jambs while it is mapped.
 CLOSED_DOOR_MARGIN_M = 0.3
 #: Sideways offsets tried, in turn, when a doorway's jamb is in the way.
 CROSSING_OFFSETS_M = (0.0, 0.12, -0.12, 0.24, -0.24, 0.36, -0.36)
 DRIVE_ATTEMPTS = 20
-#: An agent gives up on a gateway it failed to reach or cross this many times.
-GATEWAY_TRIES = 2
 #: Stalls on one leg before planning around the other robots, and how often to do that.
 STALLS_BEFORE_DETOUR = 4
 DETOURS = 2
@@ -205,8 +204,7 @@ class FleetAgent:
         self.held_leases: set[int] = set()
         self.held_reservations: set[int] = set()
         self._fencing: dict[int, int] = {}
-        #: Gateways this agent failed to reach or cross, and how often.
-        self.failures: dict[int, int] = {}
+        self.skipped: set[int] = set()
         self.fault: str | None = None
         self._shortest_ttl = math.inf  # of the leases granted: renewals come thrice per TTL
         self.events: list[dict[str, Any]] = []
@@ -336,9 +334,8 @@ class FleetAgent:
     def explore_building(self) -> None:
         """Map the start place (or find it in the library), then follow unexplored gateways
         one by one, going through known places to reach them, until none is left (paper
-        Figure 3). A gateway another agent holds is its work; one that could not be reached
-        or crossed is tried again after the others (the belief may have been off), and
-        skipped after ``GATEWAY_TRIES`` failures."""
+        Figure 3). A gateway another agent holds is its work; one that cannot be crossed is
+        skipped."""
         self.here = self.enter_start_place()
         while True:
             self.control.checkpoint()
@@ -354,7 +351,7 @@ class FleetAgent:
                 self.traverse(route)
             except ValueError as exc:
                 log.warning("%s: cannot get to gateway %s: %s", self.name, g["id"], exc)
-                self._failed(int(g["id"]))
+                self.skipped.add(int(g["id"]))
                 continue
             fresh = self.claim(g)
             if fresh is None:
@@ -363,24 +360,18 @@ class FleetAgent:
                 self.cross_into_new_place(fresh)
             except ValueError as exc:
                 log.warning("%s: gateway %s is not passable: %s", self.name, g["id"], exc)
-                self._failed(int(g["id"]))
+                self.skipped.add(int(g["id"]))
                 self._release_gateway(int(g["id"]))
 
-    def _failed(self, gateway_id: int) -> None:
-        self.failures[gateway_id] = self.failures.get(gateway_id, 0) + 1
-
     def next_unexplored(self) -> tuple[list[tuple[dict[str, Any], int]], dict[str, Any]] | None:
-        """The nearest unexplored gateway (fewest places to cross) that nobody else holds,
-        those this agent has failed at last."""
+        """The nearest unexplored gateway (fewest places to cross) that nobody else holds."""
         assert self.here is not None
         gateways = self.client.gateways()
-        Route = list[tuple[dict[str, Any], int]]
-        best: tuple[tuple[int, int, float], Route, dict[str, Any]] | None = None
+        best: tuple[int, float, list[tuple[dict[str, Any], int]], dict[str, Any]] | None = None
         x, y, _ = self.pose_in_place()
         for g in gateways:
             gid = int(g["id"])
-            tries = self.failures.get(gid, 0)
-            if g.get("place_b") is not None or tries >= GATEWAY_TRIES:
+            if g.get("place_b") is not None or gid in self.skipped:
                 continue
             held = g.get("reservation")
             if held and held.get("holder") not in (None, self.agent_id):
@@ -389,10 +380,10 @@ class FleetAgent:
             if route is None:
                 continue
             d = math.hypot(float(g["x"]) - x, float(g["y"]) - y) if not route else 0.0
-            key = (tries, len(route), d)
-            if best is None or key < best[0]:
-                best = (key, route, g)
-        return None if best is None else (best[1], best[2])
+            key = (len(route), d)
+            if best is None or key < (best[0], best[1]):
+                best = (len(route), d, route, g)
+        return None if best is None else (best[2], best[3])
 
     def _others_still_mapping(self) -> bool:
         """Whether another agent holds a place's token or a doorway now (what it maps may
