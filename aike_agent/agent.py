@@ -92,6 +92,10 @@ CLOSED_DOOR_MARGIN_M = 0.3
 #: Sideways offsets tried, in turn, when a doorway's jamb is in the way.
 CROSSING_OFFSETS_M = (0.0, 0.12, -0.12, 0.24, -0.24, 0.36, -0.36)
 DRIVE_ATTEMPTS = 20
+#: A new place mapped without a single step (the way in was blocked) is mapped again after
+#: a pause, this many times.
+EMPTY_MAP_RETRIES = 2
+EMPTY_MAP_WAIT_S = 1.0
 #: Stalls on one leg before planning around the other robots, and how often to do that.
 STALLS_BEFORE_DETOUR = 4
 DETOURS = 2
@@ -523,6 +527,14 @@ class FleetAgent:
         dx, dy = gx + hx, gy + hy
         behind = (dx + uy * half, dy - ux * half, dx - uy * half, dy + ux * half)
         result = self._map_place(here, closed=[behind])
+        for _ in range(EMPTY_MAP_RETRIES):
+            if result.result.steps > 0:
+                break
+            # not one step from the doorway: something stood in the way (a robot in the
+            # doorway or just beyond it); give it a moment and map again
+            log.info("%s: no way into place %d yet; mapping it again", self.name, new_id)
+            time.sleep(EMPTY_MAP_WAIT_S)
+            result = self._map_place(here, closed=[behind])
         self._upload(here, result, keep_lease=False, entry=(gx, gy))
 
     # --- refinement ------------------------------------------------------------------------

@@ -489,3 +489,47 @@ def test_a_doorway_is_found_with_the_belief_far_off_along_the_corridor(
         assert abs(slip) == pytest.approx(abs(off), abs=0.15)
     finally:
         _close(agent)
+
+
+def test_a_new_place_mapped_without_a_step_is_mapped_again(
+    server: ServerThread, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # past the doorway the robot could not make a single move (another robot stood in the
+    # way): that map is a scan's worth, not the place; after a pause it maps again, and the
+    # second map is the one uploaded
+    import aike_agent.agent as agent_mod
+    from aike_agent.agent import Here, PlaceResult
+    from aike_agent.explorer import ExplorationResult
+
+    monkeypatch.setattr(agent_mod, "EMPTY_MAP_WAIT_S", 0.01)
+    agent = _agent(server, "newcomer-2", SimRobot(load_world("gateway"), seed=2), session=False)
+    try:
+        hall = agent._create_place("empty-hall")  # noqa: SLF001
+        agent._lease(hall)  # noqa: SLF001
+        blank = OccupancyGrid.unknown(20, 20, 0.1, (-1.0, -1.0))
+        agent.client.post_map(hall, blank, agent._fencing[hall])  # noqa: SLF001
+        agent._release_lease(hall)  # noqa: SLF001
+        gid = int(agent.client.create_gateway(hall, 0.5, 0.0, 0.9)["id"])
+        agent.client.reserve_gateway(gid)
+        agent.here = Here(hall, agent._odom_xy())  # noqa: SLF001
+        monkeypatch.setattr(agent, "_cross", lambda *a, **k: (1.0, 0.0))
+        runs: list[int] = []
+
+        def fake_map(here: Here, **_kw: object) -> PlaceResult:
+            steps = 0 if len(runs) < 1 else 12
+            runs.append(steps)
+            grid = OccupancyGrid.unknown(10, 10, 0.1, (-0.5, -0.5))
+            grid.data[:, :] = FREE if steps else UNKNOWN
+            grid.data[5, 5] = FREE
+            res = ExplorationResult(grid, grid, np.zeros((1, 2)), steps, 0.0, 0.0, [])
+            return PlaceResult(res, here)
+
+        monkeypatch.setattr(agent, "_map_place", fake_map)
+        agent.cross_into_new_place(next(x for x in agent.client.gateways() if x["id"] == gid))
+        assert runs == [0, 12]
+        new = agent.here.place_id
+        assert new != hall
+        stored = agent.client.map(new)
+        assert int((stored.grid.data == FREE).sum()) == 100  # the second map, not the first
+    finally:
+        _close(agent)
