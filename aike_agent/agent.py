@@ -480,14 +480,12 @@ class FleetAgent:
         assert self.here is not None
         o = self.robot.odometry()
         res = grid.resolution_m
-        n = int(round(LOCAL_SIZE_M / res)) + 4
+        half = scan_cells(res) * res / 2
         hx, hy = self.here.home_odom
-        c0 = round((o.x - hx - n * res / 2 - grid.origin[0]) / res)
-        r0 = round((o.y - hy - n * res / 2 - grid.origin[1]) / res)
-        x0, y0 = grid.origin[0] + c0 * res, grid.origin[1] + r0 * res
-        local = OccupancyGrid.unknown(n, n, res, (x0 + hx, y0 + hy))
-        apply_scan(local, o.x, o.y, rays)
-        return OccupancyGrid(local.data, res, (x0, y0))
+        c0 = round((o.x - hx - half - grid.origin[0]) / res)
+        r0 = round((o.y - hy - half - grid.origin[1]) / res)
+        corner = (grid.origin[0] + c0 * res + hx, grid.origin[1] + r0 * res + hy)
+        return scan_map(rays, (o.x, o.y), corner, res, (hx, hy))
 
     def _localise_in(self, place_id: int) -> Here:
         """Wait for the place's first map, then map around and match against it."""
@@ -1042,6 +1040,28 @@ class Correction:
     accepted: bool
 
 
+def scan_cells(resolution_m: float) -> int:
+    """Cells along a side of the grid one scan is mapped on: the local grid and a margin."""
+    return int(round(LOCAL_SIZE_M / resolution_m)) + 4
+
+
+def scan_map(
+    rays: list[ScanRay],
+    at: tuple[float, float],
+    corner: tuple[float, float],
+    resolution_m: float,
+    frame_origin: tuple[float, float],
+) -> OccupancyGrid:
+    """One scan (odometry frame, taken at ``at``) mapped on its own grid, whose corner lies at
+    ``corner`` in odometry; returned in the frame whose origin lies at ``frame_origin``."""
+    n = scan_cells(resolution_m)
+    local = OccupancyGrid.unknown(n, n, resolution_m, corner)
+    apply_scan(local, at[0], at[1], rays)
+    return OccupancyGrid(
+        local.data, resolution_m, (corner[0] - frame_origin[0], corner[1] - frame_origin[1])
+    )
+
+
 def scan_correction(
     robot: Robot,
     rays: list[ScanRay],
@@ -1055,7 +1075,7 @@ def scan_correction(
     near a doorway that shows the next place, a shifted fit can look as good as the true one."""
     o = robot.odometry()
     res = grid.resolution_m
-    n = int(round(LOCAL_SIZE_M / res)) + 4
+    half = scan_cells(res) * res / 2
     cx, cy = round(o.x / res) * res, round(o.y / res) * res
     hx, hy = frame_origin
     # the part of the map that can overlap: keeps each correlation small
@@ -1072,9 +1092,8 @@ def scan_correction(
     best = Correction(-math.inf, 0.0, 0.0, 0.0, False)
     stay_score = -math.inf
     for dth in RELOCALISE_HEADINGS_RAD:
-        local = OccupancyGrid.unknown(n, n, res, (cx - n * res / 2, cy - n * res / 2))
-        apply_scan(local, o.x, o.y, turn_rays(rays, o.x, o.y, dth))
-        partial = OccupancyGrid(local.data, res, (local.origin[0] - hx, local.origin[1] - hy))
+        turned = turn_rays(rays, o.x, o.y, dth)
+        partial = scan_map(turned, (o.x, o.y), (cx - half, cy - half), res, frame_origin)
         m = match(partial, area, rotations=False, near=(0.0, 0.0), window_m=window_m)
         score = m.score - HEADING_PRIOR_PER_RAD * abs(dth)
         if score > best.score:
