@@ -151,9 +151,10 @@ def own_part(grid: OccupancyGrid) -> OccupancyGrid:
 #: How much better (in match score) a placement found by matching must be than the gateways'
 #: estimate to replace it. Neighbouring places share little more than the two faces of a
 #: wall, and matching likes to lay those faces on each other: a shift by the wall's thickness
-#: scores a few hundredths better than the truth. Over repeated office runs a margin of 0.05
-#: cost 0.005 to 0.02 of building accuracy against the gateways' own estimates, 0.2 nothing;
-#: it still catches a link that is off by much more (a robot that crossed lost).
+#: scores a few hundredths better than the truth. Re-merging six saved office runs (a
+#: diagnostic, not a committed benchmark), a margin of 0.05 cost 0.005 to 0.02 of building
+#: accuracy against the gateways' own estimates, 0.2 nothing; it still catches a link that
+#: is off by much more (a robot that crossed lost).
 REFINE_MARGIN = 0.2
 
 

@@ -129,7 +129,7 @@ def test_three_agents_explore_office_into_places_joined_at_its_doors(server: Ser
         # the merged map, by the paper's metric against the whole building
         place_acc, _ = accuracy(grid, world, (sx, sy))
         building_acc, building_cov = accuracy(grid, world, (sx, sy), building=True)
-        # measured over repeated runs: 0.873-0.903 (docs/BUILDING_BENCH.md)
+        # measured: 0.876-0.894 over 4 runs (docs/BUILDING_BENCH.md)
         assert building_acc >= 0.85, (building_acc, building_cov)
         assert place_acc >= 0.7, place_acc
     finally:
