@@ -1,7 +1,13 @@
 """The live feeds: each agent's session, and the operator's event stream.
 
-Agent session ``WS /api/v1/agents/{id}/session`` (token in ``Authorization: Bearer`` or
-``?token=``). Server → agent::
+Both feeds authenticate without a secret in the URL: by ``Authorization: Bearer <key>`` on
+the handshake (a wrong one is refused before the socket opens), or, for a browser (which cannot
+set headers), by the first message ``{"type": "auth", "token": "<key>"}`` within
+``AUTH_TIMEOUT_S``. A refused first message closes the socket with 4401 (no or wrong key) or
+4403 (a key that may not use this feed). A ``?token=`` in the URL is refused (4401) even when
+right, so nobody comes to rely on it (it would land in access logs).
+
+Agent session ``WS /api/v1/agents/{id}/session`` (the agent's own token). Server → agent::
 
     {"type": "command", "command": "pause"|"resume"|"halt", "state": ..., "version": N}
     {"type": "map_updated", "place_id": P, "version": V}
@@ -25,6 +31,7 @@ import asyncio
 import contextlib
 import json
 import logging
+from collections.abc import Callable
 from typing import Any
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
@@ -46,25 +53,68 @@ CLOSE_FORBIDDEN = 4403
 MAX_MESSAGE_CHARS = 64 * 1024
 
 
-def _token(websocket: WebSocket) -> str | None:
+#: How long a socket without an ``Authorization`` header may take to send its auth message.
+AUTH_TIMEOUT_S = 10.0
+MAX_TOKEN_CHARS = 512
+
+
+def _header_token(websocket: WebSocket) -> str | None:
     header = websocket.headers.get("authorization", "")
     scheme, _, value = header.partition(" ")
     if scheme.lower() == "bearer" and value.strip():
         return value.strip()
-    return websocket.query_params.get("token") or None
+    return None
 
 
-async def _authenticate(websocket: WebSocket, pike: Pike) -> Caller | None:
-    """The caller, or None after closing the socket (4401 no/bad key)."""
-    token = _token(websocket)
-    if token is None:
-        await websocket.close(code=CLOSE_NOT_AUTHORIZED, reason="not_authorized")
+async def _first_message_token(websocket: WebSocket) -> str | None:
+    """The token of the opened socket's first message, or None after closing it (4401)."""
+    try:
+        raw = await asyncio.wait_for(websocket.receive_text(), AUTH_TIMEOUT_S)
+    except TimeoutError:
+        await websocket.close(code=CLOSE_NOT_AUTHORIZED, reason="no auth message in time")
         return None
     try:
-        return await run_in_threadpool(pike.authenticate, token)
+        msg = json.loads(raw) if len(raw) <= MAX_TOKEN_CHARS + 100 else None
+    except ValueError:
+        msg = None
+    token = msg.get("token") if isinstance(msg, dict) and msg.get("type") == "auth" else None
+    if not isinstance(token, str) or not 0 < len(token) <= MAX_TOKEN_CHARS:
+        await websocket.close(code=CLOSE_NOT_AUTHORIZED,
+                              reason='first message must be {"type": "auth", "token": ...}')
+        return None
+    return token
+
+
+async def _authenticate(websocket: WebSocket, pike: Pike, allowed: Callable[[Caller], bool]
+                        ) -> Caller | None:
+    """The caller, with the socket accepted; or None after closing it (4401 no or wrong key,
+    4403 a key not ``allowed`` here). See the module docstring for the two ways in."""
+    if "token" in websocket.query_params:
+        await websocket.close(code=CLOSE_NOT_AUTHORIZED, reason="no secret in the URL")
+        return None
+    token = _header_token(websocket)
+    by_header = token is not None
+    if not by_header:
+        await websocket.accept()
+        try:
+            token = await _first_message_token(websocket)
+        except WebSocketDisconnect:
+            return None
+        if token is None:
+            return None
+    assert token is not None
+    try:
+        fast = pike.authenticate_fast(token)
+        caller = fast if fast is not None else await run_in_threadpool(pike.authenticate, token)
     except NotAuthorized:
         await websocket.close(code=CLOSE_NOT_AUTHORIZED, reason="not_authorized")
         return None
+    if not allowed(caller):
+        await websocket.close(code=CLOSE_FORBIDDEN, reason="forbidden")
+        return None
+    if by_header:
+        await websocket.accept()
+    return caller
 
 
 class _Sender:
@@ -169,13 +219,11 @@ async def _run_until_first_ends(*coros: Any) -> None:
 async def agent_session(websocket: WebSocket, agent_id: int) -> None:
     """An agent's live session: commands and map news out, state in."""
     pike: Pike = websocket.app.state.pike
-    caller = await _authenticate(websocket, pike)
+    caller = await _authenticate(
+        websocket, pike,
+        lambda c: c.role == "agent" and c.agent_id == agent_id and 1 <= agent_id <= MAX_ID)
     if caller is None:
         return
-    if caller.role != "agent" or caller.agent_id != agent_id or not 1 <= agent_id <= MAX_ID:
-        await websocket.close(code=CLOSE_FORBIDDEN, reason="forbidden")
-        return
-    await websocket.accept()
     sub = pike.hub.subscribe_agent(agent_id)
     pike.metrics.sessions.labels("agent").inc()
     send = _Sender(websocket)
@@ -222,13 +270,8 @@ async def _drain(websocket: WebSocket) -> None:
 async def events(websocket: WebSocket) -> None:
     """The operator's live feed: a snapshot, then every change."""
     pike: Pike = websocket.app.state.pike
-    caller = await _authenticate(websocket, pike)
-    if caller is None:
+    if await _authenticate(websocket, pike, lambda c: c.is_operator) is None:
         return
-    if not caller.is_operator:
-        await websocket.close(code=CLOSE_FORBIDDEN, reason="forbidden")
-        return
-    await websocket.accept()
     sub = pike.hub.subscribe_events()  # before the snapshot, so no change falls in between
     pike.metrics.sessions.labels("operator").inc()
     try:

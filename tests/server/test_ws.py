@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from typing import Any
 
@@ -11,8 +12,9 @@ from fastapi.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
 from aike_agent.client import AgentSession, PikeClient
+from pike_server import ws as ws_module
 from shared.grid import OccupancyGrid
-from tests.server.conftest import OP, FakeClock, ThreadServer, new_place, register
+from tests.server.conftest import OP, OPERATOR_KEY, FakeClock, ThreadServer, new_place, register
 
 
 def _next(ws: Any, kind: str, limit: int = 20) -> dict[str, Any]:
@@ -43,7 +45,8 @@ def test_commanded_state_survives_a_reconnect(client: TestClient) -> None:
     with client.websocket_connect(url, headers=a.headers) as ws:
         assert ws.receive_json()["state"] == "running"
     client.post(f"/api/v1/agents/{a.id}/commands", json={"command": "pause"}, headers=OP)
-    with client.websocket_connect(f"{url}?token={a.token}") as ws:
+    with client.websocket_connect(url) as ws:  # this time by first message
+        ws.send_json({"type": "auth", "token": a.token})
         msg = ws.receive_json()
         assert (msg["type"], msg["command"], msg["version"]) == ("command", "pause", 1)
 
@@ -77,6 +80,59 @@ def test_session_refuses_missing_wrong_and_other_agents_tokens(client: TestClien
             "/api/v1/events", headers=a.headers) as ws:
         ws.receive_json()
     assert exc.value.code == 4403
+
+
+def _closed_with(client: TestClient, url: str, first: Any = None,
+                 headers: dict[str, str] | None = None) -> int:
+    """The close code a socket to ``url`` ends with, after sending ``first`` (if not None)."""
+    with pytest.raises(WebSocketDisconnect) as exc, client.websocket_connect(
+            url, headers=headers or {}) as ws:
+        if first is not None:
+            ws.send_text(first if isinstance(first, str) else json.dumps(first))
+        for _ in range(5):
+            ws.receive_json()
+    return int(exc.value.code)
+
+
+def test_first_message_authenticates_both_feeds(client: TestClient) -> None:
+    a = register(client, "alpha")
+    with client.websocket_connect(f"/api/v1/agents/{a.id}/session") as ws:
+        ws.send_json({"type": "auth", "token": a.token})
+        assert ws.receive_json()["type"] == "command"
+        ws.send_json({"type": "state", "mode": "idle", "x": 3.0, "seq": 1})
+        assert _next(ws, "ack")["seq"] == 1
+    with client.websocket_connect("/api/v1/events") as ws:
+        ws.send_json({"type": "auth", "token": OPERATOR_KEY})
+        snap = ws.receive_json()
+        assert snap["type"] == "snapshot" and snap["agents"][0]["x"] == 3.0
+
+
+def test_first_message_refuses_wrong_missing_and_misplaced_keys(client: TestClient) -> None:
+    a, b = register(client, "alpha"), register(client, "beta")
+    session, events = f"/api/v1/agents/{a.id}/session", "/api/v1/events"
+    assert _closed_with(client, events, {"type": "auth", "token": "wrong-key"}) == 4401
+    assert _closed_with(client, events, {"type": "auth", "token": a.token}) == 4403
+    assert _closed_with(client, events, {"type": "hello"}) == 4401
+    assert _closed_with(client, events, {"type": "auth", "token": 5}) == 4401
+    assert _closed_with(client, events, {"type": "auth", "token": "x" * 600}) == 4401
+    assert _closed_with(client, events, "not json") == 4401
+    assert _closed_with(client, session, {"type": "auth", "token": b.token}) == 4403
+    assert _closed_with(client, session, {"type": "auth", "token": OPERATOR_KEY}) == 4403
+    assert _closed_with(client, session, {"type": "state", "mode": "idle"}) == 4401
+
+
+def test_a_token_in_the_url_is_refused_even_when_right(client: TestClient) -> None:
+    a = register(client, "alpha")
+    assert _closed_with(client, f"/api/v1/agents/{a.id}/session?token={a.token}") == 4401
+    assert _closed_with(client, f"/api/v1/events?token={OPERATOR_KEY}") == 4401
+    # ... and with the right header as well: the URL alone decides
+    assert _closed_with(client, f"/api/v1/events?token={OPERATOR_KEY}", headers=OP) == 4401
+
+
+def test_a_silent_socket_is_closed_unauthenticated(client: TestClient,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(ws_module, "AUTH_TIMEOUT_S", 0.05)
+    assert _closed_with(client, "/api/v1/events") == 4401
 
 
 def test_agents_that_fetched_a_place_hear_of_new_versions(client: TestClient) -> None:
