@@ -7,7 +7,7 @@ It is free of I/O: the CLI, the benchmarks and the fleet agent all run it the sa
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,7 +33,7 @@ from aike_agent.robot.base import (
 )
 from aike_agent.robot.corrected import CorrectedRobot
 from aike_agent.strategies.base import Context, Move, Path, Rescan, Strategy
-from shared.grid import OCCUPIED, OccupancyGrid
+from shared.grid import OCCUPIED, UNKNOWN, OccupancyGrid
 
 PLACE_MAP_M = 40.0
 RESOLUTION_M = 0.1
@@ -55,6 +55,7 @@ class StepRecord:
     coverage: float | None
     sim_time_s: float
     action: str
+    distance_m: float = 0.0  # driven since the start of the place
 
 
 @dataclass
@@ -71,6 +72,37 @@ class ExplorationResult:
     trace: list[StepRecord] = field(default_factory=list)
     stop_reason: str = "done"
     home: tuple[float, float] = (0.0, 0.0)  # odometry where the mapping began
+
+
+class Snapshots:
+    """The place map after each step, kept compact (the known box, one byte a cell: long runs
+    on large places would otherwise hold hundreds of full maps); read back as full maps."""
+
+    def __init__(self) -> None:
+        self._items: list[tuple[tuple[int, int], tuple[int, int], np.ndarray]] = []
+
+    def append(self, data: np.ndarray) -> None:
+        """Keep a copy of ``data`` (cells 0, 0.5, 1)."""
+        pts = np.argwhere(data != UNKNOWN)
+        if len(pts) == 0:
+            r0 = c0 = 0
+            box = np.zeros((0, 0), dtype=np.uint8)
+        else:
+            (r0, c0), (r1, c1) = pts.min(axis=0), pts.max(axis=0) + 1
+            box = np.rint(data[r0:r1, c0:c1] * 2).astype(np.uint8)
+        self._items.append((data.shape, (int(r0), int(c0)), box))
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        shape, (r0, c0), box = self._items[i]
+        out = np.full(shape, UNKNOWN, dtype=np.float32)
+        out[r0 : r0 + box.shape[0], c0 : c0 + box.shape[1]] = box.astype(np.float32) / 2
+        return out
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        return (self[i] for i in range(len(self)))
 
 
 #: Scores a place map's cells (on the explorer's lattice): returns (accuracy, coverage).
@@ -121,7 +153,7 @@ class Explorer:
         cy = round(here.y / RESOLUTION_M) * RESOLUTION_M
         origin = (cx - PLACE_MAP_M / 2, cy - PLACE_MAP_M / 2)
         self.grid = OccupancyGrid.unknown(n, n, RESOLUTION_M, origin)
-        self.snapshots: list[np.ndarray] = []
+        self.snapshots = Snapshots()
         self._distance = 0.0
 
     @staticmethod
@@ -284,9 +316,19 @@ class Explorer:
         if self.truth_pose is not None:
             t = self.truth_pose()
             tx, ty = t.x, t.y
-        self.snapshots.append(self.grid.data.copy())
+        self.snapshots.append(self.grid.data)
         rec = StepRecord(
-            step, pose.x, pose.y, pose.theta, tx, ty, acc, cov, self.robot.clock_s, action
+            step,
+            pose.x,
+            pose.y,
+            pose.theta,
+            tx,
+            ty,
+            acc,
+            cov,
+            self.robot.clock_s,
+            action,
+            round(self._distance, 3),
         )
         if self.on_step is not None:
             self.on_step(rec)

@@ -1,0 +1,695 @@
+"""Exploration of real floor plans (issue 9): every place explored to its end, every opening found.
+
+The plans are the room-segmentation benchmark maps of Fraunhofer IPA (``../shared/maps/ipa``
+beside the checkout, or ``$AIKE_IPA_DIR``; 0.05 m per pixel), read as their own evaluation reads
+them (the reader lives here, not in the product):
+
+- a **room** (a place) is an 8-connected region white (grey > 250) in both the map and the
+  ground-truth image, of at least 1 m²;
+- a **doorway** (a gateway) is an 8-connected group of pixels free in the map but not white in
+  the ground truth: a line across an opening; its width is the line's length.
+
+Each sampled place is explored from its most open point (facing north) by each strategy and
+seed, with realistic noise and the product's defaults. Accuracy is the paper's metric
+(shared/accuracy.py: matching cells at the best translation) over the true place: the room's
+pixels and the ring of wall cells around it (doorway cells count for neither). Gateways are right
+when their centre lies within 0.5 m of a true doorway's line of that room, matched one to one.
+
+Places are split by building into a development half (constants are tuned there) and a held-out
+half (only reported), so tuning is judged on unseen places.
+
+Usage: python benchmarks/bench_realmaps.py [--quick] [--seeds 2] [--strategies aike,frontier]
+       [--out docs/REALMAPS.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import statistics
+import sys
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import ConvexHull, QhullError
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from aike_agent.explorer import ExplorationResult, Explorer  # noqa: E402
+from aike_agent.robot.sim import SimRobot  # noqa: E402
+from aike_agent.strategies import make_strategy  # noqa: E402
+from shared.accuracy import EIGHT, Scorer, Truth, rasterize  # noqa: E402
+from shared.grid import FREE, OCCUPIED  # noqa: E402
+from shared.machine import describe as machine  # noqa: E402
+from shared.rosmap import decode_image, load_world  # noqa: E402
+from shared.world import World  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+WHITE = 250  # grey above this is free (the maps' own convention)
+MIN_ROOM_M2 = 1.0
+#: A non-white group shorter than this is a speck of the drawing, not a doorway line.
+MIN_DOOR_M = 0.3
+MATCH_M = 0.5
+#: The explorer's place map is 40 m square around the start: longer places are left out.
+MAX_EXTENT_M = 34.0
+MAX_CORRIDOR_M = 30.0
+
+DEV_BUILDINGS = ("Freiburg101_scan", "lab_f_scan", "office_c", "office_c_furnitures", "office_e")
+HELD_OUT_BUILDINGS = (
+    "NLB",
+    "lab_a_scan",
+    "lab_a_scan_furnitures",
+    "lab_b_scan",
+    "lab_intel",
+    "office_d",
+    "office_f",
+)
+KINDS = ("room", "large room", "hall", "corridor", "L/U", "round", "furnished")
+#: Places drawn per kind and half (fewer when a half has fewer).
+PER_KIND = {
+    "room": 4,
+    "large room": 3,
+    "hall": 2,
+    "corridor": 4,
+    "L/U": 3,
+    "round": 2,
+    "furnished": 4,
+}
+QUICK_PER_KIND = {"room": 1, "corridor": 1, "round": 1, "furnished": 1}
+
+
+def data_dir() -> Path:
+    """Where the plans are: ``$AIKE_IPA_DIR`` or ``../shared/maps/ipa`` beside the checkout."""
+    env = os.environ.get("AIKE_IPA_DIR")
+    return Path(env) if env else REPO.parent / "shared" / "maps" / "ipa"
+
+
+# --- the ground truth -----------------------------------------------------------------------
+@dataclass(frozen=True)
+class Doorway:
+    """A true doorway: its line's ends (x, y metres, world frame), width, and the rooms it joins."""
+
+    a: tuple[float, float]
+    b: tuple[float, float]
+    width_m: float
+    rooms: tuple[int, ...]
+
+    @property
+    def centre(self) -> tuple[float, float]:
+        return ((self.a[0] + self.b[0]) / 2, (self.a[1] + self.b[1]) / 2)
+
+    def distance_m(self, x: float, y: float) -> float:
+        """Distance from (x, y) to the doorway's line segment."""
+        ax, ay = self.a
+        bx, by = self.b
+        dx, dy = bx - ax, by - ay
+        n = dx * dx + dy * dy
+        t = 0.0 if n == 0 else min(1.0, max(0.0, ((x - ax) * dx + (y - ay) * dy) / n))
+        return math.hypot(x - (ax + t * dx), y - (ay + t * dy))
+
+
+@dataclass
+class GroundTruth:
+    """Rooms and doorways of one plan on its own pixels (row 0 the bottom row)."""
+
+    free: np.ndarray  # bool: free in the map
+    rooms: np.ndarray  # int: room label per pixel (0 none)
+    room_ids: list[int]
+    doorways: list[Doorway]
+    resolution_m: float
+    origin: tuple[float, float]
+
+
+def read_ground_truth(
+    map_grey: np.ndarray,
+    gt_grey: np.ndarray,
+    resolution_m: float,
+    origin: tuple[float, float] = (0.0, 0.0),
+) -> GroundTruth:
+    """Rooms and doorways from a plan and its ground-truth image (grey, top row first)."""
+    if map_grey.shape != gt_grey.shape:
+        raise ValueError(f"plan {map_grey.shape} and ground truth {gt_grey.shape} differ in size")
+    free = np.flipud(map_grey > WHITE)
+    white = np.flipud(gt_grey > WHITE)
+    labels, n = ndimage.label(free & white, structure=EIGHT)
+    sizes = np.bincount(labels.ravel(), minlength=n + 1)
+    min_px = MIN_ROOM_M2 / resolution_m**2
+    keep = np.zeros(n + 1, dtype=bool)
+    keep[1:] = sizes[1:] >= min_px
+    rooms = np.where(keep[labels], labels, 0)
+    room_ids = [int(k) for k in np.nonzero(keep)[0]]
+    doorways = []
+    dl, nd = ndimage.label(free & ~white, structure=EIGHT)
+    for sl_k, sl in enumerate(ndimage.find_objects(dl), start=1):
+        if sl is None:
+            continue
+        pts = np.argwhere(dl[sl] == sl_k) + np.array([sl[0].start, sl[1].start])
+        door = _doorway(pts, rooms, resolution_m, origin)
+        if door is not None:
+            doorways.append(door)
+    del nd
+    return GroundTruth(free, rooms, room_ids, doorways, resolution_m, origin)
+
+
+def _doorway(
+    pts: np.ndarray, rooms: np.ndarray, res: float, origin: tuple[float, float]
+) -> Doorway | None:
+    """The line through one group of doorway pixels (its principal axis), or None for a speck."""
+    xy = np.column_stack([pts[:, 1] + 0.5, pts[:, 0] + 0.5]) * res + np.array(origin)
+    mean = xy.mean(axis=0)
+    if len(xy) > 1:
+        _, _, vt = np.linalg.svd(xy - mean, full_matrices=False)
+        axis = vt[0]
+    else:
+        axis = np.array([1.0, 0.0])
+    t = (xy - mean) @ axis
+    width = float(t.max() - t.min()) + res
+    if width < MIN_DOOR_M:
+        return None
+    a = mean + axis * (t.min() - res / 2)
+    b = mean + axis * (t.max() + res / 2)
+    lo = np.maximum(pts.min(axis=0) - 2, 0)
+    hi = pts.max(axis=0) + 3
+    near = rooms[lo[0] : hi[0], lo[1] : hi[1]]
+    joined = tuple(int(k) for k in np.unique(near) if k)
+    if not joined:
+        return None
+    return Doorway((float(a[0]), float(a[1])), (float(b[0]), float(b[1])), width, joined)
+
+
+# --- places -----------------------------------------------------------------------------------
+@dataclass
+class Place:
+    """One true place of one plan, with its kind and the start the robot is put at."""
+
+    building: str
+    room: int
+    kind: str
+    area_m2: float
+    length_m: float
+    start: tuple[float, float]
+    half: str
+
+    @property
+    def name(self) -> str:
+        return f"{self.building}#{self.room}"
+
+
+@dataclass
+class Plan:
+    """A plan as the simulator sees it (the world) and its ground truth."""
+
+    name: str
+    world: World
+    truth: GroundTruth
+
+
+def load_plan(name: str, root: Path | None = None) -> Plan:
+    """The world of ``NAME.yaml`` and the ground truth of ``NAME_gt_segmentation.png``."""
+    root = data_dir() if root is None else root
+    world = load_world(root / f"{name}.yaml")
+    base = name.replace("_furnitures", "")
+    grey, _ = decode_image((root / f"{name}.png").read_bytes(), name)
+    gt, _ = decode_image((root / f"{base}_gt_segmentation.png").read_bytes(), base)
+    truth = read_ground_truth(grey, gt, world.resolution_m, world.origin)
+    return Plan(name, world, truth)
+
+
+def classify(mask: np.ndarray, res: float, furnished: bool) -> tuple[str, float, float]:
+    """(kind, area m², length m) of one room mask: its principal-axis extents, how wide it is
+    at its widest (twice the largest distance to its edge), how convex and how round."""
+    pts = np.argwhere(mask).astype(float)
+    area = len(pts) * res * res
+    mean = pts.mean(axis=0)
+    _, _, vt = np.linalg.svd(pts - mean, full_matrices=False)
+    t = (pts - mean) @ vt.T
+    ext = (t.max(axis=0) - t.min(axis=0) + 1) * res
+    length = float(ext.max())
+    width = 2 * float(ndimage.distance_transform_edt(np.pad(mask, 1)).max()) * res
+    try:
+        hull = ConvexHull(pts).volume * res * res
+    except QhullError:
+        hull = area
+    solidity = area / max(hull, 1e-9)
+    box_fill = area / float(ext[0] * ext[1])
+    if furnished:
+        kind = "furnished"
+    elif solidity < 0.75:
+        kind = "L/U"
+    elif length / max(width, 1e-9) >= 3.0 and width <= 3.5:
+        kind = "corridor"
+    elif box_fill < 0.83 and solidity > 0.92 and float(ext.min() / ext.max()) > 0.6:
+        kind = "round"
+    elif area >= 60.0:
+        kind = "hall"
+    elif area >= 30.0:
+        kind = "large room"
+    else:
+        kind = "room"
+    return kind, area, length
+
+
+def places_of(plan: Plan, half: str) -> list[Place]:
+    """Every room of ``plan`` that fits the explorer's place map, classified, with its start
+    (the point farthest from its edge)."""
+    gt = plan.truth
+    res = gt.resolution_m
+    out = []
+    for sl_k, sl in enumerate(ndimage.find_objects(gt.rooms), start=1):
+        if sl is None or sl_k not in gt.room_ids:
+            continue
+        mask = gt.rooms[sl] == sl_k
+        kind, area, length = classify(mask, res, "_furnitures" in plan.name)
+        if length > (MAX_CORRIDOR_M if kind == "corridor" else MAX_EXTENT_M):
+            continue
+        dist = ndimage.distance_transform_edt(np.pad(mask, 1))[1:-1, 1:-1]
+        if dist.max() * res < 0.45:  # the robot does not fit anywhere in it
+            continue
+        r, c = np.unravel_index(int(np.argmax(dist)), dist.shape)
+        x = gt.origin[0] + (sl[1].start + c + 0.5) * res
+        y = gt.origin[1] + (sl[0].start + r + 0.5) * res
+        out.append(Place(plan.name, sl_k, kind, area, length, (float(x), float(y)), half))
+    return out
+
+
+def sample(places: Sequence[Place], per_kind: dict[str, int]) -> list[Place]:
+    """Up to ``per_kind[kind]`` places of each kind, spread evenly over the sorted list
+    (sorted by building then size, so the sample spans buildings and sizes)."""
+    out = []
+    for kind, n in per_kind.items():
+        pool = sorted((p for p in places if p.kind == kind), key=lambda p: (p.area_m2, p.name))
+        if not pool or n <= 0:
+            continue
+        idx = np.unique(np.linspace(0, len(pool) - 1, min(n, len(pool))).round().astype(int))
+        out += [pool[i] for i in idx]
+    return out
+
+
+# --- scoring over the true place -------------------------------------------------------------
+class PlaceScorer(Scorer):
+    """The paper's metric (``shared.accuracy.Scorer``) with the true room as the baseline: the
+    room's cells and the ring of wall cells around it, on the explorer's lattice."""
+
+    def __init__(
+        self,
+        plan: Plan,
+        room: int,
+        resolution_m: float,
+        origin: tuple[float, float],
+        shape: tuple[int, int],
+        start_world: tuple[float, float],
+        search: int = 2,
+    ) -> None:
+        self.resolution_m = resolution_m
+        self.origin = origin
+        self.shape = shape
+        self.search = search
+        res = resolution_m
+        world_origin = (
+            origin[0] + start_world[0] - search * res,
+            origin[1] + start_world[1] - search * res,
+        )
+        big = (shape[0] + 2 * search, shape[1] + 2 * search)
+        occ = rasterize(plan.world, res, world_origin, big)
+        gt = plan.truth
+        outside = World(~(gt.rooms == room), gt.resolution_m, gt.origin)
+        # a lattice cell belongs to the room when the room covers its centre
+        not_room = rasterize_centres(outside, res, world_origin, big)
+        interior = ~not_room & ~occ
+        ring = occ & ndimage.binary_dilation(interior, structure=EIGHT)
+        base = interior | ring
+        rr, cc = np.nonzero(base)
+        self._r0, self._r1 = int(rr.min()), int(rr.max()) + 1
+        self._c0, self._c1 = int(cc.min()), int(cc.max()) + 1
+        box = (slice(self._r0, self._r1), slice(self._c0, self._c1))
+        self.baseline = base[box]
+        self.truth_cls = np.where(occ[box], OCCUPIED, FREE).astype(np.float32)
+        self.n_base = int(self.baseline.sum())
+        self.truth = Truth(occ, base)
+
+
+def rasterize_centres(
+    world: World, res: float, origin: tuple[float, float], shape: tuple[int, int]
+) -> np.ndarray:
+    """``world.occupied`` sampled at the centres of a lattice's cells (outside: occupied)."""
+    ys = origin[1] + (np.arange(shape[0]) + 0.5) * res
+    xs = origin[0] + (np.arange(shape[1]) + 0.5) * res
+    r = np.floor((ys - world.origin[1]) / world.resolution_m).astype(int)
+    c = np.floor((xs - world.origin[0]) / world.resolution_m).astype(int)
+    rows, cols = world.occupied.shape
+    ok_r = (r >= 0) & (r < rows)
+    ok_c = (c >= 0) & (c < cols)
+    out = np.ones(shape, dtype=bool)
+    sub = world.occupied[np.clip(r, 0, rows - 1)][:, np.clip(c, 0, cols - 1)]
+    out[np.ix_(ok_r, ok_c)] = sub[np.ix_(ok_r, ok_c)]
+    return out
+
+
+# --- one run ------------------------------------------------------------------------------------
+@dataclass
+class GatewayScore:
+    """One-to-one matching of detected gateways to the true doorways of a place."""
+
+    detected: int
+    true: int
+    matched: int
+    wide_true: int  # true doorways wider than 1.5 m
+    wide_matched: int
+
+
+@dataclass
+class RunResult:
+    """One exploration of one place, scored."""
+
+    place: Place
+    strategy: str
+    seed: int
+    accuracy: float
+    coverage: float
+    steps: int
+    distance_m: float
+    sim_time_s: float
+    wall_time_s: float
+    path_to_95_m: float
+    stop_reason: str
+    gateways: GatewayScore
+    result: ExplorationResult = field(repr=False)
+    shift: tuple[int, int] = (0, 0)
+
+
+def match_gateways(
+    detected: Iterable[tuple[float, float]], doors: Sequence[Doorway], wide_m: float = 1.5
+) -> GatewayScore:
+    """Detections (world x, y) matched one to one to doorways whose line lies within MATCH_M,
+    nearest pairs first."""
+    det = list(detected)
+    pairs = sorted(
+        (d.distance_m(x, y), i, j)
+        for i, (x, y) in enumerate(det)
+        for j, d in enumerate(doors)
+        if d.distance_m(x, y) <= MATCH_M
+    )
+    used_i: set[int] = set()
+    used_j: set[int] = set()
+    for _, i, j in pairs:
+        if i not in used_i and j not in used_j:
+            used_i.add(i)
+            used_j.add(j)
+    wide = [j for j, d in enumerate(doors) if d.width_m > wide_m]
+    return GatewayScore(
+        len(det), len(doors), len(used_j), len(wide), sum(1 for j in wide if j in used_j)
+    )
+
+
+def explore_place(
+    plan: Plan, place: Place, strategy: str, seed: int, max_steps: int | None = None
+) -> RunResult:
+    """Explore one place as ``aike explore`` does (realistic noise) and score it."""
+    t0 = time.perf_counter()
+    robot = SimRobot(plan.world, place.start, noise="realistic", seed=seed)
+    res, origin, shape = Explorer.lattice()
+    scorer = PlaceScorer(plan, place.room, res, origin, shape, place.start)
+    kwargs = {} if max_steps is None else {"max_steps": max_steps}
+    explorer = Explorer(robot, make_strategy(strategy), seed=seed, **kwargs)  # type: ignore[arg-type]
+    result = explorer.run()
+    full = explorer.grid.copy()
+    full.data[:] = 0.5
+    r0, c0 = full.world_to_cell(result.grid.origin[0] + 1e-6, result.grid.origin[1] + 1e-6)
+    full.data[r0 : r0 + result.grid.rows, c0 : c0 + result.grid.cols] = result.grid.data
+    shift = scorer.best_shift(full.data)
+    acc, cov = scorer.score(full.data, shift)
+    curve = [scorer.score(snap, shift)[0] for snap in explorer.snapshots]
+    path95 = next(
+        (rec.distance_m for rec, a in zip(result.trace, curve, strict=True) if a >= 0.95 * acc),
+        result.distance_m,
+    )
+    sx, sy = place.start
+    dx, dy = shift[1] * res, shift[0] * res
+    doors = [d for d in plan.truth.doorways if place.room in d.rooms]
+    gws = match_gateways(((g.x + sx + dx, g.y + sy + dy) for g in result.gateways), doors)
+    return RunResult(
+        place,
+        strategy,
+        seed,
+        acc,
+        cov,
+        result.steps,
+        result.distance_m,
+        result.sim_time_s,
+        time.perf_counter() - t0,
+        path95,
+        result.stop_reason,
+        gws,
+        result,
+        shift,
+    )
+
+
+# --- the report ---------------------------------------------------------------------------------
+def f1(runs: Sequence[RunResult]) -> tuple[float, float, float, float]:
+    """Precision, recall, F1, and recall on openings wider than 1.5 m, pooled over runs."""
+    det = sum(r.gateways.detected for r in runs)
+    tru = sum(r.gateways.true for r in runs)
+    hit = sum(r.gateways.matched for r in runs)
+    wide = sum(r.gateways.wide_true for r in runs)
+    wide_hit = sum(r.gateways.wide_matched for r in runs)
+    p = hit / det if det else 0.0
+    rc = hit / tru if tru else 0.0
+    f = 2 * p * rc / (p + rc) if p + rc else 0.0
+    return p, rc, f, (wide_hit / wide if wide else float("nan"))
+
+
+def summary_rows(runs: Sequence[RunResult], strategies: Sequence[str]) -> list[str]:
+    """One table row per half and strategy."""
+    lines = [
+        "| half | strategy | runs | mean accuracy | lowest | coverage | steps | distance m "
+        "| path to 95 % m | sim min | wall s | budget stops | gateway P / R / F1 | R > 1.5 m |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for half in ("dev", "held-out"):
+        for s in strategies:
+            rs = [r for r in runs if r.place.half == half and r.strategy == s]
+            if not rs:
+                continue
+            p, rc, f, w = f1(rs)
+            lines.append(
+                f"| {half} | {s} | {len(rs)} | {statistics.mean(r.accuracy for r in rs):.3f} | "
+                f"{min(r.accuracy for r in rs):.3f} | "
+                f"{statistics.mean(r.coverage for r in rs):.3f} | "
+                f"{statistics.mean(r.steps for r in rs):.0f} | "
+                f"{statistics.mean(r.distance_m for r in rs):.1f} | "
+                f"{statistics.mean(r.path_to_95_m for r in rs):.1f} | "
+                f"{statistics.mean(r.sim_time_s for r in rs) / 60:.1f} | "
+                f"{statistics.mean(r.wall_time_s for r in rs):.1f} | "
+                f"{sum(r.stop_reason == 'max_steps' for r in rs)} | "
+                f"{p:.2f} / {rc:.2f} / {f:.2f} | {w:.2f} |"
+            )
+    return lines
+
+
+def kind_rows(runs: Sequence[RunResult], strategies: Sequence[str]) -> list[str]:
+    """Mean and lowest accuracy per kind of place and strategy (both halves)."""
+    lines = ["| kind | " + " | ".join(strategies) + " |", "|---|" + "---|" * len(strategies)]
+    for kind in KINDS:
+        cells = []
+        for s in strategies:
+            rs = [r.accuracy for r in runs if r.place.kind == kind and r.strategy == s]
+            cells.append(f"{statistics.mean(rs):.3f} (lowest {min(rs):.3f})" if rs else "-")
+        if any(c != "-" for c in cells):
+            lines.append(f"| {kind} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def place_rows(runs: Sequence[RunResult], strategies: Sequence[str]) -> list[str]:
+    """One row per place: its kind and size, and per strategy the mean over seeds."""
+    head = "| place | half | kind | area m² | length m | doorways |"
+    head += "".join(f" {s} acc | {s} steps | {s} gw found / detected |" for s in strategies)
+    lines = [head, "|" + "---|" * (6 + 3 * len(strategies))]
+    names = sorted(
+        {r.place.name for r in runs}, key=lambda n: (n.split("#")[0], int(n.split("#")[1]))
+    )
+    for name in names:
+        rs = [r for r in runs if r.place.name == name]
+        p = rs[0].place
+        row = (
+            f"| {name} | {p.half} | {p.kind} | {p.area_m2:.0f} | {p.length_m:.1f} | "
+            f"{rs[0].gateways.true} |"
+        )
+        for s in strategies:
+            ss = [r for r in rs if r.strategy == s]
+            if not ss:
+                row += " - | - | - |"
+                continue
+            row += (
+                f" {statistics.mean(r.accuracy for r in ss):.3f} |"
+                f" {statistics.mean(r.steps for r in ss):.0f} |"
+                f" {sum(r.gateways.matched for r in ss)} / {sum(r.gateways.detected for r in ss)} |"
+            )
+        lines.append(row)
+    return lines
+
+
+def render_building(plan: Plan, runs: Sequence[RunResult], path: Path) -> None:
+    """The plan (grey walls), the true rooms explored (pale), each map over it (blue free, red
+    walls), true doorways (orange) and detected gateways (green: right, magenta: wrong)."""
+    from PIL import Image, ImageDraw
+
+    gt = plan.truth
+    rows, cols = gt.free.shape
+    rgb = np.where(gt.free[..., None], 255, 90).astype(np.uint8).repeat(3, axis=2)
+    for r in runs:
+        m = gt.rooms == r.place.room
+        rgb[m] = (235, 235, 200)
+    res = gt.resolution_m
+    for r in runs:
+        g = r.result.grid
+        cell_px = max(1, int(round(g.resolution_m / res)))
+        sx, sy = r.place.start
+        ox = g.origin[0] + sx + r.shift[1] * g.resolution_m - gt.origin[0]
+        oy = g.origin[1] + sy + r.shift[0] * g.resolution_m - gt.origin[1]
+        a, b = np.nonzero(g.data != 0.5)
+        pr = np.floor((oy + (a + 0.5) * g.resolution_m) / res).astype(int)
+        pc = np.floor((ox + (b + 0.5) * g.resolution_m) / res).astype(int)
+        ok = (pr >= 0) & (pr < rows - 1) & (pc >= 0) & (pc < cols - 1)
+        occ = g.data[a, b] == OCCUPIED
+        for dr in range(cell_px):
+            for dc in range(cell_px):
+                for sel, colour in ((ok & ~occ, (150, 190, 255)), (ok & occ, (210, 30, 30))):
+                    rgb[pr[sel] + dr, pc[sel] + dc] = colour
+    img = Image.fromarray(np.flipud(rgb))
+    draw = ImageDraw.Draw(img)
+
+    def px(x: float, y: float) -> tuple[float, float]:
+        return ((x - gt.origin[0]) / res, rows - (y - gt.origin[1]) / res)
+
+    rooms = {r.place.room for r in runs}
+    for d in gt.doorways:
+        if rooms & set(d.rooms):
+            draw.line([px(*d.a), px(*d.b)], fill=(255, 140, 0), width=3)
+    for r in runs:
+        sx, sy = r.place.start
+        dx, dy = r.shift[1] * 0.1, r.shift[0] * 0.1
+        doors = [d for d in gt.doorways if r.place.room in d.rooms]
+        for gw in r.result.gateways:
+            x, y = gw.x + sx + dx, gw.y + sy + dy
+            ok = any(d.distance_m(x, y) <= MATCH_M for d in doors)
+            u, v = px(x, y)
+            draw.ellipse(
+                [u - 5, v - 5, u + 5, v + 5], outline=(0, 170, 0) if ok else (220, 0, 220), width=2
+            )
+    img.save(path)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="a few places, one seed (development)")
+    ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--strategies", default="aike,frontier")
+    ap.add_argument(
+        "--max-steps", type=int, default=None, help="the explorer's budget (default: its own)"
+    )
+    ap.add_argument("--out", default="docs/REALMAPS.md")
+    ap.add_argument("--img", default="docs/img/realmaps")
+    args = ap.parse_args(argv)
+    root = data_dir()
+    if not root.is_dir():
+        sys.exit(f"bench_realmaps: no plans at {root} (set AIKE_IPA_DIR)")
+    strategies = [s for s in args.strategies.split(",") if s]
+    per_kind = QUICK_PER_KIND if args.quick else PER_KIND
+    seeds = range(1 if args.quick else args.seeds)
+    plans: dict[str, Plan] = {}
+    chosen: list[Place] = []
+    every: dict[str, int] = {}
+    for half, names in (("dev", DEV_BUILDINGS), ("held-out", HELD_OUT_BUILDINGS)):
+        pool: list[Place] = []
+        for name in names:
+            plans[name] = load_plan(name, root)
+            pool += places_of(plans[name], half)
+        for p in pool:
+            every[p.kind] = every.get(p.kind, 0) + 1
+        chosen += sample(pool, per_kind)
+    runs: list[RunResult] = []
+    t0 = time.perf_counter()
+    for place in chosen:
+        for s in strategies:
+            for seed in seeds:
+                r = explore_place(plans[place.building], place, s, seed, args.max_steps)
+                runs.append(r)
+                print(
+                    f"{place.name:28s} {place.kind:10s} {s:8s} seed {seed}: acc {r.accuracy:.3f} "
+                    f"cov {r.coverage:.3f} steps {r.steps} ({r.stop_reason}) gw "
+                    f"{r.gateways.matched}/{r.gateways.detected} of {r.gateways.true} "
+                    f"{r.wall_time_s:.1f} s",
+                    flush=True,
+                )
+    total = time.perf_counter() - t0
+    img_dir = Path(args.img)
+    img_dir.mkdir(parents=True, exist_ok=True)
+    pictures = []
+    for name, plan in plans.items():
+        rs = [
+            r
+            for r in runs
+            if r.place.building == name and r.strategy == strategies[0] and r.seed == 0
+        ]
+        if rs:
+            render_building(plan, rs, img_dir / f"{name}.png")
+            pictures.append(name)
+    cmd = "python benchmarks/bench_realmaps.py" + (
+        " --quick" if args.quick else f" --seeds {args.seeds}"
+    )
+    lines = [
+        "# Real floor plans (issue 9)",
+        "",
+        f"Measured by `{cmd}` on: {machine()}; {total / 60:.0f} min in all.",
+        "",
+        "Plans: the room-segmentation benchmark maps of Fraunhofer IPA (`../shared/maps/ipa`, "
+        "0.05 m/px), read as their evaluation reads them (rooms: 8-connected regions white in map "
+        "and ground truth, at least 1 m²; doorways: groups free in the map but not white in the "
+        "ground truth). Each place is explored from its most open point, facing north, realistic "
+        "noise, the explorer's default budget; accuracy is the paper's metric over the true room "
+        "and its wall ring. A gateway is right when its centre lies within 0.5 m of a true "
+        "doorway's line of that room, one to one.",
+        "",
+        f"Development buildings: {', '.join(DEV_BUILDINGS)}. Held out (never tuned on): "
+        f"{', '.join(HELD_OUT_BUILDINGS)}.",
+        f"Sample: up to {per_kind} places per kind and half, spread over sizes "
+        f"(places of each kind available: {every}); rooms longer than {MAX_EXTENT_M:g} m "
+        f"(corridors {MAX_CORRIDOR_M:g} m) are left out (the place map is 40 m square). "
+        f"{len(chosen)} places, seeds {list(seeds)}.",
+        "",
+        "## Summary",
+        "",
+        *summary_rows(runs, strategies),
+        "",
+        "Targets (issue 9): mean accuracy ≥ 0.93, every place ≥ 0.85; gateway F1 ≥ 0.85, "
+        "recall ≥ 0.8 on openings wider than 1.5 m; aike ≥ frontier with a shorter path to 95 %.",
+        "",
+        "## By kind",
+        "",
+        *kind_rows(runs, strategies),
+        "",
+        "## Places",
+        "",
+        *place_rows(runs, strategies),
+        "",
+        "## Pictures",
+        "",
+        f"Maps of `{strategies[0]}` seed 0 over the plan: pale = the true rooms explored, blue = "
+        "mapped free, red = mapped wall, orange = true doorways, green circle = a right gateway, "
+        "magenta = a wrong one.",
+        "",
+    ]
+    for name in pictures:
+        rel = os.path.relpath(img_dir / f"{name}.png", Path(args.out).parent)
+        lines += [f"### {name}", "", f"![{name}]({rel})", ""]
+    Path(args.out).write_text("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,91 @@
+"""The ground-truth reader of ``benchmarks/bench_realmaps.py`` (the IPA room-segmentation
+convention) on a small hand-made plan: two rooms, a wall between them with a 1.0 m door, the
+door drawn as a dark line across the opening in the ground-truth image; a speck in the second
+room's ground truth and a 0.5 m² closet that is too small to be a room."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+RES = 0.05
+
+
+def _bench() -> Any:
+    spec = importlib.util.spec_from_file_location(
+        "bench_realmaps", ROOT / "benchmarks" / "bench_realmaps.py"
+    )
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["bench_realmaps"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def _plan() -> tuple[np.ndarray, np.ndarray]:
+    """(map, ground truth) grey images, top row first: 120 x 200 px (6 x 10 m)."""
+    grey = np.zeros((120, 200), dtype=np.uint8)
+    grey[10:110, 10:95] = 255  # west room, 5 x 4.25 m
+    grey[10:110, 100:190] = 255  # east room
+    grey[50:70, 95:100] = 255  # a 1.0 m door (rows 50-69) through the 5-px wall
+    grey[2:8, 2:19] = 255  # a closet: 6 x 17 px = 0.255 m², too small to be a room
+    gt = grey.copy()
+    gt[50:70, 97] = 0  # the door line, drawn across the opening
+    gt[30, 150] = 0  # a 1-px speck in the east room: not a doorway
+    return grey, gt
+
+
+def test_two_rooms_and_one_door_are_read_from_a_hand_made_plan() -> None:
+    bench = _bench()
+    grey, gt = _plan()
+    truth = bench.read_ground_truth(grey, gt, RES)
+    assert len(truth.room_ids) == 2
+    sizes = sorted(int((truth.rooms == k).sum()) for k in truth.room_ids)
+    # the west room takes the door's cells west of the line, the east room those east of it
+    assert sizes == [100 * 85 + 20 * 2, 100 * 90 + 20 * 2 - 1]
+    assert len(truth.doorways) == 1
+    door = truth.doorways[0]
+    assert door.width_m == pytest.approx(1.0, abs=RES)
+    assert len(door.rooms) == 2 and set(door.rooms) == set(truth.room_ids)
+    # the line is vertical at x = 97.5 px; rows 50-69 from the top are y = 2.5..3.5 m
+    assert door.centre[0] == pytest.approx(97.5 * RES, abs=1e-6)
+    assert door.centre[1] == pytest.approx((120 - 60) * RES, abs=RES)
+    assert door.distance_m(97.5 * RES + 0.3, 3.0) == pytest.approx(0.3, abs=1e-6)
+
+
+def test_rooms_are_the_pixels_white_in_both_images_and_row_zero_is_south() -> None:
+    bench = _bench()
+    grey, gt = _plan()
+    truth = bench.read_ground_truth(grey, gt, RES)
+    both = np.flipud((grey > 250) & (gt > 250))
+    labelled = truth.rooms > 0
+    assert not (labelled & ~both).any()
+    # the closet is white in both but below 1 m²: not a room
+    closet = np.flipud(np.zeros_like(grey, dtype=bool))
+    closet[120 - 8 : 120 - 2, 2:19] = True
+    assert both[closet].all() and not labelled[closet].any()
+
+
+def test_gateways_are_matched_one_to_one_within_half_a_metre_of_the_line() -> None:
+    bench = _bench()
+    grey, gt = _plan()
+    door = bench.read_ground_truth(grey, gt, RES).doorways[0]
+    x, y = door.centre
+    # two detections near one door: one is right, the other a false positive
+    s = bench.match_gateways([(x + 0.1, y), (x - 0.2, y + 0.3), (x + 2.0, y)], [door])
+    assert (s.detected, s.true, s.matched) == (3, 1, 1)
+    # a detection 0.6 m from the line matches nothing
+    assert bench.match_gateways([(x + 0.6, y)], [door]).matched == 0
+
+
+def test_plan_and_ground_truth_of_different_sizes_are_refused() -> None:
+    bench = _bench()
+    grey, gt = _plan()
+    with pytest.raises(ValueError, match="differ in size"):
+        bench.read_ground_truth(grey, gt[:-1], RES)
