@@ -11,6 +11,7 @@ import numpy as np
 import yaml
 from PIL import Image
 
+from shared.errors import InvalidInput
 from shared.grid import OccupancyGrid
 
 PGM_FREE = 254
@@ -45,8 +46,22 @@ def to_yaml(grid: OccupancyGrid, image: str) -> str:
     return yaml.safe_dump(doc, sort_keys=False)
 
 
-def to_png(grid: OccupancyGrid) -> bytes:
-    """A PNG for people: walls black, free white, unknown grey, north up."""
+#: Bounds of ``to_png``'s scale (pixels per cell side) and of the picture it makes.
+MAX_SCALE = 16
+MAX_PIXELS = 64_000_000
+
+
+def to_png(grid: OccupancyGrid, scale: int = 1) -> bytes:
+    """A PNG for people: walls black, free white, unknown grey, north up; each cell a
+    ``scale`` x ``scale`` square (1 to ``MAX_SCALE``, at most ``MAX_PIXELS`` in all)."""
+    if not 1 <= scale <= MAX_SCALE:
+        raise InvalidInput(f"scale must be 1 to {MAX_SCALE}, got {scale}")
+    if grid.rows * grid.cols * scale * scale > MAX_PIXELS:
+        raise InvalidInput(f"a {grid.cols} x {grid.rows} map at scale {scale} would be over "
+                           f"{MAX_PIXELS} pixels: ask for a smaller scale")
+    img = Image.fromarray(_gray(grid))
+    if scale > 1:
+        img = img.resize((grid.cols * scale, grid.rows * scale), Image.Resampling.NEAREST)
     buf = io.BytesIO()
-    Image.fromarray(_gray(grid)).save(buf, format="PNG")
+    img.save(buf, format="PNG")
     return buf.getvalue()

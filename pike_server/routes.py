@@ -175,12 +175,18 @@ def latest_yaml(place_id: PlaceId, pike: PikeDep, caller: ReaderDep) -> Response
     return Response(render.to_yaml(grid, "latest.pgm"), media_type="application/yaml")
 
 
+#: Pixels per cell side of a PNG rendering (``?scale=4``).
+Scale = Annotated[int, Query(ge=1, le=render.MAX_SCALE,
+                             description="pixels per cell side (1 to 16)")]
+
+
 @router.get("/places/{place_id}/maps/latest.png", tags=["maps"],
             response_class=Response, responses={200: {"content": {"image/png": {}}}})
-def latest_png(place_id: PlaceId, pike: PikeDep, caller: ReaderDep) -> Response:
-    """The newest version as a PNG."""
+def latest_png(place_id: PlaceId, pike: PikeDep, caller: ReaderDep, scale: Scale = 1
+               ) -> Response:
+    """The newest version as a PNG, each cell ``scale`` pixels square."""
     grid = pike.get_map(place_id, None, caller.agent_id)[1]
-    return Response(render.to_png(grid), media_type="image/png")
+    return Response(render.to_png(grid, scale), media_type="image/png")
 
 
 @router.get("/places/{place_id}/maps/{version}", tags=["maps"])
@@ -198,9 +204,9 @@ def building_map(pike: PikeDep, _caller: ReaderDep) -> BuildingMapPublic:
 
 @router.get("/map.png", tags=["maps"], response_class=Response,
             responses={200: {"content": {"image/png": {}}}})
-def building_map_png(pike: PikeDep, _caller: ReaderDep) -> Response:
-    """The building map as a PNG."""
-    return Response(render.to_png(pike.building_map()[1]), media_type="image/png")
+def building_map_png(pike: PikeDep, _caller: ReaderDep, scale: Scale = 1) -> Response:
+    """The building map as a PNG, each cell ``scale`` pixels square."""
+    return Response(render.to_png(pike.building_map()[1], scale), media_type="image/png")
 
 
 @router.get("/map.pgm", tags=["maps"], response_class=Response,
