@@ -6,9 +6,18 @@ whenever nothing was sent for ``keepalive_s`` so the robot's ~2 s watchdog never
 are alive. If no SIP arrives for ``answer_timeout_s`` (or the port fails) the thread sends STOP,
 records a ``RobotError`` and every waiting or later call raises it.
 
-Time: ``clock_s`` is *robot* time, counted in SIP cycles (``sip_period_s`` each, 100 ms on
-every Pioneer and MobileSim). Motion timeouts are in robot time, so an emulator running faster
-than real time keeps them meaningful; the dead-robot timeout is wall time.
+Time: a SIP comes every 100 ms on every Pioneer; a simulator run faster than real time (AMRISim
+at 4x or 10x) still sends 10 SIPs a wall second, each covering more simulated motion. Motion
+timeouts count SIP cycles (``sip_period_s`` each), so they stay meaningful at any speed; the
+dead-robot timeout is wall time. ``clock_s`` is the robot's time as the driver measures it: the
+simulated seconds per SIP are learned from the reported velocities and the odometry.
+
+Motion is closed on the odometry received, never timed: each SIP the remaining distance or
+angle sets the next command, knowing that a command shows only a few SIPs later (0.2-0.3 s on
+AMRISim, learned per session) and that one SIP may cover up to a second of motion (learned, and
+assumed until learned). A motion ends on the reported pose, at rest, within tolerance; an
+overshoot is driven back. Consecutive turns with nothing between them chain their goals, so a
+full-turn scan of 24 steps ends where it began, whatever each step's error.
 
 Frames: odometry starts at (0, 0) facing ``start_heading_rad`` (pi/2, north, as ``SimRobot``),
 whatever the robot's own counters say; see ``protocol.Odometer``.
@@ -20,8 +29,10 @@ import atexit
 import collections
 import logging
 import math
+import statistics
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -36,6 +47,7 @@ from aike_agent.robot.base import (
     normalize_angle,
 )
 from aike_agent.robot.pioneer import protocol as p
+from aike_agent.robot.pioneer.decoder import SipDecoder
 from aike_agent.robot.pioneer.protocol import Command, ConversionTable
 
 log = logging.getLogger(__name__)
@@ -43,7 +55,7 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class PioneerConfig:
-    """Driver settings; the defaults suit a Pioneer 1 at 9600 baud and MobileSim."""
+    """Driver settings; the defaults suit a Pioneer 1 at 9600 baud, MobileSim and AMRISim."""
 
     baudrate: int = 9600
     start_heading_rad: float = math.pi / 2
@@ -52,27 +64,26 @@ class PioneerConfig:
     sync_tries: int = 4
     drain_s: float = 0.3
     read_timeout_s: float = 0.05
-    sip_period_s: float = 0.1  # robot seconds per SIP
+    sip_period_s: float = 0.1  # robot seconds per SIP at real time
     keepalive_s: float = 0.5  # robot or wall seconds without a command before a PULSE
     answer_timeout_s: float = 2.0  # wall seconds without a SIP before the robot is dead
     max_speed_mm_s: float = 300.0  # clipped to the model's maximum
     max_turn_deg_s: float = 60.0
-    min_speed_mm_s: float = 40.0
-    min_turn_deg_s: float = 6.0
-    move_gain: float = 2.0  # 1/s: commanded speed per remaining distance
-    turn_gain: float = 2.5  # 1/s
-    # the speed profile leaves room to brake at this rate even after this long without a
-    # SIP (a garbled packet or two), so a lost SIP does not carry the robot past the goal
-    decel_mm_s2: float = 300.0
-    decel_deg_s2: float = 200.0
-    blind_s: float = 0.2
-    heading_gain: float = 1.5  # deg/s per degree of heading error while driving
+    min_speed_mm_s: float = 40.0  # the slowest useful command at real time...
+    min_turn_deg_s: float = 6.0  # ...lowered when one SIP covers more simulated time
+    # until the session has measured it, assume one SIP may cover this much motion time
+    # (a simulator at 10x): the first motion starts slowly rather than overshoot
+    assumed_step_s: float = 1.0
+    latency_sips: int = 3  # SIPs until a command shows (0.3 s), until measured
+    max_latency_sips: int = 12
+    heading_max_deg_s: float = 10.0  # heading hold while driving
     dist_tolerance_mm: float = 5.0
     angle_tolerance_deg: float = 1.0
+    chain_turns_deg: float = 5.0  # a turn right after a turn chains its goal within this
     stall_sips: int = 2  # consecutive SIPs with a stall bit before we call it a stall
-    no_progress_s: float = 1.5  # robot seconds commanded but not moving: a stall
-    settle_s: float = 1.0  # robot seconds allowed to come to rest after a motion
-    sense_timeout_s: float = 3.0  # robot seconds to wait for every sonar to fire
+    no_progress_sips: int = 15  # SIPs commanded (past the latency) without moving: a stall
+    settle_sips: int = 10  # SIPs allowed to come to rest after a motion
+    sense_timeout_s: float = 3.0  # SIP-cycle seconds to wait for every sonar to fire
 
 
 @dataclass(frozen=True)
@@ -87,17 +98,15 @@ class RobotInfo:
 @dataclass(frozen=True)
 class _Snapshot:
     count: int
-    clock_s: float
     x: float
     y: float
     theta: float  # unwrapped
     stalled: bool
-    left_mm_s: float
-    right_mm_s: float
+    speed_raw: tuple[int, int, int | None]  # left, right, rotvel x10 as on the wire
 
 
 class PioneerRobot(Robot):
-    """A Pioneer (PSOS / P2OS / ARCOS, or MobileSim) driven over a serial port or TCP."""
+    """A Pioneer (PSOS / P2OS / ARCOS), MobileSim or AMRISim, driven over a serial port or TCP."""
 
     def __init__(self, port: Any, url: str, config: PioneerConfig | None = None) -> None:
         """Take an open pyserial port; prefer ``PioneerRobot.connect(url)``."""
@@ -114,21 +123,46 @@ class PioneerRobot(Robot):
         self._closing = False
         self.fault: RobotError | None = None
         self.info = RobotInfo("", "", "")
-        self.table: ConversionTable = p.PIONEER1
-        self.mobilesim = False
-        self._vel_conv = self.table.vel_conv
-        self._odo = p.Odometer(self.table, self.config.start_heading_rad)
-        self._latest: dict[int, SonarReading] = {}
-        self._sip_count = 0
-        self._last_sip: p.SIP | None = None
+        cfg = self.config
+        self._dec = SipDecoder(cfg.start_heading_rad, cfg.sip_period_s, self.max_range_m)
         self._last_sip_wall = time.monotonic()
         self._last_tx_wall = time.monotonic()
-        self._last_tx_clock = 0.0
-        self.bad_sips = 0
-        self.unknown_packets = 0
+        self._last_tx_count = 0
         self.keepalives = 0
         self._last_cmd: dict[int, int | None] = {}
         self._stop_gen = 0  # bumped by stop(): an ongoing move or turn gives up
+        # what the session has measured about the robot's timing
+        self._step_samples: collections.deque[float] = collections.deque(maxlen=9)
+        self._latency_samples: collections.deque[int] = collections.deque(maxlen=6)
+        self._clock_s = 0.0
+        self._prev_clock_pose: tuple[float, float, float] | None = None
+        self._turn_goal: float | None = None  # unwrapped heading the last turn aimed at
+
+    # --- identity --------------------------------------------------------------------------------
+    @property
+    def table(self) -> ConversionTable:
+        """The conversion table of the robot's model."""
+        return self._dec.table
+
+    @property
+    def simulator(self) -> str | None:
+        """``"MobileSim"`` or ``"AMRISim"`` when the vendor's simulator answered, else None."""
+        return self._dec.simulator
+
+    @property
+    def mobilesim(self) -> bool:
+        """Whether a vendor simulator (MobileSim or its continuation AMRISim) answered."""
+        return self._dec.simulator is not None
+
+    @property
+    def no_echo_mm(self) -> float:
+        """The range this robot reports when a sonar heard nothing."""
+        return self._dec.no_echo_mm
+
+    @property
+    def decoder(self) -> SipDecoder:
+        """The packet decoder (the state the SIPs carried)."""
+        return self._dec
 
     # --- connecting ----------------------------------------------------------------------------
     @classmethod
@@ -167,14 +201,14 @@ class PioneerRobot(Robot):
         # two SIPs after ENABLE / SONAR: the robot has acted on them
         with self._cond:
             deadline = time.monotonic() + cfg.answer_timeout_s + 1.0
-            while self._sip_count < 2 and self.fault is None:
+            while self._dec.sip_count < 2 and self.fault is None:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     break
                 self._cond.wait(left)
         if self.fault is not None:
             raise self.fault
-        if self._sip_count == 0:
+        if self._dec.sip_count == 0:
             raise RobotError(f"{self.url}: synced, but the robot sent no SIP after OPEN")
         log.info(
             "connected to %s %s %s on %s (%s units)", self.info.name, self.info.robot_class,
@@ -228,19 +262,9 @@ class PioneerRobot(Robot):
 
     def _set_model(self, name: str, cls: str, sub: str) -> None:
         self.info = RobotInfo(name, cls, sub)
-        forced = self.config.model
-        table = p.table_for(forced or sub)
-        if table is None:
-            guess = p.PIONEER1 if sub.lower().startswith(("pion", "psos")) else p.P3DX
-            log.warning("unknown robot subclass %r: using the %s table", sub, guess.name)
-            table = guess
-        self.table = table
-        self.mobilesim = name.strip().lower() == "mobilesim"
-        # MobileSim reports wheel velocities in plain mm/s (pioneer-protocol.md)
-        self._vel_conv = 1.0 if self.mobilesim else table.vel_conv
-        self._odo = p.Odometer(table, self.config.start_heading_rad)
-        self.sonars = table.sonars
-        self.radius_m = table.radius_m
+        self._dec.set_model(name, cls, sub, self.config.model)
+        self.sonars = self._dec.sonars
+        self.radius_m = self.table.radius_m
 
     def _read_packet(self, deadline: float) -> bytes | None:
         """The next valid payload before ``deadline`` (sync phase only; no thread yet)."""
@@ -298,7 +322,7 @@ class PioneerRobot(Robot):
             if self._closing:
                 continue
             if now - self._last_sip_wall > cfg.answer_timeout_s:
-                if self._sip_count == 0:
+                if self._dec.sip_count == 0:
                     self._fail(f"{self.url}: synced, but the robot sent no SIP after OPEN")
                 else:
                     self._fail(
@@ -306,10 +330,8 @@ class PioneerRobot(Robot):
                         f"(no SIP for {cfg.answer_timeout_s:.1f} s); motion stopped"
                     )
                 return
-            if (
-                now - self._last_tx_wall >= cfg.keepalive_s
-                or self.clock_s - self._last_tx_clock >= cfg.keepalive_s
-            ):
+            sips_quiet = (self._dec.sip_count - self._last_tx_count) * cfg.sip_period_s
+            if now - self._last_tx_wall >= cfg.keepalive_s or sips_quiet >= cfg.keepalive_s:
                 try:
                     self._send(Command.PULSE)
                     self.keepalives += 1
@@ -318,33 +340,15 @@ class PioneerRobot(Robot):
                     return
 
     def _handle(self, payload: bytes, now: float) -> None:
-        kind = payload[0]
-        if kind not in p.SIP_TYPES:
-            if kind not in (0, 1, 2, p.CONFIG_PACKET):
-                self.unknown_packets += 1
-            return
-        try:
-            sip = p.parse_sip(payload)
-        except p.ProtocolError as exc:
-            self.bad_sips += 1
-            log.debug("dropped a SIP: %s", exc)
-            return
-        # within one unit of the maximum is "no echo" (5000 mm is not a whole number of units)
-        max_mm = min(p.NO_ECHO_MM, self.max_range_m * 1000.0) - self.table.range_conv
         with self._cond:
-            self._sip_count += 1
-            clock = self._sip_count * self.config.sip_period_s
-            self._odo.update(sip.x_raw, sip.y_raw, sip.th_raw)
-            nsonar = len(self.sonars)
-            for idx, raw in sip.sonars:
-                if idx >= nsonar:
-                    continue
-                mm = raw * self.table.range_conv
-                rng = None if mm >= max_mm else mm / 1000.0
-                self._latest[idx] = SonarReading(idx, rng, clock)
-            self._last_sip = sip
-            self._last_sip_wall = now
-            self._cond.notify_all()
+            if self._dec.handle(payload):
+                self._advance_clock()
+                self._last_sip_wall = now
+                self._cond.notify_all()
+
+    def _advance_clock(self) -> None:
+        """Robot time: each SIP covers the learned simulated step (real time until known)."""
+        self._clock_s += self._step_s(self.config.sip_period_s)
 
     def _fail(self, message: str) -> None:
         """Record a fatal fault, try to stop the motors, wake every waiter."""
@@ -367,7 +371,7 @@ class PioneerRobot(Robot):
             except (serial.SerialException, OSError) as exc:
                 raise RobotError(f"cannot write to the robot on {self.url}: {exc}") from exc
             self._last_tx_wall = time.monotonic()
-            self._last_tx_clock = self.clock_s
+            self._last_tx_count = self._dec.sip_count
 
     def send(self, cmd: int, arg: int | str | bytes | None = None) -> None:
         """Send one raw command (numbers in ``protocol.Command``)."""
@@ -383,76 +387,97 @@ class PioneerRobot(Robot):
     # --- state ---------------------------------------------------------------------------------
     @property
     def clock_s(self) -> float:
-        """Robot seconds since connect: SIP cycles times ``sip_period_s``."""
-        return self._sip_count * self.config.sip_period_s
+        """Robot seconds since connect: each SIP counts the simulated step the session
+        measured (``sip_period_s`` until measured, and on a real robot)."""
+        return self._clock_s
+
+    @property
+    def sip_clock_s(self) -> float:
+        """SIP cycles since connect times ``sip_period_s`` (what timeouts count)."""
+        return self._dec.sip_count * self.config.sip_period_s
+
+    @property
+    def step_s(self) -> float | None:
+        """Measured simulated seconds per SIP (0.1 at real time), None until measured."""
+        return statistics.median(self._step_samples) if self._step_samples else None
+
+    @property
+    def latency_sips(self) -> int:
+        """SIPs until a command shows: measured, or the configured guess."""
+        if not self._latency_samples:
+            return self.config.latency_sips
+        return max(1, min(self.config.max_latency_sips, max(self._latency_samples)))
+
+    def _step_s(self, default: float) -> float:
+        step = self.step_s
+        return default if step is None else step
 
     def odometry(self) -> Pose:
         """The latest dead-reckoned pose (still readable after a fault or close)."""
         with self._cond:
-            x, y, th = self._odo.pose()
+            x, y, th = self._dec.odometer.pose()
         return Pose(x, y, normalize_angle(th))
 
     @property
     def last_sip(self) -> p.SIP | None:
         """The latest SIP, raw."""
-        return self._last_sip
+        return self._dec.last_sip
 
     @property
     def battery_v(self) -> float | None:
         """Battery voltage from the latest SIP (None before the first)."""
-        sip = self._last_sip
+        sip = self._dec.last_sip
         return None if sip is None else sip.battery_v
 
     @property
     def stalled(self) -> bool:
         """Whether the latest SIP reports a stalled wheel."""
-        sip = self._last_sip
+        sip = self._dec.last_sip
         return bool(sip and sip.stalled)
 
     @property
     def motors_enabled(self) -> bool | None:
         """FLAGS bit 0 on P2 and later; None on a Pioneer 1 (its FLAGS word is the PTU)."""
-        sip = self._last_sip
+        sip = self._dec.last_sip
         if sip is None or self.table is p.PIONEER1:
             return None
         return bool(sip.flags & 0x01)
 
     def wheel_velocities_mm_s(self) -> tuple[float, float]:
         """(left, right) wheel velocities from the latest SIP."""
-        sip = self._last_sip
-        if sip is None:
-            return 0.0, 0.0
-        return sip.left_vel_raw * self._vel_conv, sip.right_vel_raw * self._vel_conv
+        return self._dec.wheel_velocities_mm_s()
 
     def latest_sonar(self) -> list[SonarReading | None]:
         """The latest reading of each sonar with its robot time (None: never fired yet)."""
         with self._cond:
-            return [self._latest.get(s.index) for s in self.sonars]
+            return [self._dec.latest.get(s.index) for s in self.sonars]
 
     @property
     def stats(self) -> dict[str, int]:
         """Counters of what arrived and what was dropped while resynchronising."""
-        r = self._reader.stats
+        r, d = self._reader.stats, self._dec
         return {
-            "packets": r.packets, "sips": self._sip_count, "garbage_bytes": r.garbage_bytes,
+            "packets": r.packets, "sips": d.sip_count, "garbage_bytes": r.garbage_bytes,
             "bad_count": r.bad_count, "bad_checksum": r.bad_checksum, "truncated": r.truncated,
-            "bad_sips": self.bad_sips,
-            "unknown_packets": self.unknown_packets, "keepalives": self.keepalives,
+            "bad_sips": d.bad_sips, "sonarless_sips": d.sonarless_sips,
+            "simstats": d.simstats, "unknown_packets": d.unknown_packets,
+            "keepalives": self.keepalives,
         }
 
     def _snapshot(self) -> _Snapshot:
-        x, y, th = self._odo.pose()
-        sip = self._last_sip
-        lv, rv = self.wheel_velocities_mm_s()
-        return _Snapshot(
-            self._sip_count, self.clock_s, x, y, th, bool(sip and sip.stalled), lv, rv
-        )
+        x, y, th = self._dec.odometer.pose()
+        sip = self._dec.last_sip
+        if sip is None:
+            speed: tuple[int, int, int | None] = (0, 0, None)
+        else:
+            speed = (sip.left_vel_raw, sip.right_vel_raw, sip.rotvel_x10)
+        return _Snapshot(self._dec.sip_count, x, y, th, bool(sip and sip.stalled), speed)
 
     def _next(self, after: int) -> _Snapshot:
         """Block until a SIP newer than number ``after`` arrives; raise on a fault."""
         limit = time.monotonic() + self.config.answer_timeout_s + 1.0
         with self._cond:
-            while self._sip_count <= after:
+            while self._dec.sip_count <= after:
                 if self.fault is not None:
                     raise self.fault
                 left = limit - time.monotonic()
@@ -503,9 +528,9 @@ class PioneerRobot(Robot):
         self._send(Command.DHEAD, int(round(max(-180.0, min(180.0, deg)))))
 
     def move_mm(self, mm: float) -> None:
-        """MOVE: the robot's own position-controlled move (P2 and later, MobileSim)."""
+        """MOVE: the robot's own position-controlled move (P2 and later, the simulators)."""
         self._check()
-        if not self.table.has_move:
+        if not (self.table.has_move or self.mobilesim):
             raise RobotError(f"a {self.table.name} has no MOVE command; use move()")
         self._send(Command.MOVE, int(round(mm)))
 
@@ -524,6 +549,7 @@ class PioneerRobot(Robot):
         thread ends at its next SIP."""
         self._stop_gen += 1
         self._last_cmd.clear()
+        self._turn_goal = None
         try:
             self._send(Command.STOP)
         except RobotError as exc:
@@ -534,116 +560,181 @@ class PioneerRobot(Robot):
         """Drive straight ``distance_m`` by odometry (VEL, heading held with RVEL)."""
         self._check()
         cfg = self.config
-        target = distance_m * 1000.0
         start = self._now()
         ux, uy = math.cos(start.theta), math.sin(start.theta)
+        self._turn_goal = None
 
         def progress(s: _Snapshot) -> float:
             return ((s.x - start.x) * ux + (s.y - start.y) * uy) * 1000.0
 
+        def hold(s: _Snapshot, lat: int, step: float) -> None:
+            err = math.degrees(normalize_angle(start.theta - s.theta))
+            rate = 0.5 * err / (step * (lat + 1))
+            lim = cfg.heading_max_deg_s
+            self._cmd(Command.RVEL, int(round(max(-lim, min(lim, rate)))))
+
+        target = distance_m * 1000.0
         if abs(target) <= cfg.dist_tolerance_mm:
             return MoveResult(0.0, False)
-        sign = 1.0 if target > 0 else -1.0
         top = min(cfg.max_speed_mm_s, self.table.max_vel_mm_s)
-        budget = abs(target) / top * 2.0 + 3.0
-        stalled = False
-        stall_run = 0
-        mark_clock, mark_progress = start.clock_s, 0.0
-        snap = start
-        gen = self._stop_gen
-        try:
-            self._last_cmd.clear()
-            while True:
-                snap = self._next(snap.count)
-                done = progress(snap)
-                remaining = target - done
-                if remaining * sign <= cfg.dist_tolerance_mm:
-                    break
-                if self._stop_gen != gen:
-                    log.info("move stopped by stop() after %.0f mm of %.0f", done, target)
-                    break
-                stall_run = stall_run + 1 if snap.stalled else 0
-                if stall_run >= cfg.stall_sips:
-                    log.info("stalled after %.0f mm of %.0f", done, target)
-                    stalled = True
-                    break
-                if abs(done - mark_progress) > 10.0:
-                    mark_clock, mark_progress = snap.clock_s, done
-                elif snap.clock_s - mark_clock > cfg.no_progress_s:
-                    log.info("no progress after %.0f mm of %.0f: a stall", done, target)
-                    stalled = True
-                    break
-                if snap.clock_s - start.clock_s > budget:
-                    log.warning("move of %.0f mm timed out at %.0f mm", target, done)
-                    stalled = True
-                    break
-                speed = _profile(abs(remaining), top, cfg.move_gain, cfg.decel_mm_s2,
-                                 cfg.blind_s, cfg.min_speed_mm_s)
-                err = math.degrees(normalize_angle(start.theta - snap.theta))
-                self._cmd(Command.VEL, self._limit_speed(sign * speed))
-                self._cmd(Command.RVEL, int(round(max(-10.0, min(10.0, cfg.heading_gain * err)))))
-            if stalled:
-                self.stop()
-            else:
-                self._cmd(Command.VEL, 0, force=True)
-                self._cmd(Command.RVEL, 0, force=True)
-            snap = self._settle(snap)
-        except BaseException:
-            self.stop()
-            raise
-        return MoveResult(progress(snap) / 1000.0, stalled)
+        end, stalled = self._servo(
+            start, target, progress, Command.VEL, self._limit_speed, top,
+            cfg.min_speed_mm_s, cfg.dist_tolerance_mm, "mm", hold,
+        )
+        return MoveResult(progress(end) / 1000.0, stalled)
 
     def rotate(self, angle_rad: float) -> float:
-        """Turn in place by ``angle_rad`` by odometry (RVEL); return the measured turn."""
+        """Turn in place by ``angle_rad`` by odometry (RVEL); return the measured turn.
+
+        Right after another turn the goal is the last goal plus ``angle_rad`` (when the robot
+        is still within ``chain_turns_deg`` of it), so the steps of a full-turn scan add up to
+        exactly a full turn."""
         self._check()
         cfg = self.config
         start = self._now()
-        target = math.degrees(angle_rad)
+        goal = self._turn_goal
+        base = start.theta
+        if goal is not None and abs(math.degrees(start.theta - goal)) <= cfg.chain_turns_deg:
+            base = goal
+        goal = base + angle_rad
+        target = math.degrees(goal - start.theta)
+
+        def progress(s: _Snapshot) -> float:
+            return math.degrees(s.theta - start.theta)
+
+        self._turn_goal = goal
         if abs(target) <= cfg.angle_tolerance_deg:
             return 0.0
-        sign = 1.0 if target > 0 else -1.0
         top = min(cfg.max_turn_deg_s, self.table.max_rotvel_deg_s)
-        budget = abs(target) / top * 2.0 + 3.0
-        snap = start
-        stall_run = 0
+        self._cmd(Command.VEL, 0)
+        end, stalled = self._servo(
+            start, target, progress, Command.RVEL, self._limit_turn, top,
+            cfg.min_turn_deg_s, cfg.angle_tolerance_deg, "deg", None,
+        )
+        if stalled:
+            self._turn_goal = None
+        return end.theta - start.theta
+
+    def _servo(
+        self,
+        start: _Snapshot,
+        target: float,
+        progress: Callable[[_Snapshot], float],
+        cmd: int,
+        limit: Callable[[float], int],
+        top: float,
+        slowest: float,
+        tol: float,
+        unit: str,
+        hold: Callable[[_Snapshot, int, float], None] | None,
+    ) -> tuple[_Snapshot, bool]:
+        """Drive ``progress`` to ``target`` with command ``cmd``, closed on the odometry.
+
+        Each SIP: the motion still to come from commands already sent is the last SIP's
+        motion times the latency; the rest of the way sets the next command, so that it could
+        be stopped within the latency. At rest within ``tol`` of the target it is done; past
+        it, it drives back. Returns the final snapshot and whether the wheels stalled."""
+        cfg = self.config
         gen = self._stop_gen
+        budget = 3.0 * abs(target) / top + 8.0  # SIP-cycle seconds
+        snap, prev = start, progress(start)
+        sent = 0
+        sent_at = start.count  # when the command in force was sent
+        stall_run = idle_run = 0
+        stalled = False
+        self._last_cmd.clear()
         try:
-            self._last_cmd.clear()
-            self._cmd(Command.VEL, 0)
             while True:
+                last = snap
                 snap = self._next(snap.count)
-                turned = math.degrees(snap.theta - start.theta)
-                remaining = target - turned
-                if remaining * sign <= cfg.angle_tolerance_deg:
-                    break
+                done = progress(snap)
+                moved = done - prev
+                prev = done
+                self._learn(last, snap, moved, sent, sent_at, unit)
+                lat = self.latency_sips
+                step = self._step_s(cfg.assumed_step_s)
+                remaining = target - done
+                at_rest = moved == 0.0 and _still(snap)
                 if self._stop_gen != gen:
-                    log.info("turn stopped by stop() after %.1f deg of %.1f", turned, target)
+                    log.info("%s stopped by stop() at %.1f of %.1f", unit, done, target)
                     break
                 stall_run = stall_run + 1 if snap.stalled else 0
-                if stall_run >= cfg.stall_sips:
-                    log.info("stalled while turning, after %.1f deg of %.1f", turned, target)
-                    self.stop()
+                idle_run = idle_run + 1 if (sent and abs(moved) < 1e-6) else 0
+                if stall_run >= cfg.stall_sips or idle_run > cfg.no_progress_sips + lat:
+                    log.info("stalled at %.1f %s of %.1f", done, unit, target)
+                    stalled = True
                     break
-                if snap.clock_s - start.clock_s > budget:
-                    log.warning("turn of %.1f deg timed out at %.1f deg", target, turned)
-                    self.stop()
+                if (snap.count - start.count) * cfg.sip_period_s > budget:
+                    log.warning("motion of %.1f %s timed out at %.1f", target, unit, done)
+                    stalled = cmd == Command.VEL
                     break
-                rate = _profile(abs(remaining), top, cfg.turn_gain, cfg.decel_deg_s2,
-                                cfg.blind_s, cfg.min_turn_deg_s)
-                self._cmd(Command.RVEL, self._limit_turn(sign * rate))
-            self._cmd(Command.RVEL, 0, force=True)
+                if at_rest and abs(remaining) <= tol and sent == 0:
+                    break
+                ahead = remaining - moved * lat  # what is left once the coasting is done
+                floor = min(slowest, max(1.0, 0.5 * tol / step))
+                if abs(ahead) <= 0.5 * tol or (abs(remaining) <= tol and not at_rest):
+                    want = 0
+                else:
+                    rate = min(top, max(floor, abs(ahead) / (step * (lat + 1))))
+                    want = limit(math.copysign(rate, ahead))
+                if want != sent:
+                    sent, sent_at = want, snap.count
+                self._cmd(cmd, want)
+                if hold is not None:
+                    hold(snap, lat, step)
+            if stalled:
+                self.stop()
+            else:
+                self._cmd(cmd, 0, force=True)
+                if hold is not None:
+                    self._cmd(Command.RVEL, 0, force=True)
             snap = self._settle(snap)
         except BaseException:
             self.stop()
             raise
-        return snap.theta - start.theta
+        return snap, stalled
+
+    def _learn(
+        self, last: _Snapshot, snap: _Snapshot, moved: float, sent: int, sent_at: int,
+        unit: str,
+    ) -> None:
+        """Learn the simulated seconds per SIP and the command latency from one SIP."""
+        if snap.count != last.count + 1:
+            return  # a SIP was lost: no clean sample
+        conv = self._dec.vel_conv
+        if unit == "mm":
+            v_last = (last.speed_raw[0] + last.speed_raw[1]) * conv / 2.0
+            v_now = (snap.speed_raw[0] + snap.speed_raw[1]) * conv / 2.0
+            known = True
+        elif snap.speed_raw[2] is not None and last.speed_raw[2] is not None:
+            v_last, v_now = last.speed_raw[2] / 10.0, snap.speed_raw[2] / 10.0
+            known = True
+        else:  # no rotational velocity on the wire: trust a command in force long enough
+            v_last = v_now = float(sent)
+            known = snap.count - sent_at > self.latency_sips + 1
+        if known and v_now and v_last == v_now and abs(moved) > 0.0:
+            sample = moved / v_now
+            if 0.01 <= sample <= 5.0:
+                self._step_samples.append(sample)
+        # latency: SIPs from a command to the first SIP showing it (a start or a stop)
+        lag = snap.count - sent_at
+        if lag >= 1 and self._shows(last, sent, unit) is False and self._shows(snap, sent, unit):
+            self._latency_samples.append(lag)
+
+    def _shows(self, s: _Snapshot, sent: int, unit: str) -> bool | None:
+        """Whether the velocity reported in ``s`` is the command ``sent`` (None: unknown)."""
+        conv = self._dec.vel_conv
+        if unit == "mm":
+            v = (s.speed_raw[0] + s.speed_raw[1]) * conv / 2.0
+            return abs(v - sent) <= max(2.0, 0.05 * abs(sent))
+        if s.speed_raw[2] is None:
+            return None
+        return abs(s.speed_raw[2] / 10.0 - sent) <= max(0.5, 0.05 * abs(sent))
 
     def _settle(self, snap: _Snapshot) -> _Snapshot:
-        """Wait (bounded, robot time) until both wheels are at rest."""
-        end = snap.clock_s + self.config.settle_s
-        while snap.clock_s < end:
-            if abs(snap.left_mm_s) < 5.0 and abs(snap.right_mm_s) < 5.0:
-                break
+        """Wait (bounded, in SIPs) until both wheels are at rest."""
+        end = snap.count + self.config.settle_sips
+        while snap.count < end and not _still(snap):
             snap = self._next(snap.count)
         return snap
 
@@ -652,19 +743,21 @@ class PioneerRobot(Robot):
         """One reading per sonar, each newer than this call (waits for the firing cycle)."""
         self._check()
         start = self._now()
-        end = start.clock_s + self.config.sense_timeout_s
+        first = self._dec.sip_count * self.config.sip_period_s
+        end = start.count + max(1, round(self.config.sense_timeout_s / self.config.sip_period_s))
         snap = start
         while True:
             with self._cond:
-                latest = [self._latest.get(s.index) for s in self.sonars]
-            if all(r is not None and r.time_s > start.clock_s for r in latest):
+                latest = [self._dec.latest.get(s.index) for s in self.sonars]
+            if all(r is not None and r.time_s > first for r in latest):
                 break
-            if snap.clock_s >= end:
+            if snap.count >= end:
                 log.warning("not every sonar fired within %.1f s", self.config.sense_timeout_s)
                 break
             snap = self._next(snap.count)
         return [
-            r if r is not None else SonarReading(s.index, None, start.clock_s)
+            SonarReading(s.index, r.range_m if r is not None and r.time_s > first else None,
+                         self.clock_s)
             for s, r in zip(self.sonars, latest, strict=True)
         ]
 
@@ -701,13 +794,10 @@ class PioneerRobot(Robot):
         return f"PioneerRobot({self.url!r}, {self.info.subclass or '?'})"
 
 
-def _profile(
-    remaining: float, top: float, gain: float, decel: float, blind_s: float, floor: float
-) -> float:
-    """Speed toward a goal ``remaining`` away: proportional, capped at ``top``, and slow enough
-    that coasting ``blind_s`` then braking at ``decel`` still stops short of the goal."""
-    braking = decel * (math.sqrt(blind_s * blind_s + 2.0 * remaining / decel) - blind_s)
-    return max(floor, min(top, gain * remaining, braking))
+def _still(s: _Snapshot) -> bool:
+    """Whether the SIP reports both wheels (and the turn rate) at rest."""
+    left, right, rot = s.speed_raw
+    return abs(left) <= 1 and abs(right) <= 1 and not rot
 
 
 __all__ = ["PioneerConfig", "PioneerRobot", "RobotInfo"]

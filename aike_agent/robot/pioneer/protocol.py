@@ -36,8 +36,14 @@ SIP_TYPES = frozenset(range(0x30, 0x35))
 SIP_STOPPED = 0x32
 SIP_MOVING = 0x33
 CONFIG_PACKET = 0x20
+SIMSTAT_PACKET = 0x62
 
 NO_ECHO_MM = 5000.0
+#: AMRISim's pion1x reports "no echo" as exactly its maximum range, 3500 mm (raw 20185).
+AMRISIM_PION1_NO_ECHO_MM = 3500.0
+
+#: The names a vendor simulator gives in the SYNC2 echo (lower case).
+SIMULATOR_NAMES = {"mobilesim": "MobileSim", "amrisim": "AMRISim"}
 
 
 class Command(IntEnum):
@@ -69,6 +75,7 @@ class Command(IntEnum):
     BUMPSTALL = 44
     HOSTBAUD = 50
     ESTOP = 55
+    SIM_STAT = 237
     SIM_EXIT = 239
 
 
@@ -267,6 +274,14 @@ P3DX_SONARS: tuple[SonarSpec, ...] = _ring(
 )
 
 
+#: The Pioneer 1 ring as AMRISim models it (the recordings fit side sonars at +-130 mm
+#: lateral, +-95 and +-50 for the next ones; the protocol notes say +-100 / +-80 / +-40).
+AMRISIM_PION1_SONARS: tuple[SonarSpec, ...] = _ring(
+    [(100, 130, 90), (120, 95, 30), (130, 50, 15), (130, 0, 0),
+     (130, -50, -15), (120, -95, -30), (100, -130, -90)]
+)
+
+
 @dataclass(frozen=True)
 class ConversionTable:
     """Wire units of one robot model (pioneer-protocol.md, "Conversion tables")."""
@@ -322,6 +337,8 @@ def table_for(subclass: str) -> ConversionTable | None:
 # --- SIPs --------------------------------------------------------------------------------------
 _SIP_HEAD = struct.Struct("<BHHhhhBHHHBB")  # type .. sonar count: 20 bytes
 _SIP_IO = struct.Struct("<HBBB")  # timer/gripper, analog, digital in, digital out
+MAX_RING = 32  # no Pioneer has more sonars
+SONARLESS_TAIL_MAX = 11  # battery x10, charge, rotvel, faults and AMRISim's 4 more bytes
 
 
 @dataclass(frozen=True)
@@ -350,6 +367,8 @@ class SIP:
     rotvel_x10: int | None = None  # deg/s * 10
     fault_flags: int | None = None
     extra: bytes = b""
+    #: the count claimed sonar readings the packet did not carry (AMRISim after SONAR 1)
+    sonars_missing: bool = False
 
     @property
     def left_stalled(self) -> bool:
@@ -383,8 +402,11 @@ class SIP:
                 self.compass & 0xFF, len(self.sonars),
             )
         )
-        for idx, rng in self.sonars:
-            out += struct.pack("<BH", idx, min(max(rng, 0), 0xFFFF))
+        if self.sonars_missing:
+            out[19] = len(self.sonars) or 1
+        else:
+            for idx, rng in self.sonars:
+                out += struct.pack("<BH", idx, min(max(rng, 0), 0xFFFF))
         out += _SIP_IO.pack(self.timer, self.analog, self.digin, self.digout)
         tail = [
             ("<H", self.battery_x10), ("<B", self.charge_state),
@@ -412,8 +434,18 @@ def parse_sip(payload: bytes) -> SIP:
         payload
     )
     io_at = _SIP_HEAD.size + 3 * n
+    missing = False
     if len(payload) < io_at + _SIP_IO.size:
-        raise ProtocolError(f"SIP claims {n} sonar readings but has only {len(payload)} bytes")
+        # AMRISim's first SIP after SONAR 1 claims its sonars but carries none: what follows
+        # the count is exactly a sonar-less SIP's (I/O and at most the 11-byte tail), so
+        # keep it without readings
+        after = len(payload) - _SIP_HEAD.size - _SIP_IO.size
+        if 0 < n <= MAX_RING and 0 <= after <= SONARLESS_TAIL_MAX:
+            n, io_at, missing = 0, _SIP_HEAD.size, True
+        else:
+            raise ProtocolError(
+                f"SIP claims {n} sonar readings but has only {len(payload)} bytes"
+            )
     sonars = tuple(
         struct.unpack_from("<BH", payload, _SIP_HEAD.size + 3 * k) for k in range(n)
     )
@@ -430,7 +462,49 @@ def parse_sip(payload: bytes) -> SIP:
     return SIP(
         ptype, x & 0x7FFF, y & 0x7FFF, th, lv, rv, batt, stall, control, flags, compass,
         sonars, timer, analog, digin, digout, tail[0], tail[1], tail[2], tail[3], bytes(rest),
+        missing,
     )
+
+
+# --- simulator packets ---------------------------------------------------------------------
+_SIMSTAT = struct.Struct("<BHIHHHiiiiiii")  # type .. altitude: 41 bytes
+
+
+@dataclass(frozen=True)
+class SimStat:
+    """AMRISim's SIMSTAT packet (0x62, after SIM_STAT 2): the true pose in the map frame."""
+
+    flags: int
+    sim_interval_ms: int
+    real_interval_ms: int
+    last_interval_ms: int
+    true_x_mm: int
+    true_y_mm: int
+    true_z_mm: int
+    true_th_deg: int
+
+    def encode(self) -> bytes:
+        """The packet's payload: these fields, no GPS fix, a zero tail (57 bytes)."""
+        head = _SIMSTAT.pack(
+            SIMSTAT_PACKET, 0, self.flags, self.sim_interval_ms, self.real_interval_ms,
+            self.last_interval_ms, self.true_x_mm, self.true_y_mm, self.true_z_mm,
+            self.true_th_deg, 0, 0, 0,
+        )
+        return head + b"\xff" + bytes(15)
+
+
+def parse_simstat(payload: bytes) -> SimStat:
+    """Parse a SIMSTAT payload; raise ProtocolError when it is too short."""
+    if len(payload) < _SIMSTAT.size or payload[0] != SIMSTAT_PACKET:
+        raise ProtocolError(f"not a SIMSTAT packet ({len(payload)} bytes)")
+    v = _SIMSTAT.unpack_from(payload)
+    return SimStat(v[2], v[3], v[4], v[5], v[6], v[7], v[8], v[9])
+
+
+def encode_config(strings: tuple[str, ...], size: int = 121) -> bytes:
+    """A CONFIG answer (0x20): NUL-terminated strings, then zero padding up to ``size``."""
+    body = b"".join(s.encode("latin-1") + b"\x00" for s in strings)
+    return bytes([CONFIG_PACKET]) + body + bytes(max(0, size - 1 - len(body)))
 
 
 def parse_sync2(payload: bytes) -> tuple[str, str, str]:
