@@ -206,22 +206,35 @@ def building_map(pike: PikeDep, _caller: ReaderDep) -> BuildingMapPublic:
             responses={200: {"content": {"image/png": {}}}})
 def building_map_png(pike: PikeDep, _caller: ReaderDep, scale: Scale = 1) -> Response:
     """The building map as a PNG, each cell ``scale`` pixels square."""
-    return Response(render.to_png(pike.building_map()[1], scale), media_type="image/png")
+    public, grid = pike.building_map()
+    return Response(render.to_png(grid, scale), media_type="image/png",
+                    headers=_left_out(public))
 
 
 @router.get("/map.pgm", tags=["maps"], response_class=Response,
             responses={200: {"content": {"image/x-portable-graymap": {}}}})
 def building_map_pgm(pike: PikeDep, _caller: ReaderDep) -> Response:
     """The building map as a ROS map_server PGM (trinary)."""
-    return Response(render.to_pgm(pike.building_map()[1]), media_type="image/x-portable-graymap")
+    public, grid = pike.building_map()
+    return Response(render.to_pgm(grid), media_type="image/x-portable-graymap",
+                    headers=_left_out(public))
 
 
 @router.get("/map.yaml", tags=["maps"], response_class=Response,
             responses={200: {"content": {"application/yaml": {}}}})
 def building_map_yaml(pike: PikeDep, _caller: ReaderDep) -> Response:
     """The map_server YAML for ``map.pgm``."""
-    return Response(render.to_yaml(pike.building_map()[1], "map.pgm"),
-                    media_type="application/yaml")
+    public, grid = pike.building_map()
+    return Response(render.to_yaml(grid, "map.pgm"), media_type="application/yaml",
+                    headers=_left_out(public))
+
+
+def _left_out(public: BuildingMapPublic) -> dict[str, str]:
+    """For a rendering: the places left out of the building map (their reasons are in
+    ``GET /map``'s ``warnings``)."""
+    if not public.left_out:
+        return {}
+    return {"X-PIKE-Left-Out": ",".join(str(p) for p in public.left_out)}
 
 
 # --- gateways -------------------------------------------------------------------------------------

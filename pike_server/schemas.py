@@ -190,6 +190,9 @@ class BuildingMapPublic(Out):
     width: int
     height: int
     data: str
+    #: places with maps that are not in this map (unreadable, too far out), and why.
+    left_out: list[int] = []
+    warnings: list[str] = []
 
 
 # --- gateways ---------------------------------------------------------------------------------

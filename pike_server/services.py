@@ -128,6 +128,8 @@ class Pike:
         self._fleet_key = fleet_key
         self._sessions = session_factory(engine)
         self._building_cache: tuple[Any, BuildingMapPublic, OccupancyGrid] | None = None
+        #: how many times this process merged the building map (the cache's misses).
+        self.building_merges = 0
         #: token hash -> (agent id, name); agents are never deleted nor given new tokens, so
         #: this saves a database read per request and is safe across processes.
         self._tokens: dict[str, tuple[int, str]] = {}
@@ -524,9 +526,33 @@ class Pike:
         except (binascii.Error, ValueError) as exc:
             raise InvalidInput(f"data is not base64: {exc}") from None
         try:
-            return OccupancyGrid.from_wire(body.model_dump(exclude={"fencing"}))
+            grid = OccupancyGrid.from_wire(body.model_dump(exclude={"fencing"}))
         except GridError as exc:
             raise InvalidInput(str(exc)) from None
+        reason = self._outside(grid)
+        if reason:
+            raise InvalidInput(reason)
+        # the library keeps one resolution, so that every place's maps merge
+        return merge.resample(grid, self.settings.map_resolution_m)
+
+    def _outside(self, grid: OccupancyGrid) -> str | None:
+        """Why ``grid`` reaches too far from its place's frame origin (None: it does not)."""
+        reach = self.settings.max_place_extent_m
+        x0, y0 = grid.origin
+        x1 = x0 + grid.cols * grid.resolution_m
+        y1 = y0 + grid.rows * grid.resolution_m
+        if max(abs(x0), abs(y0), abs(x1), abs(y1)) > reach:
+            return (f"a place map lies within {reach:g} m of its frame's origin; this one spans "
+                    f"x {x0:.1f}..{x1:.1f}, y {y0:.1f}..{y1:.1f} m")
+        return None
+
+    def _check_reach(self, **coords: float | None) -> None:
+        """A gateway's pose in either place's frame lies within the place's reach."""
+        reach = self.settings.max_place_extent_m
+        for name, v in coords.items():
+            if v is not None and abs(v) > reach:
+                raise InvalidInput(f"{name} {v:g} m lies more than {reach:g} m from its "
+                                   "place's frame origin")
 
     def post_map(self, place_id: int, agent_id: int, body: GridIn) -> MapCreated:
         """Append a map version, if the writer holds the place's token with this fencing."""
@@ -640,7 +666,11 @@ class Pike:
     def building_map(self) -> tuple[BuildingMapPublic, OccupancyGrid]:
         """Every place's map merged into one (paper 2.4): laid out through linked gateways,
         refined by grid matching; a place mapped by several agents is their maps fused
-        (each author's newest version). Recomputed only when a version or a link lands."""
+        (each author's newest version). Recomputed only when a version or a link lands.
+
+        A place whose stored maps cannot be read, reach too far from its frame's origin, or
+        would stretch the building map past ``max_building_cells`` is left out, with a
+        warning in the answer: one bad place never spoils the map for everyone."""
         with self._sessions() as s:
             rows = s.execute(
                 select(MapVersion).order_by(MapVersion.place_id, MapVersion.version)
@@ -656,27 +686,50 @@ class Pike:
         cached = self._building_cache
         if cached is not None and cached[0] == key:
             return cached[1], cached[2]
+        self.building_merges += 1
         newest: dict[tuple[int, int | None], MapVersion] = {}
         for m in rows:
             newest[(m.place_id, m.author_id)] = m  # ordered by version: the last one wins
         per_place: dict[int, list[OccupancyGrid]] = {}
         versions: dict[int, int] = {}
+        warnings: dict[int, str] = {}
+        res = self.settings.map_resolution_m
         for (pid, _author), m in newest.items():
-            per_place.setdefault(pid, []).append(_decode(m)[1])
+            if pid in warnings:
+                continue
+            try:
+                grid = merge.resample(_decode(m)[1], res)
+            except (ValueError, zlib.error) as exc:
+                warnings[pid] = f"place {pid} version {m.version} cannot be read: {exc}"
+                continue
+            reason = self._outside(grid)
+            if reason:
+                warnings[pid] = f"place {pid} version {m.version}: {reason}"
+                continue
+            per_place.setdefault(pid, []).append(grid)
             versions[pid] = max(versions.get(pid, 0), m.version)
-        maps = {pid: merge.fuse([(g, (0.0, 0.0)) for g in grids])
-                for pid, grids in per_place.items()}
-        root = min(maps)
-        grid, offsets = merge.building_map(maps, gateways, root, merge.refine_by_matching())
+        for pid in warnings:
+            per_place.pop(pid, None)
+        if not per_place:
+            raise NotFound("no place has a usable map: " + "; ".join(warnings.values()))
+        root = min(per_place)
+        merged = merge.merge_building(per_place, gateways, root, merge.refine_by_matching(),
+                                      res, self.settings.max_building_cells)
+        warnings.update(merged.left_out)
+        for why in warnings.values():
+            log.warning("building map: %s", why)
+        grid = merged.grid
         public = BuildingMapPublic(
             root_place=root,
             places=[PlaceOffset(place_id=pid, version=versions[pid], x=ox, y=oy)
-                    for pid, (ox, oy) in sorted(offsets.items())],
+                    for pid, (ox, oy) in sorted(merged.offsets.items())],
             resolution=grid.resolution_m,
             origin=[grid.origin[0], grid.origin[1], 0.0],
             width=grid.cols,
             height=grid.rows,
             data=base64.b64encode(grid.to_int8().tobytes()).decode("ascii"),
+            left_out=sorted(warnings),
+            warnings=[warnings[pid] for pid in sorted(warnings)],
         )
         self._building_cache = (key, public, grid)
         return public, grid
@@ -701,6 +754,7 @@ class Pike:
     # --- gateways --------------------------------------------------------------------------
     def create_gateway(self, caller: Caller, body: GatewayCreate) -> GatewayPublic:
         """A doorway between place_a and place_b (or not yet known space)."""
+        self._check_reach(x=body.x, y=body.y, x_b=body.x_b, y_b=body.y_b)
         now = self.clock()
         with self.tx() as s:
             for pid in (body.place_a, body.place_b):
@@ -729,6 +783,7 @@ class Pike:
     def link_gateway(self, agent_id: int, gateway_id: int, body: GatewayLink) -> GatewayPublic:
         """Record the place beyond a doorway. Only the agent holding the doorway's live
         reservation may (it has just crossed); a gateway links once (conditional update)."""
+        self._check_reach(x_b=body.x_b, y_b=body.y_b)
         now = self.clock()
         with self.tx() as s:
             g = s.get(Gateway, gateway_id)

@@ -53,6 +53,13 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(default=8 * 1024 * 1024, gt=1024, le=1 << 30)
     max_map_cells: int = Field(default=4_000_000, gt=0, le=100_000_000)
     max_map_side: int = Field(default=4000, gt=0, le=100_000)
+    #: the map library's resolution: uploads at another one are resampled to it.
+    map_resolution_m: float = Field(default=0.1, ge=0.01, le=1.0)
+    #: how far from its frame's origin a place's map and its gateways may reach (metres).
+    max_place_extent_m: float = Field(default=100.0, gt=0, le=10_000)
+    #: the most cells the building map may hold; a place that would stretch it further is
+    #: left out of it (with a warning) instead.
+    max_building_cells: int = Field(default=4_000_000, gt=0, le=100_000_000)
     apply_migrations: bool = True
 
     @field_validator("operator_key", "fleet_key")

@@ -8,12 +8,18 @@ gateway's estimate), and the maps fused cell by cell: a wall seen in any map sta
 (occupancy is persistent, as in the paper), free space seen in any map is free, the rest is
 unknown. Each place speaks for its own part (``own_part``): what its mapper glimpsed of the
 next place through a doorway only fills in where no place's own map says anything.
+
+Every map is first brought to one resolution (``resample``), so maps made at different
+resolutions merge. The work is bounded by what is mapped: a placement is refined against only
+the laid maps around it, and a place that would stretch the building map past ``max_cells``
+(a link that throws it far away) is left out, with the reason, instead of the whole map
+growing with it.
 """
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -23,13 +29,50 @@ from shared.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 
 #: A refinement of a placement: (partial, base, estimate) -> corrected offset (dx, dy).
 Refine = Callable[[OccupancyGrid, OccupancyGrid, tuple[float, float]], tuple[float, float]]
+#: One place's maps: a grid, or several (one per author) in the place's frame.
+PlaceMaps = OccupancyGrid | Sequence[OccupancyGrid]
+#: An axis-aligned box (x0, y0, x1, y1) in metres.
+Box = tuple[float, float, float, float]
+
+
+def resample(grid: OccupancyGrid, resolution_m: float) -> OccupancyGrid:
+    """``grid`` on a lattice of ``resolution_m`` with the same lower-left corner, covering at
+    least the same area: a cell is a wall if any wall of ``grid`` lies in it, else free if any
+    free cell does, else unknown (finer grids are pooled, coarser ones split). Costs the larger
+    of the two grids' cell counts."""
+    if abs(grid.resolution_m - resolution_m) <= 1e-9 * resolution_m:
+        return grid
+    src = grid.resolution_m
+    rows = max(1, int(np.ceil(grid.rows * src / resolution_m - 1e-9)))
+    cols = max(1, int(np.ceil(grid.cols * src / resolution_m - 1e-9)))
+    if src < resolution_m:
+        # pool: each source cell's centre falls in one target cell
+        tr = np.minimum(((np.arange(grid.rows) + 0.5) * src / resolution_m).astype(int), rows - 1)
+        tc = np.minimum(((np.arange(grid.cols) + 0.5) * src / resolution_m).astype(int), cols - 1)
+        target = (tr[:, None] * cols + tc[None, :]).ravel()
+        flat = grid.data.ravel()
+        occ = np.bincount(target[flat == OCCUPIED], minlength=rows * cols).reshape(rows, cols) > 0
+        free = np.bincount(target[flat == FREE], minlength=rows * cols).reshape(rows, cols) > 0
+    else:
+        # split: each target cell takes the source cell under its centre
+        sr = np.minimum(((np.arange(rows) + 0.5) * resolution_m / src).astype(int), grid.rows - 1)
+        sc = np.minimum(((np.arange(cols) + 0.5) * resolution_m / src).astype(int), grid.cols - 1)
+        cells = grid.data[np.ix_(sr, sc)]
+        occ, free = cells == OCCUPIED, cells == FREE
+    data = np.full((rows, cols), UNKNOWN, dtype=np.float32)
+    data[free] = FREE
+    data[occ] = OCCUPIED
+    return OccupancyGrid(data, resolution_m, grid.origin, grid.yaw)
 
 
 def place_offsets(
     places: Sequence[int], gateways: Sequence[Mapping[str, Any]], root: int
 ) -> dict[int, tuple[float, float]]:
     """For each place reachable from ``root`` through linked gateways, the vector that takes
-    its frame's points into the root's frame."""
+    its frame's points into the root's frame. Each place is placed once, by the fewest links
+    from the root; links that close a loop are not used, so where a loop's links disagree the
+    shorter way wins. Ties go to the lower place id, then the smaller offset: the answer does
+    not depend on the order the gateways are listed in."""
     links: dict[int, list[tuple[int, float, float]]] = {}
     for g in gateways:
         a, b = g.get("place_a"), g.get("place_b")
@@ -38,75 +81,166 @@ def place_offsets(
         # p_a = p_b + (x - x_b, y - y_b)
         dx = float(g["x"]) - float(g["x_b"])
         dy = float(g["y"]) - float(g["y_b"])
+        if not (np.isfinite(dx) and np.isfinite(dy)):
+            continue
         links.setdefault(int(b), []).append((int(a), dx, dy))
         links.setdefault(int(a), []).append((int(b), -dx, -dy))
     offsets = {root: (0.0, 0.0)}
-    queue = deque([root])
-    while queue:
-        p = queue.popleft()
-        ox, oy = offsets[p]
-        for q, dx, dy in links.get(p, []):
-            # q's frame into p's: p-point = q-point - (dx, dy) when dx, dy map p into q
-            if q not in offsets and q in places:
-                offsets[q] = (ox - dx, oy - dy)
-                queue.append(q)
+    frontier = [root]
+    while frontier:
+        # one breadth-first level at a time, each new place by its best link from the level
+        found: dict[int, tuple[float, float]] = {}
+        for p in sorted(frontier):
+            ox, oy = offsets[p]
+            for q, dx, dy in sorted(links.get(p, [])):
+                # q's frame into p's: p-point = q-point - (dx, dy) when dx, dy map p into q
+                if q not in offsets and q not in found and q in places:
+                    found[q] = (ox - dx, oy - dy)
+        offsets.update(found)
+        frontier = list(found)
     return offsets
 
 
-def fuse(grids: Sequence[tuple[OccupancyGrid, tuple[float, float]]]) -> OccupancyGrid:
-    """One grid holding every (grid, offset) pair: walls win, then free, then unknown."""
+def _box(grid: OccupancyGrid, offset: tuple[float, float]) -> Box:
+    x0, y0 = grid.origin[0] + offset[0], grid.origin[1] + offset[1]
+    return (x0, y0, x0 + grid.cols * grid.resolution_m, y0 + grid.rows * grid.resolution_m)
+
+
+def _union(boxes: Sequence[Box]) -> Box:
+    return (min(b[0] for b in boxes), min(b[1] for b in boxes),
+            max(b[2] for b in boxes), max(b[3] for b in boxes))
+
+
+def cells_of(box: Box, res: float) -> int:
+    """How many cells ``fuse`` lays out to cover ``box`` at ``res``."""
+    bx0, by0 = np.floor(box[0] / res) * res, np.floor(box[1] / res) * res
+    cols = int(np.ceil((box[2] - bx0) / res)) + 1
+    rows = int(np.ceil((box[3] - by0) / res)) + 1
+    return rows * cols
+
+
+def fuse(grids: Sequence[tuple[OccupancyGrid, tuple[float, float]]],
+         within: Box | None = None) -> OccupancyGrid:
+    """One grid holding every (grid, offset) pair: walls win, then free, then unknown; with
+    ``within``, only the part inside that box (on the same lattice as without it)."""
     if not grids:
         raise ValueError("nothing to merge")
     res = grids[0][0].resolution_m
     boxes = []
-    for g, (ox, oy) in grids:
+    for g, off in grids:
         if abs(g.resolution_m - res) > 1e-9:
             raise ValueError("maps to merge must share a resolution")
-        x0, y0 = g.origin[0] + ox, g.origin[1] + oy
-        boxes.append((x0, y0, x0 + g.cols * res, y0 + g.rows * res))
-    bx0 = np.floor(min(b[0] for b in boxes) / res) * res
-    by0 = np.floor(min(b[1] for b in boxes) / res) * res
-    cols = int(np.ceil((max(b[2] for b in boxes) - bx0) / res)) + 1
-    rows = int(np.ceil((max(b[3] for b in boxes) - by0) / res)) + 1
+        boxes.append(_box(g, off))
+    ux0, uy0, ux1, uy1 = _union(boxes)
+    if within is not None:
+        ux0, uy0 = max(ux0, within[0]), max(uy0, within[1])
+        ux1, uy1 = max(min(ux1, within[2]), ux0), max(min(uy1, within[3]), uy0)
+    # the lattice is anchored where it would be without ``within``
+    ax = np.floor(min(b[0] for b in boxes) / res) * res
+    ay = np.floor(min(b[1] for b in boxes) / res) * res
+    bx0 = ax + np.floor(round((ux0 - ax) / res, 6)) * res
+    by0 = ay + np.floor(round((uy0 - ay) / res, 6)) * res
+    cols = int(np.ceil((ux1 - bx0) / res)) + 1
+    rows = int(np.ceil((uy1 - by0) / res)) + 1
     occ = np.zeros((rows, cols), dtype=bool)
     free = np.zeros((rows, cols), dtype=bool)
     for (g, _), (x0, y0, _, _) in zip(grids, boxes, strict=True):
         r0 = int(round((y0 - by0) / res))
         c0 = int(round((x0 - bx0) / res))
-        occ[r0 : r0 + g.rows, c0 : c0 + g.cols] |= g.data == OCCUPIED
-        free[r0 : r0 + g.rows, c0 : c0 + g.cols] |= g.data == FREE
+        # the part of g that falls inside the output
+        gr0, gc0 = max(0, -r0), max(0, -c0)
+        gr1, gc1 = min(g.rows, rows - r0), min(g.cols, cols - c0)
+        if gr1 <= gr0 or gc1 <= gc0:
+            continue
+        part = g.data[gr0:gr1, gc0:gc1]
+        out = (slice(r0 + gr0, r0 + gr1), slice(c0 + gc0, c0 + gc1))
+        occ[out] |= part == OCCUPIED
+        free[out] |= part == FREE
     data = np.full((rows, cols), UNKNOWN, dtype=np.float32)
     data[free] = FREE
     data[occ] = OCCUPIED
     return OccupancyGrid(data, res, (float(bx0), float(by0)))
 
 
+@dataclass
+class Merged:
+    """A building map, where each place's frame lies in it, and the places left out (why)."""
+
+    grid: OccupancyGrid
+    offsets: dict[int, tuple[float, float]]
+    left_out: dict[int, str] = field(default_factory=dict)
+
+
+#: How far around a place's own maps the laid maps are looked at to refine its placement
+#: (more than any refinement window used here).
+REFINE_REACH_M = 1.0
+
+
+def _as_list(maps: PlaceMaps) -> list[OccupancyGrid]:
+    return [maps] if isinstance(maps, OccupancyGrid) else list(maps)
+
+
+def merge_building(
+    maps: Mapping[int, PlaceMaps],
+    gateways: Sequence[Mapping[str, Any]],
+    root: int | None = None,
+    refine: Refine | None = None,
+    resolution_m: float | None = None,
+    max_cells: int | None = None,
+) -> Merged:
+    """The building map in ``root``'s frame (default: the lowest place id) at
+    ``resolution_m`` (default: the root's first map's), from each place's maps (several
+    authors' maps of one place are fused). Places not joined to the root by linked gateways
+    are left out silently; a place whose maps would stretch the building map past
+    ``max_cells`` cells is left out with the reason (the root is always kept)."""
+    if not maps:
+        raise ValueError("no place maps to merge")
+    root = min(maps) if root is None else root
+    per_place = {pid: _as_list(m) for pid, m in maps.items()}
+    res = resolution_m or per_place[root][0].resolution_m
+    per_place = {pid: [resample(g, res) for g in grids] for pid, grids in per_place.items()}
+    offsets = place_offsets(list(maps), gateways, root)
+    order = sorted(offsets, key=lambda p: (p != root, p))
+    laid: list[tuple[OccupancyGrid, tuple[float, float]]] = []
+    raw: list[tuple[OccupancyGrid, tuple[float, float]]] = []
+    placed: dict[int, tuple[float, float]] = {}
+    left_out: dict[int, str] = {}
+    boxes: list[Box] = []
+    for pid in order:
+        est = offsets[pid]
+        own = [own_part(g) for g in per_place[pid]]
+        mine = [_box(g, est) for g in per_place[pid]]
+        if max_cells is not None and pid != root:
+            needed = cells_of(_union([*boxes, *mine]), res)
+            if needed > max_cells:
+                left_out[pid] = (f"place {pid} would stretch the building map to {needed} cells "
+                                 f"(at most {max_cells}): its maps or links lie too far away")
+                continue
+        part = own[0] if len(own) == 1 else fuse([(g, (0.0, 0.0)) for g in own])
+        if refine is not None and laid:
+            x0, y0, x1, y1 = _union(mine)
+            reach = REFINE_REACH_M
+            near = fuse(laid, within=(x0 - reach, y0 - reach, x1 + reach, y1 + reach))
+            est = refine(part, near, est)
+        placed[pid] = est
+        boxes.extend(_box(g, est) for g in per_place[pid])
+        laid.append((part, est))
+        raw.extend((g, est) for g in per_place[pid])
+    # each place speaks for its own part; what one glimpsed of another place through a
+    # doorway fills in only where no place's own map says anything (own parts keep their
+    # maps' lattices, so both fusions share one)
+    return Merged(fill_unknown(fuse(laid), fuse(raw)), placed, left_out)
+
+
 def building_map(
-    maps: Mapping[int, OccupancyGrid],
+    maps: Mapping[int, PlaceMaps],
     gateways: Sequence[Mapping[str, Any]],
     root: int | None = None,
     refine: Refine | None = None,
 ) -> tuple[OccupancyGrid, dict[int, tuple[float, float]]]:
-    """The building map in ``root``'s frame (default: the lowest place id) and where each
-    place's frame lies in it. Places not joined to the root by linked gateways are left out."""
-    if not maps:
-        raise ValueError("no place maps to merge")
-    root = min(maps) if root is None else root
-    offsets = place_offsets(list(maps), gateways, root)
-    own = {pid: own_part(maps[pid]) for pid in offsets}
-    order = sorted(offsets, key=lambda p: (p != root, p))
-    laid: list[tuple[OccupancyGrid, tuple[float, float]]] = []
-    for pid in order:
-        est = offsets[pid]
-        if refine is not None and laid:
-            est = refine(own[pid], fuse(laid), est)
-            offsets[pid] = est
-        laid.append((own[pid], est))
-    # each place speaks for its own part; what one glimpsed of another place through a
-    # doorway fills in only where no place's own map says anything (own parts keep their
-    # maps' lattices, so both fusions share one)
-    glimpses = fuse([(maps[pid], offsets[pid]) for pid in order])
-    return fill_unknown(fuse(laid), glimpses), offsets
+    """``merge_building`` without a cell budget: the map and where each place lies in it."""
+    merged = merge_building(maps, gateways, root, refine)
+    return merged.grid, merged.offsets
 
 
 def fill_unknown(base: OccupancyGrid, extra: OccupancyGrid) -> OccupancyGrid:
