@@ -88,7 +88,9 @@ def cmd_explore(args: argparse.Namespace) -> int:
         if start is None:
             start = world.default_start
         if start is None:
-            raise UsageError(f"world {args.world} has no default start; give --start X,Y")
+            start = world.open_spot()
+            sys.stderr.write(f"aike explore: {args.world} names no start; starting at "
+                             f"{start[0]:g},{start[1]:g} (give --start X,Y to choose)\n")
         if not world.is_free(*start):
             raise UsageError(f"start ({start[0]:g}, {start[1]:g}) is inside a wall or off the map")
     elif args.robot.startswith("pioneer:"):

@@ -111,6 +111,13 @@ def cmd_run(args: argparse.Namespace) -> int:
         name, start = parse_sim_robot(args.robot[4:])
         try:
             world = load_world(name)
+            if start is None and world.default_start is None:
+                start = world.open_spot()
+                log.info("%s names no start: the robot starts at %.2f,%.2f (give @X,Y to "
+                         "choose)", name, *start)
+            if start is not None and not world.clearance_ok(*start, 0.2):
+                raise UsageError(f"start {start[0]:g},{start[1]:g} is in or against a wall "
+                                 f"of {name}")
             robot = SimRobot(world, start, noise=args.noise, seed=args.seed)
         except WorldError as exc:
             raise UsageError(str(exc)) from None

@@ -12,6 +12,7 @@ from fastapi import FastAPI, Response
 from fastapi.responses import HTMLResponse
 
 from pike_server import __version__, db
+from pike_server.apidocs import install_docs
 from pike_server.deps import PikeDep
 from pike_server.domain import Clock
 from pike_server.errors import BodyLimitMiddleware, install_error_handlers
@@ -69,10 +70,13 @@ def create_app(settings: Settings | None = None, *, clock: Clock = time.time) ->
         version=__version__,
         description="Coordinates AIKE agents: map library, refinement tokens, gateways, commands.",
         lifespan=lifespan,
+        docs_url=None,  # served by install_docs from local assets
+        redoc_url=None,
     )
     app.state.pike = pike
     app.state.settings = settings
     install_error_handlers(app)
+    install_docs(app)
     app.include_router(router)
     app.include_router(ws_router)
     app.add_api_route("/", dashboard, methods=["GET"], include_in_schema=False,

@@ -41,8 +41,9 @@ DEFAULT_URL = "http://127.0.0.1:8000"
 #: modules imported by ``main`` that may add subcommands (missing ones are skipped).
 PLUGIN_MODULES = ("pike_server.demo",)
 
-out = Console()
-err = Console(stderr=True)
+# soft_wrap: a line piped to a file or another program is not broken at 80 columns
+out = Console(soft_wrap=True)
+err = Console(stderr=True, soft_wrap=True)
 
 
 class CliError(Exception):
@@ -124,8 +125,10 @@ def _serve(args: argparse.Namespace) -> int:
     except SQLAlchemyError as exc:
         raise CliError(f"cannot open the database: {type(exc).__name__}: "
                        f"{str(exc).splitlines()[0]}") from None
-    out.print(f"PIKE on http://{args.host}:{args.port} (API docs at /docs); "
-              f"keys in {settings.data_dir / 'keys.json'} unless set in the environment")
+    base = f"http://{args.host}:{args.port}"
+    out.print(f"PIKE on {base}: dashboard {base}/ , API docs {base}/docs ; operator and fleet "
+              f"keys in {settings.data_dir / 'keys.json'} unless set in the environment",
+              markup=False, highlight=False, soft_wrap=True)
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level,
                 ws="websockets-sansio", lifespan="on")
     return 0

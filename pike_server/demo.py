@@ -11,8 +11,11 @@ import argparse
 import logging
 import math
 import os
+import shlex
+import shutil
 import signal
 import socket
+import sys
 import tempfile
 import threading
 import time
@@ -89,6 +92,7 @@ class DemoFleet:
     max_steps: int = 150
     seed: int = 0
     stagger_s: float = 0.5
+    dock: tuple[float, float] | None = None  # the first robot's start (default: the world's)
     agents: list[Any] = field(default_factory=list)
     outcomes: dict[str, str] = field(default_factory=dict)
     starts: dict[str, tuple[float, float]] = field(default_factory=dict)
@@ -103,7 +107,7 @@ class DemoFleet:
 
         world = load_world(self.world_name)
         self.shared = SharedWorld(world)
-        for k, start in enumerate(demo_starts(world, self.count)):
+        for k, start in enumerate(demo_starts(world, self.count, self.dock)):
             name = f"aike-{k + 1}"
             self.starts[name] = start
             robot = self.shared.add(name, start, noise=self.noise, seed=k + self.seed)
@@ -167,14 +171,20 @@ class DemoFleet:
             a.client.close()
 
 
-def demo_starts(world: Any, count: int) -> list[tuple[float, float]]:
-    """The world's start for the first robot; the others stand close behind it, as robots
+def demo_starts(
+    world: Any, count: int, dock: tuple[float, float] | None = None
+) -> list[tuple[float, float]]:
+    """``dock`` (default: the world's start, else an open spot of it) for the first robot;
+    the others stand close behind it, as robots
     dropped off together do: on the side away from the bulk of the place, so the first one
     maps the place without them in its way, and in the part it maps first, so they can then
     recognise where they are in its map."""
     from scipy import ndimage
 
-    first = world.default_start
+    first = dock or world.default_start or world.open_spot()
+    if not world.clearance_ok(*first, DOCK_CLEAR_M):
+        raise CliError(f"the dock {first[0]:g},{first[1]:g} is not {DOCK_CLEAR_M:g} m clear "
+                       f"of walls in {world.name}", 2)
     res = world.resolution_m
     clear = ndimage.distance_transform_edt(~world.occupied) * res
     labels, _ = ndimage.label(clear >= 0.55)  # doorways (< 1.1 m) split places apart
@@ -205,10 +215,14 @@ def demo_starts(world: Any, count: int) -> list[tuple[float, float]]:
 #: Where the demo's robots stand: clear of walls by this, and this far apart.
 STAND_CLEAR_M = 0.45
 STAND_APART_M = 0.6
+#: The first robot (0.45 m across) needs this much room at the dock.
+DOCK_CLEAR_M = 0.3
 
 
 def _configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--world", default="office", help="built-in name or map file (office)")
+    p.add_argument("--start", help="the dock X,Y in the world's frame (metres): the first "
+                   "robot's start, facing north; the others stand behind it")
     p.add_argument("--agents", type=int, default=3)
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
@@ -218,9 +232,9 @@ def _configure(p: argparse.ArgumentParser) -> None:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from pike_server.app import create_app
     from pike_server.settings import Settings
-    from pike_server.settings import resolve_keys as keys_of
+    from shared.rosmap import load_world
+    from shared.world import WorldError
 
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
     if not 1 <= args.agents <= 10:
@@ -235,36 +249,68 @@ def _demo(args: argparse.Namespace) -> int:
             raise CliError(f"--speed must be a number or max, got {args.speed!r}", 2) from None
         if not (speed > 0 and math.isfinite(speed)):
             raise CliError("--speed must be positive", 2)
+    dock = _parse_dock(args.start)
+    try:
+        world = load_world(args.world)
+    except WorldError as exc:
+        raise CliError(str(exc), 2) from None
     overrides: dict[str, Any] = {}
     if args.database_url:
         overrides["database_url"] = args.database_url
+    scratch: Path | None = None
     if args.data_dir:
         overrides["data_dir"] = Path(args.data_dir)
     elif not os.environ.get("PIKE_DATA_DIR") and not os.environ.get("PIKE_DATABASE_URL"):
-        # a demo starts from an empty library unless told where to keep one
-        overrides["data_dir"] = Path(tempfile.mkdtemp(prefix="pike-demo-"))
-    settings = Settings(**overrides)
-    operator_key, fleet_key = keys_of(settings)
+        # a demo starts from an empty library unless told where to keep one; it is removed
+        # when the demo ends (the operator is told so)
+        scratch = Path(tempfile.mkdtemp(prefix="pike-demo-"))
+        overrides["data_dir"] = scratch
+    try:
+        return _run_demo(args, speed, world, dock, Settings(**overrides), scratch)
+    finally:
+        if scratch is not None:
+            shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _parse_dock(text: str | None) -> tuple[float, float] | None:
+    from aike_agent.explore_cli import UsageError, parse_xy
+
+    if text is None:
+        return None
+    try:
+        return parse_xy(text, "--start")
+    except UsageError as exc:
+        raise CliError(str(exc), 2) from None
+
+
+def _run_demo(args: argparse.Namespace, speed: float | None, world: Any,
+              dock: tuple[float, float] | None, settings: Any, scratch: Path | None) -> int:
+    from pike_server.app import create_app
+
     app = create_app(settings)
     server = ServerThread(app, args.host, args.port)
     try:
         server.start()
     except (RuntimeError, OSError) as exc:
         raise CliError(f"cannot serve on {args.host}:{args.port}: {exc}") from None
-    fleet = DemoFleet(server.url, fleet_key, args.world, args.agents, speed).start()
-    out.print(f"PIKE demo: {args.agents} agents exploring [bold]{args.world}[/]")
-    out.print(f"  API       {server.url}/api/v1   (docs: {server.url}/docs)")
-    out.print(f"  agents    pike --url {server.url} agents")
-    out.print(f"  places    pike --url {server.url} places")
-    out.print(f"  operator key in {settings.data_dir / 'keys.json'}; Ctrl-C stops everything")
-    del operator_key
+    try:
+        starts = demo_starts(world, args.agents, dock)
+    except CliError:
+        server.stop()
+        raise
+    fleet = DemoFleet(server.url, fleet_key_of(settings), args.world, args.agents, speed,
+                      dock=starts[0])
+    fleet.start()
+    for line in demo_banner(server.url, settings, args, starts[0], dock is None, scratch):
+        out.print(line, markup=False, highlight=False, soft_wrap=True)
     stopping = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_a: stopping.set())
     try:
         while not stopping.is_set() and not fleet.join(0.5):
             pass
         if not stopping.is_set():
-            out.print(f"exploration finished: {fleet.outcomes}; Ctrl-C to stop the server")
+            out.print(f"exploration finished: {outcome_summary(fleet.outcomes)}; Ctrl-C stops "
+                      "the server", markup=False, highlight=False, soft_wrap=True)
             stopping.wait()
     except KeyboardInterrupt:
         err.print("stopping ...")
@@ -272,6 +318,56 @@ def _demo(args: argparse.Namespace) -> int:
         fleet.stop()
         server.stop()
     return 0
+
+
+def fleet_key_of(settings: Any) -> str:
+    """The fleet key the demo's agents register with."""
+    from pike_server.settings import resolve_keys
+
+    return resolve_keys(settings)[1]
+
+
+def pike_command() -> str:
+    """How to run ``pike`` from a shell: its name when that is on the PATH and the same
+    program, else its full path (in a venv that is not activated)."""
+    here = Path(sys.argv[0]).resolve() if sys.argv and sys.argv[0] else None
+    if here is None or here.name != "pike" or not here.exists():
+        here = Path(sys.executable).with_name("pike")
+    found = shutil.which("pike")
+    if found and here.exists() and Path(found).resolve() == here.resolve():
+        return "pike"
+    return shlex.quote(str(here))
+
+
+def demo_banner(url: str, settings: Any, args: argparse.Namespace, first: tuple[float, float],
+                picked: bool, scratch: Path | None) -> list[str]:
+    """What the demo prints: where to look and commands that work when pasted."""
+    pike = pike_command()
+    env = [f"PIKE_URL={shlex.quote(url)}"]
+    # the operator key stays in the data directory (mode 0600); pike reads it from there
+    env.append(f"PIKE_DATA_DIR={shlex.quote(str(settings.data_dir))}")
+    where = "picked: the clearest spot of the largest open region" if picked else "--start"
+    lines = [
+        f"PIKE demo: {args.agents} agents exploring {args.world}, docked at "
+        f"{first[0]:g},{first[1]:g} ({where})",
+        f"  dashboard  {url}/   (operator key: in {settings.data_dir / 'keys.json'})",
+        f"  API        {url}/api/v1   docs {url}/docs",
+        "  in another shell:",
+        f"    export {' '.join(env)}",
+        f"    {pike} agents",
+        f"    {pike} places",
+        f"    {pike} pause --all   /   {pike} resume --all",
+    ]
+    if scratch is not None:
+        lines.append(f"  the map library lives in {scratch} and is deleted when the demo ends "
+                     "(--data-dir DIR keeps it)")
+    lines.append("  Ctrl-C stops everything")
+    return lines
+
+
+def outcome_summary(outcomes: dict[str, str]) -> str:
+    """``aike-1 done, aike-2 halted`` (in agent order)."""
+    return ", ".join(f"{name} {outcome}" for name, outcome in sorted(outcomes.items())) or "-"
 
 
 register_subcommand("demo", "the server and simulated agents exploring a world", _configure, _demo)

@@ -11,6 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+#: Free space narrower than twice this (a Pioneer 1 is 0.45 m across) does not join regions.
+ROBOT_FITS_M = 0.25
+
 
 class WorldError(ValueError):
     """A world file that cannot be read or makes no sense (one clear line for the user)."""
@@ -55,6 +58,36 @@ class World:
         r, c = self.cell_of(x, y)
         rows, cols = self.occupied.shape
         return 0 <= r < rows and 0 <= c < cols and not bool(self.occupied[r, c])
+
+    def open_spot(self, clear_m: float = 0.6) -> tuple[float, float]:
+        """A start for a robot when the world names none: in the largest open region (free
+        space 4-connected through gaps a robot fits, so a closet or the outside of a building
+        does not win by a corridor's width), the most central of its cells at least
+        ``clear_m`` from any wall (or the clearest cell, where none is that clear).
+
+        "Most central" is the cell nearest the region's centroid, so a corridor start lies
+        in the corridor, not in the middle of a hall it happens to open into."""
+        from scipy import ndimage
+
+        res = self.resolution_m
+        clearance = ndimage.distance_transform_edt(~self.occupied) * res
+        # the border counts as wall: a map cropped through a room does not leak out of it
+        clearance[[0, -1], :] = 0.0
+        clearance[:, [0, -1]] = 0.0
+        roomy = clearance >= ROBOT_FITS_M
+        labels, n = ndimage.label(roomy)
+        if n == 0:
+            raise WorldError(f"world {self.name} has no spot a robot fits in")
+        sizes = ndimage.sum_labels(roomy, labels, index=np.arange(1, n + 1))
+        region = labels == 1 + int(np.argmax(sizes))
+        rows, cols = np.nonzero(region & (clearance >= min(clear_m, clearance[region].max())))
+        mr, mc = np.nonzero(region)
+        d2 = (rows - mr.mean()) ** 2 + (cols - mc.mean()) ** 2
+        k = int(np.argmin(d2))
+        return (
+            round(float(self.origin[0] + (cols[k] + 0.5) * res), 2),
+            round(float(self.origin[1] + (rows[k] + 0.5) * res), 2),
+        )
 
     def clearance_ok(self, x: float, y: float, radius_m: float) -> bool:
         """Whether a disc of ``radius_m`` at (x, y) touches no occupied cell and stays inside."""
