@@ -160,6 +160,13 @@ class PikeClient:
         """Operator: pause / resume / halt every agent."""
         return dict(self._json("POST", "/commands", {"command": command}))
 
+    def order(self, agent_id: int, mode: str, goal: int | str | None = None) -> dict[str, Any]:
+        """Operator: a new job for one agent (``goal``: a place id as int, or its name)."""
+        body: dict[str, Any] = {"mode": mode}
+        if goal is not None:
+            body["goal"] = goal
+        return dict(self._json("POST", f"/agents/{agent_id}/orders", body))
+
     # --- places and maps ----------------------------------------------------------------
     def create_place(self, name: str, *, gps: tuple[float, float] | None = None,
                      flags: list[str] | None = None, features: dict[str, Any] | None = None

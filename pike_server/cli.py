@@ -5,8 +5,12 @@
     pike serve [--database-url URL] [--host 127.0.0.1] [--port 8000] [--data-dir DIR]
     pike db upgrade [--database-url URL]
     pike agents | places | leases
-    pike pause|resume|halt NAME|ID|--all
-    pike map export PLACE --format ros|png --out DIR
+    pike pause|resume|halt NAME|#ID|--all
+    pike order NAME|#ID explore | navigate --goal PLACE | refine [--goal PLACE]
+    pike map export PLACE|#ID --format ros|png --out DIR
+
+An agent or place is named by its name; an id is written ``#3``. A bare argument is always a
+name (agents cannot be named with digits alone, so ``1`` is never taken for an id).
 
 Client commands find the server at ``--url`` / ``PIKE_URL`` (default http://127.0.0.1:8000) and
 the operator key in ``--key`` / ``PIKE_OPERATOR_KEY`` / the data directory's ``keys.json``.
@@ -245,8 +249,29 @@ def _leases(args: argparse.Namespace) -> int:
     return 0
 
 
+def _ref(text: str) -> int | str:
+    """``#3`` -> the id 3; anything else is a name, as written."""
+    if text.startswith("#"):
+        digits = text[1:]
+        if not digits.isdigit() or not 1 <= int(digits) < 2**31:
+            raise CliError(f"{text!r}: an id is # and a positive number, e.g. #3", 2)
+        return int(digits)
+    return text
+
+
+def _find(items: list[dict[str, Any]], ref: str, what: str) -> dict[str, Any]:
+    """The agent or place a NAME or #ID argument means (never a name taken for an id)."""
+    key = _ref(ref)
+    field = "id" if isinstance(key, int) else "name"
+    for item in items:
+        if item[field] == key:
+            return item
+    raise CliError(f"no {what} {'with id' if isinstance(key, int) else 'named'} "
+                   f"{key if isinstance(key, int) else repr(key)}")
+
+
 def _configure_command(p: argparse.ArgumentParser) -> None:
-    p.add_argument("agent", nargs="?", help="agent name or id")
+    p.add_argument("agent", nargs="?", help="agent name, or #ID")
     p.add_argument("--all", action="store_true", help="every agent")
 
 
@@ -258,13 +283,16 @@ def _command(verb: str) -> Callable[[argparse.Namespace], int]:
             if args.all:
                 result = c.command_all(verb)
                 changed = sum(1 for a in result["agents"] if a["changed"])
-                out.print(f"{verb}: {len(result['agents'])} agents, {changed} changed")
+                line = f"{verb}: {len(result['agents'])} agents, {changed} changed"
+                halted = [a["name"] for a in result["agents"]
+                          if verb == "resume" and a["state"] == "halted"]
+                if halted:
+                    line += (f"; still halted (a halted agent needs an order, e.g. "
+                             f"pike order NAME explore): {', '.join(halted)}")
+                out.print(line, soft_wrap=True)
                 return 0
-            agents = c.agents()
-            match = [a for a in agents if a["name"] == args.agent or str(a["id"]) == args.agent]
-            if not match:
-                raise CliError(f"no agent named {args.agent!r}")
-            r = c.command(match[0]["id"], verb)
+            agent = _find(c.agents(), args.agent, "agent")
+            r = c.command(agent["id"], verb)
         note = "" if r["changed"] else " (already so)"
         out.print(f"{r['name']}: {r['state']}{note}, command version {r['command_version']}")
         return 0
@@ -272,9 +300,30 @@ def _command(verb: str) -> Callable[[argparse.Namespace], int]:
     return run
 
 
+def _configure_order(p: argparse.ArgumentParser) -> None:
+    p.add_argument("agent", help="agent name, or #ID")
+    p.add_argument("mode", choices=["explore", "navigate", "refine"], help="the new job")
+    p.add_argument("--goal", help="the place to navigate to or refine: its name, or #ID")
+
+
+def _order(args: argparse.Namespace) -> int:
+    if args.mode == "navigate" and not args.goal:
+        raise CliError("pike order: navigate needs --goal PLACE", 2)
+    if args.mode == "explore" and args.goal:
+        raise CliError("pike order: explore takes no --goal", 2)
+    goal = None if args.goal is None else _ref(args.goal)
+    with _client(args) as c:
+        agent = _find(c.agents(), args.agent, "agent")
+        r = c.order(agent["id"], args.mode, goal)
+    where = f" {r['goal_name']} (#{r['goal']})" if r.get("goal") is not None else ""
+    out.print(f"{r['name']}: order {r['version']}: {r['mode']}{where}; {r['state']}",
+              soft_wrap=True)
+    return 0
+
+
 def _configure_map(p: argparse.ArgumentParser) -> None:
     p.add_argument("action", choices=["export"])
-    p.add_argument("place", help="place name or id")
+    p.add_argument("place", help="place name, or #ID")
     p.add_argument("--format", choices=["ros", "png"], default="ros")
     p.add_argument("--out", required=True, help="directory to write into")
     p.add_argument("--version", type=int, help="map version (default: the newest)")
@@ -284,11 +333,7 @@ def _map(args: argparse.Namespace) -> int:
     from pike_server import render
 
     with _client(args) as c:
-        places = c.places()
-        match = [p for p in places if p["name"] == args.place or str(p["id"]) == args.place]
-        if not match:
-            raise CliError(f"no place named {args.place!r}")
-        place = match[0]
+        place = _find(c.places(), args.place, "place")
         stored = c.map(place["id"], args.version)
     folder = Path(args.out)
     try:
@@ -322,6 +367,8 @@ def _builtin_commands() -> None:
     for verb in ("pause", "resume", "halt"):
         register_subcommand(verb, f"{verb} one agent or --all", _configure_command,
                             _command(verb))
+    register_subcommand("order", "give one agent a new job (explore, navigate, refine)",
+                        _configure_order, _order)
     register_subcommand("map", "export a place's map (ros: PGM+YAML, png)", _configure_map, _map)
 
 

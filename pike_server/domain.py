@@ -45,6 +45,12 @@ def apply_command(current: str, version: int, command: Command) -> CommandOutcom
     return CommandOutcome(target, version + 1, True)
 
 
+def resume_refused(current: str, command: Command) -> bool:
+    """A halted agent's mode has ended and it holds nothing: *resume* would promise work
+    that nobody gave it. Only a new order takes a halted agent back to work."""
+    return current == "halted" and command == "resume"
+
+
 def is_lost(last_seen: float | None, now: float, timeout_s: float) -> bool:
     """An agent silent for longer than the timeout is lost."""
     return last_seen is None or now - last_seen > timeout_s

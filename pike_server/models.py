@@ -54,6 +54,11 @@ class Agent(Base):
     #: commanded state: running / paused / halted, with a version that grows on every change.
     commanded: Mapped[str] = mapped_column(String(MODE_LEN), default="running")
     command_version: Mapped[int] = mapped_column(Integer, default=0)
+    #: the operator's latest order (a job: explore / navigate / refine, with a goal place),
+    #: with a version that grows on every order; 0: never given one.
+    order_mode: Mapped[str | None] = mapped_column(String(MODE_LEN), nullable=True)
+    order_goal: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    order_version: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     last_seen: Mapped[float | None] = mapped_column(Float, nullable=True)
     created_at: Mapped[float] = mapped_column(Float)
 

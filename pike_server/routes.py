@@ -40,6 +40,8 @@ from pike_server.schemas import (
     MapCreated,
     MapInfo,
     MapPublic,
+    OrderIn,
+    OrderPublic,
     PlaceCreate,
     PlacePublic,
 )
@@ -84,14 +86,26 @@ async def put_state(agent_id: AgentId, body: AgentStateIn, pike: PikeDep, caller
              tags=["commands"])
 def command_agent(agent_id: AgentId, body: CommandIn, pike: PikeDep, _op: OperatorDep
                   ) -> CommandPublic:
-    """Pause, resume or halt one agent (operator); repeating a command changes nothing."""
+    """Pause, resume or halt one agent (operator); repeating a command changes nothing.
+    Resume of a halted agent is refused (409 agent_halted): give it an order instead."""
     return pike.command(agent_id, body.command)
 
 
 @router.post("/commands", status_code=status.HTTP_202_ACCEPTED, tags=["commands"])
 def command_all(body: CommandIn, pike: PikeDep, _op: OperatorDep) -> CommandsPublic:
-    """Pause, resume or halt every agent (operator)."""
+    """Pause, resume or halt every agent (operator); resume leaves halted agents halted
+    (each shown unchanged: a halted agent needs an order)."""
     return pike.command_all(body.command)
+
+
+@router.post("/agents/{agent_id}/orders", status_code=status.HTTP_202_ACCEPTED,
+             tags=["commands"])
+def order_agent(agent_id: AgentId, body: OrderIn, pike: PikeDep, _op: OperatorDep
+                ) -> OrderPublic:
+    """Give an agent a new job (operator): it ends its current mode, releases what it
+    holds and takes this one up, without a restart; delivered over its session now and on
+    every reconnect. An order lifts a halt. ``goal``: a place's id (integer) or name."""
+    return pike.order(agent_id, body)
 
 
 # --- places and maps ----------------------------------------------------------------------------

@@ -9,7 +9,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints
 
 MAX_INT = 2**53 - 1
 MAX_ID = 2**31 - 1
@@ -44,8 +44,19 @@ class Out(BaseModel):
 
 
 # --- agents ---------------------------------------------------------------------------------
+#: An agent's name never reads as an id: not digits alone (``pike halt 1`` means agent "1"
+#: only by name), and never with the CLI's ``#`` id prefix (the Name pattern refuses it).
+def _not_digits_alone(name: str) -> str:
+    if name.isdigit():
+        raise ValueError("an agent name of digits alone reads as an id; add a letter")
+    return name
+
+
+AgentName = Annotated[Name, AfterValidator(_not_digits_alone)]
+
+
 class AgentCreate(In):
-    name: Name
+    name: AgentName
 
 
 class AgentRegistered(Out):
@@ -73,6 +84,8 @@ class AgentPublic(Out):
     state: Shown
     commanded: Literal["running", "paused", "halted"]
     command_version: int
+    #: the newest order's version (0: never given one).
+    order_version: int = 0
     place_id: int | None
     x: float | None
     y: float | None
@@ -98,6 +111,28 @@ class CommandPublic(Out):
 class CommandsPublic(Out):
     command: str
     agents: list[CommandPublic]
+
+
+OrderMode = Literal["explore", "navigate", "refine"]
+
+
+class OrderIn(In):
+    """A new job: ``goal`` is a place's id (an integer) or its name (a string); navigate
+    needs one, refine may name one (else any place), explore takes none."""
+
+    mode: OrderMode
+    goal: Annotated[int, Field(ge=1, le=MAX_ID, strict=True)] | Name | None = None
+
+
+class OrderPublic(Out):
+    agent_id: int
+    name: str
+    mode: OrderMode
+    goal: int | None
+    goal_name: str | None
+    version: int
+    #: the agent's commanded state after the order (an order lifts a halt).
+    state: str
 
 
 # --- places and maps -------------------------------------------------------------------------

@@ -55,6 +55,8 @@ from pike_server.schemas import (
     MapCreated,
     MapInfo,
     MapPublic,
+    OrderIn,
+    OrderPublic,
     PlaceCreate,
     PlaceOffset,
     PlacePublic,
@@ -104,6 +106,7 @@ class SessionPoll:
     commanded: str
     command_version: int
     newer_maps: list[tuple[int, int]]
+    order_version: int = 0
 
 
 class Pike:
@@ -118,10 +121,15 @@ class Pike:
         metrics: Metrics,
         operator_key: str,
         fleet_key: str,
+        local_clock: domain.Clock | None = None,
     ) -> None:
         self.settings = settings
         self.engine = engine
+        #: the clock leases and liveness are judged by (the database's, on Postgres)
         self.clock = clock
+        #: this process's own clock, for what only this process cares about (how often it
+        #: records an agent's last_seen): no database round trip per request
+        self._local = local_clock or clock
         self.hub = hub
         self.metrics = metrics
         self._operator_key = operator_key
@@ -156,6 +164,7 @@ class Pike:
             ),
             commanded=a.commanded,  # type: ignore[arg-type]
             command_version=a.command_version,
+            order_version=a.order_version or 0,
             place_id=a.place_id,
             x=a.x,
             y=a.y,
@@ -208,7 +217,7 @@ class Pike:
         if known is None:
             return None
         last = self._touched.get(known[0])
-        if last is None or self.clock() - last > TOUCH_INTERVAL_S:
+        if last is None or self._local() - last > TOUCH_INTERVAL_S:
             return None
         return Caller("agent", known[0], known[1])
 
@@ -241,7 +250,7 @@ class Pike:
             if domain.is_lost(a.last_seen, now, self.settings.agent_timeout_s):
                 self._release_all(s, agent_id, now)
             a.last_seen = now
-        self._touched[agent_id] = now
+        self._touched[agent_id] = self._local()
 
     # --- agents ---------------------------------------------------------------------------
     def register_agent(self, name: str) -> AgentRegistered:
@@ -324,7 +333,7 @@ class Pike:
             raise InvalidInput(f"place_id {body.place_id} does not exist") from None
         if row is None:
             raise NotFound(f"no agent {agent_id}")
-        self._touched[agent_id] = now
+        self._touched[agent_id] = self._local()
         public = self._agent_public(row, now)  # type: ignore[arg-type]
         self.metrics.state_updates.inc()
         if self.hub.has_event_feeds():
@@ -338,7 +347,7 @@ class Pike:
     def heard_from(self, agent_id: int) -> None:
         """``touch`` at most every TOUCH_INTERVAL_S per agent and process."""
         last = self._touched.get(agent_id)
-        if last is None or self.clock() - last > TOUCH_INTERVAL_S:
+        if last is None or self._local() - last > TOUCH_INTERVAL_S:
             self.touch(agent_id)
 
     def _release_all(self, s: Session, agent_id: int, now: float) -> None:
@@ -349,8 +358,14 @@ class Pike:
             execution_options={"synchronize_session": False},
         )
 
-    def _command_locked(self, s: Session, a: Agent, command: domain.Command, now: float
-                        ) -> CommandPublic:
+    def _command_locked(self, s: Session, a: Agent, command: domain.Command, now: float,
+                        by_order: bool = False) -> CommandPublic:
+        if domain.resume_refused(a.commanded, command) and not by_order:
+            raise Halted(
+                f"agent {a.name!r} is halted: its mode ended and it holds nothing, so there is "
+                f"nothing to resume; give it a new job (POST /api/v1/agents/{a.id}/orders, "
+                f"pike order {a.name} explore|navigate|refine)"
+            )
         outcome = domain.apply_command(a.commanded, a.command_version, command)
         if outcome.changed:
             a.commanded = outcome.state
@@ -398,18 +413,97 @@ class Pike:
             agents = s.scalars(
                 select(Agent).order_by(Agent.id).with_for_update(key_share=True)
             ).all()
-            results = [self._command_locked(s, a, command, now) for a in agents]
+            # resume --all leaves halted agents halted (each needs an order); shown unchanged
+            results = [
+                self._unchanged(a) if domain.resume_refused(a.commanded, command)
+                else self._command_locked(s, a, command, now)
+                for a in agents
+            ]
         for r in results:
             if r.changed:
                 self.metrics.commands.labels(command).inc()
             self._announce_command(r)
         return CommandsPublic(command=command, agents=results)
 
+    @staticmethod
+    def _unchanged(a: Agent) -> CommandPublic:
+        return CommandPublic(agent_id=a.id, name=a.name, command="resume", state=a.commanded,
+                             command_version=a.command_version, changed=False)
+
+    # --- orders ---------------------------------------------------------------------------
+    def _order_goal(self, s: Session, body: OrderIn) -> Place | None:
+        """The order's goal place (by id for an integer, by exact name for a string)."""
+        if body.goal is None:
+            if body.mode == "navigate":
+                raise InvalidInput("goal: navigate needs a goal place (its id or name)")
+            return None
+        if body.mode == "explore":
+            raise InvalidInput("goal: explore takes no goal (it maps whatever it finds)")
+        if isinstance(body.goal, int):
+            place = s.get(Place, body.goal)
+            if place is None:
+                raise InvalidInput(f"goal: no place with id {body.goal}")
+            return place
+        place = s.scalars(select(Place).where(Place.name == body.goal)).first()
+        if place is None:
+            raise InvalidInput(f"goal: no place named {body.goal!r}")
+        return place
+
+    def order(self, agent_id: int, body: OrderIn) -> OrderPublic:
+        """Give an agent a new job; it ends what it does and takes this one up. An order is
+        the operator's explicit word that the agent may work again, so it lifts a halt (the
+        only way out of one: a halted agent has nothing to resume)."""
+        now = self.clock()
+        with self.tx() as s:
+            a = s.get(Agent, agent_id, with_for_update={"key_share": True})
+            if a is None:
+                raise NotFound(f"no agent {agent_id}")
+            place = self._order_goal(s, body)
+            a.order_mode = body.mode
+            a.order_goal = None if place is None else place.id
+            a.order_version = (a.order_version or 0) + 1
+            lifted = (
+                self._command_locked(s, a, "resume", now, by_order=True)
+                if a.commanded == "halted" else None
+            )
+            result = OrderPublic(agent_id=a.id, name=a.name, mode=body.mode,
+                                 goal=a.order_goal, goal_name=None if place is None else place.name,
+                                 version=a.order_version, state=a.commanded)
+        log.info("agent %s: order %s %s (version %d)", result.name, result.mode,
+                 result.goal_name or "-", result.version)
+        if lifted is not None:
+            self._announce_command(lifted)
+        msg = self._order_msg(result.mode, result.goal, result.goal_name, result.version)
+        self.hub.to_agent(agent_id, msg)
+        self.hub.event({**msg, "agent_id": agent_id, "name": result.name})
+        return result
+
+    @staticmethod
+    def _order_msg(mode: str, goal: int | None, goal_name: str | None, version: int
+                   ) -> dict[str, Any]:
+        return {"type": "order", "mode": mode, "goal": goal, "goal_name": goal_name,
+                "version": version}
+
+    def current_order(self, agent_id: int) -> dict[str, Any] | None:
+        """The agent's latest order as its session sends it (None: never given one)."""
+        with self._sessions() as s:
+            a = s.get(Agent, agent_id)
+            if a is None:
+                raise NotFound(f"no agent {agent_id}")
+            if not a.order_version or a.order_mode is None:
+                return None
+            goal_name = None
+            if a.order_goal is not None:
+                p = s.get(Place, a.order_goal)
+                goal_name = None if p is None else p.name
+            return self._order_msg(a.order_mode, a.order_goal, goal_name, a.order_version)
+
     def session_poll(self, agent_id: int) -> SessionPoll:
         """The agent's commanded state and the watched places with a version it has not seen."""
         with self._sessions() as s:
             row = s.execute(
-                select(Agent.commanded, Agent.command_version).where(Agent.id == agent_id)
+                select(Agent.commanded, Agent.command_version, Agent.order_version)
+                .where(Agent.id == agent_id)
             ).first()
             if row is None:
                 raise NotFound(f"no agent {agent_id}")
@@ -426,7 +520,7 @@ class Pike:
                 .where(MapWatch.agent_id == agent_id)
             ).tuples().all()
         newer = [(int(p), int(v)) for p, seen, v in watched if v is not None and v > seen]
-        return SessionPoll(row[0], row[1], newer)
+        return SessionPoll(row[0], row[1], newer, int(row[2] or 0))
 
     # --- places and maps ------------------------------------------------------------------
     def _place_public(self, s: Session, p: Place, now: float) -> PlacePublic:

@@ -11,6 +11,8 @@ Agent session ``WS /api/v1/agents/{id}/session`` (the agent's own token). Server
 
     {"type": "command", "command": "pause"|"resume"|"halt", "state": ..., "version": N}
     {"type": "map_updated", "place_id": P, "version": V}
+    {"type": "order", "mode": "explore"|"navigate"|"refine", "goal": place id|null,
+     "goal_name": ..., "version": N}      (the latest order; again on every reconnect)
     {"type": "ack", "seq": S}                 (for a state message that carried "seq")
     {"type": "error", "code": ..., "detail": ...}
 
@@ -174,6 +176,11 @@ async def _agent_writer(pike: Pike, agent_id: int, sub: Subscriber, send: _Sende
     poll = await run_in_threadpool(pike.session_poll, agent_id)
     sent_version = poll.command_version
     await send(_command_msg(poll.commanded, poll.command_version))
+    # the latest order, on every (re)connect: the agent takes it up unless it already has
+    current = await run_in_threadpool(pike.current_order, agent_id)
+    sent_order = 0 if current is None else int(current["version"])
+    if current is not None:
+        await send(current)
     announced: dict[int, int] = {}
     pending: list[dict[str, Any]] = [
         {"type": "map_updated", "place_id": p, "version": v} for p, v in poll.newer_maps
@@ -189,6 +196,13 @@ async def _agent_writer(pike: Pike, agent_id: int, sub: Subscriber, send: _Sende
                 if msg["version"] > announced.get(msg["place_id"], 0):
                     announced[msg["place_id"]] = msg["version"]
                     await send(msg)
+            elif msg["type"] == "order":
+                if "mode" not in msg:  # a poll saw a newer order (from another process)
+                    fresh = await run_in_threadpool(pike.current_order, agent_id)
+                    msg = msg if fresh is None else fresh
+                if "mode" in msg and msg["version"] > sent_order:
+                    sent_order = msg["version"]
+                    await send(msg)
         try:
             pending = [await asyncio.wait_for(sub.queue.get(), timeout=interval)]
         except TimeoutError:
@@ -197,6 +211,8 @@ async def _agent_writer(pike: Pike, agent_id: int, sub: Subscriber, send: _Sende
                         "version": poll.command_version}]
             pending += [{"type": "map_updated", "place_id": p, "version": v}
                         for p, v in poll.newer_maps]
+            if poll.order_version > sent_order:
+                pending.append({"type": "order", "version": poll.order_version})
 
 
 async def _run_until_first_ends(*coros: Any) -> None:

@@ -21,7 +21,9 @@ def test_register_refuses_unknown_fields_and_bad_names(client: TestClient) -> No
     r = client.post("/api/v1/agents", json={"name": "x", "role": "operator"}, headers=FLEET)
     assert r.status_code == 422 and r.json()["code"] == "invalid"
     assert "role" in r.json()["detail"]
-    for bad in ("", " ", "a" * 101, "bad name", "é"):
+    # a name that reads as an id (digits alone, or the CLI's #) would make `pike halt 1`
+    # ambiguous
+    for bad in ("", " ", "a" * 101, "bad name", "é", "1", "007", "#3"):
         r = client.post("/api/v1/agents", json={"name": bad}, headers=FLEET)
         assert r.status_code == 422, bad
 
@@ -120,7 +122,12 @@ def test_halt_releases_leases_and_blocks_new_ones_until_resumed(client: TestClie
     r = client.post(f"/api/v1/gateways/{gid}/reservation", headers=a.headers)
     assert r.status_code == 409 and r.json()["code"] == "agent_halted"
     assert client.get(f"/api/v1/agents/{a.id}", headers=OP).json()["mode"] == "idle"
-    client.post(f"/api/v1/agents/{a.id}/commands", json={"command": "resume"}, headers=OP)
+    # resume promises nothing to a halted agent: refused; an order is its way back to work
+    r = client.post(f"/api/v1/agents/{a.id}/commands", json={"command": "resume"}, headers=OP)
+    assert r.status_code == 409 and r.json()["code"] == "agent_halted"
+    assert "order" in r.json()["detail"]
+    r = client.post(f"/api/v1/agents/{a.id}/orders", json={"mode": "explore"}, headers=OP)
+    assert r.status_code == 202 and r.json()["state"] == "running"
     assert client.post(f"/api/v1/places/{pid}/lease", headers=a.headers).status_code == 201
 
 

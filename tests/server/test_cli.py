@@ -69,7 +69,7 @@ def test_cli_exports_ros_and_png(live_server: ThreadServer, fleet: dict[str, int
     doc = yaml.safe_load((tmp_path / "hall.yaml").read_text())
     assert doc["image"] == "hall.pgm" and doc["resolution"] == pytest.approx(0.1)
     assert (tmp_path / "hall.pgm").read_bytes().startswith(b"P5")
-    code, _, _ = _pike(capsys, "map", "export", str(fleet["place"]), "--format", "png",
+    code, _, _ = _pike(capsys, "map", "export", f"#{fleet['place']}", "--format", "png",
                        "--out", str(tmp_path / "png"))
     assert code == 0 and (tmp_path / "png" / "hall.png").read_bytes()[:4] == b"\x89PNG"
 
@@ -98,7 +98,7 @@ def test_cli_db_upgrade_reports_the_revision(db_url: str, tmp_path: Path,
                                              capsys: pytest.CaptureFixture[str]) -> None:
     code, out, _ = _pike(capsys, "db", "upgrade", "--database-url", db_url, "--data-dir",
                          str(tmp_path))
-    assert code == 0 and "revision 0001" in out
+    assert code == 0 and "revision 0002" in out
 
 
 def test_a_plugin_imported_first_does_not_hide_the_builtin_commands() -> None:
@@ -114,3 +114,30 @@ def test_a_plugin_imported_first_does_not_hide_the_builtin_commands() -> None:
     finally:
         cli._SUBCOMMANDS.clear()
         cli._SUBCOMMANDS.update(saved)
+
+
+def test_cli_never_takes_a_name_for_an_id_and_gives_orders(
+        live_server: ThreadServer, fleet: dict[str, int], capsys: pytest.CaptureFixture[str],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("COLUMNS", "200")
+    base = ("--url", live_server.url, "--key", OPERATOR_KEY)
+    alpha = fleet["alpha"]
+    code, _, err = _pike(capsys, *base, "halt", str(alpha))  # a bare argument is a name
+    assert code == 1 and f"no agent named '{alpha}'" in err
+    code, out, _ = _pike(capsys, *base, "halt", f"#{alpha}")
+    assert code == 0 and "alpha: halted" in out
+    code, _, err = _pike(capsys, *base, "resume", "alpha")
+    assert code == 1 and "halted" in err and "pike order alpha" in err
+    code, _, err = _pike(capsys, *base, "halt", "#x")
+    assert code == 2 and "#3" in err
+    code, _, err = _pike(capsys, *base, "order", "alpha", "navigate")
+    assert code == 2 and "--goal" in err
+    code, out, _ = _pike(capsys, *base, "order", "alpha", "navigate", "--goal", "hall")
+    assert code == 0 and "navigate hall" in out and "running" in out  # the order lifted halt
+    code, out, _ = _pike(capsys, *base, "order", "alpha", "refine", "--goal",
+                         f"#{fleet['place']}")
+    assert code == 0 and "order 2: refine hall" in out
+    code, _, err = _pike(capsys, *base, "order", "#999", "explore")
+    assert code == 1 and "no agent with id 999" in err
+    code, _, err = _pike(capsys, *base, "order", "alpha", "refine", "--goal", "nowhere")
+    assert code == 1 and "no place named 'nowhere'" in err and "Traceback" not in err
