@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import time
 from typing import Any
 
@@ -233,7 +234,16 @@ def test_quiet_client_session_heartbeats_keep_the_agent_alive(app: FastAPI,
         server.stop()
 
 
-def test_dashboard_page_is_served_and_holds_no_data(client: TestClient) -> None:
+def test_dashboard_page_is_served_with_its_own_assets_and_holds_no_data(
+        client: TestClient) -> None:
     r = client.get("/")
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
-    assert "PIKE" in r.text and "/api/v1/events" in r.text
+    assert "PIKE" in r.text and OPERATOR_KEY not in r.text
+    assets = re.findall(r'(?:src|href)="([^"]+)"', r.text)
+    assert "/static/dashboard.js" in assets and "/static/dashboard.css" in assets
+    for asset in assets:  # every asset from the package: nothing from another host
+        assert asset.startswith(("/static/", "data:")), asset
+        if asset.startswith("/static/"):
+            assert client.get(asset).status_code == 200
+    script = client.get("/static/dashboard.js").text
+    assert "/events" in script and "?token" not in script

@@ -1,0 +1,772 @@
+// The PIKE operator dashboard: follows WS /api/v1/events and draws the building live.
+//
+// One socket at a time: every connect() bumps a generation number, detaches the old socket's
+// handlers before closing it, and each handler ignores events of an older generation (so an
+// old socket's close can never schedule a reconnect that kills the live one). The key goes in
+// the socket's first message and in Authorization headers, never in a URL.
+//
+// Map frame: the merged building map's (the root place's) frame, metres, x east, y north.
+// An agent's pose is in its place's frame; the building map says where each place's frame
+// lies (GET /api/v1/map "places"), so building pose = place offset + pose.
+"use strict";
+
+(() => {
+  const API = "/api/v1";
+  const SVGNS = "http://www.w3.org/2000/svg";
+  const BACKOFF_MIN_MS = 500;
+  const BACKOFF_MAX_MS = 10000;
+  const MAP_REFRESH_MS = 1000;   // at most one building-map fetch a second
+  const TRAIL_POINTS = 40;
+  const TRAIL_STEP_M = 0.05;
+  const LOG_LINES = 200;
+  const REFUSED_CODES = new Set([4401, 4403]);
+
+  const $ = (id) => document.getElementById(id);
+  const el = (tag, attrs = {}, text) => {
+    const e = document.createElement(tag);
+    for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, v);
+    if (text !== undefined) e.textContent = text;
+    return e;
+  };
+  const svg = (tag, attrs = {}) => {
+    const e = document.createElementNS(SVGNS, tag);
+    for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, v);
+    return e;
+  };
+
+  // ---- state ---------------------------------------------------------------------------
+  const model = {
+    agents: new Map(), places: new Map(), gateways: new Map(), leases: new Map(),
+    connected: new Set(),
+  };
+  const building = { meta: null, offsets: new Map(), imageUrl: null };
+  const extents = new Map();   // place id -> {version, x0, y0, x1, y1} in the place's frame
+  const trails = new Map();    // agent id -> [[x, y], ...] in the building frame
+  const view = { k: 20, tx: 0, ty: 0, fitted: false, touched: false };
+  const stats = { draws: 0, lastMs: 0, totalMs: 0, maxMs: 0, sockets: 0, mapFetches: 0 };
+  let key = sessionStorage.getItem("pikeOperatorKey") || "";
+
+  // ---- connection ----------------------------------------------------------------------
+  const conn = { gen: 0, socket: null, retry: null, backoff: BACKOFF_MIN_MS, live: false };
+
+  function setConnection(stateName, text) {
+    document.body.dataset.connection = stateName;
+    $("connection").textContent = text;
+  }
+
+  function dropSocket() {
+    clearTimeout(conn.retry);
+    conn.retry = null;
+    const old = conn.socket;
+    conn.socket = null;
+    if (old) {
+      old.onopen = old.onmessage = old.onclose = old.onerror = null;
+      old.close(1000, "replaced");
+    }
+  }
+
+  function connect() {
+    dropSocket();
+    const gen = ++conn.gen;
+    conn.live = false;
+    if (!key) { setConnection("lost", "not connected: enter the operator key"); return; }
+    const scheme = location.protocol === "https:" ? "wss" : "ws";
+    const ws = new WebSocket(`${scheme}://${location.host}${API}/events`);
+    stats.sockets += 1;
+    conn.socket = ws;
+    ws.onopen = () => {
+      if (gen !== conn.gen) return;
+      ws.send(JSON.stringify({ type: "auth", token: key }));
+    };
+    ws.onmessage = (e) => {
+      if (gen !== conn.gen) return;
+      let msg;
+      try { msg = JSON.parse(e.data); } catch { return; }
+      if (msg.type === "snapshot" && !conn.live) {
+        conn.live = true;
+        conn.backoff = BACKOFF_MIN_MS;
+        setConnection("live", "live");
+        log("connected");
+      }
+      apply(msg);
+    };
+    ws.onclose = (e) => {
+      if (gen !== conn.gen) return;
+      conn.socket = null;
+      const wasLive = conn.live;
+      conn.live = false;
+      if (REFUSED_CODES.has(e.code)) {
+        const why = e.code === 4403 ? "this key may not watch the fleet" : "operator key refused";
+        setConnection("refused", `${why}: enter the operator key`);
+        log(why, true);
+        return;  // no retry with a refused key: wait for a new one
+      }
+      const wait = Math.round(conn.backoff * (0.8 + 0.4 * Math.random()));
+      conn.backoff = Math.min(conn.backoff * 2, BACKOFF_MAX_MS);
+      setConnection("lost", `server lost, retrying in ${(wait / 1000).toFixed(1)} s`);
+      if (wasLive) log("server lost", true);
+      conn.retry = setTimeout(() => { if (gen === conn.gen) connect(); }, wait);
+    };
+  }
+
+  // ---- REST ----------------------------------------------------------------------------
+  async function api(method, path, body) {
+    const headers = { Authorization: "Bearer " + key };
+    if (body !== undefined) headers["Content-Type"] = "application/json";
+    const r = await fetch(API + path, {
+      method, headers, body: body === undefined ? undefined : JSON.stringify(body),
+    });
+    const type = r.headers.get("content-type") || "";
+    const data = type.includes("json") ? await r.json().catch(() => null) : null;
+    if (!r.ok) {
+      const detail = data && (data.detail || data.code) ? `${data.detail || data.code}` : "";
+      throw new Error(`${r.status}${detail ? ": " + detail : ""}`);
+    }
+    return data;
+  }
+
+  function showResult(node, ok, text) {
+    node.textContent = text;
+    node.className = "result " + (ok ? "ok" : "error");
+  }
+
+  async function command(agentId, cmd, resultNode) {
+    const target = agentId === null ? "all agents" : agentName(agentId);
+    if (cmd === "halt" && !window.confirm(`Halt ${target}? It stops, releases everything ` +
+                                          "and ends its mode.")) {
+      showResult(resultNode, true, "halt cancelled");
+      return;
+    }
+    showResult(resultNode, true, `${cmd} …`);
+    try {
+      const path = agentId === null ? "/commands" : `/agents/${agentId}/commands`;
+      const res = await api("POST", path, { command: cmd });
+      const n = agentId === null ? res.agents.length : 1;
+      const state = agentId === null ? "" : ` (${res.state})`;
+      showResult(resultNode, true, `${cmd}: done${state}${agentId === null ? `, ${n} agents` : ""}`);
+      log(`${cmd} ${target}: accepted`);
+    } catch (err) {
+      showResult(resultNode, false, `${cmd} failed: ${err.message}`);
+      log(`${cmd} ${target} failed: ${err.message}`, true);
+    }
+  }
+
+  async function order(agentId, mode, goal, resultNode) {
+    const body = { mode };
+    if (goal) body.goal = Number.isInteger(Number(goal)) ? Number(goal) : goal;
+    showResult(resultNode, true, `${mode} …`);
+    try {
+      await api("POST", `/agents/${agentId}/orders`, body);
+      showResult(resultNode, true, `order ${mode}: accepted`);
+      log(`order ${agentName(agentId)}: ${mode}${goal ? " " + placeName(Number(goal)) : ""}`);
+    } catch (err) {
+      showResult(resultNode, false, `order failed: ${err.message}`);
+    }
+  }
+
+  // ---- events --------------------------------------------------------------------------
+  const agentName = (id) => (model.agents.get(id) || { name: `#${id}` }).name;
+  const placeName = (id) => (id === null || id === undefined ? "-"
+    : (model.places.get(id) || { name: `#${id}` }).name);
+  const leaseOf = (kind, id, fallback) => {
+    const l = model.leases.get(`${kind}:${id}`);
+    if (l !== undefined) return l.holder === null ? null : l;
+    return fallback || null;
+  };
+  const fault = (a) => (a.status && a.status.fault ? String(a.status.fault) : "");
+
+  function noteAgent(before, a) {
+    if (!before) { log(`agent ${a.name} registered`); return; }
+    if (before.state !== a.state) log(`${a.name} is ${a.state}`, a.state === "lost");
+    if (before.mode !== a.mode) log(`${a.name} ${a.mode}`);
+    if (before.place_id !== a.place_id && a.place_id !== null) {
+      log(`${a.name} in ${placeName(a.place_id)}`);
+    }
+    if (fault(before) !== fault(a) && fault(a)) log(`${a.name} fault: ${fault(a)}`, true);
+  }
+
+  function apply(msg) {
+    switch (msg.type) {
+      case "snapshot": {
+        model.agents = new Map(msg.agents.map((a) => [a.id, a]));
+        model.places = new Map(msg.places.map((p) => [p.id, p]));
+        model.gateways = new Map(msg.gateways.map((g) => [g.id, g]));
+        model.leases = new Map(msg.leases.map((l) => [`${l.kind}:${l.resource_id}`, l]));
+        model.connected = new Set(msg.connected || []);
+        // a snapshot lists only live leases: forget the fallbacks of places and gateways
+        for (const p of model.places.values()) {
+          if (!model.leases.has(`place:${p.id}`)) model.leases.set(`place:${p.id}`, { holder: null });
+        }
+        for (const g of model.gateways.values()) {
+          if (!model.leases.has(`gateway:${g.id}`)) {
+            model.leases.set(`gateway:${g.id}`, { holder: null });
+          }
+        }
+        for (const a of model.agents.values()) addTrailPoint(a);
+        refreshBuilding();
+        break;
+      }
+      case "agent": {
+        const before = model.agents.get(msg.agent.id);
+        model.agents.set(msg.agent.id, msg.agent);
+        noteAgent(before, msg.agent);
+        addTrailPoint(msg.agent);
+        break;
+      }
+      case "place": {
+        if (!model.places.has(msg.place.id)) log(`new place ${msg.place.name}`);
+        model.places.set(msg.place.id, msg.place);
+        break;
+      }
+      case "gateway": {
+        const before = model.gateways.get(msg.gateway.id);
+        model.gateways.set(msg.gateway.id, msg.gateway);
+        if (!before) log(`gateway ${msg.gateway.id} found in ${placeName(msg.gateway.place_a)}`);
+        else if (before.place_b === null && msg.gateway.place_b !== null) {
+          log(`gateway ${msg.gateway.id} links ${placeName(msg.gateway.place_a)} – ` +
+              placeName(msg.gateway.place_b));
+          refreshBuilding();
+        }
+        break;
+      }
+      case "lease": {
+        const k = `${msg.kind}:${msg.resource_id}`;
+        model.leases.set(k, msg);
+        const what = msg.kind === "place" ? `token of ${placeName(msg.resource_id)}`
+          : `gateway ${msg.resource_id}`;
+        if (msg.event === "granted") log(`${what} to ${agentName(msg.holder)}`);
+        else if (msg.event === "released") log(`${what} released`);
+        break;
+      }
+      case "map_updated": {
+        const p = model.places.get(msg.place_id);
+        if (p) p.latest_version = msg.version;
+        log(`map of ${placeName(msg.place_id)}: version ${msg.version}` +
+            (msg.author ? ` by ${agentName(msg.author)}` : ""));
+        refreshBuilding();
+        if (selectedPlace === msg.place_id) showPlace(msg.place_id);
+        break;
+      }
+      case "command": {
+        const a = model.agents.get(msg.agent_id);
+        if (a) { a.commanded = msg.state; if (a.state !== "lost") a.state = msg.state; }
+        log(`command ${msg.command} → ${msg.name || agentName(msg.agent_id)}`);
+        break;
+      }
+      case "order": {
+        log(`order ${msg.mode}${msg.goal_name ? " " + msg.goal_name : ""} → ` +
+            (msg.name || agentName(msg.agent_id)));
+        break;
+      }
+      default: break;
+    }
+    scheduleDraw();
+    schedulePanels();
+  }
+
+  // ---- the building map ----------------------------------------------------------------
+  let mapFetch = null;       // the fetch in flight
+  let mapAgain = false;      // another change came in meanwhile
+  let mapTimer = null;
+  let mapLast = 0;
+
+  function refreshBuilding() {
+    const anyMap = [...model.places.values()].some((p) => p.latest_version);
+    if (!anyMap) return;  // GET /map is 404 until some place has a map
+    if (mapFetch) { mapAgain = true; return; }
+    if (mapTimer) return;
+    const wait = Math.max(0, mapLast + MAP_REFRESH_MS - performance.now());
+    mapTimer = setTimeout(() => { mapTimer = null; fetchBuilding(); }, wait);
+  }
+
+  async function fetchBuilding() {
+    const gen = conn.gen;
+    mapLast = performance.now();
+    mapFetch = api("GET", "/map");
+    try {
+      const m = await mapFetch;
+      stats.mapFetches += 1;
+      if (gen === conn.gen) await showBuilding(m);
+    } catch (err) {
+      log(`building map: ${err.message}`, true);
+    } finally {
+      mapFetch = null;
+      if (mapAgain) { mapAgain = false; refreshBuilding(); }
+    }
+  }
+
+  async function showBuilding(m) {
+    building.meta = { ox: m.origin[0], oy: m.origin[1], res: m.resolution,
+                      w: m.width, h: m.height, version: m.places.map((p) => p.version) };
+    building.offsets = new Map(m.places.map((p) => [p.place_id, { x: p.x, y: p.y }]));
+    const canvas = gridCanvas(m.data, m.width, m.height);
+    const blob = await new Promise((ok) => canvas.toBlob(ok));
+    const url = URL.createObjectURL(blob);
+    const img = $("map-image");
+    img.setAttribute("href", url);
+    img.setAttribute("visibility", "visible");
+    if (building.imageUrl) URL.revokeObjectURL(building.imageUrl);
+    building.imageUrl = url;
+    for (const p of m.places) fetchExtent(p.place_id, p.version);
+    $("map-info").textContent = `${m.width} × ${m.height} cells · ${m.places.length} places`;
+    if (!view.touched) fit();
+    scheduleDraw();
+  }
+
+  // free white, wall dark, unknown grey (nav_msgs: 0, 100, -1), north up
+  function gridCanvas(b64, w, h) {
+    const raw = atob(b64);
+    const canvas = document.createElement("canvas");
+    canvas.width = w; canvas.height = h;
+    const ctx = canvas.getContext("2d");
+    const img = ctx.createImageData(w, h);
+    const px = img.data;
+    for (let r = 0; r < h; r++) {
+      const src = r * w;
+      const dst = (h - 1 - r) * w;
+      for (let c = 0; c < w; c++) {
+        const v = raw.charCodeAt(src + c);  // int8 as a byte: 0 free, 100 wall, 255 unknown
+        const i = (dst + c) * 4;
+        const g = v === 0 ? 255 : v === 100 ? 40 : 196;
+        px[i] = g; px[i + 1] = g; px[i + 2] = v === 255 ? 204 : g; px[i + 3] = 255;
+      }
+    }
+    ctx.putImageData(img, 0, 0);
+    return canvas;
+  }
+
+  const extentQueue = [];
+  let extentBusy = 0;
+
+  function fetchExtent(pid, version) {
+    const have = extents.get(pid);
+    if (have && have.version >= version) return;
+    extents.set(pid, { ...(have || {}), version, pending: true });
+    extentQueue.push(pid);
+    pumpExtents();
+  }
+
+  function pumpExtents() {
+    while (extentBusy < 4 && extentQueue.length) {
+      const pid = extentQueue.shift();
+      extentBusy += 1;
+      api("GET", `/places/${pid}/maps`).then((versions) => {
+        const v = versions[versions.length - 1];
+        if (v) {
+          extents.set(pid, { version: v.version, history: versions,
+            x0: v.origin[0], y0: v.origin[1],
+            x1: v.origin[0] + v.width * v.resolution, y1: v.origin[1] + v.height * v.resolution });
+        }
+        scheduleDraw();
+      }).catch((err) => log(`maps of ${placeName(pid)}: ${err.message}`, true))
+        .finally(() => { extentBusy -= 1; pumpExtents(); });
+    }
+  }
+
+  function agentPose(a) {
+    if (a.x === null || a.y === null) return null;
+    const off = a.place_id === null ? { x: 0, y: 0 } : building.offsets.get(a.place_id);
+    if (!off) return null;  // its place is not on the building map (yet)
+    return { x: off.x + a.x, y: off.y + a.y, theta: a.theta || 0 };
+  }
+
+  function addTrailPoint(a) {
+    const p = agentPose(a);
+    if (!p) return;
+    const t = trails.get(a.id) || [];
+    const last = t[t.length - 1];
+    if (!last || Math.hypot(last[0] - p.x, last[1] - p.y) >= TRAIL_STEP_M) {
+      t.push([p.x, p.y]);
+      if (t.length > TRAIL_POINTS) t.shift();
+    }
+    trails.set(a.id, t);
+  }
+
+  // ---- view: pan, zoom, fit ------------------------------------------------------------
+  const sx = (x) => x * view.k + view.tx;
+  const sy = (y) => -y * view.k + view.ty;
+
+  function bounds() {
+    let x0 = Infinity, y0 = Infinity, x1 = -Infinity, y1 = -Infinity;
+    const take = (x, y) => { x0 = Math.min(x0, x); y0 = Math.min(y0, y);
+                             x1 = Math.max(x1, x); y1 = Math.max(y1, y); };
+    const m = building.meta;
+    if (m) { take(m.ox, m.oy); take(m.ox + m.w * m.res, m.oy + m.h * m.res); }
+    for (const a of model.agents.values()) {
+      const p = agentPose(a);
+      if (p) take(p.x, p.y);
+    }
+    if (x0 === Infinity) return null;
+    return { x0: x0 - 0.5, y0: y0 - 0.5, x1: x1 + 0.5, y1: y1 + 0.5 };
+  }
+
+  function fit() {
+    const b = bounds();
+    const box = $("map").getBoundingClientRect();
+    if (!b || box.width === 0) return;
+    view.k = Math.min(box.width / (b.x1 - b.x0), box.height / (b.y1 - b.y0));
+    view.tx = (box.width - (b.x1 - b.x0) * view.k) / 2 - b.x0 * view.k;
+    view.ty = (box.height - (b.y1 - b.y0) * view.k) / 2 + b.y1 * view.k;
+    view.fitted = true;
+    scheduleDraw();
+  }
+
+  function zoomAt(factor, px, py) {
+    const k = Math.min(Math.max(view.k * factor, 2), 400);
+    const f = k / view.k;
+    view.tx = px - (px - view.tx) * f;
+    view.ty = py - (py - view.ty) * f;
+    view.k = k;
+    view.touched = true;
+    scheduleDraw();
+  }
+
+  function installPanZoom() {
+    const map = $("map");
+    let drag = null;
+    map.addEventListener("pointerdown", (e) => {
+      if (e.button !== 0) return;
+      drag = { x: e.clientX, y: e.clientY, tx: view.tx, ty: view.ty, moved: false };
+      map.setPointerCapture(e.pointerId);
+      map.classList.add("dragging");
+    });
+    map.addEventListener("pointermove", (e) => {
+      if (!drag) return;
+      const dx = e.clientX - drag.x, dy = e.clientY - drag.y;
+      if (Math.abs(dx) + Math.abs(dy) > 3) drag.moved = true;
+      view.tx = drag.tx + dx; view.ty = drag.ty + dy;
+      if (drag.moved) { view.touched = true; scheduleDraw(); }
+    });
+    const end = () => { drag = null; map.classList.remove("dragging"); };
+    map.addEventListener("pointerup", end);
+    map.addEventListener("pointercancel", end);
+    map.addEventListener("wheel", (e) => {
+      e.preventDefault();
+      const box = map.getBoundingClientRect();
+      zoomAt(Math.exp(-e.deltaY * 0.0015), e.clientX - box.left, e.clientY - box.top);
+    }, { passive: false });
+    const centre = () => { const b = map.getBoundingClientRect(); return [b.width / 2, b.height / 2]; };
+    $("zoom-in").onclick = () => zoomAt(1.4, ...centre());
+    $("zoom-out").onclick = () => zoomAt(1 / 1.4, ...centre());
+    $("fit").onclick = () => { view.touched = false; fit(); };
+    new ResizeObserver(() => { if (!view.touched) fit(); else scheduleDraw(); }).observe(map);
+  }
+
+  // ---- drawing (one frame per animation frame, whatever the event rate) -----------------
+  let drawQueued = false;
+  function scheduleDraw() {
+    if (drawQueued) return;
+    drawQueued = true;
+    requestAnimationFrame(() => { drawQueued = false; draw(); });
+  }
+
+  // keyed SVG nodes: made once, then only their attributes change
+  const nodes = { places: new Map(), gateways: new Map(), robots: new Map(), trails: new Map() };
+
+  function keyed(store, id, layer, make) {
+    let n = store.get(id);
+    if (!n) { n = make(); store.set(id, n); $(layer).appendChild(n.root); }
+    n.seen = true;
+    return n;
+  }
+
+  function sweep(store) {
+    for (const [id, n] of store) {
+      if (!n.seen) { n.root.remove(); store.delete(id); } else n.seen = false;
+    }
+  }
+
+  function draw() {
+    const t0 = performance.now();
+    if (!view.fitted && !view.touched) fit();
+    const m = building.meta;
+    const img = $("map-image");
+    if (m) {
+      img.setAttribute("x", sx(m.ox));
+      img.setAttribute("y", sy(m.oy + m.h * m.res));
+      img.setAttribute("width", Math.max(m.w * m.res * view.k, 0));
+      img.setAttribute("height", Math.max(m.h * m.res * view.k, 0));
+    }
+    drawPlaces();
+    drawGateways();
+    drawRobots();
+    const ms = performance.now() - t0;
+    stats.draws += 1; stats.lastMs = ms; stats.totalMs += ms; stats.maxMs = Math.max(stats.maxMs, ms);
+  }
+
+  function drawPlaces() {
+    for (const p of model.places.values()) {
+      const off = building.offsets.get(p.id);
+      if (!off) continue;
+      const n = keyed(nodes.places, p.id, "layer-places", () => {
+        const root = svg("g", { class: "place" });
+        const box = svg("rect", { class: "place-box" });
+        const name = svg("text", { class: "place-name", "text-anchor": "middle" });
+        const token = svg("text", { class: "place-token", "text-anchor": "middle" });
+        root.append(box, name, token);
+        root.addEventListener("click", () => showPlace(p.id));
+        return { root, box, name, token };
+      });
+      n.root.dataset.place = p.name;
+      n.root.classList.toggle("selected", selectedPlace === p.id);
+      const e = extents.get(p.id);
+      if (e && e.x0 !== undefined) {
+        n.box.setAttribute("x", sx(off.x + e.x0));
+        n.box.setAttribute("y", sy(off.y + e.y1));
+        n.box.setAttribute("width", (e.x1 - e.x0) * view.k);
+        n.box.setAttribute("height", (e.y1 - e.y0) * view.k);
+        n.box.removeAttribute("visibility");
+      } else n.box.setAttribute("visibility", "hidden");
+      // the name where the place's frame begins (where its mapper started: inside the place)
+      n.name.setAttribute("x", sx(off.x));
+      n.name.setAttribute("y", sy(off.y) - 14);
+      n.name.textContent = p.name;
+      const lease = leaseOf("place", p.id, p.lease);
+      n.token.setAttribute("x", sx(off.x));
+      n.token.setAttribute("y", sy(off.y) - 2);
+      n.token.textContent = lease ? `◆ ${lease.holder_name || agentName(lease.holder)}` : "";
+      if (lease) n.root.dataset.token = lease.holder_name || agentName(lease.holder);
+      else delete n.root.dataset.token;
+    }
+    sweep(nodes.places);
+  }
+
+  function gatewayState(g) {
+    const res = leaseOf("gateway", g.id, g.reservation);
+    if (res) return ["reserved", res.holder_name || agentName(res.holder)];
+    return [g.place_b === null ? "unexplored" : "linked", ""];
+  }
+
+  function drawGateways() {
+    for (const g of model.gateways.values()) {
+      const off = building.offsets.get(g.place_a);
+      if (!off) continue;
+      const n = keyed(nodes.gateways, g.id, "layer-gateways", () => {
+        const root = svg("g", { class: "gateway" });
+        const ring = svg("circle");
+        const label = svg("text", { "text-anchor": "middle" });
+        const title = svg("title");
+        root.append(ring, label, title);
+        return { root, ring, label, title };
+      });
+      const [st, holder] = gatewayState(g);
+      n.root.dataset.gateway = String(g.id);
+      n.root.dataset.state = st;
+      n.root.setAttribute("class", `gateway ${st}`);
+      const x = sx(off.x + g.x), y = sy(off.y + g.y);
+      n.ring.setAttribute("cx", x);
+      n.ring.setAttribute("cy", y);
+      n.ring.setAttribute("r", Math.max(g.width * view.k / 2, 4));
+      n.label.setAttribute("x", x);
+      n.label.setAttribute("y", y - Math.max(g.width * view.k / 2, 4) - 3);
+      n.label.textContent = holder;
+      n.title.textContent = `gateway ${g.id}: ${st}${holder ? " by " + holder : ""}, ` +
+        `${g.width.toFixed(2)} m, ${placeName(g.place_a)} → ` +
+        (g.place_b === null ? "?" : placeName(g.place_b));
+    }
+    sweep(nodes.gateways);
+  }
+
+  function drawRobots() {
+    const r = Math.max(0.2 * view.k, 6);  // a Pioneer is about 0.45 m across
+    for (const a of model.agents.values()) {
+      const p = agentPose(a);
+      if (!p) continue;
+      const t = keyed(nodes.trails, a.id, "layer-trails",
+                      () => ({ root: svg("polyline", { class: "trail" }) }));
+      t.root.setAttribute("class", `trail ${a.state}`);
+      t.root.setAttribute("points", (trails.get(a.id) || [])
+        .map(([x, y]) => `${sx(x).toFixed(1)},${sy(y).toFixed(1)}`).join(" "));
+      const n = keyed(nodes.robots, a.id, "layer-robots", () => {
+        const root = svg("g", { class: "robot" });
+        const turn = svg("g");
+        const body = svg("circle", { class: "body" });
+        const nose = svg("path", { class: "nose" });
+        const label = svg("text", { "text-anchor": "middle" });
+        const title = svg("title");
+        turn.append(body, nose);
+        root.append(turn, label, title);
+        return { root, turn, body, nose, label, title, r: 0 };
+      });
+      n.root.dataset.agent = a.name;
+      n.root.dataset.state = a.state;
+      n.root.dataset.x = p.x.toFixed(3);
+      n.root.dataset.y = p.y.toFixed(3);
+      n.root.setAttribute("class", `robot ${a.state}`);
+      n.root.setAttribute("transform", `translate(${sx(p.x).toFixed(1)},${sy(p.y).toFixed(1)})`);
+      // screen y points down: a heading theta (counter-clockwise from east) is -theta here
+      n.turn.setAttribute("transform", `rotate(${(-p.theta * 180 / Math.PI).toFixed(1)})`);
+      if (n.r !== r) {
+        n.r = r;
+        n.body.setAttribute("r", r);
+        n.nose.setAttribute("d", `M${r * 0.95},0 L${-r * 0.35},${-r * 0.5} L${-r * 0.35},${r * 0.5}Z`);
+        n.label.setAttribute("y", -r - 4);
+      }
+      n.label.textContent = a.name;
+      n.title.textContent = `${a.name}: ${a.state}, ${a.mode}, ${placeName(a.place_id)}`;
+    }
+    sweep(nodes.trails);
+    sweep(nodes.robots);
+  }
+
+  // ---- panels --------------------------------------------------------------------------
+  let panelsQueued = false;
+  function schedulePanels() {
+    if (panelsQueued) return;
+    panelsQueued = true;
+    setTimeout(() => { panelsQueued = false; renderPanels(); }, 100);
+  }
+
+  const ago = (t) => {
+    if (!t) return "never";
+    const s = Math.max(0, Math.round((Date.now() - Date.parse(t)) / 1000));
+    return s < 120 ? `${s} s ago` : `${Math.round(s / 60)} min ago`;
+  };
+  const rows = { agents: new Map(), places: new Map() };
+
+  function agentRow(a) {
+    let r = rows.agents.get(a.id);
+    if (r) return r;
+    const info = el("tr", { "data-agent-row": a.name });
+    const cells = {};
+    for (const k of ["name", "state", "mode", "place", "battery", "faults", "seen", "link"]) {
+      cells[k] = el("td", { "data-field": k });
+      info.appendChild(cells[k]);
+    }
+    const ctl = el("tr", { "data-agent-controls": a.name });
+    const td = el("td", { colspan: "8", class: "controls" });
+    const result = el("span", { class: "result", role: "status" });
+    for (const c of ["pause", "resume", "halt"]) {
+      const b = el("button", { type: "button", "data-command": c }, c);
+      if (c === "halt") b.className = "danger";
+      b.onclick = () => command(a.id, c, result);
+      td.appendChild(b);
+    }
+    const mode = el("select", { "aria-label": "order" });
+    for (const m of ["explore", "navigate", "refine"]) mode.appendChild(el("option", { value: m }, m));
+    const goal = el("select", { "aria-label": "goal place" });
+    const go = el("button", { type: "button", "data-order": "" }, "order");
+    go.onclick = () => order(a.id, mode.value, goal.value, result);
+    td.append(" ", mode, goal, go, result);
+    ctl.appendChild(td);
+    $("agents").append(info, ctl);
+    r = { info, ctl, cells, goal, goalsKey: "" };
+    rows.agents.set(a.id, r);
+    return r;
+  }
+
+  function renderPanels() {
+    const agents = [...model.agents.values()].sort((p, q) => p.id - q.id);
+    const goalsKey = [...model.places.values()].map((p) => `${p.id}:${p.name}`).join(",");
+    for (const a of agents) {
+      const r = agentRow(a);
+      const c = r.cells;
+      c.name.textContent = a.name;
+      c.state.textContent = a.state;
+      c.state.className = `state-${a.state}`;
+      c.mode.textContent = a.mode;
+      c.place.textContent = placeName(a.place_id);
+      c.battery.textContent = a.battery === null || a.battery === undefined ? "-"
+        : `${Math.round(a.battery)} %`;
+      const f = fault(a);
+      c.faults.textContent = f || "none";
+      c.faults.className = f ? "fault" : "";
+      c.seen.textContent = ago(a.last_seen);
+      c.link.textContent = model.connected.has(a.id) ? "session" : a.state === "lost" ? "none" : "http";
+      if (r.goalsKey !== goalsKey) {
+        r.goalsKey = goalsKey;
+        const keep = r.goal.value;
+        r.goal.replaceChildren(el("option", { value: "" }, "(no goal)"));
+        for (const p of model.places.values()) r.goal.appendChild(el("option", { value: p.id }, p.name));
+        r.goal.value = keep;
+      }
+    }
+    for (const [id, r] of rows.agents) {
+      if (!model.agents.has(id)) { r.info.remove(); r.ctl.remove(); rows.agents.delete(id); }
+    }
+    for (const p of [...model.places.values()].sort((x, y) => x.id - y.id)) {
+      let r = rows.places.get(p.id);
+      if (!r) {
+        const tr = el("tr", { class: "place-row", "data-place-row": p.name });
+        const cells = {};
+        for (const k of ["name", "versions", "token", "flags"]) {
+          cells[k] = el("td", { "data-field": k }); tr.appendChild(cells[k]);
+        }
+        tr.onclick = () => showPlace(p.id);
+        $("places").appendChild(tr);
+        r = { tr, cells };
+        rows.places.set(p.id, r);
+      }
+      const lease = leaseOf("place", p.id, p.lease);
+      r.cells.name.textContent = p.name;
+      r.cells.versions.textContent = p.latest_version || "-";
+      r.cells.token.textContent = lease ? lease.holder_name || agentName(lease.holder) : "-";
+      r.cells.flags.textContent = (p.flags || []).join(", ");
+      r.tr.classList.toggle("selected", selectedPlace === p.id);
+    }
+  }
+
+  let selectedPlace = null;
+  async function showPlace(pid) {
+    selectedPlace = pid;
+    const box = $("place-detail");
+    box.hidden = false;
+    const p = model.places.get(pid);
+    scheduleDraw(); schedulePanels();
+    let versions = [];
+    try { versions = p && p.latest_version ? await api("GET", `/places/${pid}/maps`) : []; }
+    catch (err) { box.replaceChildren(el("p", { class: "error" }, err.message)); return; }
+    const list = el("table");
+    list.appendChild(el("tr")).append(el("th", {}, "version"), el("th", {}, "when"),
+                                      el("th", {}, "author"), el("th", {}, ""));
+    const picture = el("div");
+    for (const v of versions.slice().reverse()) {
+      const tr = el("tr");
+      const b = el("button", { type: "button" }, "show");
+      b.onclick = () => showVersion(pid, v.version, picture);
+      tr.append(el("td", {}, String(v.version)),
+                el("td", {}, new Date(v.created_at).toLocaleString()),
+                el("td", {}, v.author || "-"), el("td", {}));
+      tr.lastChild.appendChild(b);
+      list.appendChild(tr);
+    }
+    box.replaceChildren(el("h2", {}, `${p ? p.name : pid}: ${versions.length} versions`),
+                        versions.length ? list : el("p", {}, "no map yet"), picture);
+    if (versions.length) showVersion(pid, versions[versions.length - 1].version, picture);
+  }
+
+  async function showVersion(pid, version, into) {
+    try {
+      const m = await api("GET", `/places/${pid}/maps/${version}`);
+      const canvas = gridCanvas(m.data, m.width, m.height);
+      canvas.style.width = `${Math.min(m.width * 3, 440)}px`;
+      into.replaceChildren(el("p", {}, `version ${version} by ${m.author || "-"}`), canvas);
+    } catch (err) {
+      into.replaceChildren(el("p", { class: "error" }, err.message));
+    }
+  }
+
+  function log(text, isError = false) {
+    const li = el("li", isError ? { class: "error" } : {});
+    li.append(el("time", {}, new Date().toLocaleTimeString()), text);
+    const ol = $("log");
+    ol.prepend(li);
+    while (ol.childElementCount > LOG_LINES) ol.lastElementChild.remove();
+  }
+
+  // ---- start ---------------------------------------------------------------------------
+  $("key").value = key;
+  $("login").addEventListener("submit", (e) => {
+    e.preventDefault();
+    key = $("key").value.trim();
+    sessionStorage.setItem("pikeOperatorKey", key);
+    connect();
+  });
+  for (const b of document.querySelectorAll("[data-all]")) {
+    b.addEventListener("click", () => command(null, b.dataset.all, $("all-result")));
+  }
+  installPanZoom();
+  setInterval(schedulePanels, 1000);  // keep "seen" fresh
+  window.pikeDashboard = { stats, view, fit, draw, model };
+  connect();
+})();

@@ -1,0 +1,134 @@
+"""A real Chromium (Debian's ``/usr/bin/chromium``) driven by Playwright against a real uvicorn
+on 127.0.0.1. Without Chromium or Playwright the browser tests skip, saying which is missing
+(CI installs Chromium). Every request the page makes is checked: none may leave 127.0.0.1.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlsplit
+
+import httpx
+import pytest
+
+from tests.server.conftest import (
+    DEPENDENCY_WARNINGS,
+    FLEET,
+    OP,
+    OPERATOR_KEY,
+    AgentCred,
+    FakeClock,
+    ThreadServer,
+    make_settings,
+)
+
+CHROMIUM = os.environ.get("PIKE_TEST_CHROMIUM", "/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+    "--disable-component-update", "--disable-sync", "--no-first-run",
+]
+#: Waits for the page (event waits, not sleeps): generous for a loaded 2-core machine.
+WAIT_MS = 20_000
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    here = Path(__file__).parent
+    for item in items:
+        if here in item.path.parents:
+            for spec in DEPENDENCY_WARNINGS:
+                item.add_marker(pytest.mark.filterwarnings(spec))
+
+
+def launch_chromium(playwright: Any) -> Any:
+    """Chromium with the flags that keep it quiet and off the network."""
+    return playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+
+
+@pytest.fixture(scope="session")
+def browser() -> Iterator[Any]:
+    sync_api = pytest.importorskip(
+        "playwright.sync_api", reason="playwright is not installed (pip install playwright)")
+    if not os.access(CHROMIUM, os.X_OK):
+        pytest.skip(f"no Chromium at {CHROMIUM} (apt-get install -y chromium; CI does)")
+    with sync_api.sync_playwright() as pw:
+        b = launch_chromium(pw)
+        yield b
+        b.close()
+
+
+@dataclass
+class Watch:
+    """What the page did: console errors, requests, websockets, requests stopped off-host."""
+
+    host: str
+    console_errors: list[str] = field(default_factory=list)
+    requests: list[str] = field(default_factory=list)
+    blocked: list[str] = field(default_factory=list)
+    sockets: list[Any] = field(default_factory=list)
+
+
+@pytest.fixture
+def server(tmp_path: Path) -> Iterator[ThreadServer]:
+    from pike_server.app import create_app
+
+    app = create_app(make_settings(f"sqlite:///{tmp_path / 'pike.sqlite3'}", tmp_path / "data"),
+                     clock=FakeClock())
+    srv = ThreadServer(app).start()
+    yield srv
+    srv.stop()
+    app.state.pike.engine.dispose()
+
+
+@pytest.fixture
+def api(server: ThreadServer) -> Iterator[httpx.Client]:
+    with httpx.Client(base_url=server.url + "/api/v1", timeout=10.0) as c:
+        yield c
+
+
+def register(api: httpx.Client, name: str) -> AgentCred:
+    r = api.post("/agents", json={"name": name}, headers=FLEET)
+    assert r.status_code == 201, r.text
+    d = r.json()
+    return AgentCred(d["id"], d["name"], d["token"])
+
+
+@pytest.fixture
+def page(browser: Any, server: ThreadServer) -> Iterator[tuple[Any, Watch]]:
+    from playwright.sync_api import expect
+
+    expect.set_options(timeout=WAIT_MS)
+    watch = Watch(host=urlsplit(server.url).netloc)
+    context = browser.new_context(viewport={"width": 1280, "height": 800})
+
+    def gate(route: Any) -> None:
+        if urlsplit(route.request.url).netloc == watch.host or route.request.url.startswith(
+                ("data:", "blob:")):
+            route.continue_()
+        else:
+            watch.blocked.append(route.request.url)
+            route.abort()
+
+    context.route("**/*", gate)
+    p = context.new_page()
+    p.set_default_timeout(WAIT_MS)
+    p.on("console", lambda m: watch.console_errors.append(m.text) if m.type == "error" else None)
+    p.on("pageerror", lambda e: watch.console_errors.append(f"page error: {e}"))
+    p.on("request", lambda r: watch.requests.append(r.url))
+    p.on("websocket", lambda ws: watch.sockets.append(ws))
+    yield p, watch
+    context.close()
+
+
+def log_in(p: Any, url: str, key: str = OPERATOR_KEY) -> None:
+    """Open the dashboard and give it ``key``."""
+    if p.url != url + "/":
+        p.goto(url + "/")
+    p.fill("#key", key)
+    p.click("#login button")
+
+
+__all__ = ["OP", "OPERATOR_KEY", "Watch", "launch_chromium", "log_in", "register"]

@@ -1,0 +1,192 @@
+"""The operator's dashboard in a real Chromium: the live map, controls, and the connection."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import httpx
+import pytest
+
+from shared.grid import OccupancyGrid
+from tests.browser.conftest import OP, OPERATOR_KEY, Watch, log_in, register
+from tests.server.conftest import AgentCred, ThreadServer
+
+pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
+from playwright.sync_api import expect  # noqa: E402
+
+
+def _mapped_place(api: httpx.Client, agent: AgentCred, name: str) -> int:
+    """A place with one map version by ``agent``, who keeps its refinement token."""
+    r = api.post("/places", json={"name": name}, headers=agent.headers)
+    assert r.status_code == 201, r.text
+    pid = int(r.json()["id"])
+    fencing = api.post(f"/places/{pid}/lease", headers=agent.headers).json()["fencing"]
+    grid = OccupancyGrid.unknown(40, 60, resolution_m=0.1, origin=(-1.0, -1.0))
+    grid.data[5:35, 5:55] = 0.0
+    grid.data[4, 4:56] = grid.data[35, 4:56] = 1.0
+    r = api.post(f"/places/{pid}/maps", json={**grid.to_wire(), "fencing": fencing},
+                 headers=agent.headers)
+    assert r.status_code == 201, r.text
+    return pid
+
+
+def _put_state(api: httpx.Client, agent: AgentCred, **state: Any) -> None:
+    r = api.put(f"/agents/{agent.id}/state", json={"mode": "exploring", **state},
+                headers=agent.headers)
+    assert r.status_code == 200, r.text
+
+
+def _screen_of(p: Any, x: float, y: float, building: dict[str, Any]) -> tuple[float, float]:
+    """Where building point (x, y) lies on screen, read off the drawn map picture."""
+    box = p.locator("#map-image").bounding_box()
+    res = building["resolution"]
+    ox, oy = building["origin"][:2]
+    u = (x - ox) / (building["width"] * res)
+    v = (y - oy) / (building["height"] * res)
+    return box["x"] + u * box["width"], box["y"] + (1.0 - v) * box["height"]
+
+
+def _centre(p: Any, selector: str) -> tuple[float, float]:
+    box = p.locator(selector).bounding_box()
+    return box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+
+
+def _assert_clean(watch: Watch, refused: tuple[int, ...] = ()) -> None:
+    """No console error (but Chromium's note of each answer in ``refused``), nothing blocked,
+    every request to the test server, the key in no URL."""
+    allowed = [f"status of {code} " for code in refused]
+    errors = [e for e in watch.console_errors if not any(a in e for a in allowed)]
+    assert errors == []
+    assert len(watch.console_errors) - len(errors) == len(refused)
+    assert watch.blocked == []
+    assert all(r.startswith(f"http://{watch.host}/") for r in watch.requests), watch.requests
+    assert all(OPERATOR_KEY not in r for r in watch.requests + [s.url for s in watch.sockets])
+
+
+def test_robots_appear_where_the_server_says_and_move_when_they_move(
+        page: tuple[Any, Watch], server: ThreadServer, api: httpx.Client) -> None:
+    p, watch = page
+    alpha = register(api, "alpha")
+    pid = _mapped_place(api, alpha, "hall")
+    _put_state(api, alpha, place_id=pid, x=1.0, y=2.0, theta=0.5)
+    log_in(p, server.url)
+    expect(p.locator("body")).to_have_attribute("data-connection", "live")
+    robot = p.locator('[data-agent="alpha"]')
+    building = api.get("/map", headers=OP).json()
+    off = {q["place_id"]: (q["x"], q["y"]) for q in building["places"]}[pid]
+    expect(robot).to_have_attribute("data-x", f"{off[0] + 1.0:.3f}")
+    expect(robot).to_have_attribute("data-y", f"{off[1] + 2.0:.3f}")
+    expect(p.locator("#map-image")).to_have_attribute("visibility", "visible")
+    expect(p.locator('[data-place="hall"]')).to_have_attribute("data-token", "alpha")
+    for x, y in ((1.0, 2.0), (3.5, 0.5)):
+        _put_state(api, alpha, place_id=pid, x=x, y=y, theta=1.0)
+        expect(robot).to_have_attribute("data-x", f"{off[0] + x:.3f}")
+        expect(robot).to_have_attribute("data-y", f"{off[1] + y:.3f}")
+        got = _centre(p, '[data-agent="alpha"] circle.body')
+        want = _screen_of(p, off[0] + x, off[1] + y, building)
+        assert abs(got[0] - want[0]) < 1.5 and abs(got[1] - want[1]) < 1.5, (got, want)
+    # a doorway: unexplored, then reserved by the agent that crosses it
+    r = api.post("/gateways", json={"place_a": pid, "x": 4.0, "y": 1.0, "width": 0.8},
+                 headers=alpha.headers)
+    gid = r.json()["id"]
+    gateway = p.locator(f'[data-gateway="{gid}"]')
+    expect(gateway).to_have_attribute("data-state", "unexplored")
+    api.post(f"/gateways/{gid}/reservation", headers=alpha.headers)
+    expect(gateway).to_have_attribute("data-state", "reserved")
+    expect(p.locator('[data-agent-row="alpha"] [data-field="place"]')).to_have_text("hall")
+    _assert_clean(watch)
+
+
+def test_a_pause_click_pauses_the_agent_on_the_server(
+        page: tuple[Any, Watch], server: ThreadServer, api: httpx.Client) -> None:
+    p, watch = page
+    alpha = register(api, "alpha")
+    _put_state(api, alpha, x=0.0, y=0.0)
+    log_in(p, server.url)
+    controls = p.locator('[data-agent-controls="alpha"]')
+    controls.locator('[data-command="pause"]').click()
+    expect(controls.locator(".result")).to_have_text("pause: done (paused)")
+    assert api.get(f"/agents/{alpha.id}", headers=OP).json()["commanded"] == "paused"
+    expect(p.locator('[data-agent="alpha"]')).to_have_attribute("data-state", "paused")
+    controls.locator('[data-command="resume"]').click()
+    expect(controls.locator(".result")).to_have_text("resume: done (running)")
+    assert api.get(f"/agents/{alpha.id}", headers=OP).json()["commanded"] == "running"
+    _assert_clean(watch)
+
+
+def test_halt_asks_first_and_a_no_sends_nothing(
+        page: tuple[Any, Watch], server: ThreadServer, api: httpx.Client) -> None:
+    p, watch = page
+    alpha = register(api, "alpha")
+    log_in(p, server.url)
+    controls = p.locator('[data-agent-controls="alpha"]')
+    asked: list[str] = []
+
+    def answer(accept: bool) -> Any:
+        def on_dialog(d: Any) -> None:
+            asked.append(d.message)
+            d.accept() if accept else d.dismiss()
+        return on_dialog
+
+    p.once("dialog", answer(False))
+    controls.locator('[data-command="halt"]').click()
+    expect(controls.locator(".result")).to_have_text("halt cancelled")
+    assert api.get(f"/agents/{alpha.id}", headers=OP).json()["commanded"] == "running"
+    p.once("dialog", answer(False))
+    p.click('[data-all="halt"]')
+    expect(p.locator("#all-result")).to_have_text("halt cancelled")
+    assert api.get(f"/agents/{alpha.id}", headers=OP).json()["commanded"] == "running"
+    p.once("dialog", answer(True))
+    controls.locator('[data-command="halt"]').click()
+    expect(controls.locator(".result")).to_have_text("halt: done (halted)")
+    assert api.get(f"/agents/{alpha.id}", headers=OP).json()["commanded"] == "halted"
+    assert len(asked) == 3 and all("Halt" in m for m in asked)
+    # the server's refusal is shown as it gave it
+    controls.locator('[data-command="resume"]').click()
+    expect(controls.locator(".result")).to_contain_text("resume failed: 409")
+    _assert_clean(watch, refused=(409,))
+
+
+def test_a_wrong_key_shows_an_error_and_opens_no_second_socket(
+        page: tuple[Any, Watch], server: ThreadServer, api: httpx.Client) -> None:
+    p, watch = page
+    alpha = register(api, "alpha")
+    log_in(p, server.url, key="not-the-operator-key")
+    body = p.locator("body")
+    expect(body).to_have_attribute("data-connection", "refused")
+    expect(p.locator("#connection")).to_contain_text("refused")
+    assert len(watch.sockets) == 1
+    first = watch.sockets[0]
+    if not first.is_closed():
+        first.wait_for_event("close")
+    # the right key: one new socket, live, and it stays the only one
+    log_in(p, server.url)
+    expect(body).to_have_attribute("data-connection", "live")
+    _put_state(api, alpha, x=0.5, y=0.5)
+    expect(p.locator('[data-agent="alpha"]')).to_have_attribute("data-x", "0.500")
+    _put_state(api, alpha, x=0.7, y=0.5)  # a full round trip on the live socket
+    expect(p.locator('[data-agent="alpha"]')).to_have_attribute("data-x", "0.700")
+    assert len(watch.sockets) == 2 and not watch.sockets[1].is_closed()
+    assert p.evaluate("window.pikeDashboard.stats.sockets") == 2
+    expect(body).to_have_attribute("data-connection", "live")
+    _assert_clean(watch)
+
+
+def test_a_lost_server_shows_lost_then_live_again(
+        page: tuple[Any, Watch], server: ThreadServer, api: httpx.Client) -> None:
+    p, watch = page
+    register(api, "alpha")
+    log_in(p, server.url)
+    body = p.locator("body")
+    expect(body).to_have_attribute("data-connection", "live")
+    server.stop()
+    expect(body).to_have_attribute("data-connection", "lost")
+    expect(p.locator("#connection")).to_contain_text("server lost")
+    again = ThreadServer(server.app, server.port).start()
+    try:
+        expect(body).to_have_attribute("data-connection", "live")
+    finally:
+        again.stop()
+    # while it was down, the browser said that sockets failed to connect: nothing else
+    assert all("WebSocket connection to" in e for e in watch.console_errors), watch.console_errors
+    assert watch.blocked == []
