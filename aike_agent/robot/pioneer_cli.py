@@ -32,8 +32,17 @@ def register(sub: Any) -> None:  # argparse's _SubParsersAction is private
     s.add_argument("--no-tcp", action="store_true", help="serve only the pty")
     s.add_argument("--pty", action="store_true", help="also serve a pseudo-terminal")
     s.add_argument("--model", default="pion1m", choices=sorted(TABLES), help="SYNC2 subclass")
-    s.add_argument("--flavour", default="psos", choices=["psos", "mobilesim"])
+    s.add_argument(
+        "--flavour", default="psos", choices=["psos", "mobilesim", "amrisim"],
+        help="psos: a real Pioneer 1's firmware; mobilesim: MobileSim; amrisim: AMRISim as "
+        "recorded (latency, ray sonar, 3500 mm no echo, CLOSE ends the link)",
+    )
     s.add_argument("--time-scale", type=float, default=1.0, help="simulated seconds per second")
+    s.add_argument(
+        "--sip-interval", type=float, default=None, metavar="S",
+        help="wall seconds between SIPs (amrisim: 0.1, each SIP covering 0.1 x time scale "
+        "simulated seconds, as AMRISim does; others: 0.1 / time scale)",
+    )
     s.add_argument("--noise", default="realistic", choices=["realistic", "none"])
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--watchdog", type=float, default=2.0, help="seconds without a command")
@@ -92,6 +101,10 @@ def cmd_pioneer_sim(args: argparse.Namespace) -> int:
 
     if not (args.time_scale > 0 and math.isfinite(args.time_scale)):
         raise UsageError(f"--time-scale must be a positive number, got {args.time_scale}")
+    if args.sip_interval is not None and not (
+        args.sip_interval > 0 and math.isfinite(args.sip_interval)
+    ):
+        raise UsageError(f"--sip-interval must be a positive number, got {args.sip_interval}")
     if args.no_tcp and not args.pty:
         raise UsageError("--no-tcp needs --pty: there would be nothing to serve")
     if not 0 <= args.port <= 65535:
@@ -109,7 +122,7 @@ def cmd_pioneer_sim(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     emu = PioneerEmulator(
         sim, model=args.model, flavour=args.flavour, time_scale=args.time_scale,
-        watchdog_s=args.watchdog, faults=faults, seed=args.seed,
+        watchdog_s=args.watchdog, faults=faults, seed=args.seed, sip_wall_s=args.sip_interval,
     )
     try:
         emu.start(port=None if args.no_tcp else args.port, host=args.host, pty=args.pty)
@@ -122,7 +135,8 @@ def cmd_pioneer_sim(args: argparse.Namespace) -> int:
     p = sim.true_pose
     out.write(
         f"aike pioneer-sim: a {args.model} ({args.flavour}) in {world.name} at "
-        f"({p.x:.2f}, {p.y:.2f}), time x{args.time_scale:g}\n"
+        f"({p.x:.2f}, {p.y:.2f}), time x{args.time_scale:g}, a SIP every "
+        f"{emu.sip_wall_s * 1000:g} ms covering {emu.sip_period_s * 1000:g} ms\n"
     )
     if emu.tcp_port is not None:
         out.write(f"listening {emu.url}\n")
@@ -200,6 +214,7 @@ def cmd_pioneer_probe(args: argparse.Namespace) -> int:
     summary = {
         "device": args.device, "name": info.name, "class": info.robot_class,
         "subclass": info.subclass, "units": robot.table.name, "mobilesim": robot.mobilesim,
+        "simulator": robot.simulator, "no_echo_mm": robot.no_echo_mm,
         "battery_v": battery, "cycles": cycles, "stats": stats,
     }
     if args.json:
@@ -209,7 +224,7 @@ def cmd_pioneer_probe(args: argparse.Namespace) -> int:
     c.print(
         f"[bold]{info.name}[/] class [cyan]{info.robot_class}[/] subclass "
         f"[cyan]{info.subclass}[/] ({robot.table.name} units"
-        f"{', MobileSim' if robot.mobilesim else ''}) on {args.device}"
+        f"{', ' + robot.simulator if robot.simulator else ''}) on {args.device}"
     )
     c.print(f"battery {battery:.1f} V" if battery is not None else "battery unknown")
     poses = Table(title="odometry")

@@ -52,6 +52,8 @@ from aike_agent.robot.pioneer.protocol import Command, ConversionTable
 
 log = logging.getLogger(__name__)
 
+APPROACH_SIPS = 2.5  # the way left (after what is still coming) is covered in this many SIPs
+
 
 @dataclass(frozen=True)
 class PioneerConfig:
@@ -330,8 +332,9 @@ class PioneerRobot(Robot):
                         f"(no SIP for {cfg.answer_timeout_s:.1f} s); motion stopped"
                     )
                 return
-            sips_quiet = (self._dec.sip_count - self._last_tx_count) * cfg.sip_period_s
-            if now - self._last_tx_wall >= cfg.keepalive_s or sips_quiet >= cfg.keepalive_s:
+            # robot time since the last command: SIPs times the simulated time each covers
+            quiet = (self._dec.sip_count - self._last_tx_count) * self._step_s(cfg.sip_period_s)
+            if now - self._last_tx_wall >= cfg.keepalive_s or quiet >= cfg.keepalive_s:
                 try:
                     self._send(Command.PULSE)
                     self.keepalives += 1
@@ -630,15 +633,16 @@ class PioneerRobot(Robot):
     ) -> tuple[_Snapshot, bool]:
         """Drive ``progress`` to ``target`` with command ``cmd``, closed on the odometry.
 
-        Each SIP: the motion still to come from commands already sent is the last SIP's
-        motion times the latency; the rest of the way sets the next command, so that it could
-        be stopped within the latency. At rest within ``tol`` of the target it is done; past
+        Each SIP: the motion still to come from the commands sent but not yet shown (the
+        latency) comes off the way left, and the rest sets the next command, to be covered in
+        ``APPROACH_SIPS`` SIPs. At rest within ``tol`` of the target it is done; past
         it, it drives back. Returns the final snapshot and whether the wheels stalled."""
         cfg = self.config
         gen = self._stop_gen
         budget = 3.0 * abs(target) / top + 8.0  # SIP-cycle seconds
         snap, prev = start, progress(start)
         sent = 0
+        history: collections.deque[int] = collections.deque(maxlen=cfg.max_latency_sips)
         sent_at = start.count  # when the command in force was sent
         stall_run = idle_run = 0
         stalled = False
@@ -670,15 +674,19 @@ class PioneerRobot(Robot):
                     break
                 if at_rest and abs(remaining) <= tol and sent == 0:
                     break
-                ahead = remaining - moved * lat  # what is left once the coasting is done
+                # commands decided at the last lat - 1 SIPs have yet to show: the motion they
+                # will still cause comes off the way left (a Smith predictor)
+                coming = step * sum(list(history)[-(lat - 1):]) if lat > 1 else 0.0
+                ahead = remaining - coming
                 floor = min(slowest, max(1.0, 0.5 * tol / step))
                 if abs(ahead) <= 0.5 * tol or (abs(remaining) <= tol and not at_rest):
                     want = 0
                 else:
-                    rate = min(top, max(floor, abs(ahead) / (step * (lat + 1))))
+                    rate = min(top, max(floor, abs(ahead) / (step * APPROACH_SIPS)))
                     want = limit(math.copysign(rate, ahead))
                 if want != sent:
                     sent, sent_at = want, snap.count
+                history.append(want)
                 self._cmd(cmd, want)
                 if hold is not None:
                     hold(snap, lat, step)

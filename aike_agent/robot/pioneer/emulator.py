@@ -8,6 +8,17 @@ watchdog sees no command for ``watchdog_s``. ``flavour="mobilesim"`` mimics Mobi
 differences (plain mm/s wheel speeds, always type 0x32, the tail, every sonar in every SIP, a
 watchdog that only warns).
 
+``flavour="amrisim"`` reproduces what the recordings of AMRISim (MobileSim's open-source
+continuation, ``../shared/reference/amrisim``) show, on top of MobileSim's differences: the
+name "AMRISim"; SYNC echoes and the first SIP an update late; a command showing in the 3rd SIP
+after it at real time (``latency_ticks``); no acceleration ramps; HEAD/DHEAD at 1/s capped at
+74 deg/s, MOVE at 1.1/s capped at 400 mm/s; CONTROL 0, FLAGS 0x1F, digital I/O 255 and four
+more tail bytes; sonar as one ray along each sonar's axis (side sonars at +-130 mm), "no echo"
+exactly 3500 mm; the first SIP after SONAR 1 claiming its sonars but carrying none; CONFIG
+answered, SIM_STAT 2 giving a SIMSTAT packet (the true pose) before every SIP; CLOSE closing
+the TCP connection. Run faster (``time_scale``), it sends SIPs at the same wall rate
+(``sip_wall_s``, 0.1 s) and each SIP covers more simulated time, as AMRISim does.
+
 It serves TCP on 127.0.0.1 and, optionally, a pseudo-terminal, from one thread. Simulated time
 runs ``time_scale`` times faster than the wall clock so tests are quick. ``Faults`` injects
 dropped bytes, corrupted checksums, garbage, stalled wheels and silence; ``disconnect()`` drops
@@ -28,7 +39,7 @@ import socket
 import threading
 import time
 import tty
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -46,6 +57,17 @@ log = logging.getLogger(__name__)
 TRACK_MM = 330.0  # wheel separation used for the reported wheel speeds and VEL2
 SUBSTEP_S = 0.025
 HEAD_GAIN = 3.0  # 1/s, the robot's own heading controller
+FLAVOURS = ("psos", "mobilesim", "amrisim")
+
+# AMRISim, as recorded (../shared/reference/amrisim/README.md)
+AMRISIM_TRACK_MM = 600.0  # a turn shows as +-(omega x 300 mm) on the wheels
+AMRISIM_HEAD_GAIN = 1.0  # 1/s
+AMRISIM_HEAD_MAX = 74.0  # deg/s
+AMRISIM_MOVE_GAIN = 1.1  # 1/s
+AMRISIM_MOVE_MAX = 400.0  # mm/s
+AMRISIM_LATENCY_S = 0.25  # simulated seconds until a command shows, at real time
+AMRISIM_TAIL_EXTRA = b"\x00\x00\x81\x00"
+RAY_STEP_M = 0.005
 
 
 @dataclass
@@ -68,6 +90,9 @@ class _Link:
     sock: socket.socket | None = None
     state: str = "sync0"  # sync0 -> sync1 -> sync2 -> ready -> open
     reader: p.PacketReader | None = None
+    outbox: list[bytes] = field(default_factory=list)  # sent at the next update (AMRISim)
+    first_sip_tick: int = 0  # no SIP before this update (AMRISim: about 0.2 s after OPEN)
+    simstat: bool = False  # SIM_STAT 2: a SIMSTAT packet before every SIP
 
     def __post_init__(self) -> None:
         self.reader = p.PacketReader()
@@ -89,24 +114,49 @@ class PioneerEmulator:
         faults: Faults | None = None,
         seed: int = 0,
         raw_origin: tuple[int, int, int] = (0, 0, 0),
+        sip_wall_s: float | None = None,
+        latency_ticks: int | None = None,
     ) -> None:
         table = p.table_for(model)
         if table is None:
             raise ValueError(f"unknown model {model!r} (use one of {', '.join(p.TABLES)})")
-        if flavour not in ("psos", "mobilesim"):
-            raise ValueError(f"unknown flavour {flavour!r} (use psos or mobilesim)")
+        if flavour not in FLAVOURS:
+            raise ValueError(f"unknown flavour {flavour!r} (use one of {', '.join(FLAVOURS)})")
         if not time_scale > 0:
             raise ValueError("time_scale must be positive")
+        if sip_wall_s is not None and not sip_wall_s > 0:
+            raise ValueError("sip_wall_s must be positive")
         self.sim = sim
         self.model = model
         self.table: ConversionTable = table
         self.flavour = flavour
-        self.mobilesim = flavour == "mobilesim"
-        self.name = name or ("MobileSim" if self.mobilesim else "AIKE emulator")
+        self.amrisim = flavour == "amrisim"
+        self.mobilesim = flavour != "psos"  # what the vendor's two simulators share
+        default_name = {"psos": "AIKE emulator", "mobilesim": "MobileSim", "amrisim": "AMRISim"}
+        self.name = name or default_name[flavour]
         self.time_scale = float(time_scale)
-        self.sip_period_s = sip_period_s
+        # simulated seconds per SIP, and wall seconds between SIPs
+        if self.amrisim:
+            self.sip_wall_s = sip_period_s if sip_wall_s is None else float(sip_wall_s)
+            self.sip_period_s = self.sip_wall_s * self.time_scale
+        else:
+            self.sip_period_s = sip_period_s
+            self.sip_wall_s = sip_period_s / self.time_scale if sip_wall_s is None else sip_wall_s
+        if latency_ticks is None:
+            latency_ticks = (
+                max(1, math.ceil(AMRISIM_LATENCY_S / self.sip_period_s - 1e-9))
+                if self.amrisim else 0
+            )
+        self.latency_ticks = latency_ticks
         self.watchdog_s = watchdog_s
-        self.specs: tuple[SonarSpec, ...] = table.sonars
+        amrisim_p1 = self.amrisim and table is p.PIONEER1
+        self.specs: tuple[SonarSpec, ...] = p.AMRISIM_PION1_SONARS if amrisim_p1 else table.sonars
+        self.no_echo_mm = p.AMRISIM_PION1_NO_ECHO_MM if amrisim_p1 else p.NO_ECHO_MM
+        self.ticks = 0
+        self._queue: collections.deque[tuple[int, _Link, int, int | bytes | None]] = (
+            collections.deque()
+        )
+        self._sonar_restarted = False
         nsonar = len(self.specs)
         self.sonars_per_sip = nsonar if self.mobilesim else (sonars_per_sip or -(-nsonar // 3))
         self.faults = faults or Faults()
@@ -236,7 +286,7 @@ class PioneerEmulator:
             self._close_pty()
 
     def _serve(self) -> None:
-        period = self.sip_period_s / self.time_scale
+        period = self.sip_wall_s
         next_tick = time.monotonic() + period
         try:
             while not self._stop_evt.is_set() and not self.exit_requested.is_set():
@@ -338,22 +388,32 @@ class PioneerEmulator:
             return
         self.commands.append((self.sim_time_s, cmd, arg))
         if link.state != "open":
+            echo = self._echo if self.amrisim else self._send
             if cmd == 0:
-                self._send(link, b"\x00")
+                echo(link, b"\x00")
                 link.state = "sync1"
             elif cmd == 1 and link.state == "sync1":
-                self._send(link, b"\x01")
+                echo(link, b"\x01")
                 link.state = "sync2"
             elif cmd == 2 and link.state == "sync2":
-                self._send(link, p.encode_sync2(self.name, "Pioneer", self.model))
+                echo(link, p.encode_sync2(self.name, "Pioneer", self.model))
                 link.state = "ready"
             elif cmd == 1 and link.state == "ready":
                 link.state = "open"
+                link.first_sip_tick = self.ticks + (2 if self.amrisim else 0)
                 self._last_cmd_time = self.sim_time_s
                 log.info("client opened the connection")
             return
         self._last_cmd_time = self.sim_time_s
+        if self.latency_ticks and cmd not in (Command.CLOSE, Command.SIM_EXIT):
+            # received after SIP n, it acts before SIP n + latency
+            self._queue.append((self.ticks + self.latency_ticks, link, cmd, arg))
+            return
         self._command(link, cmd, arg)
+
+    def _echo(self, link: _Link, payload: bytes) -> None:
+        """Answer at the next update, as AMRISim does (90-220 ms at real time)."""
+        link.outbox.append(payload)
 
     def _command(self, link: _Link, cmd: int, arg: int | bytes | None) -> None:
         """Act on one command from an open client."""
@@ -362,11 +422,19 @@ class PioneerEmulator:
             link.state = "sync0"
             self.closes += 1
             self._halt()
+            if self.amrisim and link.kind == "tcp":
+                self._drop_link(link)  # AMRISim closes the connection
+        elif cmd == Command.CONFIG and self.amrisim:
+            strings = ("Pioneer", self.model, "SIM", self.name, "S.0")
+            self._send(link, p.encode_config(strings))
+        elif cmd == Command.SIM_STAT and self.amrisim:
+            link.simstat = iarg == 2
         elif cmd == Command.ENABLE:
             self.motors_enabled = bool(iarg)
             if not self.motors_enabled:
                 self._v = self._w = 0.0
         elif cmd == Command.SONAR:
+            self._sonar_restarted = self.amrisim and bool(iarg) and not self.sonar_on
             self.sonar_on = bool(iarg)
         elif cmd in (Command.STOP, Command.ESTOP):
             self.stops += 1
@@ -452,6 +520,14 @@ class PioneerEmulator:
 
     def _tick(self) -> None:
         """Advance one SIP period of simulated time and send a SIP to every open link."""
+        self.ticks += 1
+        while self._queue and self._queue[0][0] <= self.ticks:
+            _, qlink, cmd, arg = self._queue.popleft()
+            if qlink in self._links and qlink.state == "open":
+                self._command(qlink, cmd, arg)
+        for link in list(self._links):
+            while link.outbox and link in self._links:
+                self._send(link, link.outbox.pop(0))
         dt_total = self.sip_period_s
         n = max(1, round(dt_total / SUBSTEP_S))
         dt = dt_total / n
@@ -474,12 +550,26 @@ class PioneerEmulator:
                 step = 0.0 if blocked else self._v * dt
                 self._move_left_mm -= step
         self.stalled = stalled
-        open_links = [lk for lk in self._links if lk.state == "open"]
+        open_links = [
+            lk for lk in self._links if lk.state == "open" and self.ticks >= lk.first_sip_tick
+        ]
         if open_links:
             payload = self._sip()
             self.sips_sent += 1
             for link in open_links:
+                if link.simstat:
+                    self._send(link, self._simstat())
                 self._send(link, payload, sip=True)
+
+    def _simstat(self) -> bytes:
+        """AMRISim's SIMSTAT: the true pose in the map frame (mm, whole degrees)."""
+        t = self.sim.true_pose
+        step_ms = round(self.sip_period_s * 1000)
+        wall_ms = round(self.sip_wall_s * 1000)
+        th = round(math.degrees(t.theta)) % 360
+        return p.SimStat(
+            4, step_ms, wall_ms, wall_ms, round(t.x * 1000), round(t.y * 1000), 0, th
+        ).encode()
 
     def _watchdog(self) -> None:
         if self.sim_time_s - self._last_cmd_time <= self.watchdog_s:
@@ -503,23 +593,35 @@ class PioneerEmulator:
         v_target = self._v_target
         if self._move_left_mm is not None:
             left = self._move_left_mm
-            if abs(left) < 2.0:
+            if abs(left) < (1.0 if self.amrisim else 2.0):
                 self._move_left_mm = None
                 v_target = self._v_target = 0.0
+            elif self.amrisim:  # proportional, capped
+                v_target = math.copysign(
+                    min(AMRISIM_MOVE_MAX, self._max_v, AMRISIM_MOVE_GAIN * abs(left)), left
+                )
             else:
                 v_target = math.copysign(
                     min(self._max_v, math.sqrt(2.0 * self._trans_accel * abs(left))), left
                 )
         w_target = self._w_target
         if self._head_target is not None:
-            err = normalize_angle(self._head_target - self._raw_pose()[2])
-            w_target = self._clip_w(math.degrees(err) * HEAD_GAIN)
-            if abs(math.degrees(err)) < 0.5:
+            err = math.degrees(normalize_angle(self._head_target - self._raw_pose()[2]))
+            if self.amrisim:
+                w_target = max(-AMRISIM_HEAD_MAX, min(AMRISIM_HEAD_MAX, err * AMRISIM_HEAD_GAIN))
+            else:
+                w_target = self._clip_w(err * HEAD_GAIN)
+            if abs(err) < 0.5:
                 w_target = 0.0
+        if self.amrisim:  # no acceleration ramps
+            self._v, self._w = v_target, w_target
+            return
         self._v = _approach(self._v, v_target, self._trans_accel * dt)
         self._w = _approach(self._w, w_target, self._rot_accel * dt)
 
     def _sonar_ranges(self) -> list[float | None]:
+        if self.amrisim:
+            return ray_ranges(self.sim, self.specs, self.no_echo_mm / 1000.0)
         return self.sim.sonar_ranges(self.specs)
 
     def _sip(self) -> bytes:
@@ -531,8 +633,9 @@ class PioneerEmulator:
         half = t.angle_units // 2
         th_raw = (round(th / t.angle_conv) + half) % t.angle_units - half
         w_rad = math.radians(self._w)
-        left = self._v - w_rad * TRACK_MM / 2.0
-        right = self._v + w_rad * TRACK_MM / 2.0
+        track = AMRISIM_TRACK_MM if self.amrisim else TRACK_MM
+        left = self._v - w_rad * track / 2.0
+        right = self._v + w_rad * track / 2.0
         vconv = 1.0 if self.mobilesim else t.vel_conv
         readings: list[tuple[int, int]] = []
         if self.sonar_on:
@@ -545,14 +648,20 @@ class PioneerEmulator:
                 idxs = list(range(nsonar))
             for i in idxs:
                 r = ranges[i]
-                mm = p.NO_ECHO_MM if r is None else r * 1000.0
+                mm = self.no_echo_mm if r is None else min(r * 1000.0, self.no_echo_mm)
                 readings.append((i, round(mm / t.range_conv)))
         moving = self._v != 0.0 or self._w != 0.0
         tail = self.mobilesim or t is not p.PIONEER1
         flags = 0 if t is p.PIONEER1 else int(self.motors_enabled)
         control = 0
-        if self._head_target is not None:
+        if self._head_target is not None and not self.amrisim:
             control = round(self._head_target / t.angle_conv) % t.angle_units
+        missing = False
+        digital = 0
+        if self.amrisim:
+            flags = int(self.motors_enabled) | (0x1E if self.sonar_on else 0)
+            digital = 255
+            missing, self._sonar_restarted = self._sonar_restarted, False
         sip = p.SIP(
             type=p.SIP_STOPPED if (self.mobilesim or not moving) else p.SIP_MOVING,
             x_raw=x_raw,
@@ -565,12 +674,47 @@ class PioneerEmulator:
             control=control,
             flags=flags,
             sonars=tuple(readings),
+            digin=digital,
+            digout=digital,
             battery_x10=130 if tail else None,
             charge_state=0 if tail else None,
             rotvel_x10=round(self._w * 10) if tail else None,
             fault_flags=0 if tail else None,
+            extra=AMRISIM_TAIL_EXTRA if self.amrisim else b"",
+            sonars_missing=missing,
         )
         return sip.encode()
+
+
+def ray_ranges(
+    sim: SimRobot, specs: tuple[SonarSpec, ...], max_range_m: float
+) -> list[float | None]:
+    """AMRISim's sonar: one ray along each sonar's axis from the true pose, the distance to
+    the first occupied cell (or the map's edge) in ``RAY_STEP_M`` steps; None beyond range."""
+    world, pose = sim.world, sim.true_pose
+    c, s = math.cos(pose.theta), math.sin(pose.theta)
+    sx = np.array([pose.x + c * sp.x_m - s * sp.y_m for sp in specs])
+    sy = np.array([pose.y + s * sp.x_m + c * sp.y_m for sp in specs])
+    heads = np.array([pose.theta + sp.heading_rad for sp in specs])
+    dist = np.arange(RAY_STEP_M, max_range_m + RAY_STEP_M, RAY_STEP_M)
+    px = sx[:, None] + np.cos(heads)[:, None] * dist[None, :]
+    py = sy[:, None] + np.sin(heads)[:, None] * dist[None, :]
+    res = world.resolution_m
+    occ = world.occupied
+    rows, cols = occ.shape
+    ci = np.floor((px - world.origin[0]) / res).astype(np.int64)
+    ri = np.floor((py - world.origin[1]) / res).astype(np.int64)
+    outside = (ci < 0) | (ci >= cols) | (ri < 0) | (ri >= rows)
+    blocked = outside | occ[np.clip(ri, 0, rows - 1), np.clip(ci, 0, cols - 1)]
+    out: list[float | None] = []
+    for k in range(len(specs)):
+        hits = np.flatnonzero(blocked[k])
+        if hits.size == 0:
+            out.append(None)
+            continue
+        r = float(dist[hits[0]]) - RAY_STEP_M / 2
+        out.append(None if r >= max_range_m else r)
+    return out
 
 
 def _approach(value: float, target: float, step: float) -> float:
@@ -579,4 +723,4 @@ def _approach(value: float, target: float, step: float) -> float:
     return max(target, value - step)
 
 
-__all__ = ["Faults", "PioneerEmulator"]
+__all__ = ["FLAVOURS", "Faults", "PioneerEmulator", "ray_ranges"]
