@@ -40,3 +40,37 @@ def session_files() -> list[str]:
     """Names of the recorded sessions (for parametrize; empty when absent)."""
     d = recordings_dir()
     return sorted(p.name for p in d.glob("*.jsonl")) if d.is_dir() else []
+
+
+def replay_into_emulator(emu: Any, lines: list[dict[str, Any]]) -> tuple[list, list, list]:
+    """Send a recorded session's commands to a stepped emulator, stepping it once per SIP the
+    recording has (and once per 0.1 s of any longer gap, as the simulator updates), and
+    decode what it answers: (SIPs, SIMSTATs, SIP index at each command)."""
+    from aike_agent.robot.pioneer import protocol as p
+
+    link = emu.connect_memory()
+    reader = p.PacketReader()
+    sips: list = []
+    stats: list = []
+    at_command: list[int] = []
+    last_t: float | None = None
+
+    def tick(t: float) -> None:
+        nonlocal last_t
+        emu.step()
+        last_t = t
+        for payload in reader.feed(emu.take(link)):
+            if payload[0] in p.SIP_TYPES:
+                sips.append(p.parse_sip(payload))
+            elif payload[0] == p.SIMSTAT_PACKET:
+                stats.append(p.parse_simstat(payload))
+
+    for rec in lines:
+        if rec["dir"] == "to_robot":
+            emu.feed(link, bytes.fromhex(rec["hex"]))
+            at_command.append(len(sips))
+        elif rec["dir"] == "from_robot" and rec.get("name") != "SIMSTAT":
+            while last_t is not None and rec["t"] - last_t > 0.15:
+                tick(last_t + 0.1)
+            tick(rec["t"])
+    return sips, stats, at_command

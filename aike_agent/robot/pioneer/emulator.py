@@ -68,6 +68,9 @@ AMRISIM_MOVE_MAX = 400.0  # mm/s
 AMRISIM_LATENCY_S = 0.25  # simulated seconds until a command shows, at real time
 AMRISIM_TAIL_EXTRA = b"\x00\x00\x81\x00"
 RAY_STEP_M = 0.005
+# what AMRISim acts on at once (SONAR and ENABLE show in the next SIP, CLOSE ends the link)
+_UNDELAYED = frozenset({Command.CLOSE, Command.SIM_EXIT, Command.SONAR, Command.ENABLE,
+                        Command.CONFIG, Command.SIM_STAT, Command.PULSE})
 
 
 @dataclass
@@ -93,6 +96,7 @@ class _Link:
     outbox: list[bytes] = field(default_factory=list)  # sent at the next update (AMRISim)
     first_sip_tick: int = 0  # no SIP before this update (AMRISim: about 0.2 s after OPEN)
     simstat: bool = False  # SIM_STAT 2: a SIMSTAT packet before every SIP
+    inbox: bytearray = field(default_factory=bytearray)  # what a memory link was sent
 
     def __post_init__(self) -> None:
         self.reader = p.PacketReader()
@@ -294,7 +298,7 @@ class PioneerEmulator:
                 with self._lock:
                     if self._listener is not None:
                         rlist.append(self._listener)
-                    rlist.extend(link.fd for link in self._links)
+                    rlist.extend(link.fd for link in self._links if link.kind != "memory")
                 timeout = max(0.0, next_tick - time.monotonic())
                 try:
                     ready, _, _ = select.select(rlist, [], [], timeout)
@@ -352,6 +356,36 @@ class PioneerEmulator:
         for payload in link.reader.feed(data):
             self._packet(link, payload)
 
+    # --- a stepped clock: no thread, no socket -----------------------------------------------
+    def connect_memory(self) -> _Link:
+        """A client link in memory, for a stepped run: ``feed`` it the client's bytes,
+        ``step`` the simulation one SIP at a time, and ``take`` what the robot sent. Simulated
+        time then moves only when told, so a test needs no wall clock."""
+        link = _Link("memory", -1)
+        with self._lock:
+            self._links.append(link)
+        return link
+
+    def feed(self, link: _Link, data: bytes) -> None:
+        """Bytes from the client on a memory link, acted on at once."""
+        assert link.reader is not None
+        with self._lock:
+            for payload in link.reader.feed(data):
+                self._packet(link, payload)
+
+    def step(self, n: int = 1) -> None:
+        """Advance ``n`` SIP periods of simulated time (a SIP to each open link each)."""
+        with self._lock:
+            for _ in range(n):
+                self._tick()
+
+    @staticmethod
+    def take(link: _Link) -> bytes:
+        """What the robot sent on a memory link since the last call."""
+        data = bytes(link.inbox)
+        link.inbox.clear()
+        return data
+
     # --- the protocol --------------------------------------------------------------------------
     def _send(self, link: _Link, payload: bytes, sip: bool = False) -> None:
         f = self.faults
@@ -367,7 +401,9 @@ class PioneerEmulator:
             keep = self._rng.random(len(data)) >= f.drop_byte_p
             data = bytearray(np.frombuffer(bytes(data), dtype=np.uint8)[keep].tobytes())
         try:
-            if link.sock is not None:
+            if link.kind == "memory":
+                link.inbox.extend(data)
+            elif link.sock is not None:
                 link.sock.sendall(data)
             else:
                 os.write(link.fd, data)
@@ -405,7 +441,7 @@ class PioneerEmulator:
                 log.info("client opened the connection")
             return
         self._last_cmd_time = self.sim_time_s
-        if self.latency_ticks and cmd not in (Command.CLOSE, Command.SIM_EXIT):
+        if self.latency_ticks and cmd not in _UNDELAYED:
             # received after SIP n, it acts before SIP n + latency
             self._queue.append((self.ticks + self.latency_ticks, link, cmd, arg))
             return
@@ -422,7 +458,7 @@ class PioneerEmulator:
             link.state = "sync0"
             self.closes += 1
             self._halt()
-            if self.amrisim and link.kind == "tcp":
+            if self.amrisim and link.kind in ("tcp", "memory"):
                 self._drop_link(link)  # AMRISim closes the connection
         elif cmd == Command.CONFIG and self.amrisim:
             strings = ("Pioneer", self.model, "SIM", self.name, "S.0")
