@@ -148,7 +148,9 @@ class DemoFleet:
         try:
             self.outcomes[agent.name] = agent.run("explore")
         except Exception as exc:  # noqa: BLE001 - one agent failing must not stop the demo
-            log.exception("%s failed", agent.name)
+            # one line for the operator; the traceback only when debugging
+            log.error("%s failed: %s: %s", agent.name, type(exc).__name__, exc)
+            log.debug("%s failed", agent.name, exc_info=True)
             self.outcomes[agent.name] = f"failed: {exc}"
 
     def join(self, timeout_s: float | None = None) -> bool:
@@ -163,7 +165,8 @@ class DemoFleet:
         """Halt every agent, wait for them, close their sessions."""
         for a in self.agents:
             a.control.set("halted")
-        self.join(15.0)
+        if not self.join(STOP_WAIT_S):
+            log.warning("some agents did not stop within %.0f s of the halt", STOP_WAIT_S)
         for a in self.agents:
             a.stop()
             if a.session is not None:
@@ -215,6 +218,8 @@ def demo_starts(
 #: Where the demo's robots stand: clear of walls by this, and this far apart.
 STAND_CLEAR_M = 0.45
 STAND_APART_M = 0.6
+#: How long the demo waits for halted agents to release what they hold before it closes them.
+STOP_WAIT_S = 30.0
 #: The first robot (0.45 m across) needs this much room at the dock.
 DOCK_CLEAR_M = 0.3
 
