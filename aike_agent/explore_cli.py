@@ -189,7 +189,8 @@ def cmd_explore(args: argparse.Namespace) -> int:
 
 
 class _Progress:
-    """A rich progress bar over steps, on a terminal only."""
+    """A progress line on a terminal only: step of the budget, accuracy when the world is
+    known, simulated time, the last move."""
 
     def __init__(self, total: int) -> None:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
@@ -205,7 +206,9 @@ class _Progress:
         self._p.start()
 
     def step(self, rec: Any) -> None:
-        self._p.update(self._task, completed=rec.step, info=f"{rec.action}")
+        acc = "" if rec.accuracy is None else f"accuracy {rec.accuracy:.3f}  "
+        info = f"{acc}simulated {rec.sim_time_s / 60:.1f} min  {rec.action}"
+        self._p.update(self._task, completed=rec.step, info=info)
 
     def close(self) -> None:
         self._p.stop()
