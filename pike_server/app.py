@@ -49,17 +49,28 @@ def dashboard() -> HTMLResponse:
     return HTMLResponse(page)
 
 
-def create_app(settings: Settings | None = None, *, clock: Clock = time.time) -> FastAPI:
-    """The app for ``settings`` (default: from ``PIKE_*``); migrates the schema first."""
+def create_app(settings: Settings | None = None, *, clock: Clock | None = None) -> FastAPI:
+    """The app for ``settings`` (default: from ``PIKE_*``); migrates the schema first.
+
+    ``clock`` (tests) replaces every clock the server reads; without it, leases, reservations
+    and liveness go by the database's clock on Postgres (``clock_source``), so that a server
+    whose own clock is off cannot hand out what another server's agent holds."""
     settings = settings or Settings()
     operator_key, fleet_key = resolve_keys(settings)
     engine = db.make_engine(settings.effective_database_url)
     if settings.apply_migrations:
         db.upgrade(engine)
+    local: Clock | None = None
+    if clock is None:
+        offset = settings.clock_offset_s
+        clock = (lambda: time.time() + offset) if offset else time.time
+        shared = db.database_clock(engine) if settings.clock_source == "database" else None
+        if shared is not None:
+            clock, local = shared, time.monotonic
     log.info("PIKE %s on %s; settings: %s", __version__,
              mask_url(settings.effective_database_url), settings.masked())
     met = Metrics()
-    pike = Pike(settings, engine, clock, Hub(), met, operator_key, fleet_key)
+    pike = Pike(settings, engine, clock, Hub(), met, operator_key, fleet_key, local_clock=local)
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:

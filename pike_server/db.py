@@ -8,7 +8,7 @@ Postgres (psycopg 3): READ COMMITTED; exclusivity comes from conditional UPDATEs
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -62,6 +62,24 @@ def _make_sqlite_immediate(engine: Engine) -> None:
     @event.listens_for(engine, "begin")
     def _on_begin(conn: Any) -> None:
         conn.exec_driver_sql("BEGIN IMMEDIATE")
+
+
+#: The database server's own clock, in epoch seconds (the moment the statement runs).
+_PG_NOW = text("SELECT CAST(EXTRACT(EPOCH FROM clock_timestamp()) AS double precision)")
+
+
+def database_clock(engine: Engine) -> Callable[[], float] | None:
+    """A clock that reads the database server's time (Postgres), so that every server
+    process on one database judges leases by one clock; None for SQLite, where the one
+    process that writes the file has the only clock there is."""
+    if engine.dialect.name != "postgresql":
+        return None
+
+    def now() -> float:
+        with engine.connect() as conn:
+            return float(conn.execute(_PG_NOW).scalar_one())
+
+    return now
 
 
 def session_factory(engine: Engine) -> sessionmaker[Session]:

@@ -12,7 +12,7 @@ import logging
 import os
 import secrets
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -61,6 +61,13 @@ class Settings(BaseSettings):
     #: left out of it (with a warning) instead.
     max_building_cells: int = Field(default=4_000_000, gt=0, le=100_000_000)
     apply_migrations: bool = True
+    #: whose clock decides when leases and reservations lapse and agents are lost:
+    #: ``database`` (Postgres: the database server's, one clock for every server process;
+    #: SQLite: this process's) or ``process`` (this process's, even on Postgres).
+    clock_source: Literal["database", "process"] = "database"
+    #: seconds added to this process's own clock: a fault to inject in tests (a server whose
+    #: clock is off); with ``clock_source=database`` on Postgres it changes no lease.
+    clock_offset_s: float = Field(default=0.0, ge=-86400, le=86400)
 
     @field_validator("operator_key", "fleet_key")
     @classmethod

@@ -10,6 +10,7 @@ import threading
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -20,7 +21,10 @@ from tests.server.conftest import FLEET, FLEET_KEY, OP, OPERATOR_KEY, free_port,
 
 AGENTS = 12
 ROUNDS = 4
-CHURN_S = 3.0
+#: the churn ends once this many turns inside were taken (or each agent tried MAX_TRIES):
+#: a count of events, not a stretch of wall time, so a loaded machine only makes it slower
+CHURN_WINS = 24
+MAX_TRIES = 400
 
 
 def _pike_command() -> list[str]:
@@ -28,8 +32,11 @@ def _pike_command() -> list[str]:
     return [str(script)] if script.exists() else [sys.executable, "-m", "pike_server.cli"]
 
 
-@pytest.fixture
-def two_servers(tmp_path: Path) -> Iterator[list[str]]:
+@contextmanager
+def _serve_two(tmp_path: Path, second_env: dict[str, str] | None = None
+               ) -> Iterator[list[str]]:
+    """Two ``pike serve`` processes on one fresh Postgres; the second with ``second_env``
+    added to its environment."""
     with fresh_postgres() as url:
         env = {**os.environ, "PIKE_DATA_DIR": str(tmp_path), "PIKE_OPERATOR_KEY": OPERATOR_KEY,
                "PIKE_FLEET_KEY": FLEET_KEY, "PIKE_POLL_INTERVAL_S": "0.2"}
@@ -41,7 +48,8 @@ def two_servers(tmp_path: Path) -> Iterator[list[str]]:
                 procs.append(subprocess.Popen(
                     [*_pike_command(), "serve", "--database-url", url, "--host", "127.0.0.1",
                      "--port", str(port), "--log-level", "warning"],
-                    env=env, stdout=log, stderr=subprocess.STDOUT))
+                    env={**env, **(second_env or {})} if i == 1 else env,
+                    stdout=log, stderr=subprocess.STDOUT))
                 log.close()
                 urls.append(f"http://127.0.0.1:{port}")
             deadline = time.monotonic() + 60
@@ -65,6 +73,54 @@ def two_servers(tmp_path: Path) -> Iterator[list[str]]:
                 except subprocess.TimeoutExpired:
                     p.kill()
                     p.wait(5)
+
+
+@pytest.fixture
+def two_servers(tmp_path: Path) -> Iterator[list[str]]:
+    with _serve_two(tmp_path) as urls:
+        yield urls
+
+
+#: the second server's clock runs this far ahead: past the lease TTL (30 s) and the
+#: reservation TTL (15 s), so judged by its own clock it would take everything held
+SKEW_S = 31
+
+
+def test_a_server_31_s_ahead_hands_out_nothing_held(tmp_path: Path) -> None:
+    with _serve_two(tmp_path, {"PIKE_CLOCK_OFFSET_S": str(SKEW_S)}) as urls:
+        right, ahead = (httpx.Client(base_url=u, timeout=15) for u in urls)
+        try:
+            tokens = [right.post("/api/v1/agents", json={"name": f"agent{i}"},
+                                 headers=FLEET).json()["token"] for i in range(AGENTS)]
+            heads = [{"Authorization": f"Bearer {t}"} for t in tokens]
+            doubles = 0
+            for rnd in range(ROUNDS):
+                pid = right.post("/api/v1/places", json={"name": f"room{rnd}"},
+                                 headers=OP).json()["id"]
+                gid = right.post("/api/v1/gateways", headers=OP, json={
+                    "place_a": pid, "x": 1.0, "y": 0.0, "width": 0.8}).json()["id"]
+                # agent 0 holds both through the right server; the rest claim them through
+                # the one that is ahead, at once
+                assert right.post(f"/api/v1/places/{pid}/lease",
+                                  headers=heads[0]).status_code == 201
+                assert right.post(f"/api/v1/gateways/{gid}/reservation",
+                                  headers=heads[0]).status_code == 201
+                barrier = threading.Barrier(AGENTS - 1)
+
+                def claim(i: int, pid: int = pid, gid: int = gid,
+                          barrier: threading.Barrier = barrier) -> list[int]:
+                    barrier.wait(10)
+                    return [ahead.post(path, headers=heads[i]).status_code for path in (
+                        f"/api/v1/places/{pid}/lease", f"/api/v1/gateways/{gid}/reservation")]
+
+                with ThreadPoolExecutor(AGENTS - 1) as pool:
+                    codes = [c for cs in pool.map(claim, range(1, AGENTS)) for c in cs]
+                doubles += codes.count(201)
+                assert set(codes) == {409}, codes
+            assert doubles == 0
+        finally:
+            right.close()
+            ahead.close()
 
 
 def test_agents_racing_through_two_servers_never_see_two_holders(two_servers: list[str]
@@ -105,13 +161,12 @@ def test_agents_racing_through_two_servers_never_see_two_holders(two_servers: li
         inside = [0]
         worst = [0]
         fencings: list[int] = []
-        stop = time.monotonic() + CHURN_S
 
         def churn(i: int) -> int:
             wins = 0
             headers = {"Authorization": f"Bearer {tokens[i]}"}
             n = 0
-            while time.monotonic() < stop:
+            while n < MAX_TRIES and len(fencings) < CHURN_WINS:
                 n += 1
                 c = clients[(i + n) % 2]
                 r = c.post(f"/api/v1/places/{pid}/lease", headers=headers)
@@ -136,7 +191,7 @@ def test_agents_racing_through_two_servers_never_see_two_holders(two_servers: li
         with ThreadPoolExecutor(AGENTS) as pool:
             wins = list(pool.map(churn, range(AGENTS)))
         assert worst[0] == 1
-        assert sum(wins) >= 5 and len(set(fencings)) == len(fencings)
+        assert sum(wins) >= CHURN_WINS and len(set(fencings)) == len(fencings)
         history = clients[1].get(f"/api/v1/places/{pid}/maps", headers=OP).json()
         assert [h["version"] for h in history] == list(range(1, len(fencings) + 1))
         assert sorted(h["fencing"] for h in history) == sorted(fencings)
