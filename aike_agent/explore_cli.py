@@ -23,7 +23,12 @@ def register(sub: Any) -> None:
     p.add_argument("--strategy", default="aike", help=f"one of {', '.join(STRATEGIES)}")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--noise", default="realistic", choices=["realistic", "none"])
-    p.add_argument("--max-steps", type=int, default=150)
+    p.add_argument(
+        "--max-steps",
+        type=int,
+        default=None,
+        help="step budget (default: a safety net growing with the place's mapped area)",
+    )
     p.add_argument(
         "--resolution",
         type=float,
@@ -70,7 +75,7 @@ def cmd_explore(args: argparse.Namespace) -> int:
 
     if args.strategy not in STRATEGIES:
         raise UsageError(f"unknown strategy {args.strategy!r}; choose from {', '.join(STRATEGIES)}")
-    if args.max_steps < 0:
+    if args.max_steps is not None and args.max_steps < 0:
         raise UsageError("--max-steps must be at least 0")
     if args.resolution is not None and not (args.resolution > 0 and math.isfinite(args.resolution)):
         raise UsageError(f"--resolution must be a positive number of metres, got {args.resolution}")
@@ -164,7 +169,7 @@ def cmd_explore(args: argparse.Namespace) -> int:
         "accuracy": None if trial.accuracy is None else round(trial.accuracy, 4),
         "coverage": None if trial.coverage is None else round(trial.coverage, 4),
         "gateways": [
-            {k: v for k, v in g.as_dict().items() if k in ("x", "y", "width")} for g in res.gateways
+            {k: v for k, v in g.as_dict().items() if k != "axis"} for g in res.gateways
         ],
         "stop_reason": res.stop_reason,
         "out": str(out),
@@ -192,7 +197,7 @@ class _Progress:
     """A progress line on a terminal only: step of the budget, accuracy when the world is
     known, simulated time, the last move."""
 
-    def __init__(self, total: int) -> None:
+    def __init__(self, total: int | None) -> None:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
         self._p = Progress(

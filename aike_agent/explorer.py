@@ -11,6 +11,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import ndimage
 
 from aike_agent.mapping.cleanup import clean_map, crop_known
 from aike_agent.mapping.direction import STEP_M, Direction
@@ -20,6 +21,7 @@ from aike_agent.mapping.gateways import (
     gateway_mask,
     narrow_mask,
     place_gateways,
+    separating,
 )
 from aike_agent.mapping.local_grid import apply_scan
 from aike_agent.mapping.wall_odometry import shift_walls, slip_between, wall_coordinates
@@ -33,7 +35,7 @@ from aike_agent.robot.base import (
 )
 from aike_agent.robot.corrected import CorrectedRobot
 from aike_agent.strategies.base import Context, Move, Path, Rescan, Strategy
-from shared.grid import OCCUPIED, UNKNOWN, OccupancyGrid
+from shared.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 
 PLACE_MAP_M = 40.0
 RESOLUTION_M = 0.1
@@ -109,9 +111,26 @@ class Snapshots:
 ScoreFn = Callable[[np.ndarray], tuple[float, float]]
 
 
+#: The automatic step budget (``max_steps=None``): a base, plus steps per m² of free space
+#: mapped, up to a cap. Exploring ends long before it on every place measured (docs/REALMAPS.md):
+#: it only stops a run that would not end.
+AUTO_BASE_STEPS = 100
+AUTO_STEPS_PER_M2 = 2.0
+AUTO_MAX_STEPS = 600
+
 #: How much of a heading error one move shows is corrected at once (one move's estimate is
 #: noisy; the error it tracks builds up slowly).
 HEADING_GAIN = 0.5
+
+
+def _place_cells(view: OccupancyGrid, blocked: np.ndarray, home: tuple[float, float]) -> int:
+    """Free cells connected to ``home`` without crossing ``blocked``: the place's mapped area
+    (space seen through a doorway does not grow the budget)."""
+    labels, _ = ndimage.label((view.data == FREE) & ~blocked)
+    r, c = view.world_to_cell(*home)
+    if not view.in_bounds(r, c) or labels[r, c] == 0:
+        return int((labels > 0).sum())
+    return int((labels == labels[r, c]).sum())
 
 
 class Explorer:
@@ -121,7 +140,7 @@ class Explorer:
         self,
         robot: Robot,
         strategy: Strategy,
-        max_steps: int = 150,
+        max_steps: int | None = 150,
         seed: int = 0,
         score: ScoreFn | None = None,
         truth_pose: Callable[[], Pose] | None = None,
@@ -156,6 +175,17 @@ class Explorer:
         self.snapshots = Snapshots()
         self._distance = 0.0
 
+    def budget(self, place_cells: int | None = None) -> int:
+        """The step budget: ``max_steps`` when given, else a safety net that grows with the
+        place's free area mapped so far (``place_cells`` cells; a 10 x 10 m room: about
+        300 steps)."""
+        if self.max_steps is not None:
+            return self.max_steps
+        if place_cells is None:
+            place_cells = int((self.grid.data == FREE).sum())
+        free_m2 = place_cells * self.grid.resolution_m**2
+        return int(min(AUTO_MAX_STEPS, AUTO_BASE_STEPS + AUTO_STEPS_PER_M2 * free_m2))
+
     @staticmethod
     def lattice() -> tuple[float, tuple[float, float], tuple[int, int]]:
         """(resolution, origin, shape) of every explorer's place map, for scoring."""
@@ -182,23 +212,25 @@ class Explorer:
             if self.should_stop is not None and self.should_stop():
                 reason = "stopped"
                 break
-            if steps >= self.max_steps:
-                reason = "max_steps"
-                break
             pose = self.robot.odometry()
             # decide on the known part of the place map (plus a margin): the work per step
             # then grows with the place, not with the map's allocation
             view = crop_known(self.grid, margin=VIEW_MARGIN_CELLS)
+            blocked, gates = self._blocked(view)
+            if steps >= self.budget(_place_cells(view, blocked, home)):
+                reason = "max_steps"
+                break
             ctx = Context(
                 view,
                 pose.x,
                 pose.y,
                 previous,
-                self._blocked(view),
+                blocked,
                 visited=visited,
                 home=home,
                 trail=path,
                 rng=self.rng,
+                gates=gates,
             )
             action = self.strategy.next_action(ctx)
             if action is None:
@@ -227,7 +259,7 @@ class Explorer:
             path.append((pose.x, pose.y))
             trace.append(self._record(steps, label))
         cleaned = crop_known(clean_map(self.grid))
-        gateways = place_gateways(cleaned, find_gateways(cleaned), home)
+        gateways = place_gateways(cleaned, self._gateways(cleaned), home)
         return ExplorationResult(
             grid=cleaned,
             raw=self.grid,
@@ -269,18 +301,25 @@ class Explorer:
         self._walls = (walls, (pose.x, pose.y))
         return rays
 
-    def _blocked(self, view: OccupancyGrid) -> np.ndarray:
+    def _gateways(self, cleaned: OccupancyGrid) -> list[Gateway]:
+        """The gateways of a cleaned map under the strategy's rule."""
+        found = find_gateways(cleaned, max_width_m=self.strategy.gateway_max_m)
+        return found if self.strategy.paper_gateways else separating(cleaned, found)
+
+    def _blocked(self, view: OccupancyGrid) -> tuple[np.ndarray, np.ndarray | None]:
         """The gateways and narrow passages found so far, and the doorways closed from the
-        start: the robot stays inside its place."""
+        start: the robot stays inside its place. Also the gateway cells it may look through
+        (None under the paper's rule)."""
         cleaned = clean_map(view)
-        mask = gateway_mask(view, find_gateways(cleaned)) | narrow_mask(cleaned)
+        gates = gateway_mask(view, self._gateways(cleaned)) | narrow_mask(cleaned)
+        mask = gates.copy()
         res = view.resolution_m
         for x0, y0, x1, y1 in self.closed:
             n = int(math.ceil(math.hypot(x1 - x0, y1 - y0) / (res / 2))) + 1
             for t in np.linspace(0.0, 1.0, n):
                 r, c = view.world_to_cell(x0 + (x1 - x0) * t, y0 + (y1 - y0) * t)
                 mask[max(r - 1, 0) : r + 1, max(c - 1, 0) : c + 1] = True
-        return mask
+        return mask, None if self.strategy.paper_gateways else gates
 
     def _drive_to(self, tx: float, ty: float) -> bool:
         """Turn toward (tx, ty) and drive there by odometry. On a stall the obstacle the body

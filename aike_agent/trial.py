@@ -35,7 +35,7 @@ def run_trial(
     strategy: str = "aike",
     seed: int = 0,
     noise: str = "realistic",
-    max_steps: int = 150,
+    max_steps: int | None = 150,
     robot: Robot | None = None,
     on_step: object = None,
 ) -> Trial:

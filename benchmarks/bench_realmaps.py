@@ -414,8 +414,8 @@ def explore_place(
     robot = SimRobot(plan.world, place.start, noise="realistic", seed=seed)
     res, origin, shape = Explorer.lattice()
     scorer = PlaceScorer(plan, place.room, res, origin, shape, place.start)
-    kwargs = {} if max_steps is None else {"max_steps": max_steps}
-    explorer = Explorer(robot, make_strategy(strategy), seed=seed, **kwargs)  # type: ignore[arg-type]
+    # the budget as ``aike explore`` sets it: None lets the explorer scale it with the place
+    explorer = Explorer(robot, make_strategy(strategy), max_steps=max_steps, seed=seed)
     result = explorer.run()
     full = explorer.grid.copy()
     full.data[:] = 0.5
@@ -593,6 +593,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument(
         "--max-steps", type=int, default=None, help="the explorer's budget (default: its own)"
     )
+    ap.add_argument("--places", default="", help="only these places (NAME#ROOM,...)")
     ap.add_argument("--out", default="docs/REALMAPS.md")
     ap.add_argument("--img", default="docs/img/realmaps")
     args = ap.parse_args(argv)
@@ -612,7 +613,10 @@ def main(argv: Sequence[str] | None = None) -> None:
             pool += places_of(plans[name], half)
         for p in pool:
             every[p.kind] = every.get(p.kind, 0) + 1
-        chosen += sample(pool, per_kind)
+        if args.places:
+            chosen += [p for p in pool if p.name in args.places.split(",")]
+        else:
+            chosen += sample(pool, per_kind)
     runs: list[RunResult] = []
     t0 = time.perf_counter()
     for place in chosen:

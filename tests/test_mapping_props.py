@@ -23,7 +23,12 @@ from aike_agent.mapping.cleanup import (
     smooth_walls,
 )
 from aike_agent.mapping.frontier import frontier_cells, frontier_clusters, spiral, spiral_search
-from aike_agent.mapping.gateways import MAX_WIDTH_M, find_gateways, narrow_mask
+from aike_agent.mapping.gateways import (
+    MAX_WIDTH_M,
+    PAPER_MAX_WIDTH_M,
+    find_gateways,
+    narrow_mask,
+)
 from aike_agent.mapping.local_grid import LOCAL_SIZE_M, apply_scan, local_window
 from aike_agent.mapping.planning import astar, free_space, reachable, simplify
 from aike_agent.robot.base import ScanRay, scan_full_turn
@@ -329,10 +334,27 @@ def test_a_0_8_m_gap_in_a_wall_is_one_gateway_of_that_width_at_the_gap(
     assert len(g.cells) == 8 * thick
 
 
-def test_a_1_5_m_gap_is_no_gateway() -> None:
-    assert 1.5 > MAX_WIDTH_M
-    assert find_gateways(room_with_wall(15)) == []
-    assert find_gateways(room_with_wall(15, vertical=True)) == []
+@pytest.mark.parametrize("vertical", [False, True])
+def test_a_1_5_m_gap_is_a_gateway_but_not_under_the_papers_rule(vertical: bool) -> None:
+    # issue 9: double doors and archways up to 3 m are gateways; the paper's are 0.5-1.1 m
+    gws = find_gateways(room_with_wall(15, vertical))
+    assert len(gws) == 1 and gws[0].width == pytest.approx(1.5, abs=1e-6)
+    assert find_gateways(room_with_wall(15, vertical), max_width_m=PAPER_MAX_WIDTH_M) == []
+
+
+def test_a_gap_wider_than_the_widest_gateway_is_none() -> None:
+    assert 3.5 > MAX_WIDTH_M
+    assert find_gateways(room_with_wall(35)) == []
+    assert find_gateways(room_with_wall(35, vertical=True)) == []
+
+
+def test_a_doorway_with_a_few_unseen_cells_is_still_one_gateway() -> None:
+    # a sonar's specular miss at a jamb leaves cells of the opening unknown: it stays open
+    grid = room_with_wall(10)
+    grid.data[30, 26] = UNKNOWN
+    gws = find_gateways(grid)
+    assert len(gws) == 1 and gws[0].width == pytest.approx(1.0, abs=1e-6)
+    assert 0.0 < gws[0].confidence < 1.0
 
 
 def test_a_sensor_hole_as_small_as_the_smoothing_threshold_is_no_gateway() -> None:

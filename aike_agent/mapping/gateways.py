@@ -1,7 +1,10 @@
 """Gateway determination (paper section 4.3): doorways as gaps in the walls.
 
 A gateway is a run of free cells along a grid row (or column) that is longer than the wall
-smoothing threshold and shorter than ``MAX_WIDTH_M``, closed at both ends by wall cells. To
+smoothing threshold and shorter than ``MAX_WIDTH_M``, closed at both ends by wall cells. The
+paper's doorways are 0.5-1.1 m (``PAPER_MAX_WIDTH_M``); real buildings have double doors,
+archways and open corridor ends up to 3 m (issue 9), so the default admits those. A few unknown
+cells inside the run (a sonar's specular miss at a jamb) do not close it. To
 keep the false gateways the paper reports out, the walls at both ends must continue in line
 with the run (a gap *in a wall*, not between a wall and a free-standing obstacle), and the
 cells either side of the gap must be free or unexplored (a passage through the wall).
@@ -9,7 +12,8 @@ cells either side of the gap must be free or unexplored (a passage through the w
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy import ndimage
@@ -18,7 +22,14 @@ from aike_agent.mapping.cleanup import SMOOTHING_CELLS
 from shared.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 
 MIN_WIDTH_M = 0.5
-MAX_WIDTH_M = 1.1
+MAX_WIDTH_M = 3.0
+PAPER_MAX_WIDTH_M = 1.1
+#: Passages narrower than this are kept out of even before their walls show a doorway.
+NARROW_MAX_M = 1.1
+#: At most this share of a gap's cells may be unknown (not yet seen free).
+MAX_UNKNOWN_SHARE = 0.25
+#: A gateway with nothing seen behind it is this much less sure.
+UNSEEN_CONFIDENCE = 0.5
 JAMB_CELLS = 3
 #: An occupied component smaller than this is speckle, not a wall that can bound a doorway.
 MIN_WALL_CELLS = 4
@@ -34,6 +45,13 @@ class Gateway:
     width: float
     axis: str
     cells: tuple[tuple[int, int], ...] = ()
+    confidence: float = 1.0  # 0..1: how much of the gap is seen free, and both sides seen
+
+    @property
+    def direction(self) -> float:
+        """The heading (radians, CCW from east) of a crossing: across the gap, northwards for
+        a gap along x, eastwards for one along y."""
+        return math.pi / 2 if self.axis == "x" else 0.0
 
     @property
     def horizontal(self) -> bool:
@@ -41,12 +59,14 @@ class Gateway:
         return self.axis == "x"
 
     def as_dict(self) -> dict[str, float | str]:
-        """The JSON form: x, y, width, axis."""
+        """The JSON form: x, y, width, axis, direction (radians), confidence."""
         return {
             "x": round(self.x, 3),
             "y": round(self.y, 3),
             "width": round(self.width, 3),
             "axis": self.axis,
+            "direction": round(self.direction, 4),
+            "confidence": round(self.confidence, 3),
         }
 
 
@@ -56,11 +76,12 @@ def _row_gaps(
     """(row, first col, last col) of qualifying gaps along rows."""
     occ = data == OCCUPIED
     free = data == FREE
+    open_ = ~occ
     rows, cols = data.shape
     out = []
     for r in range(rows):
-        row_free = free[r]
-        if not row_free.any():
+        row_free = open_[r]
+        if not free[r].any():
             continue
         c = 0
         while c < cols:
@@ -73,6 +94,10 @@ def _row_gaps(
             end = c - 1
             n = end - start + 1
             if not (min_cells <= n <= max_cells):
+                continue
+            if not free[r, start] or not free[r, end]:
+                continue  # the gap's ends touch its jambs as free cells
+            if 1.0 - free[r, start : end + 1].mean() > MAX_UNKNOWN_SHARE:
                 continue
             if start - JAMB_CELLS < 0 or end + JAMB_CELLS >= cols:
                 continue
@@ -107,11 +132,16 @@ def _merge(gaps: list[tuple[int, int, int]]) -> list[list[tuple[int, int, int]]]
     return groups
 
 
-def find_gateways(grid: OccupancyGrid, smoothing_cells: int = SMOOTHING_CELLS) -> list[Gateway]:
-    """All gateways of a (cleaned) place map."""
+def find_gateways(
+    grid: OccupancyGrid,
+    smoothing_cells: int = SMOOTHING_CELLS,
+    max_width_m: float = MAX_WIDTH_M,
+) -> list[Gateway]:
+    """All gateways of a (cleaned) place map, from the smallest a body passes to
+    ``max_width_m``."""
     res = grid.resolution_m
     min_cells = max(smoothing_cells + 1, int(np.ceil(MIN_WIDTH_M / res - 1e-9)))
-    max_cells = int(np.floor(MAX_WIDTH_M / res - 1e-9))
+    max_cells = int(np.floor(max_width_m / res - 1e-9))
     found: list[Gateway] = []
     for axis, data in (("x", grid.data), ("y", grid.data.T)):
         for grp in _merge(_row_gaps(data, res, min_cells, max_cells)):
@@ -126,7 +156,8 @@ def find_gateways(grid: OccupancyGrid, smoothing_cells: int = SMOOTHING_CELLS) -
             else:
                 x, y = grid.cell_to_world((a + b) / 2, r_mid)
                 rc = tuple((c, r) for r, c in cells)
-            found.append(Gateway(x, y, width, axis, rc))
+            seen = float(np.mean([grid.data[r, c] == FREE for r, c in rc]))
+            found.append(Gateway(x, y, width, axis, rc, confidence=seen))
     return found
 
 
@@ -140,14 +171,14 @@ def gateway_mask(grid: OccupancyGrid, gateways: list[Gateway]) -> np.ndarray:
 
 
 def _narrow_rows(data: np.ndarray, occ: np.ndarray, res: float, min_cells: int) -> np.ndarray:
-    """Free cells lying in a row run between two ``occ`` cells narrower than MAX_WIDTH_M."""
+    """Free cells lying in a row run between two ``occ`` cells narrower than NARROW_MAX_M."""
     rows, cols = occ.shape
     idx = np.broadcast_to(np.arange(cols), occ.shape)
     prev = np.maximum.accumulate(np.where(occ, idx, -1), axis=1)
     nxt = np.minimum.accumulate(np.where(occ, idx, cols)[:, ::-1], axis=1)[:, ::-1]
     run = nxt - prev - 1
     bounded = (prev >= 0) & (nxt < cols)
-    return (data == FREE) & bounded & (run >= min_cells) & (run * res < MAX_WIDTH_M)
+    return (data == FREE) & bounded & (run >= min_cells) & (run * res < NARROW_MAX_M)
 
 
 def narrow_mask(grid: OccupancyGrid, smoothing_cells: int = SMOOTHING_CELLS) -> np.ndarray:
@@ -165,6 +196,27 @@ def narrow_mask(grid: OccupancyGrid, smoothing_cells: int = SMOOTHING_CELLS) -> 
     rows = _narrow_rows(grid.data, occ, res, m)
     cols = _narrow_rows(grid.data.T, occ.T, res, m).T
     return rows | cols
+
+
+def separating(grid: OccupancyGrid, gateways: list[Gateway], probe_m: float = 0.4) -> list[Gateway]:
+    """The gateways whose two sides are not joined by free space around them: a gap between
+    two desks in a row, or between a cupboard and a wall, has the room on both sides and does
+    not bound a place. A side not seen yet keeps the gateway (it may be a doorway)."""
+    if not gateways:
+        return []
+    base = (grid.data == FREE) & ~narrow_mask(grid)
+    out = []
+    for g in gateways:
+        open_ = base & ~gateway_mask(grid, [g])
+        labels, _ = ndimage.label(open_)
+        dx, dy = (0.0, probe_m) if g.axis == "x" else (probe_m, 0.0)
+        sides = []
+        for sgn in (-1, 1):
+            r, c = grid.world_to_cell(g.x + sgn * dx, g.y + sgn * dy)
+            sides.append(int(labels[r, c]) if grid.in_bounds(r, c) else 0)
+        if sides[0] == 0 or sides[1] == 0 or sides[0] != sides[1]:
+            out.append(g)
+    return out
 
 
 def place_gateways(
@@ -200,6 +252,9 @@ def place_gateways(
         # the place on one side; on the other, space beyond or space not seen yet (a sonar
         # rarely sees far through a doorway it passes at an angle; an agent checks by
         # feeling for the opening before it crosses)
-        if sorted(sides) in (["beyond", "place"], ["place", "unseen"]):
+        if sorted(sides) == ["beyond", "place"]:
             out.append(g)
+        elif sorted(sides) == ["place", "unseen"]:
+            # nothing seen behind it yet: a doorway, or a gap between wall fragments
+            out.append(replace(g, confidence=g.confidence * UNSEEN_CONFIDENCE))
     return out

@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 
 from aike_agent.mapping.direction import STEP_M, Direction, determine_move_direction
+from aike_agent.mapping.gateways import PAPER_MAX_WIDTH_M
 from aike_agent.strategies.base import (
     Action,
     Context,
@@ -56,3 +57,13 @@ class AikeStrategy(Strategy):
         dr, dc = move.value
         tx, ty = ctx.x + dc * STEP_M, ctx.y + dr * STEP_M
         return sum(1 for vx, vy in ctx.visited if math.hypot(vx - tx, vy - ty) < REVISIT_M)
+
+
+class PaperStrategy(AikeStrategy):
+    """The paper's rule as published (Section 4): the same moves, with its doorways of at most
+    1.1 m; wider openings are no gateways, so the robot may pass them. ``aike bench paper``
+    reproduces Section 5 with it."""
+
+    name = "paper"
+    gateway_max_m = PAPER_MAX_WIDTH_M
+    paper_gateways = True

@@ -15,8 +15,9 @@ from scipy import ndimage
 
 from aike_agent.mapping.direction import Direction
 from aike_agent.mapping.frontier import frontier_cells, frontier_clusters, spiral_search
+from aike_agent.mapping.gateways import MAX_WIDTH_M
 from aike_agent.mapping.planning import astar, free_space, reachable, simplify
-from shared.grid import OccupancyGrid
+from shared.grid import FREE, OccupancyGrid
 
 #: A frontier counts as seen from a cell within this distance.
 VIEW_M = 0.6
@@ -37,6 +38,9 @@ class Context:
     home: tuple[float, float] = (0.0, 0.0)  # where the mapping of this place began
     trail: list[tuple[float, float]] = field(default_factory=list)  # scan poses, in order
     rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
+    #: Cells of ``blocked`` that are gateways to look through (their unknown side counts as
+    #: a frontier to see from this side); None: none.
+    gates: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -65,6 +69,12 @@ class Strategy(ABC):
     """An exploration strategy for one place."""
 
     name: str = "base"
+    #: The widest gap the explorer takes for a gateway and keeps the robot out of.
+    gateway_max_m: float = MAX_WIDTH_M
+    #: The paper's gateways (section 4.3): every gap found bounds the place, and the robot
+    #: does not look through one. Otherwise (issue 9) a gap with the place on both sides is
+    #: none, and the robot looks once through each gateway (record it, leave it for later).
+    paper_gateways: bool = False
 
     def reset(self) -> None:  # noqa: B027 - optional hook
         """Forget per-run state (called before a run)."""
@@ -97,6 +107,23 @@ def place_region(ctx: Context) -> np.ndarray:
     if home is None:
         return np.zeros_like(space)
     return reachable(space, home)
+
+
+def own_side(ctx: Context) -> np.ndarray:
+    """Free cells on the place's side of its gateways (connected to the start without crossing
+    a gateway or a narrow passage), with the cells touching them."""
+    grid = ctx.grid
+    free = (grid.data == FREE) & ~ctx.blocked
+    labels, _ = ndimage.label(free)
+    r, c = grid.world_to_cell(*ctx.home)
+    if not grid.in_bounds(r, c) or labels[r, c] == 0:
+        pts = np.argwhere(labels > 0)
+        if len(pts) == 0:
+            return np.zeros_like(free)
+        k = int(np.argmin((pts[:, 0] - r) ** 2 + (pts[:, 1] - c) ** 2))
+        r, c = int(pts[k][0]), int(pts[k][1])
+    own = labels == labels[r, c]
+    return ndimage.binary_dilation(own, structure=np.ones((3, 3), dtype=bool))
 
 
 def in_place(ctx: Context, region: np.ndarray | None = None) -> bool:
@@ -140,7 +167,10 @@ def frontier_path(ctx: Context, nearest_by_path: bool = False) -> Path | None:
     if start is None:
         return None
     reach = reachable(space, start)
-    fmask = frontier_cells(grid.data, ctx.blocked)
+    # the unknown boundary of this place only: frontiers behind a gateway's line belong to
+    # the place beyond it (recorded, left for later)
+    seen_through = ctx.blocked if ctx.gates is None else ctx.blocked & ~ctx.gates
+    fmask = frontier_cells(grid.data, seen_through) & own_side(ctx)
     clusters = frontier_clusters(fmask)
     if not clusters:
         return None
@@ -201,4 +231,3 @@ def _nearest_by_path(
                     seen[nr, nc] = True
                     q.append((nr, nc))
     return None
-

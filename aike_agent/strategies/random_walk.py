@@ -4,6 +4,7 @@ the directions the robot can drive; it stops when no reachable frontier is left.
 from __future__ import annotations
 
 from aike_agent.mapping.direction import ORDER, direction_info
+from aike_agent.mapping.gateways import PAPER_MAX_WIDTH_M
 from aike_agent.strategies.base import (
     Action,
     Context,
@@ -19,6 +20,8 @@ class RandomStrategy(Strategy):
     """A random N/E/S/W step among those in range."""
 
     name = "random"
+    gateway_max_m = PAPER_MAX_WIDTH_M  # the paper's baseline, with the paper's doorways
+    paper_gateways = True
 
     def next_action(self, ctx: Context) -> Action:
         if not in_place(ctx):
