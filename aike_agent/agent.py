@@ -38,6 +38,7 @@ from aike_agent.mapping.wall_odometry import (
     slip_between,
     wall_coordinates,
 )
+from aike_agent.naming import place_name
 from aike_agent.robot.base import (
     Robot,
     RobotError,
@@ -533,6 +534,7 @@ class FleetAgent:
             log.info("%s: no way into place %d yet; mapping it again", self.name, new_id)
             time.sleep(EMPTY_MAP_WAIT_S)
             result = self._map_place(here, closed=[behind])
+        self._name_place(new_id, result.result.grid)
         self._upload(here, result, keep_lease=False, entry=(gx, gy))
 
     # --- refinement ------------------------------------------------------------------------
@@ -777,6 +779,15 @@ class FleetAgent:
             if p["name"] == name:
                 return int(p["id"])
         return None
+
+    def _name_place(self, place_id: int, grid: OccupancyGrid) -> None:
+        """Name a newly mapped place for people ("room-4"), while holding its token; a name
+        someone else took first leaves the provisional one."""
+        name = place_name(grid, place_id)
+        try:
+            self.client.rename_place(place_id, name)
+        except PikeError as exc:
+            log.info("%s: place %d keeps its name (%s)", self.name, place_id, exc)
 
     def _create_place(self, name: str) -> int:
         try:

@@ -180,6 +180,10 @@ class PikeClient:
             body["features"] = dict(features)
         return dict(self._json("POST", "/places", body))
 
+    def rename_place(self, place_id: int, name: str) -> dict[str, Any]:
+        """Give a place a new name (the operator, or the agent holding its token)."""
+        return dict(self._json("PATCH", f"/places/{place_id}", {"name": name}))
+
     def places(self, name: str | None = None) -> list[dict[str, Any]]:
         """Every place, or the one with this name ([] when there is none)."""
         params = {"name": name} if name is not None else None

@@ -25,6 +25,7 @@ Usage: python benchmarks/bench_realmaps.py [--quick] [--seeds 2] [--strategies a
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import os
 import statistics
@@ -55,6 +56,9 @@ MIN_ROOM_M2 = 1.0
 #: A non-white group shorter than this is a speck of the drawing, not a doorway line.
 MIN_DOOR_M = 0.3
 MATCH_M = 0.5
+#: Gateways at least this confident have free space seen behind them (the rest: nothing seen
+#: behind yet, a doorway or a gap between wall fragments).
+SURE = 0.75
 #: The explorer's place map is 40 m square around the start: longer places are left out.
 MAX_EXTENT_M = 34.0
 MAX_CORRIDOR_M = 30.0
@@ -378,6 +382,7 @@ class RunResult:
     path_to_95_m: float
     stop_reason: str
     gateways: GatewayScore
+    seen_through: GatewayScore  # only the gateways with space seen behind them
     result: ExplorationResult = field(repr=False)
     shift: tuple[int, int] = (0, 0)
 
@@ -432,6 +437,8 @@ def explore_place(
     dx, dy = shift[1] * res, shift[0] * res
     doors = [d for d in plan.truth.doorways if place.room in d.rooms]
     gws = match_gateways(((g.x + sx + dx, g.y + sy + dy) for g in result.gateways), doors)
+    sure = [g for g in result.gateways if g.confidence >= SURE]
+    seen = match_gateways(((g.x + sx + dx, g.y + sy + dy) for g in sure), doors)
     return RunResult(
         place,
         strategy,
@@ -445,19 +452,20 @@ def explore_place(
         path95,
         result.stop_reason,
         gws,
+        seen,
         result,
         shift,
     )
 
 
 # --- the report ---------------------------------------------------------------------------------
-def f1(runs: Sequence[RunResult]) -> tuple[float, float, float, float]:
+def f1(scores: Sequence[GatewayScore]) -> tuple[float, float, float, float]:
     """Precision, recall, F1, and recall on openings wider than 1.5 m, pooled over runs."""
-    det = sum(r.gateways.detected for r in runs)
-    tru = sum(r.gateways.true for r in runs)
-    hit = sum(r.gateways.matched for r in runs)
-    wide = sum(r.gateways.wide_true for r in runs)
-    wide_hit = sum(r.gateways.wide_matched for r in runs)
+    det = sum(g.detected for g in scores)
+    tru = sum(g.true for g in scores)
+    hit = sum(g.matched for g in scores)
+    wide = sum(g.wide_true for g in scores)
+    wide_hit = sum(g.wide_matched for g in scores)
     p = hit / det if det else 0.0
     rc = hit / tru if tru else 0.0
     f = 2 * p * rc / (p + rc) if p + rc else 0.0
@@ -468,15 +476,17 @@ def summary_rows(runs: Sequence[RunResult], strategies: Sequence[str]) -> list[s
     """One table row per half and strategy."""
     lines = [
         "| half | strategy | runs | mean accuracy | lowest | coverage | steps | distance m "
-        "| path to 95 % m | sim min | wall s | budget stops | gateway P / R / F1 | R > 1.5 m |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| path to 95 % m | sim min | wall s | budget stops | gateway P / R / F1 | R > 1.5 m "
+        "| seen-through P / R / F1 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for half in ("dev", "held-out"):
         for s in strategies:
             rs = [r for r in runs if r.place.half == half and r.strategy == s]
             if not rs:
                 continue
-            p, rc, f, w = f1(rs)
+            p, rc, f, w = f1([r.gateways for r in rs])
+            sp, sr, sf, _ = f1([r.seen_through for r in rs])
             lines.append(
                 f"| {half} | {s} | {len(rs)} | {statistics.mean(r.accuracy for r in rs):.3f} | "
                 f"{min(r.accuracy for r in rs):.3f} | "
@@ -487,7 +497,7 @@ def summary_rows(runs: Sequence[RunResult], strategies: Sequence[str]) -> list[s
                 f"{statistics.mean(r.sim_time_s for r in rs) / 60:.1f} | "
                 f"{statistics.mean(r.wall_time_s for r in rs):.1f} | "
                 f"{sum(r.stop_reason == 'max_steps' for r in rs)} | "
-                f"{p:.2f} / {rc:.2f} / {f:.2f} | {w:.2f} |"
+                f"{p:.2f} / {rc:.2f} / {f:.2f} | {w:.2f} | {sp:.2f} / {sr:.2f} / {sf:.2f} |"
             )
     return lines
 
@@ -585,6 +595,85 @@ def render_building(plan: Plan, runs: Sequence[RunResult], path: Path) -> None:
     img.save(path)
 
 
+def write_report(
+    args: argparse.Namespace,
+    runs: list[RunResult],
+    plans: dict[str, Plan],
+    chosen: list[Place],
+    per_kind: dict[str, int],
+    every: dict[str, int],
+    seeds: range,
+    t0: float,
+    pictures: bool,
+) -> None:
+    """Write the report (and, with ``pictures``, a picture per building)."""
+    strategies = [s for s in args.strategies.split(",") if s]
+    total = time.perf_counter() - t0
+    done = len({r.place.name for r in runs})
+    img_dir = Path(args.img)
+    img_dir.mkdir(parents=True, exist_ok=True)
+    drawn = []
+    for name, plan in plans.items() if pictures else ():
+        rs = [
+            r
+            for r in runs
+            if r.place.building == name and r.strategy == strategies[0] and r.seed == 0
+        ]
+        if rs:
+            render_building(plan, rs, img_dir / f"{name}.png")
+            drawn.append(name)
+    cmd = "python benchmarks/bench_realmaps.py" + (
+        " --quick" if args.quick else f" --seeds {args.seeds}"
+    )
+    lines = [
+        "# Real floor plans (issue 9)",
+        "",
+        f"Measured by `{cmd}` on: {machine()}; {total / 60:.0f} min in all.",
+        "",
+        "Plans: the room-segmentation benchmark maps of Fraunhofer IPA (`../shared/maps/ipa`, "
+        "0.05 m/px), read as their evaluation reads them (rooms: 8-connected regions white in map "
+        "and ground truth, at least 1 m²; doorways: groups free in the map but not white in the "
+        "ground truth). Each place is explored from its most open point, facing north, realistic "
+        "noise, the explorer's default budget; accuracy is the paper's metric over the true room "
+        "and its wall ring. A gateway is right when its centre lies within 0.5 m of a true "
+        "doorway's line of that room, one to one.",
+        "",
+        f"Development buildings: {', '.join(DEV_BUILDINGS)}. Held out (never tuned on): "
+        f"{', '.join(HELD_OUT_BUILDINGS)}.",
+        f"Sample: up to {per_kind} places per kind and half, spread over sizes "
+        f"(places of each kind available: {every}); rooms longer than {MAX_EXTENT_M:g} m "
+        f"(corridors {MAX_CORRIDOR_M:g} m) are left out (the place map is 40 m square). "
+        f"{len(chosen)} places, seeds {list(seeds)}"
+        + ("." if done == len(chosen) else f"; {done} places done so far (run in progress)."),
+        "",
+        "## Summary",
+        "",
+        *summary_rows(runs, strategies),
+        "",
+        "Targets (issue 9): mean accuracy ≥ 0.93, every place ≥ 0.85; gateway F1 ≥ 0.85, "
+        "recall ≥ 0.8 on openings wider than 1.5 m; aike ≥ frontier with a shorter path to 95 %.",
+        "",
+        "## By kind",
+        "",
+        *kind_rows(runs, strategies),
+        "",
+        "## Places",
+        "",
+        *place_rows(runs, strategies),
+        "",
+        "## Pictures",
+        "",
+        f"Maps of `{strategies[0]}` seed 0 over the plan: pale = the true rooms explored, blue = "
+        "mapped free, red = mapped wall, orange = true doorways, green circle = a right gateway, "
+        "magenta = a wrong one.",
+        "",
+    ]
+    for name in drawn:
+        rel = os.path.relpath(img_dir / f"{name}.png", Path(args.out).parent)
+        lines += [f"### {name}", "", f"![{name}]({rel})", ""]
+    Path(args.out).write_text("\n".join(lines))
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="a few places, one seed (development)")
@@ -617,6 +706,10 @@ def main(argv: Sequence[str] | None = None) -> None:
             chosen += [p for p in pool if p.name in args.places.split(",")]
         else:
             chosen += sample(pool, per_kind)
+    # dev and held-out places alternate, so a run cut short still reports both halves
+    dev = [p for p in chosen if p.half == "dev"]
+    held = [p for p in chosen if p.half != "dev"]
+    chosen = [p for pair in itertools.zip_longest(dev, held) for p in pair if p is not None]
     runs: list[RunResult] = []
     t0 = time.perf_counter()
     for place in chosen:
@@ -631,68 +724,9 @@ def main(argv: Sequence[str] | None = None) -> None:
                     f"{r.wall_time_s:.1f} s",
                     flush=True,
                 )
-    total = time.perf_counter() - t0
-    img_dir = Path(args.img)
-    img_dir.mkdir(parents=True, exist_ok=True)
-    pictures = []
-    for name, plan in plans.items():
-        rs = [
-            r
-            for r in runs
-            if r.place.building == name and r.strategy == strategies[0] and r.seed == 0
-        ]
-        if rs:
-            render_building(plan, rs, img_dir / f"{name}.png")
-            pictures.append(name)
-    cmd = "python benchmarks/bench_realmaps.py" + (
-        " --quick" if args.quick else f" --seeds {args.seeds}"
-    )
-    lines = [
-        "# Real floor plans (issue 9)",
-        "",
-        f"Measured by `{cmd}` on: {machine()}; {total / 60:.0f} min in all.",
-        "",
-        "Plans: the room-segmentation benchmark maps of Fraunhofer IPA (`../shared/maps/ipa`, "
-        "0.05 m/px), read as their evaluation reads them (rooms: 8-connected regions white in map "
-        "and ground truth, at least 1 m²; doorways: groups free in the map but not white in the "
-        "ground truth). Each place is explored from its most open point, facing north, realistic "
-        "noise, the explorer's default budget; accuracy is the paper's metric over the true room "
-        "and its wall ring. A gateway is right when its centre lies within 0.5 m of a true "
-        "doorway's line of that room, one to one.",
-        "",
-        f"Development buildings: {', '.join(DEV_BUILDINGS)}. Held out (never tuned on): "
-        f"{', '.join(HELD_OUT_BUILDINGS)}.",
-        f"Sample: up to {per_kind} places per kind and half, spread over sizes "
-        f"(places of each kind available: {every}); rooms longer than {MAX_EXTENT_M:g} m "
-        f"(corridors {MAX_CORRIDOR_M:g} m) are left out (the place map is 40 m square). "
-        f"{len(chosen)} places, seeds {list(seeds)}.",
-        "",
-        "## Summary",
-        "",
-        *summary_rows(runs, strategies),
-        "",
-        "Targets (issue 9): mean accuracy ≥ 0.93, every place ≥ 0.85; gateway F1 ≥ 0.85, "
-        "recall ≥ 0.8 on openings wider than 1.5 m; aike ≥ frontier with a shorter path to 95 %.",
-        "",
-        "## By kind",
-        "",
-        *kind_rows(runs, strategies),
-        "",
-        "## Places",
-        "",
-        *place_rows(runs, strategies),
-        "",
-        "## Pictures",
-        "",
-        f"Maps of `{strategies[0]}` seed 0 over the plan: pale = the true rooms explored, blue = "
-        "mapped free, red = mapped wall, orange = true doorways, green circle = a right gateway, "
-        "magenta = a wrong one.",
-        "",
-    ]
-    for name in pictures:
-        rel = os.path.relpath(img_dir / f"{name}.png", Path(args.out).parent)
-        lines += [f"### {name}", "", f"![{name}]({rel})", ""]
-    Path(args.out).write_text("\n".join(lines))
+        # the report so far, so a long run leaves its numbers even when cut short
+        write_report(args, runs, plans, chosen, per_kind, every, seeds, t0, pictures=False)
+    write_report(args, runs, plans, chosen, per_kind, every, seeds, t0, pictures=True)
 
 
 if __name__ == "__main__":

@@ -8,9 +8,9 @@ from fastapi import Depends, Path, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.concurrency import run_in_threadpool
 
-from pike_server.schemas import MAX_ID
+from pike_server.schemas import MAX_ID, clean_text
 from pike_server.services import Caller, Pike
-from shared.errors import Forbidden, NotAuthorized
+from shared.errors import Forbidden, InvalidInput, NotAuthorized
 
 _bearer = HTTPBearer(auto_error=False, description="operator key, fleet key or agent token")
 
@@ -27,6 +27,16 @@ async def get_pike(request: Request) -> Pike:
 
 
 PikeDep = Annotated[Pike, Depends(get_pike)]
+
+
+async def clean_query(request: Request) -> None:
+    """422 for a query or path that holds text no database can store (a NUL, say): refused
+    here, alike on SQLite and Postgres, instead of failing in the database."""
+    try:
+        clean_text([*request.query_params.keys(), *request.query_params.values(),
+                    *(str(v) for v in request.path_params.values())], "query")
+    except ValueError as exc:
+        raise InvalidInput(str(exc)) from None
 
 
 async def get_caller(

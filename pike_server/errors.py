@@ -69,8 +69,10 @@ async def _on_http(_request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
     cls = _BY_STATUS.get(exc.status_code)
     if cls is None:
+        # 400: a body that is no JSON at all (not UTF-8, nested past the parser's depth)
+        code = "bad_request" if exc.status_code == 400 else f"http_{exc.status_code}"
         return JSONResponse(
-            {"code": f"http_{exc.status_code}", "detail": str(exc.detail)},
+            {"code": code, "detail": str(exc.detail)},
             status_code=exc.status_code,
         )
     return error_response(cls(str(exc.detail)))

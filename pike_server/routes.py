@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Query, Response, status
+from fastapi import APIRouter, Depends, Query, Response, status
 from starlette.concurrency import run_in_threadpool
 
 from pike_server import render
@@ -18,6 +18,7 @@ from pike_server.deps import (
     PlaceId,
     ReaderDep,
     Version,
+    clean_query,
     require_self,
 )
 from pike_server.schemas import (
@@ -47,10 +48,10 @@ from pike_server.schemas import (
 )
 
 _ERRORS: dict[int | str, dict[str, Any]] = {
-    code: {"model": ErrorPublic} for code in (401, 403, 404, 409, 413, 422)
+    code: {"model": ErrorPublic} for code in (400, 401, 403, 404, 409, 413, 422)
 }
 
-router = APIRouter(prefix="/api/v1", responses=_ERRORS)
+router = APIRouter(prefix="/api/v1", responses=_ERRORS, dependencies=[Depends(clean_query)])
 
 
 # --- agents -----------------------------------------------------------------------------------

@@ -9,7 +9,14 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    StringConstraints,
+    model_validator,
+)
 
 MAX_INT = 2**53 - 1
 MAX_ID = 2**31 - 1
@@ -33,10 +40,39 @@ Mode = Literal["exploring", "navigating", "refining", "idle"]
 Shown = Literal["running", "paused", "halted", "lost"]
 
 
-class In(BaseModel):
-    """Base of every input model."""
+def clean_text(value: Any, where: str = "body") -> None:
+    """Raise ValueError if any string in ``value`` (keys included) holds a NUL or a lone
+    surrogate: neither can be stored (Postgres refuses both), so both are bad input."""
+    stack = [value]
+    while stack:
+        v = stack.pop()
+        if isinstance(v, str):
+            if "\x00" in v:
+                raise ValueError(f"{where}: text may not hold a NUL character")
+            try:
+                if not v.isascii():
+                    v.encode("utf-8")
+            except UnicodeEncodeError:
+                raise ValueError(f"{where}: text is not valid Unicode (a lone surrogate)"
+                                 ) from None
+        elif isinstance(v, dict):
+            stack.extend(v.keys())
+            stack.extend(v.values())
+        elif isinstance(v, list | tuple):
+            stack.extend(v)
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+class In(BaseModel):
+    """Base of every input model: strict types (``true`` is no number, ``"1"`` no integer)
+    and text that can be stored."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _storable_text(cls, data: Any) -> Any:
+        clean_text(data)
+        return data
 
 
 class Out(BaseModel):

@@ -60,6 +60,7 @@ from pike_server.schemas import (
     PlaceCreate,
     PlaceOffset,
     PlacePublic,
+    PlaceUpdate,
 )
 from pike_server.settings import Settings
 from shared import merge
@@ -554,6 +555,28 @@ class Pike:
                 s.add(p)
                 s.flush()
                 s.add(_unheld("place", p.id))
+                s.flush()
+                public = self._place_public(s, p, now)
+        except IntegrityError:
+            raise NameTaken(f"a place named {body.name!r} exists") from None
+        self.hub.event({"type": "place", "place": public.model_dump(mode="json")})
+        return public
+
+    def rename_place(self, caller: Caller, place_id: int, body: PlaceUpdate) -> PlacePublic:
+        """Rename a place: the operator, or the agent that holds its refinement token (it
+        names the places it maps, "room-4", "corridor-2"); NameTaken when the name exists."""
+        now = self.clock()
+        try:
+            with self.tx() as s:
+                p = s.get(Place, place_id)
+                if p is None:
+                    raise NotFound(f"no place {place_id}")
+                if not caller.is_operator:
+                    lease = self._leases(s, "place", [place_id], now).get(place_id)
+                    if lease is None or lease.holder != caller.agent_id:
+                        raise Forbidden(f"only the operator or the holder of place "
+                                        f"{place_id}'s token may rename it")
+                p.name = body.name
                 s.flush()
                 public = self._place_public(s, p, now)
         except IntegrityError:

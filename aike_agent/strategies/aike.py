@@ -16,6 +16,7 @@ from aike_agent.strategies.base import (
     frontier_path,
     in_place,
     leave_or_return,
+    own_side,
 )
 
 #: A move to a location scanned this many times already counts as no move.
@@ -42,6 +43,8 @@ class AikeStrategy(Strategy):
             # Figure 7 only forbids going straight back; a loop of moves over mapped cells
             # teaches nothing, so it counts as no move (and leads to the frontier search)
             move = None
+        if move is not None and not self.paper_gateways and not self._stays(ctx, move):
+            move = None  # it would cross a gateway's line: the place beyond is left for later
         if move is not None:
             self.flag = False
             return Move(move)
@@ -50,6 +53,16 @@ class AikeStrategy(Strategy):
             return Rescan()
         self.flag = False
         return frontier_path(ctx)
+
+    @staticmethod
+    def _stays(ctx: Context, move: Direction) -> bool:
+        """Whether ``move`` ends on the place's side of its gateways."""
+        dr, dc = move.value
+        r, c = ctx.grid.world_to_cell(ctx.x + dc * STEP_M, ctx.y + dr * STEP_M)
+        if not ctx.grid.in_bounds(r, c):
+            return False
+        own = own_side(ctx)
+        return bool(own[max(r - 1, 0) : r + 2, max(c - 1, 0) : c + 2].any())
 
     @staticmethod
     def _revisits(ctx: Context, move: Direction) -> int:
