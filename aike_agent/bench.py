@@ -25,7 +25,9 @@ from shared.rosmap import load_world
 from shared.world import World
 
 PLACES = ("gateway", "l-place", "complex")
-STRATEGIES = ("aike", "random", "frontier")
+#: ``paper`` is the paper's own rule (Section 4; AIKE in its tables), ``aike`` the default today
+#: (issue 9: gateways up to 3 m, the place explored to its end).
+STRATEGIES = ("paper", "aike", "random", "frontier")
 #: The paper's trials (Section 5): accuracy, steps, minutes.
 PAPER = {
     "gateway": "AIKE 89.0 % / 16 steps / 31 min; 86.9 % / 15 / 33 min; random 84.4 % / 20 / 46 min",
@@ -118,8 +120,10 @@ def bench_paper(out: Path, seeds: int = 3, quick: bool = False, n_starts: int = 
         world = load_world(place)
         for start in starts_for(world, n_starts):
             for seed in range(seeds):
-                aike = run_trial(world, start, "aike", seed)
-                runs.append(Run(place, start, "aike", seed, aike))
+                aike = run_trial(world, start, "paper", seed)
+                runs.append(Run(place, start, "paper", seed, aike))
+                fresh = run_trial(world, start, "aike", seed, max_steps=None)
+                runs.append(Run(place, start, "aike", seed, fresh))
                 # the random baseline gets a quarter more steps than AIKE took, as in the paper
                 budget = max(1, int(round(aike.result.steps * 1.25)))
                 runs.append(
@@ -157,6 +161,9 @@ def _write(out: Path, runs: list[Run], seeds: int) -> None:
         "Accuracy is the paper's metric (Section 5.2) on the final cleaned map at the best-fit "
         "translation; *acc @ AIKE steps* is each strategy's accuracy after as many steps as AIKE "
         "took from the same start and seed (accuracy per step); time is simulated robot time.",
+        "AIKE is `paper`, the paper's own rule (doorways 0.5-1.1 m, 150 steps at most); `aike` is "
+        "today's default (issue 9: openings up to 3 m are gateways, the place explored to its "
+        "end, the robot stays on its side of each gateway).",
         "",
         "| place | strategy | runs | accuracy (mean ± sd) | min | steps | acc @ AIKE steps "
         "| sim time (min) | paper |",
@@ -175,13 +182,13 @@ def _write(out: Path, runs: list[Run], seeds: int) -> None:
                     a
                     for a in runs
                     if a.place == place
-                    and a.strategy == "aike"
+                    and a.strategy == "paper"
                     and a.start == r.start
                     and a.seed == r.seed
                 )
                 at.append(_acc_at(r.trial, ref.trial.result.steps))
             sd = statistics.pstdev(accs) if len(accs) > 1 else 0.0
-            paper = PAPER[place] if strat == "aike" else ""
+            paper = PAPER[place] if strat == "paper" else ""
             lines.append(
                 f"| {place} | {strat} | {len(rs)} | {np.mean(accs):.3f} ± {sd:.3f} "
                 f"| {min(accs):.3f} | "
@@ -201,7 +208,7 @@ def _write(out: Path, runs: list[Run], seeds: int) -> None:
         grids = [
             r.trial.result.grid
             for r in runs
-            if r.place == place and r.strategy == "aike" and r.seed == 0
+            if r.place == place and r.strategy == "paper" and r.seed == 0
         ]
         lines.append(f"| {place} | {len(grids)} | {consistency(grids):.3f} |")
     lines += [
@@ -222,7 +229,7 @@ def _write(out: Path, runs: list[Run], seeds: int) -> None:
             out / "img" / f"acquisition-{place}.png",
             title=f"{place}: accuracy against steps",
         )
-        first = next(r for r in runs if r.place == place and r.strategy == "aike" and r.seed == 0)
+        first = next(r for r in runs if r.place == place and r.strategy == "paper" and r.seed == 0)
         res = first.trial.result
         render_map_png(
             res.grid,

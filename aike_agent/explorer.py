@@ -303,8 +303,12 @@ class Explorer:
 
     def _gateways(self, cleaned: OccupancyGrid) -> list[Gateway]:
         """The gateways of a cleaned map under the strategy's rule."""
+        if self.strategy.paper_gateways:  # section 4.3: gaps of free cells, each one a gateway
+            return find_gateways(
+                cleaned, max_width_m=self.strategy.gateway_max_m, max_unknown_share=0.0
+            )
         found = find_gateways(cleaned, max_width_m=self.strategy.gateway_max_m)
-        return found if self.strategy.paper_gateways else separating(cleaned, found)
+        return separating(cleaned, found)
 
     def _blocked(self, view: OccupancyGrid) -> tuple[np.ndarray, np.ndarray | None]:
         """The gateways and narrow passages found so far, and the doorways closed from the

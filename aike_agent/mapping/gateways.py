@@ -71,7 +71,7 @@ class Gateway:
 
 
 def _row_gaps(
-    data: np.ndarray, res: float, min_cells: int, max_cells: int
+    data: np.ndarray, res: float, min_cells: int, max_cells: int, unknown_share: float
 ) -> list[tuple[int, int, int]]:
     """(row, first col, last col) of qualifying gaps along rows."""
     occ = data == OCCUPIED
@@ -97,7 +97,7 @@ def _row_gaps(
                 continue
             if not free[r, start] or not free[r, end]:
                 continue  # the gap's ends touch its jambs as free cells
-            if 1.0 - free[r, start : end + 1].mean() > MAX_UNKNOWN_SHARE:
+            if 1.0 - free[r, start : end + 1].mean() > unknown_share + 1e-9:
                 continue
             if start - JAMB_CELLS < 0 or end + JAMB_CELLS >= cols:
                 continue
@@ -136,15 +136,17 @@ def find_gateways(
     grid: OccupancyGrid,
     smoothing_cells: int = SMOOTHING_CELLS,
     max_width_m: float = MAX_WIDTH_M,
+    max_unknown_share: float = MAX_UNKNOWN_SHARE,
 ) -> list[Gateway]:
     """All gateways of a (cleaned) place map, from the smallest a body passes to
-    ``max_width_m``."""
+    ``max_width_m``, with at most ``max_unknown_share`` of a gap's cells unknown (the paper:
+    none)."""
     res = grid.resolution_m
     min_cells = max(smoothing_cells + 1, int(np.ceil(MIN_WIDTH_M / res - 1e-9)))
     max_cells = int(np.floor(max_width_m / res - 1e-9))
     found: list[Gateway] = []
     for axis, data in (("x", grid.data), ("y", grid.data.T)):
-        for grp in _merge(_row_gaps(data, res, min_cells, max_cells)):
+        for grp in _merge(_row_gaps(data, res, min_cells, max_cells, max_unknown_share)):
             cells = tuple((r, c) for r, a, b in grp for c in range(a, b + 1))
             r_mid = sum(g[0] for g in grp) / len(grp)
             a = min(g[1] for g in grp)

@@ -168,9 +168,12 @@ def frontier_path(ctx: Context, nearest_by_path: bool = False) -> Path | None:
         return None
     reach = reachable(space, start)
     # the unknown boundary of this place only: frontiers behind a gateway's line belong to
-    # the place beyond it (recorded, left for later)
-    seen_through = ctx.blocked if ctx.gates is None else ctx.blocked & ~ctx.gates
-    fmask = frontier_cells(grid.data, seen_through) & own_side(ctx)
+    # the place beyond it (recorded, left for later); the gateway's own unknown side is one,
+    # to see through it once from this side
+    if ctx.gates is None:  # the paper's rule: every frontier the spiral meets
+        fmask = frontier_cells(grid.data, ctx.blocked)
+    else:
+        fmask = frontier_cells(grid.data, ctx.blocked & ~ctx.gates) & own_side(ctx)
     clusters = frontier_clusters(fmask)
     if not clusters:
         return None
