@@ -12,9 +12,9 @@ from fastapi import FastAPI, Response
 from fastapi.responses import HTMLResponse
 from fastapi.staticfiles import StaticFiles
 
-from pike_server import __version__, db
+from pike_server import __version__, db, redact
 from pike_server.apidocs import install_docs
-from pike_server.deps import PikeDep
+from pike_server.deps import OperatorDep, PikeDep
 from pike_server.domain import Clock
 from pike_server.errors import BodyLimitMiddleware, install_error_handlers
 from pike_server.hub import Hub
@@ -38,8 +38,8 @@ def healthz(pike: PikeDep) -> Health:
     return Health(status="ok", database=pike.engine.dialect.name, version=__version__)
 
 
-def metrics(pike: PikeDep) -> Response:
-    """Prometheus text exposition."""
+def metrics(pike: PikeDep, _op: OperatorDep) -> Response:
+    """Prometheus text exposition (operator key: a scraper sends it as a bearer token)."""
     return Response(pike.metrics.render(), media_type="text/plain; version=0.0.4")
 
 
@@ -57,6 +57,7 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
     whose own clock is off cannot hand out what another server's agent holds."""
     settings = settings or Settings()
     operator_key, fleet_key = resolve_keys(settings)
+    redact.install(operator_key, fleet_key)
     engine = db.make_engine(settings.effective_database_url)
     if settings.apply_migrations:
         db.upgrade(engine)

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Depends, Query, Response, status
+from fastapi import APIRouter, Depends, Path, Query, Response, status
 from starlette.concurrency import run_in_threadpool
 
 from pike_server import render
@@ -306,6 +306,22 @@ def release_reservation(gateway_id: GatewayId, pike: PikeDep, caller: AgentDep) 
 def list_leases(pike: PikeDep, caller: ReaderDep) -> list[LeasePublic]:
     """Live leases and reservations: all for the operator, its own for an agent."""
     return pike.list_leases(None if caller.is_operator else caller.agent_id)
+
+
+@router.delete("/leases/{kind}/{resource_id}", tags=["leases"])
+def revoke_lease(kind: Literal["place", "gateway"],
+                 resource_id: Annotated[int, Path(ge=1, le=MAX_ID)],
+                 pike: PikeDep, _op: OperatorDep) -> LeasePublic | None:
+    """Take a refinement token (``place``) or a doorway's reservation (``gateway``) back from
+    its holder (operator); answers the lease as it was (null: nobody held it)."""
+    return pike.revoke_lease(kind, resource_id)
+
+
+@router.post("/agents/{agent_id}/revoke", tags=["agents"])
+def revoke_agent(agent_id: AgentId, pike: PikeDep, _op: OperatorDep) -> AgentPublic:
+    """Revoke an agent's token (operator): 401 for it everywhere after; what it held is
+    released."""
+    return pike.revoke_agent(agent_id)
 
 
 @router.get("/noop", tags=["meta"], include_in_schema=False)

@@ -227,16 +227,17 @@ class Pike:
         fast = self.authenticate_fast(key)
         if fast is not None:
             return fast
+        # the database decides, at least every TOUCH_INTERVAL_S per agent and process: a
+        # token revoked or replaced through any server stops working here within that time
         digest = domain.hash_token(key)
-        known = self._tokens.get(digest)
-        if known is None:
-            with self._sessions() as s:
-                row = s.execute(
-                    select(Agent.id, Agent.name).where(Agent.token_hash == digest)
-                ).first()
-            if row is None:
-                raise NotAuthorized("unknown key or token")
-            known = self._tokens[digest] = (int(row[0]), str(row[1]))
+        with self._sessions() as s:
+            row = s.execute(
+                select(Agent.id, Agent.name).where(Agent.token_hash == digest)
+            ).first()
+        if row is None:
+            self._tokens.pop(digest, None)
+            raise NotAuthorized("unknown key or token")
+        known = self._tokens[digest] = (int(row[0]), str(row[1]))
         agent_id, name = known
         self.heard_from(agent_id)
         return Caller("agent", agent_id, name)
@@ -1084,6 +1085,47 @@ class Pike:
                 q = q.where(Lease.holder_id == agent_id)
             out = [self._lease_public(lease, a, now) for lease, a in s.execute(q).tuples()]
         return [x for x in out if x is not None]
+
+    def revoke_lease(self, kind: LeaseKind, resource_id: int) -> LeasePublic | None:
+        """The operator takes a lease or reservation back from whoever holds it (the
+        holder's next renewal or write is refused; its fencing number is stale from the next
+        grant on). The lease as it was, or None when nobody held it."""
+        now = self.clock()
+        with self.tx() as s:
+            lease = s.get(Lease, (kind, resource_id), with_for_update=True)
+            if lease is None:
+                raise NotFound(f"no {kind} {resource_id}")
+            holder = s.get(Agent, lease.holder_id) if lease.holder_id is not None else None
+            was = self._lease_public(lease, holder, now)
+            lease.holder_id = None
+            lease.expires_at = now
+        if was is not None:
+            log.info("operator revoked %s %d from agent %s", kind, resource_id, was.holder_name)
+            msg = {"type": "lease", "event": "revoked", "kind": kind,
+                   "resource_id": resource_id, "holder": None}
+            self.hub.event(msg)
+            self.hub.to_agent(int(was.holder or 0), msg)
+        return was
+
+    def revoke_agent(self, agent_id: int) -> AgentPublic:
+        """The agent's token stops working (401 on every route, on every server within
+        TOUCH_INTERVAL_S, here at once) and what it held is released; it must be registered
+        anew under another name to come back."""
+        now = self.clock()
+        with self.tx() as s:
+            a = s.get(Agent, agent_id, with_for_update={"key_share": True})
+            if a is None:
+                raise NotFound(f"no agent {agent_id}")
+            # a value no token hashes to (hashes are 64 hex digits), unique per agent
+            a.token_hash = f"revoked:{agent_id}"
+            self._release_all(s, agent_id, now)
+            public = self._agent_public(a, now)
+        self._tokens = {k: v for k, v in self._tokens.items() if v[0] != agent_id}
+        self._touched.pop(agent_id, None)
+        self.live.forget(agent_id)
+        log.info("operator revoked the token of agent %s", public.name)
+        self.hub.event({"type": "agent", "agent": public.model_dump(mode="json")})
+        return public
 
     # --- live views ------------------------------------------------------------------------
     def snapshot(self) -> dict[str, Any]:

@@ -132,7 +132,7 @@ def resolve_keys(settings: Settings) -> tuple[str, str]:
     if fleet:
         _check_key("fleet_key", fleet, settings.dev)
     if operator and fleet:
-        return operator, fleet
+        return _distinct(operator, fleet)
     stored = read_stored_keys(settings.data_dir)
     changed = False
     if not operator:
@@ -155,4 +155,13 @@ def resolve_keys(settings: Settings) -> tuple[str, str]:
         log.warning("generated keys stored in %s (mode 0600)", path)
     else:
         log.info("keys read from %s", settings.data_dir / KEYS_FILE)
+    return _distinct(operator, fleet)
+
+
+def _distinct(operator: str, fleet: str) -> tuple[str, str]:
+    """The two keys, unless they are one (every robot would then be the operator)."""
+    if operator == fleet:
+        raise ValueError("PIKE_OPERATOR_KEY and PIKE_FLEET_KEY are the same key: every robot "
+                         "would be the operator; give them different values (or leave one "
+                         "unset to have it generated)")
     return operator, fleet

@@ -37,7 +37,12 @@ def _rows(client: TestClient, pid: int, gid: int, a_id: int) -> list[Row]:
 
     read = {"op": 200, "self": 200, "other": 200}
     agent_only = {"op": 403, "other": 403, "self": 200}
+    operator = {"op": 200, "self": 403, "other": 403}
     place = f"/api/v1/places/{pid}"
+    # the operator's orders and revocations go to an agent and a place of their own, so
+    # that they leave the rows after them alone
+    spare = register(client, f"spare{next(_n)}").id
+    spare_place = client.post("/api/v1/places", json=name(), headers=OP).json()["id"]
     return [
         ("POST", "/api/v1/agents", name, {"fleet": 201, "op": 403, "self": 403, "other": 403}),
         ("GET", "/api/v1/agents", None, {"op": 200, "self": 403, "other": 403}),
@@ -47,7 +52,11 @@ def _rows(client: TestClient, pid: int, gid: int, a_id: int) -> list[Row]:
          {"op": 202, "self": 403, "other": 403}),
         ("POST", "/api/v1/commands", lambda: {"command": "resume"},
          {"op": 202, "self": 403, "other": 403}),
+        ("POST", f"/api/v1/agents/{spare}/orders", lambda: {"mode": "explore"},
+         {"op": 202, "self": 403, "other": 403}),
+        ("POST", f"/api/v1/agents/{spare}/revoke", None, operator),
         ("POST", "/api/v1/places", name, {"op": 201, "self": 201, "other": 201}),
+        ("PATCH", place, name, {"op": 200, "self": 200, "other": 403}),
         ("GET", "/api/v1/places", None, read),
         ("GET", place, None, read),
         ("POST", f"{place}/lease", None, {"op": 403, "other": 409, "self": 201}),
@@ -72,12 +81,13 @@ def _rows(client: TestClient, pid: int, gid: int, a_id: int) -> list[Row]:
          {"op": 403, "other": 204, "self": 204}),
         ("DELETE", f"{place}/lease", None, {"op": 403, "other": 204, "self": 204}),
         ("GET", "/api/v1/leases", None, read),
+        ("DELETE", f"/api/v1/leases/place/{spare_place}", None, operator),
         ("GET", "/api/v1/map", None, read),
         ("GET", "/api/v1/map.png", None, read),
         ("GET", "/api/v1/map.pgm", None, read),
         ("GET", "/api/v1/map.yaml", None, read),
         ("GET", "/healthz", None, dict.fromkeys(WHO, 200)),
-        ("GET", "/metrics", None, dict.fromkeys(WHO, 200)),
+        ("GET", "/metrics", None, operator),
     ]
 
 
@@ -117,8 +127,10 @@ def _template(path: str) -> str:
     for i, part in enumerate(parts):
         if part.isdigit():
             name = {"agents": "agent_id", "places": "place_id", "gateways": "gateway_id",
-                    "maps": "version"}[parts[i - 1]]
+                    "maps": "version", "place": "resource_id"}[parts[i - 1]]
             out.append("{" + name + "}")
+        elif part == "place" and parts[i - 1] == "leases":
+            out.append("{kind}")
         else:
             out.append(part)
     return "/".join(out)

@@ -1,0 +1,181 @@
+"""Secrets and access: keys kept apart, private files, /metrics behind the operator key, the
+operator revoking an agent's token or a single lease, and no key or token in any log line."""
+
+from __future__ import annotations
+
+import logging
+import stat
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+import uvicorn
+from fastapi import FastAPI
+from fastapi.testclient import TestClient
+
+from pike_server.app import create_app
+from pike_server.services import TOUCH_INTERVAL_S
+from pike_server.settings import Settings
+from shared.grid import OccupancyGrid
+from tests.server.conftest import (
+    FLEET,
+    FLEET_KEY,
+    OP,
+    OPERATOR_KEY,
+    FakeClock,
+    free_port,
+    make_settings,
+    new_place,
+    register,
+)
+
+
+def test_metrics_are_for_the_operator(client: TestClient) -> None:
+    a = register(client, "alpha")
+    assert client.get("/metrics").status_code == 401
+    assert client.get("/metrics", headers=FLEET).status_code == 403
+    assert client.get("/metrics", headers=a.headers).status_code == 403
+    r = client.get("/metrics", headers=OP)
+    assert r.status_code == 200 and "pike_" in r.text
+
+
+def test_an_operator_key_equal_to_the_fleet_key_is_refused_at_start(tmp_path: Path) -> None:
+    same = make_settings(f"sqlite:///{tmp_path / 'p.db'}", tmp_path, fleet_key=OPERATOR_KEY)
+    with pytest.raises(ValueError, match="same key"):
+        create_app(same)
+    # also when one of them comes from the stored keys file
+    stored = tmp_path / "keys"
+    stored.mkdir()
+    (stored / "keys.json").write_text(f'{{"fleet_key": "{OPERATOR_KEY}"}}')
+    half = Settings(database_url=f"sqlite:///{tmp_path / 'q.db'}", data_dir=stored,
+                    operator_key=OPERATOR_KEY)
+    with pytest.raises(ValueError, match="same key"):
+        create_app(half)
+
+
+def test_the_database_and_keys_files_are_private(tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    # no keys configured: they are generated and stored; the default SQLite file in data
+    app = create_app(Settings(data_dir=data))
+    with TestClient(app) as c:
+        assert c.get("/healthz").status_code == 200
+        keys = (data / "keys.json").read_text()
+        assert "operator_key" in keys
+        c.post("/api/v1/places", json={"name": "hall"},
+               headers={"Authorization": f"Bearer {app.state.pike._operator_key}"})
+    files = [p for p in data.iterdir() if p.name.startswith(("pike.sqlite3", "keys.json"))]
+    assert {p.name for p in files} >= {"pike.sqlite3", "keys.json"}
+    for p in files:
+        assert stat.S_IMODE(p.stat().st_mode) & 0o077 == 0, (p.name, oct(p.stat().st_mode))
+    app.state.pike.engine.dispose()
+
+
+def test_a_revoked_agent_gets_401_everywhere(client: TestClient, app: FastAPI,
+                                             settings: Settings, clock: FakeClock) -> None:
+    a, b = register(client, "alpha"), register(client, "beta")
+    pid = new_place(client, "hall")
+    assert client.post(f"/api/v1/places/{pid}/lease", headers=a.headers).status_code == 201
+    # a second server on the same database has the token in its cache already
+    with TestClient(create_app(settings, clock=clock)) as other:
+        assert other.get(f"/api/v1/agents/{a.id}", headers=a.headers).status_code == 200
+        r = client.post(f"/api/v1/agents/{a.id}/revoke", headers=OP)
+        assert r.status_code == 200, r.text
+        assert client.post(f"/api/v1/agents/{b.id}/revoke", headers=a.headers
+                           ).status_code == 401
+        for method, path, body in (
+            ("GET", f"/api/v1/agents/{a.id}", None),
+            ("PUT", f"/api/v1/agents/{a.id}/state", {"mode": "idle"}),
+            ("POST", "/api/v1/places", {"name": "annex"}),
+            ("POST", f"/api/v1/places/{pid}/lease", None),
+            ("GET", "/api/v1/map", None),
+        ):
+            r = client.request(method, path, json=body, headers=a.headers)
+            assert r.status_code == 401, (method, path, r.text)
+        # the other server finds out at its next look in the database
+        clock.advance(TOUCH_INTERVAL_S + 1)
+        assert other.get(f"/api/v1/agents/{a.id}", headers=a.headers).status_code == 401
+    # what it held is free for another agent, and the rest of the fleet is untouched
+    assert client.post(f"/api/v1/places/{pid}/lease", headers=b.headers).status_code == 201
+    assert client.get(f"/api/v1/agents/{b.id}", headers=b.headers).status_code == 200
+    assert client.post("/api/v1/agents/999/revoke", headers=OP).status_code == 404
+
+
+def test_the_operator_revokes_one_lease(client: TestClient) -> None:
+    a, b = register(client, "alpha"), register(client, "beta")
+    pid, other = new_place(client, "hall"), new_place(client, "annex")
+    f = client.post(f"/api/v1/places/{pid}/lease", headers=a.headers).json()["fencing"]
+    keep = client.post(f"/api/v1/places/{other}/lease", headers=a.headers)
+    assert keep.status_code == 201
+    gid = client.post("/api/v1/gateways", headers=OP,
+                      json={"place_a": pid, "x": 1.0, "y": 0.0, "width": 0.8}).json()["id"]
+    assert client.post(f"/api/v1/gateways/{gid}/reservation", headers=a.headers
+                       ).status_code == 201
+    assert client.delete(f"/api/v1/leases/place/{pid}", headers=a.headers).status_code == 403
+    r = client.delete(f"/api/v1/leases/place/{pid}", headers=OP)
+    assert r.status_code == 200 and r.json()["holder"] == a.id
+    r = client.delete(f"/api/v1/leases/gateway/{gid}", headers=OP)
+    assert r.status_code == 200 and r.json()["holder"] == a.id
+    # the former holder can neither renew nor write
+    assert client.put(f"/api/v1/places/{pid}/lease", headers=a.headers).status_code == 409
+    grid = {**OccupancyGrid.unknown(3, 3).to_wire(), "fencing": f}
+    w = client.post(f"/api/v1/places/{pid}/maps", json=grid, headers=a.headers)
+    assert w.status_code == 409 and w.json()["code"] == "stale_fencing"
+    assert client.put(f"/api/v1/gateways/{gid}/reservation", headers=a.headers
+                      ).status_code == 409
+    # another agent takes both; the lease not revoked is still the first agent's
+    assert client.post(f"/api/v1/places/{pid}/lease", headers=b.headers).status_code == 201
+    assert client.post(f"/api/v1/gateways/{gid}/reservation", headers=b.headers
+                       ).status_code == 201
+    assert client.put(f"/api/v1/places/{other}/lease", headers=a.headers).status_code == 200
+    # revoking a free lease answers null; an unknown one 404, a bad kind 422
+    assert client.delete(f"/api/v1/leases/place/{other}", headers=OP).json() is not None
+    assert client.delete(f"/api/v1/leases/place/{other}", headers=OP).json() is None
+    assert client.delete("/api/v1/leases/place/999", headers=OP).status_code == 404
+    assert client.delete(f"/api/v1/leases/door/{pid}", headers=OP).status_code == 422
+
+
+@pytest.fixture
+def chatty_server(app: FastAPI) -> Iterator[str]:
+    """A real uvicorn with its access log at DEBUG, its records left to propagate (no
+    logging config of its own) so the test's capture sees every line it writes."""
+    port = free_port()
+    config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="debug",
+                            log_config=None, access_log=True, lifespan="off",
+                            ws="websockets-sansio")
+    server = uvicorn.Server(config)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 10
+    while not server.started:
+        assert time.monotonic() < deadline, "uvicorn did not start"
+        time.sleep(0.02)
+    yield f"http://127.0.0.1:{port}"
+    server.should_exit = True
+    thread.join(10)
+
+
+def test_no_key_or_token_reaches_a_log_line(chatty_server: str, app: FastAPI,
+                                            caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.DEBUG)
+    with httpx.Client(base_url=chatty_server, timeout=10) as c:
+        reg = c.post("/api/v1/agents", json={"name": "alpha"}, headers=FLEET).json()
+        token = reg["token"]
+        secrets = [OPERATOR_KEY, FLEET_KEY, token]
+        # secrets where they belong, and where they do not: in URLs, wrong, odd-shaped
+        c.get("/api/v1/places", headers={"Authorization": f"Bearer {token}"})
+        c.get(f"/api/v1/places?token={token}", headers=OP)
+        c.get(f"/api/v1/places?name=x&api_key={OPERATOR_KEY}")
+        c.get(f"/api/v1/events?token={OPERATOR_KEY}")
+        c.get(f"/api/v1/agents/{reg['id']}?fleet={FLEET_KEY}",
+              headers={"Authorization": f"Bearer {token}x"})
+        c.get(f"/metrics?k={OPERATOR_KEY}", headers=OP)
+        c.post(f"/api/v1/agents/{reg['id']}/revoke", headers=OP)
+        c.get("/api/v1/places", headers={"Authorization": f"Bearer {token}"})
+    lines = [r.getMessage() for r in caplog.records]
+    assert any("GET /api/v1/places" in line for line in lines), lines  # the log was on
+    leaked = [line for line in lines for s in secrets if s in line]
+    assert leaked == []
+    assert any("token=***" in line for line in lines)
