@@ -204,7 +204,22 @@ def _num(v: float | None) -> str:
 _STATE_STYLE = {"running": "green", "paused": "yellow", "halted": "red", "lost": "magenta"}
 
 
+def _configure_agents(p: argparse.ArgumentParser) -> None:
+    p.add_argument("action", nargs="?", choices=["list", "revoke"], default="list",
+                   help="list (default), or revoke one agent's token (401 for it after)")
+    p.add_argument("agent", nargs="?", help="for revoke: the agent's name, or #ID")
+
+
 def _agents(args: argparse.Namespace) -> int:
+    if getattr(args, "action", "list") == "revoke":
+        if not args.agent:
+            raise CliError("pike agents revoke: name the agent (NAME or #ID)", 2)
+        with _client(args) as c:
+            agent = _find(c.agents(), args.agent, "agent")
+            c.request("POST", f"/agents/{agent['id']}/revoke")
+        out.print(f"{agent['name']} (#{agent['id']}): token revoked; what it held is free",
+                  markup=False, highlight=False)
+        return 0
     with _client(args) as c:
         agents = c.agents()
     table = Table(title=f"{len(agents)} agents")
@@ -360,7 +375,8 @@ def _no_arguments(_parser: argparse.ArgumentParser) -> None:
 def _builtin_commands() -> None:
     register_subcommand("serve", "run the PIKE server", _configure_serve, _serve)
     register_subcommand("db", "migrate the database (upgrade, current)", _configure_db, _db)
-    register_subcommand("agents", "list agents", _no_arguments, _agents)
+    register_subcommand("agents", "list agents, or revoke one's token", _configure_agents,
+                        _agents)
     register_subcommand("places", "list places and their maps", _no_arguments, _places)
     register_subcommand("leases", "list live refinement tokens and gateway reservations",
                         _no_arguments, _leases)

@@ -17,6 +17,7 @@ from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
 from pike_server.app import create_app
+from pike_server.cli import main
 from pike_server.services import TOUCH_INTERVAL_S
 from pike_server.settings import Settings
 from shared.grid import OccupancyGrid
@@ -26,6 +27,7 @@ from tests.server.conftest import (
     OP,
     OPERATOR_KEY,
     FakeClock,
+    ThreadServer,
     free_port,
     make_settings,
     new_place,
@@ -179,3 +181,19 @@ def test_no_key_or_token_reaches_a_log_line(chatty_server: str, app: FastAPI,
     leaked = [line for line in lines for s in secrets if s in line]
     assert leaked == []
     assert any("token=***" in line for line in lines)
+
+
+def test_pike_agents_revoke_name(live_server: ThreadServer, capsys: pytest.CaptureFixture[str]
+                                 ) -> None:
+    with TestClient(live_server.app) as c:
+        a, b = register(c, "alpha"), register(c, "beta")
+    base = ("--url", live_server.url, "--key", OPERATOR_KEY)
+    assert main([*base, "agents", "revoke", "alpha"]) == 0
+    assert "alpha (#" in capsys.readouterr().out
+    with TestClient(live_server.app) as c:
+        assert c.get(f"/api/v1/agents/{a.id}", headers=a.headers).status_code == 401
+        assert c.get(f"/api/v1/agents/{b.id}", headers=b.headers).status_code == 200
+    assert main([*base, "agents", "revoke", "nobody"]) == 1
+    assert "no agent named 'nobody'" in capsys.readouterr().err
+    assert main([*base, "agents", "revoke"]) == 2
+    assert main([*base, "agents"]) == 0 and "beta" in capsys.readouterr().out
