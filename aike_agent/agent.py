@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from aike_agent.client import AgentSession, Lease, PikeClient
-from aike_agent.doorway import feel_along_wall
+from aike_agent.doorway import FEEL_MAX_SLIP_M, feel_along_wall, feel_run, side_sonar
 from aike_agent.explorer import ExplorationResult, Explorer
 from aike_agent.mapping.cleanup import crop_known
 from aike_agent.mapping.gateways import Gateway
@@ -80,14 +80,6 @@ LOCALISE_STEPS = 20
 START_NEAR_M = 2.0
 #: Before a leg longer than this the pose is corrected first.
 RELOCALISE_EVERY_M = 1.5
-#: The run along a doorway's wall starts this far before the doorway, and ends as far beyond.
-#: (Runs of 1.2 m and 1.5 m each way found doorways the belief had missed by more, but with
-#: them navigation reached 7 of its 10 seeded trials instead of 9; why is not known yet.)
-FEEL_BEFORE_M = 1.0
-#: An opening felt farther than this from where the map has the doorway is another one
-#: (doorways along one wall stand 2 m and more apart, centre to centre). Along a corridor,
-#: where only its ends pin the belief down, a robot far from both can be 0.7 m off.
-FEEL_MAX_SLIP_M = 0.95
 #: The doorway a place was entered by is shut this far past its jambs while it is mapped.
 CLOSED_DOOR_MARGIN_M = 0.3
 #: Sideways offsets tried, in turn, when a doorway's jamb is in the way.
@@ -951,11 +943,18 @@ class FleetAgent:
         ax, ay = gx - ux * APPROACH_M, gy - uy * APPROACH_M
         for sgn in (1.0, -1.0):  # the wall on the robot's left, then on its right
             vx, vy = sgn * uy, -sgn * ux
-            sx, sy = ax - vx * FEEL_BEFORE_M, ay - vy * FEEL_BEFORE_M
-            run = np.arange(0.0, 2 * FEEL_BEFORE_M + 1e-9, grid.resolution_m)
-            cells = [grid.world_to_cell(sx + vx * t, sy + vy * t) for t in run]
-            if not all(grid.in_bounds(r, c) and reach[r, c] for r, c in cells):
+
+            def fits(t: float, vx: float = vx, vy: float = vy) -> bool:
+                r, c = grid.world_to_cell(ax + vx * t, ay + vy * t)
+                return grid.in_bounds(r, c) and bool(reach[r, c])
+
+            # as long a run as the wall leaves room for (``aike_agent.doorway.feel_run``)
+            forward = self.robot.sonars[side_sonar(self.robot, sgn > 0)].x_m
+            extents = feel_run(fits, forward, grid.resolution_m)
+            if extents is None:
                 continue
+            before, beyond = extents
+            sx, sy = ax - vx * before, ay - vy * before
             try:
                 self._go_to(grid, reach, (sx, sy))
             except ValueError:
@@ -968,7 +967,7 @@ class FleetAgent:
             expected = (gx - px) * vx + (gy - py) * vy
             found, whole = feel_along_wall(
                 self.robot,
-                2 * FEEL_BEFORE_M,
+                before + beyond,
                 expected,
                 left=sgn > 0,
                 keep_going=lambda: not self.control.interrupt(),

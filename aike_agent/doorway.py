@@ -24,6 +24,22 @@ WALL_MAX_M = 1.5
 #: The run of far readings needs this many readings to be an opening.
 MIN_FAR = 2
 
+#: How far off along the wall the belief may be when feeling for a doorway up to
+#: ``DOOR_MAX_M`` wide and still find it, either way. Along a corridor, where only its ends pin
+#: the belief down, a robot far from both can be this far off.
+BELIEF_OFF_M = 0.7
+DOOR_MAX_M = 1.0
+#: Where the wall leaves room, the side sonar's run reaches this far before and beyond the
+#: doorway's centre: past the far jamb by the belief's error, the half width of the sonar's
+#: cone on the wall and a reading or two.
+FEEL_REACH_M = BELIEF_OFF_M + DOOR_MAX_M / 2 + 0.25
+#: The robot's run reaches at least this far either side of the doorway's centre, or the wall
+#: is not felt along at all (in a room the walls pin the belief down to less than this).
+FEEL_MIN_M = 1.0
+#: An opening felt farther than this from where the map has the doorway is another one
+#: (doorways along one wall stand 2 m and more apart, centre to centre).
+FEEL_MAX_SLIP_M = 0.95
+
 
 def side_sonar(robot: Robot, left: bool) -> int:
     """The index of the sonar pointing most squarely to the robot's left (or right)."""
@@ -96,3 +112,28 @@ def _opening(samples: list[tuple[float, float | None]], expected: float) -> floa
                 best = mid
         k = j + 1
     return best
+
+
+def feel_run(fits: Callable[[float], bool], forward_m: float, step_m: float
+             ) -> tuple[float, float] | None:
+    """How far before and beyond a doorway the robot's run along its wall goes: as far as
+    ``fits(t)`` (the robot's centre may stand ``t`` metres along the wall from square before
+    the doorway, negative before it) holds, up to where the side sonar (``forward_m`` ahead
+    of the centre) reaches ``FEEL_REACH_M`` either side of the doorway; None when the robot
+    cannot run ``FEEL_MIN_M`` both ways."""
+
+    def extent(sign: float, most: float) -> float:
+        t = 0.0
+        while t + step_m <= most + 1e-9 and fits(sign * (t + step_m)):
+            t += step_m
+        if t + 1e-9 < most and most - t < step_m and fits(sign * most):
+            t = most
+        return t
+
+    if not fits(0.0):
+        return None
+    before = extent(-1.0, FEEL_REACH_M + forward_m)
+    beyond = extent(1.0, FEEL_REACH_M - forward_m)
+    if before + 1e-9 < FEEL_MIN_M or beyond + 1e-9 < FEEL_MIN_M:
+        return None
+    return before, beyond

@@ -457,38 +457,59 @@ def test_navigating_in_an_unknown_building_explores_it_first(server: ServerThrea
         _close(agent)
 
 
+@pytest.mark.parametrize("sign", [-1.0, 1.0])
 def test_a_doorway_is_found_with_the_belief_far_off_along_the_corridor(
-    server: ServerThread,
+    server: ServerThread, sign: float
 ) -> None:
     # the office corridor, mapped as it is (the truth on the map lattice); the robot
-    # believes it stands 0.65 m east of where it does, as one far from both ends of a
-    # corridor can. Feeling along the wall for the 0.8 m doorway at x = 5.0 (north wall)
-    # finds it and puts the belief right along the wall.
-    from aike_agent.agent import APPROACH_M, FEEL_BEFORE_M, Here
+    # believes it stands BELIEF_OFF_M (0.7 m) east or west of where it does, as one far from
+    # both ends of a corridor can: the tolerance ``aike_agent.doorway`` states. Feeling along
+    # the wall for each of the six doorways (0.8 to 1.0 m wide, north and south) finds it and
+    # puts the belief right along the wall.
+    from aike_agent.agent import APPROACH_M, Here
+    from aike_agent.doorway import BELIEF_OFF_M, DOOR_MAX_M, FEEL_MIN_M
     from shared.accuracy import rasterize
     from shared.grid import OCCUPIED
+    from shared.rosmap import world_doors
 
     world = load_world("office")
-    door = (5.0, 1.7)
-    off = -0.65
-    believed = (door[0] - FEEL_BEFORE_M, door[1] - APPROACH_M)  # where the run begins
-    robot = SimRobot(world, (believed[0] + off, believed[1]), seed=5, heading=0.0)
-    agent = _agent(server, "feeler", robot, session=False)
-    try:
-        # the place frame is the world's; odometry starts at the robot's believed pose
-        agent.here = Here(1, (-believed[0], -believed[1]))
-        shape = (int(world.height_m / 0.1), int(world.width_m / 0.1))
-        occ = rasterize(world, 0.1, world.origin, shape)
-        grid = OccupancyGrid(np.where(occ, OCCUPIED, FREE).astype(np.float32), 0.1, world.origin)
-        reach = ~occ
-        assert agent._feel_for_door(grid, reach, door, (0.0, 1.0))  # noqa: SLF001
-        x, _, _ = agent.pose_in_place()
-        assert x == pytest.approx(robot.true_pose.x, abs=0.1)
-        # (measured along the run, whichever way it went)
-        slip = [e for e in agent.events if "felt_door" in e][0]["slip"]
-        assert abs(slip) == pytest.approx(abs(off), abs=0.15)
-    finally:
-        _close(agent)
+    shape = (int(world.height_m / 0.1), int(world.width_m / 0.1))
+    occ = rasterize(world, 0.1, world.origin, shape)
+    grid = OccupancyGrid(np.where(occ, OCCUPIED, FREE).astype(np.float32), 0.1, world.origin)
+    reach = ~occ
+    off = sign * BELIEF_OFF_M
+    doors = world_doors("office")
+    assert len(doors) == 6 and max(d.width for d in doors) <= DOOR_MAX_M
+    for k, d in enumerate(doors):
+        north = d.y > 0.8  # the corridor runs from y = 0 to 1.6
+        across = (0.0, 1.0) if north else (0.0, -1.0)
+        believed = (d.x - FEEL_MIN_M, d.y - across[1] * APPROACH_M)  # in the corridor
+        robot = SimRobot(world, (believed[0] + off, believed[1]), seed=5 + k, heading=0.0)
+        agent = _agent(server, f"feeler-{k}", robot, session=False)
+        try:
+            # the place frame is the world's; odometry starts at the robot's believed pose
+            agent.here = Here(1, (-believed[0], -believed[1]))
+            assert agent._feel_for_door(grid, reach, (d.x, d.y), across), d  # noqa: SLF001
+            x, _, _ = agent.pose_in_place()
+            assert x == pytest.approx(robot.true_pose.x, abs=0.1), d
+            # (measured along the run, whichever way it went)
+            slip = [e for e in agent.events if "felt_door" in e][0]["slip"]
+            assert abs(slip) == pytest.approx(BELIEF_OFF_M, abs=0.15), d
+        finally:
+            _close(agent)
+
+
+def test_the_run_along_a_doorways_wall_is_as_long_as_the_wall_leaves_room_for() -> None:
+    from aike_agent.doorway import FEEL_MIN_M, FEEL_REACH_M, feel_run
+
+    # room all along: the sonar (0.1 m ahead of the centre) reaches as far either side
+    assert feel_run(lambda t: True, 0.1, 0.1) == pytest.approx(
+        (FEEL_REACH_M + 0.1, FEEL_REACH_M - 0.1))
+    # a wall 1.2 m before the doorway: the run starts there; beyond, it goes its full length
+    assert feel_run(lambda t: t > -1.25, 0.1, 0.1) == pytest.approx((1.2, FEEL_REACH_M - 0.1))
+    # less than FEEL_MIN_M on one side, or no room square before the doorway: no run
+    assert feel_run(lambda t: t < FEEL_MIN_M - 0.05, 0.1, 0.1) is None
+    assert feel_run(lambda t: t != 0.0, 0.1, 0.1) is None
 
 
 def test_a_new_place_mapped_without_a_step_is_mapped_again(
