@@ -2,8 +2,11 @@
 
 An agent holds its websocket session, streams its state, and obeys the operator: *pause* stops
 motion at once and holds, *resume* carries on, *halt* stops, releases every lease and
-reservation and leaves the mode. While the server is unreachable for longer than
-``server_grace_s`` the agent holds still; it never crosses a doorway without a reservation.
+reservation and leaves the mode; an *order* ends the mode and starts the one ordered, without
+a restart. The robot moves only while the agent holds the right to (``aike_agent.guard``): a
+server that answered within a deadline, and, for each token and reservation held, a renewal
+the server confirmed within its deadline. A lease or reservation the server says is gone ends
+the mode; the agent never crosses a doorway without a reservation.
 
 Frames: each place has its own frame, that of the map first uploaded for it (origin where its
 mapper started). The agent knows where a place's frame lies in its own odometry
@@ -19,8 +22,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from functools import partial
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -28,6 +30,17 @@ import numpy as np
 from aike_agent.client import AgentSession, Lease, PikeClient
 from aike_agent.doorway import FEEL_MAX_SLIP_M, feel_along_wall, feel_run, side_sonar
 from aike_agent.explorer import ExplorationResult, Explorer
+from aike_agent.guard import (
+    Clock,
+    Control,
+    Deadlines,
+    GuardedRobot,
+    HaltedError,
+    Order,
+    Preempted,
+    RightLost,
+    Stop,
+)
 from aike_agent.mapping.cleanup import crop_known
 from aike_agent.mapping.gateways import Gateway
 from aike_agent.mapping.local_grid import LOCAL_SIZE_M, apply_scan
@@ -47,10 +60,16 @@ from aike_agent.robot.base import (
     scan_full_turn,
     turn_rays,
 )
-from aike_agent.robot.corrected import CorrectedRobot
 from aike_agent.strategies import make_strategy
 from aike_agent.strategies.base import anchor_cell
-from shared.errors import GatewayBusy, PikeError, PlaceLeased
+from shared.errors import (
+    Conflict,
+    GatewayBusy,
+    NotFound,
+    PikeError,
+    PlaceLeased,
+    ServerUnavailable,
+)
 from shared.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 from shared.matching import Match, match
 from shared.merge import fill_unknown
@@ -95,66 +114,15 @@ DETOURS = 2
 #: How far around another robot's reported position a path keeps off (the robot's centre:
 #: both bodies' radii, a little more).
 OTHER_ROBOT_M = 0.55
-#: Held leases and reservations are renewed this often (the server's TTLs are longer).
+#: Held leases and reservations are renewed at least this often (the server's TTLs are
+#: longer), and thrice within each deadline of the right to move.
 RENEW_EVERY_S = 3.0
+#: How the ended modes are reported by ``run``.
+MODES = {"explore": "exploring", "navigate": "navigating", "refine": "refining"}
 
 
 class Blocked(ValueError):
     """The way stays blocked (another robot, most likely)."""
-
-
-class HaltedError(Exception):
-    """The operator halted the agent: leave the mode."""
-
-
-@dataclass
-class Control:
-    """The commanded state (running / paused / halted) and server liveness, thread-safe."""
-
-    state: str = "running"
-    server_ok_since: float = field(default_factory=time.monotonic)
-    server_down_since: float | None = None
-    server_grace_s: float = 10.0
-    _cv: threading.Condition = field(default_factory=threading.Condition)
-
-    def set(self, state: str) -> None:
-        with self._cv:
-            self.state = state
-            self._cv.notify_all()
-
-    def server(self, ok: bool) -> None:
-        """Record whether the server answers."""
-        with self._cv:
-            now = time.monotonic()
-            if ok:
-                self.server_down_since = None
-            elif self.server_down_since is None:
-                self.server_down_since = now
-            self._cv.notify_all()
-
-    def _server_lost(self) -> bool:
-        return (
-            self.server_down_since is not None
-            and time.monotonic() - self.server_down_since > self.server_grace_s
-        )
-
-    def interrupt(self) -> bool:
-        """True when motion must stop now (paused, halted, or the server lost too long)."""
-        return self.state != "running" or self._server_lost()
-
-    def checkpoint(self, timeout_s: float | None = None) -> None:
-        """Hold while paused (or the server is lost); raise HaltedError when halted."""
-        deadline = None if timeout_s is None else time.monotonic() + timeout_s
-        with self._cv:
-            while True:
-                if self.state == "halted":
-                    raise HaltedError()
-                if self.state == "running" and not self._server_lost():
-                    return
-                left = None if deadline is None else deadline - time.monotonic()
-                if left is not None and left <= 0:
-                    return
-                self._cv.wait(0.2 if left is None else min(left, 0.2))
 
 
 @dataclass
@@ -176,18 +144,22 @@ class FleetAgent:
         robot: Robot,
         session: AgentSession | None = None,
         state_period_s: float = 0.5,
-        server_grace_s: float = 10.0,
         max_steps: int = 150,
         seed: int = 0,
         handlers: dict[str, Callable[[FleetAgent, int], None]] | None = None,
         start_pose: tuple[float, float] | None = None,
+        clock: Clock = time.monotonic,
+        deadlines: Deadlines | None = None,
+        order_seen: int = 0,
     ) -> None:
         self.client = client
         self.agent_id = agent_id
         self.name = name
-        self.robot = CorrectedRobot(robot)
+        #: the agent's clock for the right to move (the simulator's clock in tests).
+        self.clock = clock
+        self.control = Control(clock=clock, deadlines=deadlines or Deadlines())
+        self.robot = GuardedRobot(robot, self.control)
         self.session = session
-        self.control = Control(server_grace_s=server_grace_s)
         self.state_period_s = state_period_s
         self.max_steps = max_steps
         self.seed = seed
@@ -207,13 +179,31 @@ class FleetAgent:
         self.events: list[dict[str, Any]] = []
         self._stop = threading.Event()
         self._reporter: threading.Thread | None = None
-        if hasattr(robot, "interrupt"):
-            robot.interrupt = self.control.interrupt  # stop motion at once on pause or halt
+        #: the newest order version this agent knows of (orders up to it are not taken up).
+        self.order_seen = order_seen
+        #: state messages sent over the session and not yet acknowledged: seq -> sent at.
+        self._unacked: dict[int, float] = {}
+        self._seq = 0
+        self._last_acked_at: float | None = None
+        self._renewed_at = -math.inf
+        self._beat = threading.Lock()
+        self._ack_lock = threading.Lock()  # acks come on the session's thread mid-heartbeat
 
     # --- commands and state --------------------------------------------------------------
     def on_message(self, msg: dict[str, Any]) -> None:
-        """The session's callback: commands change the commanded state at once."""
-        if msg.get("type") == "command":
+        """The session's callback: commands change the commanded state at once, an order
+        ends the mode to start the one ordered, an ack proves the link was live."""
+        kind = msg.get("type")
+        if kind == "ack" and isinstance(msg.get("seq"), int):
+            self._acked(int(msg["seq"]))
+        elif kind == "order":
+            order = Order.from_message(msg)
+            if order is not None and order.version > self.order_seen:
+                self.order_seen = order.version
+                log.info("%s: ordered to %s %s", self.name, order.mode, order.goal_name or "")
+                self.control.order(order)
+                self.robot.stop()
+        if kind == "command":
             state = msg.get("state") or {
                 "pause": "paused",
                 "resume": "running",
@@ -246,47 +236,107 @@ class FleetAgent:
         return o.x - hx, o.y - hy, o.theta
 
     def _report_loop(self) -> None:
-        last_renew = time.monotonic()
         while not self._stop.wait(self.state_period_s):
+            self.heartbeat()
+
+    def heartbeat(self) -> None:
+        """Report the state, and renew what is held when due (the report thread calls this
+        every ``state_period_s``; a test may call it on simulated time instead)."""
+        with self._beat:
             self.report()
-            if time.monotonic() - last_renew >= min(RENEW_EVERY_S, self._shortest_ttl / 3):
-                last_renew = time.monotonic()
+            d = self.control.deadlines
+            every = min(RENEW_EVERY_S, self._shortest_ttl / 3, d.lease_s / 3)
+            if self.held_reservations:
+                every = min(every, d.doorway_s / 3)
+            if self.clock() - self._renewed_at >= every:
                 self.renew_all()
 
     def renew_all(self) -> None:
-        """Keep held leases and reservations alive while the work goes on."""
-        for pid in list(self.held_leases):
-            self._quiet(partial(self.client.renew_lease, pid))
-        for gid in list(self.held_reservations):
-            self._quiet(partial(self.client.renew_reservation, gid))
+        """Renew every held lease and reservation. Each answer proves the right to go on;
+        one the server refuses (lapsed, taken by another) is lost, and the mode ends."""
+        self._renewed_at = self.clock()
+        for kind, held, renew in (
+            ("place", self.held_leases, self.client.renew_lease),
+            ("gateway", self.held_reservations, self.client.renew_reservation),
+        ):
+            for rid in list(held):
+                sent_at = self.clock()
+                try:
+                    renew(rid)
+                except (NotFound, Conflict) as exc:
+                    # gone for good: stop now, and the mode ends at its next checkpoint
+                    log.warning("%s: %s %d lost: %s", self.name, kind, rid, exc)
+                    held.discard(rid)
+                    self.control.heard(sent_at)
+                    self.control.lost(kind, rid, str(exc))
+                    self.robot.stop()
+                except PikeError as exc:  # no answer: the deadline stops the robot
+                    log.info("%s: %s %d not renewed: %s", self.name, kind, rid, exc)
+                else:
+                    if rid in held:  # not released meanwhile
+                        self.control.held(kind, rid, sent_at)
+
+    def _acked(self, seq: int) -> None:
+        """The server acknowledged state message ``seq`` (and, in order, every one before)."""
+        with self._ack_lock:
+            sent_at = self._unacked.pop(seq, None)
+            for old in [k for k in self._unacked if k < seq]:
+                del self._unacked[old]
+            if sent_at is not None:
+                self._last_acked_at = sent_at
+        if sent_at is not None:
+            self.control.heard(sent_at)
 
     def report(self) -> None:
-        """Send the state once; note whether the server answered."""
+        """Send the state once. Over the session it carries a ``seq`` whose ``ack`` proves
+        the link (a send that succeeds proves nothing); when the session is down, or has
+        not been acknowledged for half the link deadline, over HTTP, whose answer does."""
         x, y, th = self.pose_in_place()
         place = self.here.place_id if self.here else None
-        status = {"fault": self.fault} if self.fault else None
-        sent = False
-        if self.session is not None and self.session.connected.is_set():
-            sent = self.session.send_state(
-                self.mode, place_id=place, x=x, y=y, theta=th, status=status
+        status: dict[str, Any] = {"fault": self.fault} if self.fault else {}
+        still = self.control.holding
+        if still is not None:
+            status["still"] = still[:200]  # why the robot is held still, for the operator
+        status_or_none = status or None
+        now = self.clock()
+        over_session = self.session is not None and self.session.connected.is_set()
+        if over_session and self.session is not None:
+            with self._ack_lock:
+                self._seq += 1
+                seq = self._seq
+                self._unacked[seq] = now
+                if len(self._unacked) > 64:  # never answered: forget the oldest
+                    del self._unacked[min(self._unacked)]
+                acked = self._last_acked_at
+            over_session = self.session.send_state(
+                self.mode, place_id=place, x=x, y=y, theta=th, status=status_or_none, seq=seq
             )
-        if not sent:
+            half = self.control.deadlines.link_s / 2
+            if acked is None or now - acked > half:
+                over_session = False  # the session may be dead: ask over HTTP too
+        if not over_session:
             try:
                 self.client.put_state(
-                    self.agent_id, self.mode, place_id=place, x=x, y=y, theta=th, status=status
+                    self.agent_id, self.mode, place_id=place, x=x, y=y, theta=th,
+                    status=status_or_none,
                 )
-                sent = True
-            except PikeError as exc:
+            except ServerUnavailable as exc:
                 log.debug("state not delivered: %s", exc)
-        self.control.server(sent)
+            except PikeError as exc:  # refused, but an answer: the server is there
+                log.warning("%s: state refused: %s", self.name, exc)
+                self.control.heard(now)
+            else:
+                self.control.heard(now)
 
     # --- the modes -------------------------------------------------------------------------
-    def run(self, mode: str, goal: str | None = None) -> str:
-        """Run one mode to its end; returns how it ended (done / halted / failed: ...)."""
-        self.mode = {"explore": "exploring", "navigate": "navigating", "refine": "refining"}.get(
-            mode, mode
-        )
+    def run(self, mode: str, goal: int | str | None = None) -> str:
+        """Run one mode to its end; returns how it ended: done, halted, preempted (a new
+        order waits), or failed: why (a lease or reservation lost, a robot fault, ...).
+        ``goal``: a place id (int, or ``#3``) or name."""
+        self.mode = MODES.get(mode, mode)
+        self.control.new_mode()
         try:
+            self.heartbeat()  # the first proof of the link, before anything moves
             if mode == "explore":
                 self.explore_building()
             elif mode == "refine":
@@ -300,6 +350,17 @@ class FleetAgent:
             return "done"
         except HaltedError:
             return "halted"
+        except Preempted:
+            return "preempted"
+        except RightLost as exc:
+            log.warning("%s: %s; mode ended", self.name, exc)
+            return f"failed: {exc}"
+        except PikeError as exc:  # e.g. a map upload with a stale fencing number
+            log.warning("%s: %s; mode ended", self.name, exc)
+            return f"failed: {exc.code}: {exc.detail}"
+        except ValueError as exc:  # no such place, no route, a doorway not passable ...
+            log.warning("%s: %s; mode ended", self.name, exc)
+            return f"failed: {exc}"
         except RobotError as exc:
             # the robot failed (no answer, a fault it reported): motion is stopped; say so
             log.error("%s: robot fault: %s", self.name, exc)
@@ -311,14 +372,30 @@ class FleetAgent:
             self.release_all()
             self.mode = "idle"
 
+    def serve(self, mode: str, goal: int | str | None = None, stay: bool = False,
+              should_exit: Callable[[], bool] = lambda: False) -> str:
+        """Run ``mode``, then every order the operator gives, each taken up without a
+        restart (the current mode ends first). Without ``stay`` this returns when a mode
+        ends other than by a new order (done, halted, failed); with it, the agent waits,
+        holding nothing and not moving, for the next order until ``should_exit()``.
+        Returns the last mode's outcome."""
+        outcome = self.run(mode, goal)
+        self.events.append({"mode": mode, "outcome": outcome})
+        while True:
+            order = self.control.take_order() if outcome == "preempted" else None
+            while order is None and stay and not should_exit():
+                order = self.control.wait_for_order(0.2)
+            if order is None:
+                return outcome
+            outcome = self.run(order.mode, order.goal)
+            self.events.append({"mode": order.mode, "outcome": outcome, "order": order.version})
+
     def release_all(self) -> None:
         """Give back every lease and reservation (halt, end of mode, shutdown)."""
         for pid in list(self.held_leases):
-            self._quiet(partial(self.client.release_lease, pid))
-            self.held_leases.discard(pid)
+            self._release_lease(pid)
         for gid in list(self.held_reservations):
-            self._quiet(partial(self.client.release_gateway, gid))
-            self.held_reservations.discard(gid)
+            self._release_gateway(gid)
 
     @staticmethod
     def _quiet(fn: Callable[[], object]) -> None:
@@ -339,7 +416,7 @@ class FleetAgent:
             plan = self.next_unexplored()
             if plan is None:
                 if self._others_still_mapping():
-                    time.sleep(0.5)  # what they find may leave work for us
+                    self.control.sleep(0.5)  # what they find may leave work for us
                     continue
                 log.info("%s: no unexplored gateway left", self.name)
                 return
@@ -394,11 +471,9 @@ class FleetAgent:
         maps what lies beyond. None when another agent got there first."""
         gid = int(g["id"])
         try:
-            grant = self.client.reserve_gateway(gid)
+            self._reserve(gid)
         except GatewayBusy:
             return None
-        self._shortest_ttl = min(self._shortest_ttl, grant.ttl_s)
-        self.held_reservations.add(gid)
         fresh = next((x for x in self.client.gateways() if int(x["id"]) == gid), None)
         if fresh is None or fresh.get("place_b") is not None:
             self._release_gateway(gid)  # crossed by someone between our look and our claim
@@ -437,14 +512,14 @@ class FleetAgent:
         look around one at a time (one moving among the others sees them as walls)."""
         while not self.client.maps(place_id):
             self.control.checkpoint()
-            time.sleep(0.2)
+            self.control.sleep(0.2)
         while True:
             self.control.checkpoint()
             try:
                 self._lease(place_id)
                 return
             except PlaceLeased:
-                time.sleep(0.3)
+                self.control.sleep(0.3)
 
     def _survey_dock(self, place_id: int) -> None:
         """A docked robot's look around before it leaves. The start place was mapped with the
@@ -524,20 +599,20 @@ class FleetAgent:
             # not one step from the doorway: something stood in the way (a robot in the
             # doorway or just beyond it); give it a moment and map again
             log.info("%s: no way into place %d yet; mapping it again", self.name, new_id)
-            time.sleep(EMPTY_MAP_WAIT_S)
+            self.control.sleep(EMPTY_MAP_WAIT_S)
             result = self._map_place(here, closed=[behind])
         self._name_place(new_id, result.result.grid)
         self._upload(here, result, keep_lease=False, entry=(gx, gy))
 
     # --- refinement ------------------------------------------------------------------------
-    def refine(self, goal: str | None) -> None:
+    def refine(self, goal: int | str | None) -> None:
         """Take a place's token, re-map it, upload a new version with the fencing number,
         release; when refused, wait for the token (a given place) or try another."""
         places = self.client.places()
         if goal is not None:
-            candidates = [p for p in places if p["name"] == goal or str(p["id"]) == goal]
+            candidates = [p for p in places if is_place(p, goal)]
             if not candidates:
-                raise ValueError(f"no place named {goal!r}")
+                raise ValueError(f"no place {describe(goal)}")
         else:
             candidates = places
         for p in candidates:
@@ -551,7 +626,7 @@ class FleetAgent:
                     if goal is None:
                         pid = -1
                         break
-                    time.sleep(0.5)
+                    self.control.sleep(0.5)
             if pid < 0:
                 continue
             here = self.here if self.here and self.here.place_id == pid else None
@@ -585,7 +660,7 @@ class FleetAgent:
         return match(partial.raw_place_frame, place, free_at=here, **prior), probe.home_odom
 
     # --- navigation ------------------------------------------------------------------------
-    def navigate(self, goal: str) -> None:
+    def navigate(self, goal: int | str) -> None:
         """Localise, plan over the place graph, traverse gateway by gateway (reserving each),
         and check the place after each gateway. In an unknown building (no place mapped
         yet) the agent explores it first, then looks for the goal among what it mapped."""
@@ -594,9 +669,9 @@ class FleetAgent:
             log.info("%s: nothing mapped yet: exploring first", self.name)
             self.explore_building()
             places = {int(p["id"]): p for p in self.client.places()}
-        goal_ids = [pid for pid, p in places.items() if p["name"] == goal or str(pid) == goal]
+        goal_ids = [pid for pid, p in places.items() if is_place(p, goal)]
         if not goal_ids:
-            raise ValueError(f"no place named {goal!r}")
+            raise ValueError(f"no place {describe(goal)}")
         gateways = self.client.gateways()
         for _attempt in range(NAVIGATION_ATTEMPTS):
             self.here = self.here or self.localise(places)
@@ -647,12 +722,10 @@ class FleetAgent:
             while True:
                 self.control.checkpoint()
                 try:
-                    grant = self.client.reserve_gateway(gid)
-                    self._shortest_ttl = min(self._shortest_ttl, grant.ttl_s)
+                    self._reserve(gid)
                     break
                 except GatewayBusy:
-                    time.sleep(0.3)
-            self.held_reservations.add(gid)
+                    self.control.sleep(0.3)
             try:
                 stored = self.client.map(self.here.place_id)
                 self._cross(stored.grid, (gx, gy), gid, known=True)
@@ -713,13 +786,15 @@ class FleetAgent:
             closed=closed,
         )
         result = explorer.run()
-        self.control.checkpoint()  # a halt during the run ends the mode here
+        self.control.checkpoint()  # a halt (or an order, a lost lease) ends the mode here
         return PlaceResult(result, here)
 
     def _should_stop(self) -> bool:
+        """The explorer's check between steps: holds while the robot may not move, and
+        stops the run when the mode must end (the robot's guard stops it within a step)."""
         try:
             self.control.checkpoint()
-        except HaltedError:
+        except Stop:
             return True
         return False
 
@@ -752,19 +827,31 @@ class FleetAgent:
             self._release_lease(pid)
 
     def _lease(self, place_id: int) -> Lease:
+        sent_at = self.clock()
         lease = self.client.acquire_lease(place_id)
         self._shortest_ttl = min(self._shortest_ttl, lease.ttl_s)
         self.held_leases.add(place_id)
         self._fencing[place_id] = lease.fencing
+        self.control.held("place", place_id, sent_at)
         return lease
 
+    def _reserve(self, gid: int) -> Lease:
+        sent_at = self.clock()
+        grant = self.client.reserve_gateway(gid)
+        self._shortest_ttl = min(self._shortest_ttl, grant.ttl_s)
+        self.held_reservations.add(gid)
+        self.control.held("gateway", gid, sent_at)
+        return grant
+
     def _release_lease(self, place_id: int) -> None:
-        self._quiet(lambda: self.client.release_lease(place_id))
         self.held_leases.discard(place_id)
+        self.control.released("place", place_id)
+        self._quiet(lambda: self.client.release_lease(place_id))
 
     def _release_gateway(self, gid: int) -> None:
-        self._quiet(lambda: self.client.release_gateway(gid))
         self.held_reservations.discard(gid)
+        self.control.released("gateway", gid)
+        self._quiet(lambda: self.client.release_gateway(gid))
 
     def _place_id_by_name(self, name: str) -> int | None:
         for p in self.client.places():
@@ -862,7 +949,7 @@ class FleetAgent:
         for detour in range(DETOURS + 1):
             cells = self._plan(grid, space, target)
             if cells is None and space is not reach:
-                time.sleep(1.0)  # no way round them now: give them time to move on
+                self.control.sleep(1.0)  # no way round them now: give them time to move on
                 space = reach
                 cells = self._plan(grid, space, target)
             if cells is None:
@@ -1033,7 +1120,7 @@ class FleetAgent:
                 self.robot.move(-0.1)
                 if give_up_on_stall:
                     return False
-                time.sleep(0.2)  # someone in the way: wait and try again
+                self.control.sleep(0.2)  # someone in the way: wait and try again
         if give_up_on_stall or attempts is not None:
             return False
         raise ValueError(f"could not reach ({tx:.2f}, {ty:.2f})")
@@ -1165,6 +1252,24 @@ def crossing_axis(grid: OccupancyGrid, gx: float, gy: float) -> tuple[float, flo
     return axis
 
 
+def place_ref(goal: int | str) -> int | str:
+    """A goal as given: an int or ``#3`` is a place id; any other text is a name."""
+    if isinstance(goal, str) and goal.startswith("#") and goal[1:].isdigit():
+        return int(goal[1:])
+    return goal
+
+
+def is_place(place: dict[str, Any], goal: int | str) -> bool:
+    """Whether ``place`` (as the server lists it) is the one ``goal`` means."""
+    ref = place_ref(goal)
+    return bool(place["id"] == ref) if isinstance(ref, int) else bool(place["name"] == ref)
+
+
+def describe(goal: int | str) -> str:
+    ref = place_ref(goal)
+    return f"with id {ref}" if isinstance(ref, int) else f"named {ref!r}"
+
+
 def plan_route(
     start: int, goal: int, gateways: list[dict[str, Any]]
 ) -> list[tuple[dict[str, Any], int]] | None:
@@ -1198,4 +1303,4 @@ def plan_route(
     return None
 
 
-__all__ = ["Control", "FleetAgent", "HaltedError", "plan_route"]
+__all__ = ["Control", "FleetAgent", "HaltedError", "Stop", "plan_route"]

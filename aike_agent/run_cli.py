@@ -1,4 +1,10 @@
-"""``aike run``: an AIKE agent on the network, driving a simulated or a real Pioneer."""
+"""``aike run``: an AIKE agent on the network, driving a simulated or a real Pioneer.
+
+It runs ``--mode``, then every order the operator gives (``pike order NAME ...``), each taken
+up without a restart. It exits when a mode ends (done, failed) or on halt, unless ``--stay``:
+then it waits for the next order, holding nothing and not moving (a halted agent too: an
+order lifts the halt). SIGTERM and Ctrl-C stop the robot and end it at once.
+"""
 
 from __future__ import annotations
 
@@ -8,11 +14,13 @@ import logging
 import os
 import signal
 import sys
+import threading
 from pathlib import Path
 from typing import Any
 
 from aike_agent.errors import UsageError
 from aike_agent.explore_cli import parse_xy
+from aike_agent.guard import Deadlines
 
 log = logging.getLogger(__name__)
 
@@ -30,6 +38,17 @@ def register(sub: Any) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--noise", default="realistic", choices=["realistic", "none"])
     p.add_argument("--state-dir", help="where the agent keeps its token (AIKE_STATE_DIR)")
+    p.add_argument("--stay", action="store_true",
+                   help="after a mode ends (or a halt), wait for the operator's next order")
+    defaults = Deadlines()
+    for flag, attr, what in (
+        ("--link-deadline", "link_s", "any server answer"),
+        ("--doorway-deadline", "doorway_s", "a held gateway reservation's renewal"),
+        ("--lease-deadline", "lease_s", "a held refinement token's renewal"),
+    ):
+        p.add_argument(flag, type=float, default=getattr(defaults, attr), metavar="S",
+                       help=f"the robot stops when {what} is older than S seconds "
+                       f"(default {getattr(defaults, attr):g})")
     p.add_argument(
         "--start-pose",
         metavar="X,Y",
@@ -145,22 +164,35 @@ def cmd_run(args: argparse.Namespace) -> int:
     except PikeError as exc:
         raise UsageError(f"cannot register with {args.server}: {exc}") from None
     client.token = token
+    try:
+        deadlines = Deadlines(args.link_deadline, args.doorway_deadline, args.lease_deadline)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    try:
+        # orders given before this start are not taken up: the command line is the job
+        order_seen = int(client.agent(agent_id).get("order_version") or 0)
+    except PikeError as exc:
+        raise UsageError(f"cannot reach {args.server}: {exc}") from None
     agent = FleetAgent(
-        client, agent_id, args.name, robot, seed=args.seed, start_pose=start_pose
+        client, agent_id, args.name, robot, seed=args.seed, start_pose=start_pose,
+        deadlines=deadlines, order_seen=order_seen,
     )
     session = AgentSession(args.server, agent_id, token, on_message=agent.on_message)
     agent.session = session
+    exiting = threading.Event()
 
     def _terminate(*_a: object) -> None:
+        exiting.set()
         agent.control.set("halted")
+        robot.stop()
 
     signal.signal(signal.SIGTERM, _terminate)
     session.start()
     agent.start()
     try:
-        outcome = agent.run(args.mode, args.goal)
+        outcome = agent.serve(args.mode, args.goal, stay=args.stay, should_exit=exiting.is_set)
     except KeyboardInterrupt:
-        agent.control.set("halted")
+        _terminate()
         outcome = "interrupted"
     except (PikeError, ValueError) as exc:
         outcome = f"failed: {exc}"

@@ -25,6 +25,11 @@ from pike_server.settings import Settings
 from shared.grid import FREE, UNKNOWN, OccupancyGrid
 from shared.matching import match, transform_point
 from shared.rosmap import load_world
+from tests.server.conftest import DEPENDENCY_WARNINGS
+from tests.simtime import TickingSim, assert_still_within_bound, travel_after
+
+#: the named dependency warnings the server tests allow (starlette's TestClient, ...).
+pytestmark = [pytest.mark.filterwarnings(spec) for spec in DEPENDENCY_WARNINGS]
 
 OP_KEY = "op-key-for-agent-tests-0123456789abcdef"
 FLEET_KEY = "fleet-key-for-agent-tests-0123456789ab"
@@ -73,17 +78,19 @@ def _wait(pred: object, timeout_s: float = 20.0) -> None:
 
 
 def test_pause_stops_motion_at_once_resume_continues_halt_releases(server: ServerThread) -> None:
+    # commands travel over the real websocket; the robot's stop is measured on its own
+    # clock (simulated time), from the moment the command took effect in the agent
     world = load_world("gateway")
-    robot = SimRobot(world, world.default_start, seed=1)
+    robot = TickingSim(world, world.default_start, seed=1)
     robot.speed = 8.0  # simulated seconds per wall second: the agent is mid-motion often
     agent = _agent(server, "mover", robot)
-    received: dict[str, Pose] = {}
+    applied: dict[str, float] = {}
     handler = agent.on_message
 
     def on_message(msg: dict[str, object]) -> None:
-        if msg.get("type") == "command":
-            received["pose"] = robot.true_pose  # where the robot was as the command arrived
         handler(msg)
+        if msg.get("type") == "command":
+            applied[str(msg.get("state"))] = robot.clock_s  # the command is in force now
 
     assert agent.session is not None
     agent.session._on_message = on_message  # noqa: SLF001 - observe delivery in the test
@@ -94,21 +101,18 @@ def test_pause_stops_motion_at_once_resume_continues_halt_releases(server: Serve
     try:
         _wait(lambda: robot.clock_s > 20.0)
         op.command(agent.agent_id, "pause")
-        _wait(lambda: agent.control.state == "paused", 5.0)
-        at_command = received["pose"]
-        time.sleep(0.5)  # let the current motion increment finish
-        pose, clock = robot.true_pose, robot.clock_s
-        # stopped within 0.5 s of simulated motion after the command arrived (0.4 m/s, 100 deg/s)
-        assert math.hypot(pose.x - at_command.x, pose.y - at_command.y) <= 0.5 * 0.4 + 1e-6
-        turned = abs((pose.theta - at_command.theta + math.pi) % (2 * math.pi) - math.pi)
-        assert turned <= math.radians(50) + 1e-6
-        time.sleep(1.0)
-        assert robot.true_pose == pose, "a paused robot must not move"
+        _wait(lambda: agent.control.holding == "paused", 10.0)  # held: nothing moves now
+        # stopped within 0.5 s of simulated motion after the pause took effect
+        assert_still_within_bound(list(robot.trace), applied["paused"])
+        held_at = robot.clock_s
         op.command(agent.agent_id, "resume")
-        _wait(lambda: robot.clock_s > clock + 5.0, 20.0)
+        _wait(lambda: robot.clock_s > held_at + 5.0, 20.0)
+        dist, turn, _ = travel_after(list(robot.trace), held_at)
+        assert dist + turn > 0  # it carried on
         op.command(agent.agent_id, "halt")
         t.join(30.0)
         assert outcome.get("r") == "halted"
+        assert_still_within_bound(list(robot.trace), applied["halted"])
         assert agent.held_leases == set() and agent.held_reservations == set()
         assert all(lease.get("holder") != agent.agent_id for lease in op.leases())
     finally:
@@ -141,54 +145,58 @@ def test_exploration_uploads_the_place_and_refinement_adds_a_version(server: Ser
         op.close()
 
 
-def test_a_dead_agents_lease_lapses_and_another_takes_the_work(server: ServerThread) -> None:
-    shared = SharedWorld(load_world("gateway"))
-    a = shared.add("a", (1.0, 1.0), seed=3)
-    b = shared.add("b", (2.5, 1.0), seed=4)
-    dead = _agent(server, "dead", a, session=False)
-    dead.stop()  # no more renewals: as if the process was killed
-    place = dead.client.create_place("room")["id"]
-    dead.client.acquire_lease(place)
-    other = _agent(server, "heir", b, session=False)
-    try:
-        t0 = time.monotonic()
-        lease = None
-        while lease is None:
-            try:
-                lease = other.client.acquire_lease(place)
-            except Exception:  # noqa: BLE001 - PlaceLeased until the TTL passes
-                assert time.monotonic() - t0 < 10.0
-                time.sleep(0.1)
-        assert time.monotonic() - t0 >= 1.0  # it was held until it lapsed
-    finally:
-        _close(other)
-        dead.client.close()
+def test_a_dead_agents_lease_lapses_and_another_takes_the_work(tmp_path: Path) -> None:
+    # the server's clock is the test's: the lease is held for exactly its TTL
+    from fastapi.testclient import TestClient
+
+    from shared.errors import LeaseError, PlaceLeased
+    from tests.server.conftest import FakeClock
+
+    clock = FakeClock()
+    settings = Settings(data_dir=tmp_path, operator_key=OP_KEY, fleet_key=FLEET_KEY, dev=True,
+                        lease_ttl_s=2.0)
+    app = create_app(settings, clock=clock)
+    with TestClient(app) as http:
+        dead, heir = (PikeClient("http://testserver", http=http) for _ in range(2))
+        dead.register("dead", FLEET_KEY)
+        heir.register("heir", FLEET_KEY)
+        place = dead.create_place("room")["id"]
+        first = dead.acquire_lease(place)  # then no more renewals: as if the process died
+        clock.advance(1.9)
+        with pytest.raises(PlaceLeased):
+            heir.acquire_lease(place)
+        clock.advance(0.2)  # past the TTL
+        lease = heir.acquire_lease(place)
+        assert lease.fencing > first.fencing
+        with pytest.raises(LeaseError):  # held by the heir now: the renewal is refused
+            dead.renew_lease(place)
+    app.state.pike.engine.dispose()
 
 
-def test_control_pause_blocks_resume_frees_halt_raises() -> None:
-    c = Control()
+def test_control_pause_holds_resume_frees_halt_raises() -> None:
+    c = Control(clock=lambda: 0.0)
+    c.heard(0.0)
     assert not c.interrupt()
     c.set("paused")
     assert c.interrupt()
-    t0 = time.monotonic()
-    c.checkpoint(timeout_s=0.2)  # still paused: returns at the timeout
-    assert time.monotonic() - t0 >= 0.19
-    threading.Timer(0.1, c.set, args=("running",)).start()
-    c.checkpoint(timeout_s=5.0)
-    assert c.state == "running"
+    passed = threading.Event()
+
+    def worker() -> None:
+        c.checkpoint()
+        passed.set()
+
+    t = threading.Thread(target=worker, daemon=True)
+    t.start()
+    while c.holding != "paused":  # the checkpoint holds (an event, not a duration)
+        assert t.is_alive()
+        time.sleep(0.01)
+    assert not passed.is_set()
+    c.set("running")
+    t.join(10.0)
+    assert passed.is_set()
     c.set("halted")
     with pytest.raises(HaltedError):
         c.checkpoint()
-
-
-def test_a_lost_server_holds_the_agent_after_the_grace_period() -> None:
-    c = Control(server_grace_s=0.1)
-    c.server(False)
-    assert not c.interrupt()
-    time.sleep(0.15)
-    assert c.interrupt()
-    c.server(True)
-    assert not c.interrupt()
 
 
 def test_plan_route_goes_through_linked_gateways_only() -> None:
