@@ -14,6 +14,7 @@ from starlette.websockets import WebSocketDisconnect
 
 from aike_agent.client import AgentSession, PikeClient
 from pike_server import ws as ws_module
+from pike_server.domain import to_datetime
 from shared.grid import OccupancyGrid
 from tests.server.conftest import OP, OPERATOR_KEY, FakeClock, ThreadServer, new_place, register
 
@@ -226,8 +227,18 @@ def test_quiet_client_session_heartbeats_keep_the_agent_alive(app: FastAPI,
         with AgentSession(server.url, reg.id, reg.token, heartbeat_s=0.1) as session:
             session.wait_for(lambda m: m.get("type") == "command")
             clock.advance(25)
-            for _ in range(2):  # at least one ping handled after the clock moved
-                session.wait_for(lambda m: m.get("type") == "pong", timeout_s=5)
+            moved = to_datetime(clock())
+            assert moved is not None
+            # a pong may answer a ping the server handled before the clock moved: wait for
+            # the event itself, the server noting the agent heard at the new time (the session
+            # sends nothing but pings; each wait is bounded, none measures a duration)
+            for _ in range(100):
+                seen = app.state.pike.get_agent(reg.id).last_seen
+                if seen is not None and seen >= moved:
+                    break
+                session.wait_for(lambda m: m.get("type") == "pong", timeout_s=30)
+            else:
+                raise AssertionError("no ping heard after the clock moved")
             clock.advance(25)  # 50 s after registration, but heard from 25 s ago
             assert app.state.pike.get_agent(reg.id).state == "running"
     finally:
