@@ -11,6 +11,7 @@ from importlib import resources
 from fastapi import FastAPI, Response
 from fastapi.responses import HTMLResponse
 from fastapi.staticfiles import StaticFiles
+from fastapi.staticfiles import StaticFiles
 
 from pike_server import __version__, db, redact
 from pike_server.apidocs import install_docs
@@ -94,6 +95,8 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
     app.include_router(ws_router)
     app.add_api_route("/", dashboard, methods=["GET"], include_in_schema=False,
                       response_class=HTMLResponse)
+    # the dashboard's script and style, from the package (no CDN: it works offline)
+    app.mount("/static", StaticFiles(packages=[("pike_server", "static")]), name="static")
     # the dashboard's script and style, from the package (no CDN: it works offline)
     app.mount("/static", StaticFiles(packages=[("pike_server", "static")]), name="static")
     app.add_api_route("/healthz", healthz, methods=["GET"], tags=["meta"])

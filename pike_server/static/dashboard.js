@@ -12,7 +12,6 @@
 
 (() => {
   const API = "/api/v1";
-  const SVGNS = "http://www.w3.org/2000/svg";
   const BACKOFF_MIN_MS = 500;
   const BACKOFF_MAX_MS = 10000;
   const MAP_REFRESH_MS = 1000;   // at most one building-map fetch a second
@@ -28,22 +27,18 @@
     if (text !== undefined) e.textContent = text;
     return e;
   };
-  const svg = (tag, attrs = {}) => {
-    const e = document.createElementNS(SVGNS, tag);
-    for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, v);
-    return e;
-  };
 
   // ---- state ---------------------------------------------------------------------------
   const model = {
     agents: new Map(), places: new Map(), gateways: new Map(), leases: new Map(),
     connected: new Set(),
   };
-  const building = { meta: null, offsets: new Map(), imageUrl: null };
+  const building = { meta: null, offsets: new Map(), picture: null, version: 0 };
   const extents = new Map();   // place id -> {version, x0, y0, x1, y1} in the place's frame
   const trails = new Map();    // agent id -> [[x, y], ...] in the building frame
   const view = { k: 20, tx: 0, ty: 0, fitted: false, touched: false };
-  const stats = { draws: 0, lastMs: 0, totalMs: 0, maxMs: 0, sockets: 0, mapFetches: 0 };
+  const stats = { draws: 0, buildingDraws: 0, lastMs: 0, totalMs: 0, maxMs: 0, sockets: 0,
+                  mapFetches: 0 };
   let key = sessionStorage.getItem("pikeOperatorKey") || "";
 
   // ---- connection ----------------------------------------------------------------------
@@ -185,6 +180,8 @@
     if (fault(before) !== fault(a) && fault(a)) log(`${a.name} fault: ${fault(a)}`, true);
   }
 
+  let lastSnapshotKey = "";
+
   function apply(msg) {
     switch (msg.type) {
       case "snapshot": {
@@ -203,6 +200,10 @@
           }
         }
         for (const a of model.agents.values()) addTrailPoint(a);
+        // a resync snapshot (every few seconds when quiet) redraws the building only if
+        // something in it changed
+        const key = JSON.stringify([msg.places, msg.gateways, msg.leases]);
+        if (key !== lastSnapshotKey) { lastSnapshotKey = key; staticChanged(); }
         refreshBuilding();
         break;
       }
@@ -260,21 +261,26 @@
       }
       default: break;
     }
+    if (msg.type !== "agent" && msg.type !== "snapshot") staticChanged();
     scheduleDraw();
     schedulePanels();
   }
 
   // ---- the building map ----------------------------------------------------------------
   let mapFetch = null;       // the fetch in flight
-  let mapAgain = false;      // another change came in meanwhile
   let mapTimer = null;
   let mapLast = 0;
+  let mapKey = "";           // what the building map shown was made from
+
+  // the building map changes with a new map version or a newly linked doorway
+  const buildingKey = () => [...model.places.values()].map((p) => `${p.id}:${p.latest_version}`)
+    .concat([...model.gateways.values()].map((g) => `g${g.id}:${g.place_b}:${g.x_b}:${g.y_b}`))
+    .join(",");
 
   function refreshBuilding() {
     const anyMap = [...model.places.values()].some((p) => p.latest_version);
     if (!anyMap) return;  // GET /map is 404 until some place has a map
-    if (mapFetch) { mapAgain = true; return; }
-    if (mapTimer) return;
+    if (mapFetch || mapTimer || buildingKey() === mapKey) return;  // (re-checked after a fetch)
     const wait = Math.max(0, mapLast + MAP_REFRESH_MS - performance.now());
     mapTimer = setTimeout(() => { mapTimer = null; fetchBuilding(); }, wait);
   }
@@ -282,31 +288,28 @@
   async function fetchBuilding() {
     const gen = conn.gen;
     mapLast = performance.now();
+    mapKey = buildingKey();
     mapFetch = api("GET", "/map");
     try {
       const m = await mapFetch;
       stats.mapFetches += 1;
-      if (gen === conn.gen) await showBuilding(m);
+      if (gen === conn.gen) showBuilding(m);
     } catch (err) {
+      mapKey = "";  // try again on the next change
       log(`building map: ${err.message}`, true);
     } finally {
       mapFetch = null;
-      if (mapAgain) { mapAgain = false; refreshBuilding(); }
     }
+    refreshBuilding();  // changes that came in meanwhile
   }
 
-  async function showBuilding(m) {
+  function showBuilding(m) {
     building.meta = { ox: m.origin[0], oy: m.origin[1], res: m.resolution,
-                      w: m.width, h: m.height, version: m.places.map((p) => p.version) };
+                      w: m.width, h: m.height };
     building.offsets = new Map(m.places.map((p) => [p.place_id, { x: p.x, y: p.y }]));
-    const canvas = gridCanvas(m.data, m.width, m.height);
-    const blob = await new Promise((ok) => canvas.toBlob(ok));
-    const url = URL.createObjectURL(blob);
-    const img = $("map-image");
-    img.setAttribute("href", url);
-    img.setAttribute("visibility", "visible");
-    if (building.imageUrl) URL.revokeObjectURL(building.imageUrl);
-    building.imageUrl = url;
+    building.picture = gridCanvas(m.data, m.width, m.height);
+    building.version += 1;
+    staticChanged();
     for (const p of m.places) fetchExtent(p.place_id, p.version);
     $("map-info").textContent = `${m.width} × ${m.height} cells · ${m.places.length} places`;
     if (!view.touched) fit();
@@ -357,6 +360,7 @@
             x0: v.origin[0], y0: v.origin[1],
             x1: v.origin[0] + v.width * v.resolution, y1: v.origin[1] + v.height * v.resolution });
         }
+        staticChanged();
         scheduleDraw();
       }).catch((err) => log(`maps of ${placeName(pid)}: ${err.message}`, true))
         .finally(() => { extentBusy -= 1; pumpExtents(); });
@@ -402,7 +406,7 @@
 
   function fit() {
     const b = bounds();
-    const box = $("map").getBoundingClientRect();
+    const box = { width: screen.w, height: screen.h };
     if (!b || box.width === 0) return;
     view.k = Math.min(box.width / (b.x1 - b.x0), box.height / (b.y1 - b.y0));
     view.tx = (box.width - (b.x1 - b.x0) * view.k) / 2 - b.x0 * view.k;
@@ -438,7 +442,14 @@
       if (drag.moved) { view.touched = true; scheduleDraw(); }
     });
     const end = () => { drag = null; map.classList.remove("dragging"); };
-    map.addEventListener("pointerup", end);
+    map.addEventListener("pointerup", (e) => {
+      if (drag && !drag.moved) {  // a click: the place under it, if any
+        const box = map.getBoundingClientRect();
+        const pid = placeAt(e.clientX - box.left, e.clientY - box.top);
+        if (pid !== null) showPlace(pid);
+      }
+      end();
+    });
     map.addEventListener("pointercancel", end);
     map.addEventListener("wheel", (e) => {
       e.preventDefault();
@@ -449,10 +460,20 @@
     $("zoom-in").onclick = () => zoomAt(1.4, ...centre());
     $("zoom-out").onclick = () => zoomAt(1 / 1.4, ...centre());
     $("fit").onclick = () => { view.touched = false; fit(); };
-    new ResizeObserver(() => { if (!view.touched) fit(); else scheduleDraw(); }).observe(map);
+    const measure = () => {
+      const box = map.getBoundingClientRect();
+      screen.w = box.width; screen.h = box.height;
+      if (!view.touched) fit(); else scheduleDraw();
+    };
+    new ResizeObserver(measure).observe(map);
+    measure();
   }
 
   // ---- drawing (one frame per animation frame, whatever the event rate) -----------------
+  // The picture is one canvas, redrawn whole in each frame that has a change (no DOM work per
+  // item: smooth with 50 robots and 100 places). Over it, each robot, place and gateway has a
+  // small transparent element carrying the stable hooks (data-agent, data-place,
+  // data-gateway) at the same place on screen; it is only touched when it moves.
   let drawQueued = false;
   function scheduleDraw() {
     if (drawQueued) return;
@@ -460,75 +481,167 @@
     requestAnimationFrame(() => { drawQueued = false; draw(); });
   }
 
-  // keyed SVG nodes: made once, then only their attributes change
-  const nodes = { places: new Map(), gateways: new Map(), robots: new Map(), trails: new Map() };
+  const css = getComputedStyle(document.documentElement);
+  const colour = (name) => css.getPropertyValue(`--${name}`).trim();
+  const STATE_COLOURS = Object.fromEntries(
+    ["running", "paused", "halted", "lost"].map((s) => [s, colour(s)]));
+  const GATEWAY_COLOURS = Object.fromEntries(
+    ["unexplored", "reserved", "linked"].map((s) => [s, colour(s)]));
+  const screen = { w: 0, h: 0 };
 
-  function keyed(store, id, layer, make) {
-    let n = store.get(id);
-    if (!n) { n = make(); store.set(id, n); $(layer).appendChild(n.root); }
-    n.seen = true;
-    return n;
+  const hooks = { places: new Map(), gateways: new Map(), robots: new Map() };
+
+  function hook(store, id, cls) {
+    let h = store.get(id);
+    if (!h) {
+      h = { node: el("div", { class: `hook ${cls}` }), box: "", seen: false };
+      store.set(id, h);
+      $("hooks").appendChild(h.node);
+    }
+    h.seen = true;
+    return h;
+  }
+
+  function placeHook(h, x, y, w, hgt) {
+    const box = `${x.toFixed(1)},${y.toFixed(1)},${w.toFixed(1)},${hgt.toFixed(1)}`;
+    if (box === h.box) return;
+    h.box = box;
+    h.node.style.transform = `translate(${x.toFixed(1)}px,${y.toFixed(1)}px)`;
+    h.node.style.width = `${w.toFixed(1)}px`;
+    h.node.style.height = `${hgt.toFixed(1)}px`;
+  }
+
+  function setData(node, name, value) {
+    if (value === null) { if (name in node.dataset) delete node.dataset[name]; return; }
+    if (node.dataset[name] !== value) node.dataset[name] = value;
   }
 
   function sweep(store) {
-    for (const [id, n] of store) {
-      if (!n.seen) { n.root.remove(); store.delete(id); } else n.seen = false;
+    for (const [id, h] of store) {
+      if (!h.seen) { h.node.remove(); store.delete(id); } else h.seen = false;
     }
+  }
+
+  // Text with a white halo, drawn once into a small bitmap and then only copied: stroking
+  // glyphs is the dearest thing on a software-rendered canvas.
+  const labels = new Map();
+  const dpr = () => window.devicePixelRatio || 1;
+
+  function label(ctx, text, x, y, font, fill) {
+    const k = `${font}|${fill}|${text}`;
+    let b = labels.get(k);
+    if (!b) {
+      if (labels.size > 2000) labels.clear();
+      const scale = dpr();
+      const c = document.createElement("canvas");
+      const g = c.getContext("2d");
+      g.font = font;
+      const w = Math.ceil(g.measureText(text).width) + 6;
+      const h = parseInt(font.match(/(\d+)px/)[1], 10) + 8;
+      c.width = Math.ceil(w * scale); c.height = Math.ceil(h * scale);
+      g.scale(scale, scale);
+      g.font = font; g.textAlign = "center"; g.textBaseline = "alphabetic";
+      g.lineJoin = "round"; g.lineWidth = 3; g.strokeStyle = "#fff"; g.fillStyle = fill;
+      g.strokeText(text, w / 2, h - 5);
+      g.fillText(text, w / 2, h - 5);
+      b = { c, w, h };
+      labels.set(k, b);
+    }
+    ctx.drawImage(b.c, Math.round(x - b.w / 2), Math.round(y - b.h + 5), b.w, b.h);
+  }
+
+  // Two canvases: the building (map, places, gateways), redrawn only when it or the view
+  // changes, and the robots over it, redrawn in every frame that has a change.
+  let staticVersion = 0;
+  let staticDrawn = "";
+  const staticChanged = () => { staticVersion += 1; };
+
+  function canvasContext(id) {
+    const canvas = $(id);
+    const scale = dpr();
+    const cw = Math.round(screen.w * scale), ch = Math.round(screen.h * scale);
+    if (canvas.width !== cw || canvas.height !== ch) { canvas.width = cw; canvas.height = ch; }
+    const ctx = canvas.getContext("2d");
+    ctx.setTransform(scale, 0, 0, scale, 0, 0);
+    ctx.clearRect(0, 0, screen.w, screen.h);
+    return ctx;
   }
 
   function draw() {
     const t0 = performance.now();
     if (!view.fitted && !view.touched) fit();
-    const m = building.meta;
-    const img = $("map-image");
-    if (m) {
-      img.setAttribute("x", sx(m.ox));
-      img.setAttribute("y", sy(m.oy + m.h * m.res));
-      img.setAttribute("width", Math.max(m.w * m.res * view.k, 0));
-      img.setAttribute("height", Math.max(m.h * m.res * view.k, 0));
+    const now = `${view.k},${view.tx},${view.ty},${screen.w},${screen.h},${staticVersion}`;
+    if (now !== staticDrawn) {
+      staticDrawn = now;
+      drawBuilding(canvasContext("map-canvas"));
+      stats.buildingDraws += 1;
     }
-    drawPlaces();
-    drawGateways();
-    drawRobots();
+    drawRobots(canvasContext("robot-canvas"));
     const ms = performance.now() - t0;
     stats.draws += 1; stats.lastMs = ms; stats.totalMs += ms; stats.maxMs = Math.max(stats.maxMs, ms);
   }
 
-  function drawPlaces() {
+  function drawBuilding(ctx) {
+    const m = building.meta;
+    const picture = $("map-picture");
+    if (m && building.picture) {
+      const x = sx(m.ox), y = sy(m.oy + m.h * m.res);
+      const w = m.w * m.res * view.k, h = m.h * m.res * view.k;
+      ctx.imageSmoothingEnabled = false;
+      ctx.drawImage(building.picture, x, y, w, h);
+      placeHook(picture.hook || (picture.hook = { node: picture, box: "" }), x, y, w, h);
+      setData(picture, "version", String(building.version));
+      picture.hidden = false;
+    }
+    drawPlaces(ctx);
+    drawGateways(ctx);
+  }
+
+  function placeBox(p) {
+    const off = building.offsets.get(p.id);
+    const e = extents.get(p.id);
+    if (!off || !e || e.x0 === undefined) return null;
+    return { x: sx(off.x + e.x0), y: sy(off.y + e.y1),
+             w: (e.x1 - e.x0) * view.k, h: (e.y1 - e.y0) * view.k };
+  }
+
+  function drawPlaces(ctx) {
+    ctx.save();
+    ctx.setLineDash([5, 3]);
+    ctx.lineWidth = 1.2;
+    ctx.strokeStyle = "#3a4a66";
+    ctx.beginPath();
+    let selected = null;
+    for (const p of model.places.values()) {
+      const b = placeBox(p);
+      if (!b) continue;
+      if (selectedPlace === p.id) selected = b;
+      ctx.rect(b.x, b.y, b.w, b.h);
+    }
+    ctx.stroke();
+    if (selected) {
+      ctx.setLineDash([]); ctx.lineWidth = 2.5; ctx.strokeStyle = "#1f5fd6";
+      ctx.strokeRect(selected.x, selected.y, selected.w, selected.h);
+    }
+    ctx.restore();
     for (const p of model.places.values()) {
       const off = building.offsets.get(p.id);
       if (!off) continue;
-      const n = keyed(nodes.places, p.id, "layer-places", () => {
-        const root = svg("g", { class: "place" });
-        const box = svg("rect", { class: "place-box" });
-        const name = svg("text", { class: "place-name", "text-anchor": "middle" });
-        const token = svg("text", { class: "place-token", "text-anchor": "middle" });
-        root.append(box, name, token);
-        root.addEventListener("click", () => showPlace(p.id));
-        return { root, box, name, token };
-      });
-      n.root.dataset.place = p.name;
-      n.root.classList.toggle("selected", selectedPlace === p.id);
-      const e = extents.get(p.id);
-      if (e && e.x0 !== undefined) {
-        n.box.setAttribute("x", sx(off.x + e.x0));
-        n.box.setAttribute("y", sy(off.y + e.y1));
-        n.box.setAttribute("width", (e.x1 - e.x0) * view.k);
-        n.box.setAttribute("height", (e.y1 - e.y0) * view.k);
-        n.box.removeAttribute("visibility");
-      } else n.box.setAttribute("visibility", "hidden");
       // the name where the place's frame begins (where its mapper started: inside the place)
-      n.name.setAttribute("x", sx(off.x));
-      n.name.setAttribute("y", sy(off.y) - 14);
-      n.name.textContent = p.name;
+      const x = sx(off.x), y = sy(off.y);
+      label(ctx, p.name, x, y - 14, "600 12px system-ui, sans-serif", "#23314d");
       const lease = leaseOf("place", p.id, p.lease);
-      n.token.setAttribute("x", sx(off.x));
-      n.token.setAttribute("y", sy(off.y) - 2);
-      n.token.textContent = lease ? `◆ ${lease.holder_name || agentName(lease.holder)}` : "";
-      if (lease) n.root.dataset.token = lease.holder_name || agentName(lease.holder);
-      else delete n.root.dataset.token;
+      const holder = lease ? lease.holder_name || agentName(lease.holder) : null;
+      if (holder) {
+        label(ctx, `◆ ${holder}`, x, y - 2, "11px system-ui, sans-serif", "#8a6500");
+      }
+      const h = hook(hooks.places, p.id, "place");
+      const b = placeBox(p) || { x: x - 20, y: y - 26, w: 40, h: 28 };
+      placeHook(h, b.x, b.y, b.w, b.h);
+      setData(h.node, "place", p.name);
+      setData(h.node, "token", holder);
     }
-    sweep(nodes.places);
+    sweep(hooks.places);
   }
 
   function gatewayState(g) {
@@ -537,76 +650,99 @@
     return [g.place_b === null ? "unexplored" : "linked", ""];
   }
 
-  function drawGateways() {
+  function drawGateways(ctx) {
+    const byState = { unexplored: [], reserved: [], linked: [] };
     for (const g of model.gateways.values()) {
       const off = building.offsets.get(g.place_a);
       if (!off) continue;
-      const n = keyed(nodes.gateways, g.id, "layer-gateways", () => {
-        const root = svg("g", { class: "gateway" });
-        const ring = svg("circle");
-        const label = svg("text", { "text-anchor": "middle" });
-        const title = svg("title");
-        root.append(ring, label, title);
-        return { root, ring, label, title };
-      });
       const [st, holder] = gatewayState(g);
-      n.root.dataset.gateway = String(g.id);
-      n.root.dataset.state = st;
-      n.root.setAttribute("class", `gateway ${st}`);
-      const x = sx(off.x + g.x), y = sy(off.y + g.y);
-      n.ring.setAttribute("cx", x);
-      n.ring.setAttribute("cy", y);
-      n.ring.setAttribute("r", Math.max(g.width * view.k / 2, 4));
-      n.label.setAttribute("x", x);
-      n.label.setAttribute("y", y - Math.max(g.width * view.k / 2, 4) - 3);
-      n.label.textContent = holder;
-      n.title.textContent = `gateway ${g.id}: ${st}${holder ? " by " + holder : ""}, ` +
-        `${g.width.toFixed(2)} m, ${placeName(g.place_a)} → ` +
-        (g.place_b === null ? "?" : placeName(g.place_b));
+      const x = sx(off.x + g.x), y = sy(off.y + g.y), r = Math.max(g.width * view.k / 2, 4);
+      byState[st].push([x, y, r, holder]);
+      const h = hook(hooks.gateways, g.id, "gateway");
+      placeHook(h, x - r, y - r, 2 * r, 2 * r);
+      setData(h.node, "gateway", String(g.id));
+      setData(h.node, "state", st);
+      setData(h.node, "holder", holder || null);
     }
-    sweep(nodes.gateways);
+    sweep(hooks.gateways);
+    ctx.save();
+    ctx.lineWidth = 2.5;
+    for (const [st, list] of Object.entries(byState)) {
+      if (!list.length) continue;
+      ctx.setLineDash(st === "unexplored" ? [3, 2] : []);
+      ctx.strokeStyle = GATEWAY_COLOURS[st];
+      ctx.fillStyle = st === "reserved" ? "#c0152a55" : "#ffffff88";
+      ctx.beginPath();
+      for (const [x, y, r] of list) { ctx.moveTo(x + r, y); ctx.arc(x, y, r, 0, 2 * Math.PI); }
+      ctx.fill();
+      ctx.stroke();
+    }
+    ctx.restore();
+    for (const [x, y, r, holder] of byState.reserved) {
+      label(ctx, holder, x, y - r - 3, "10px system-ui, sans-serif", GATEWAY_COLOURS.reserved);
+    }
   }
 
-  function drawRobots() {
+  function drawRobots(ctx) {
     const r = Math.max(0.2 * view.k, 6);  // a Pioneer is about 0.45 m across
+    const shown = [];
     for (const a of model.agents.values()) {
       const p = agentPose(a);
-      if (!p) continue;
-      const t = keyed(nodes.trails, a.id, "layer-trails",
-                      () => ({ root: svg("polyline", { class: "trail" }) }));
-      t.root.setAttribute("class", `trail ${a.state}`);
-      t.root.setAttribute("points", (trails.get(a.id) || [])
-        .map(([x, y]) => `${sx(x).toFixed(1)},${sy(y).toFixed(1)}`).join(" "));
-      const n = keyed(nodes.robots, a.id, "layer-robots", () => {
-        const root = svg("g", { class: "robot" });
-        const turn = svg("g");
-        const body = svg("circle", { class: "body" });
-        const nose = svg("path", { class: "nose" });
-        const label = svg("text", { "text-anchor": "middle" });
-        const title = svg("title");
-        turn.append(body, nose);
-        root.append(turn, label, title);
-        return { root, turn, body, nose, label, title, r: 0 };
-      });
-      n.root.dataset.agent = a.name;
-      n.root.dataset.state = a.state;
-      n.root.dataset.x = p.x.toFixed(3);
-      n.root.dataset.y = p.y.toFixed(3);
-      n.root.setAttribute("class", `robot ${a.state}`);
-      n.root.setAttribute("transform", `translate(${sx(p.x).toFixed(1)},${sy(p.y).toFixed(1)})`);
-      // screen y points down: a heading theta (counter-clockwise from east) is -theta here
-      n.turn.setAttribute("transform", `rotate(${(-p.theta * 180 / Math.PI).toFixed(1)})`);
-      if (n.r !== r) {
-        n.r = r;
-        n.body.setAttribute("r", r);
-        n.nose.setAttribute("d", `M${r * 0.95},0 L${-r * 0.35},${-r * 0.5} L${-r * 0.35},${r * 0.5}Z`);
-        n.label.setAttribute("y", -r - 4);
-      }
-      n.label.textContent = a.name;
-      n.title.textContent = `${a.name}: ${a.state}, ${a.mode}, ${placeName(a.place_id)}`;
+      if (p) shown.push([a, p, sx(p.x), sy(p.y)]);
     }
-    sweep(nodes.trails);
-    sweep(nodes.robots);
+    ctx.save();
+    ctx.lineJoin = "round";
+    ctx.lineWidth = 2;
+    ctx.globalAlpha = 0.55;
+    for (const [a] of shown) {
+      const t = trails.get(a.id);
+      if (!t || t.length < 2) continue;
+      ctx.strokeStyle = STATE_COLOURS[a.state] || "#444";
+      ctx.beginPath();
+      ctx.moveTo(sx(t[0][0]), sy(t[0][1]));
+      for (let i = 1; i < t.length; i++) ctx.lineTo(sx(t[i][0]), sy(t[i][1]));
+      ctx.stroke();
+    }
+    ctx.restore();
+    ctx.lineWidth = 1.5;
+    ctx.strokeStyle = "#fff";
+    for (const [a, p, x, y] of shown) {
+      ctx.fillStyle = STATE_COLOURS[a.state] || "#444";
+      ctx.beginPath();
+      ctx.arc(x, y, r, 0, 2 * Math.PI);
+      ctx.fill();
+      ctx.stroke();
+      // the heading: counter-clockwise from east in the world, so -theta on a y-down screen
+      const c = Math.cos(-p.theta), s = Math.sin(-p.theta);
+      const pt = (u, v) => [x + u * c - v * s, y + u * s + v * c];
+      ctx.fillStyle = "#fff";
+      ctx.beginPath();
+      ctx.moveTo(...pt(r * 0.95, 0));
+      ctx.lineTo(...pt(-r * 0.3, -r * 0.5));
+      ctx.lineTo(...pt(-r * 0.3, r * 0.5));
+      ctx.fill();
+    }
+    for (const [a, p, x, y] of shown) {
+      label(ctx, a.name, x, y - r - 4, "600 11px system-ui, sans-serif", "#111");
+      const h = hook(hooks.robots, a.id, "robot");
+      placeHook(h, x - r, y - r, 2 * r, 2 * r);
+      setData(h.node, "agent", a.name);
+      setData(h.node, "state", a.state);
+      setData(h.node, "x", p.x.toFixed(3));
+      setData(h.node, "y", p.y.toFixed(3));
+      setData(h.node, "theta", p.theta.toFixed(3));
+    }
+    sweep(hooks.robots);
+  }
+
+  function placeAt(px, py) {
+    let best = null;
+    for (const p of model.places.values()) {
+      const b = placeBox(p);
+      if (b && px >= b.x && px <= b.x + b.w && py >= b.y && py <= b.y + b.h &&
+          (!best || b.w * b.h < best.area)) best = { id: p.id, area: b.w * b.h };
+    }
+    return best && best.id;
   }
 
   // ---- panels --------------------------------------------------------------------------
@@ -623,6 +759,8 @@
     return s < 120 ? `${s} s ago` : `${Math.round(s / 60)} min ago`;
   };
   const rows = { agents: new Map(), places: new Map() };
+  const setText = (node, text) => { if (node.textContent !== text) node.textContent = text; };
+  const setClass = (node, cls) => { if (node.className !== cls) node.className = cls; };
 
   function agentRow(a) {
     let r = rows.agents.get(a.id);
@@ -661,18 +799,18 @@
     for (const a of agents) {
       const r = agentRow(a);
       const c = r.cells;
-      c.name.textContent = a.name;
-      c.state.textContent = a.state;
-      c.state.className = `state-${a.state}`;
-      c.mode.textContent = a.mode;
-      c.place.textContent = placeName(a.place_id);
-      c.battery.textContent = a.battery === null || a.battery === undefined ? "-"
-        : `${Math.round(a.battery)} %`;
+      setText(c.name, a.name);
+      setText(c.state, a.state);
+      setClass(c.state, `state-${a.state}`);
+      setText(c.mode, a.mode);
+      setText(c.place, placeName(a.place_id));
+      setText(c.battery, a.battery === null || a.battery === undefined ? "-"
+        : `${Math.round(a.battery)} %`);
       const f = fault(a);
-      c.faults.textContent = f || "none";
-      c.faults.className = f ? "fault" : "";
-      c.seen.textContent = ago(a.last_seen);
-      c.link.textContent = model.connected.has(a.id) ? "session" : a.state === "lost" ? "none" : "http";
+      setText(c.faults, f || "none");
+      setClass(c.faults, f ? "fault" : "");
+      setText(c.seen, ago(a.last_seen));
+      setText(c.link, model.connected.has(a.id) ? "session" : a.state === "lost" ? "none" : "http");
       if (r.goalsKey !== goalsKey) {
         r.goalsKey = goalsKey;
         const keep = r.goal.value;
@@ -698,10 +836,10 @@
         rows.places.set(p.id, r);
       }
       const lease = leaseOf("place", p.id, p.lease);
-      r.cells.name.textContent = p.name;
-      r.cells.versions.textContent = p.latest_version || "-";
-      r.cells.token.textContent = lease ? lease.holder_name || agentName(lease.holder) : "-";
-      r.cells.flags.textContent = (p.flags || []).join(", ");
+      setText(r.cells.name, p.name);
+      setText(r.cells.versions, String(p.latest_version || "-"));
+      setText(r.cells.token, lease ? lease.holder_name || agentName(lease.holder) : "-");
+      setText(r.cells.flags, (p.flags || []).join(", "));
       r.tr.classList.toggle("selected", selectedPlace === p.id);
     }
   }
@@ -709,6 +847,7 @@
   let selectedPlace = null;
   async function showPlace(pid) {
     selectedPlace = pid;
+    staticChanged();
     const box = $("place-detail");
     box.hidden = false;
     const p = model.places.get(pid);
@@ -767,6 +906,7 @@
   }
   installPanZoom();
   setInterval(schedulePanels, 1000);  // keep "seen" fresh
-  window.pikeDashboard = { stats, view, fit, draw, model };
+  // for tools and benchmarks: counters, and the event path the socket uses
+  window.pikeDashboard = { stats, view, fit, draw, apply, model, extents };
   connect();
 })();

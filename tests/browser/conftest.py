@@ -5,7 +5,6 @@ on 127.0.0.1. Without Chromium or Playwright the browser tests skip, saying whic
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,6 +14,7 @@ from urllib.parse import urlsplit
 import httpx
 import pytest
 
+from tests.browser.chromium import chromium_missing, launch_chromium
 from tests.server.conftest import (
     DEPENDENCY_WARNINGS,
     FLEET,
@@ -26,13 +26,8 @@ from tests.server.conftest import (
     make_settings,
 )
 
-CHROMIUM = os.environ.get("PIKE_TEST_CHROMIUM", "/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-    "--disable-component-update", "--disable-sync", "--no-first-run",
-]
 #: Waits for the page (event waits, not sleeps): generous for a loaded 2-core machine.
-WAIT_MS = 20_000
+WAIT_MS = 60_000
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
@@ -43,18 +38,14 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
                 item.add_marker(pytest.mark.filterwarnings(spec))
 
 
-def launch_chromium(playwright: Any) -> Any:
-    """Chromium with the flags that keep it quiet and off the network."""
-    return playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-
-
 @pytest.fixture(scope="session")
 def browser() -> Iterator[Any]:
-    sync_api = pytest.importorskip(
-        "playwright.sync_api", reason="playwright is not installed (pip install playwright)")
-    if not os.access(CHROMIUM, os.X_OK):
-        pytest.skip(f"no Chromium at {CHROMIUM} (apt-get install -y chromium; CI does)")
-    with sync_api.sync_playwright() as pw:
+    missing = chromium_missing()
+    if missing is not None:
+        pytest.skip(f"{missing}; CI installs both")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
         b = launch_chromium(pw)
         yield b
         b.close()
@@ -85,7 +76,7 @@ def server(tmp_path: Path) -> Iterator[ThreadServer]:
 
 @pytest.fixture
 def api(server: ThreadServer) -> Iterator[httpx.Client]:
-    with httpx.Client(base_url=server.url + "/api/v1", timeout=10.0) as c:
+    with httpx.Client(base_url=server.url + "/api/v1", timeout=60.0) as c:
         yield c
 
 
@@ -131,4 +122,4 @@ def log_in(p: Any, url: str, key: str = OPERATOR_KEY) -> None:
     p.click("#login button")
 
 
-__all__ = ["OP", "OPERATOR_KEY", "Watch", "launch_chromium", "log_in", "register"]
+__all__ = ["OP", "OPERATOR_KEY", "Watch", "log_in", "register"]

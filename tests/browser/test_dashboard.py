@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import io
+import math
 from typing import Any
 
 import httpx
 import pytest
+from PIL import Image
 
 from shared.grid import OccupancyGrid
 from tests.browser.conftest import OP, OPERATOR_KEY, Watch, log_in, register
@@ -38,12 +41,23 @@ def _put_state(api: httpx.Client, agent: AgentCred, **state: Any) -> None:
 
 def _screen_of(p: Any, x: float, y: float, building: dict[str, Any]) -> tuple[float, float]:
     """Where building point (x, y) lies on screen, read off the drawn map picture."""
-    box = p.locator("#map-image").bounding_box()
+    box = p.locator("#map-picture").bounding_box()
     res = building["resolution"]
     ox, oy = building["origin"][:2]
     u = (x - ox) / (building["width"] * res)
     v = (y - oy) / (building["height"] * res)
     return box["x"] + u * box["width"], box["y"] + (1.0 - v) * box["height"]
+
+
+RUNNING_RGB = (0x1E, 0x8A, 0x3A)  # --running in dashboard.css
+
+
+def _pixel(p: Any, x: float, y: float) -> tuple[int, int, int]:
+    """The colour the page shows at (x, y) (CSS pixels)."""
+    png = p.screenshot(clip={"x": int(x), "y": int(y), "width": 1, "height": 1})
+    rgb = Image.open(io.BytesIO(png)).convert("RGB").getpixel((0, 0))
+    assert isinstance(rgb, tuple)
+    return int(rgb[0]), int(rgb[1]), int(rgb[2])
 
 
 def _centre(p: Any, selector: str) -> tuple[float, float]:
@@ -76,15 +90,22 @@ def test_robots_appear_where_the_server_says_and_move_when_they_move(
     off = {q["place_id"]: (q["x"], q["y"]) for q in building["places"]}[pid]
     expect(robot).to_have_attribute("data-x", f"{off[0] + 1.0:.3f}")
     expect(robot).to_have_attribute("data-y", f"{off[1] + 2.0:.3f}")
-    expect(p.locator("#map-image")).to_have_attribute("visibility", "visible")
+    expect(p.locator("#map-picture")).to_be_attached()
+    expect(p.locator("#map-picture")).not_to_have_attribute("hidden", "")
     expect(p.locator('[data-place="hall"]')).to_have_attribute("data-token", "alpha")
     for x, y in ((1.0, 2.0), (3.5, 0.5)):
         _put_state(api, alpha, place_id=pid, x=x, y=y, theta=1.0)
         expect(robot).to_have_attribute("data-x", f"{off[0] + x:.3f}")
         expect(robot).to_have_attribute("data-y", f"{off[1] + y:.3f}")
-        got = _centre(p, '[data-agent="alpha"] circle.body')
+        got = _centre(p, '[data-agent="alpha"]')
         want = _screen_of(p, off[0] + x, off[1] + y, building)
         assert abs(got[0] - want[0]) < 1.5 and abs(got[1] - want[1]) < 1.5, (got, want)
+        # ... and the canvas shows a running robot there: its body's colour behind the centre,
+        # between the white nose and the rim (heading 1 rad, counter-clockwise from east; the
+        # screen's y points down)
+        r = p.locator('[data-agent="alpha"]').bounding_box()["width"] / 2
+        back = (want[0] - 0.65 * r * math.cos(1.0), want[1] + 0.65 * r * math.sin(1.0))
+        assert _pixel(p, *back) == pytest.approx(RUNNING_RGB, abs=12)
     # a doorway: unexplored, then reserved by the agent that crosses it
     r = api.post("/gateways", json={"place_a": pid, "x": 4.0, "y": 1.0, "width": 0.8},
                  headers=alpha.headers)
