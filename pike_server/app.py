@@ -12,9 +12,9 @@ from fastapi import FastAPI, Response
 from fastapi.responses import HTMLResponse
 from fastapi.staticfiles import StaticFiles
 
-from pike_server import __version__, db
+from pike_server import __version__, db, redact
 from pike_server.apidocs import install_docs
-from pike_server.deps import PikeDep
+from pike_server.deps import OperatorDep, PikeDep
 from pike_server.domain import Clock
 from pike_server.errors import BodyLimitMiddleware, install_error_handlers
 from pike_server.hub import Hub
@@ -38,8 +38,8 @@ def healthz(pike: PikeDep) -> Health:
     return Health(status="ok", database=pike.engine.dialect.name, version=__version__)
 
 
-def metrics(pike: PikeDep) -> Response:
-    """Prometheus text exposition."""
+def metrics(pike: PikeDep, _op: OperatorDep) -> Response:
+    """Prometheus text exposition (operator key: a scraper sends it as a bearer token)."""
     return Response(pike.metrics.render(), media_type="text/plain; version=0.0.4")
 
 
@@ -49,17 +49,29 @@ def dashboard() -> HTMLResponse:
     return HTMLResponse(page)
 
 
-def create_app(settings: Settings | None = None, *, clock: Clock = time.time) -> FastAPI:
-    """The app for ``settings`` (default: from ``PIKE_*``); migrates the schema first."""
+def create_app(settings: Settings | None = None, *, clock: Clock | None = None) -> FastAPI:
+    """The app for ``settings`` (default: from ``PIKE_*``); migrates the schema first.
+
+    ``clock`` (tests) replaces every clock the server reads; without it, leases, reservations
+    and liveness go by the database's clock on Postgres (``clock_source``), so that a server
+    whose own clock is off cannot hand out what another server's agent holds."""
     settings = settings or Settings()
     operator_key, fleet_key = resolve_keys(settings)
+    redact.install(operator_key, fleet_key)
     engine = db.make_engine(settings.effective_database_url)
     if settings.apply_migrations:
         db.upgrade(engine)
+    local: Clock | None = None
+    if clock is None:
+        offset = settings.clock_offset_s
+        clock = (lambda: time.time() + offset) if offset else time.time
+        shared = db.database_clock(engine) if settings.clock_source == "database" else None
+        if shared is not None:
+            clock, local = shared, time.monotonic
     log.info("PIKE %s on %s; settings: %s", __version__,
              mask_url(settings.effective_database_url), settings.masked())
     met = Metrics()
-    pike = Pike(settings, engine, clock, Hub(), met, operator_key, fleet_key)
+    pike = Pike(settings, engine, clock, Hub(), met, operator_key, fleet_key, local_clock=local)
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
