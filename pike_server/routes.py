@@ -45,6 +45,7 @@ from pike_server.schemas import (
     OrderPublic,
     PlaceCreate,
     PlacePublic,
+    PlaceUpdate,
 )
 
 _ERRORS: dict[int | str, dict[str, Any]] = {
@@ -130,6 +131,13 @@ def list_places(
 def get_place(place_id: PlaceId, pike: PikeDep, _caller: ReaderDep) -> PlacePublic:
     """One place."""
     return pike.get_place(place_id)
+
+
+@router.patch("/places/{place_id}", tags=["places"])
+def rename_place(place_id: PlaceId, body: PlaceUpdate, pike: PikeDep,
+                 caller: ReaderDep) -> PlacePublic:
+    """Rename a place (the operator, or the agent holding its refinement token)."""
+    return pike.rename_place(caller, place_id, body)
 
 
 @router.post("/places/{place_id}/lease", status_code=status.HTTP_201_CREATED, tags=["leases"])
