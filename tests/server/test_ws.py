@@ -18,6 +18,9 @@ from pike_server.domain import to_datetime
 from shared.grid import OccupancyGrid
 from tests.server.conftest import OP, OPERATOR_KEY, FakeClock, ThreadServer, new_place, register
 
+#: How long a wait for an event may last before the test counts it as hung (not a timing).
+HANG_S = 60.0
+
 
 def _next(ws: Any, kind: str, limit: int = 20) -> dict[str, Any]:
     for _ in range(limit):
@@ -187,23 +190,24 @@ def test_client_session_reconnects_and_sees_commands_across_restarts(app: FastAP
             with PikeClient(server.url) as fleet:
                 reg = fleet.register("alpha", "test-fleet-key-0123456789")
             session = AgentSession(server.url, reg.id, reg.token, backoff_s=(0.05, 0.3)).start()
+            # every wait is for an event, bounded only against a hang (HANG_S), never timed
             try:
-                assert session.connected.wait(5)
-                session.wait_for(lambda m: m.get("type") == "command")
+                assert session.connected.wait(HANG_S)
+                session.wait_for(lambda m: m.get("type") == "command", timeout_s=HANG_S)
                 assert session.commanded == "running"
                 op.command(reg.id, "pause")
-                session.wait_for(lambda m: m.get("state") == "paused")
+                session.wait_for(lambda m: m.get("state") == "paused", timeout_s=HANG_S)
                 server.stop()  # the server goes away ...
-                deadline = time.monotonic() + 5
+                deadline = time.monotonic() + HANG_S
                 while session.connected.is_set() and time.monotonic() < deadline:
                     time.sleep(0.02)
                 assert not session.connected.is_set()
                 server = ThreadServer(app, port).start()  # ... and comes back
                 op.command(reg.id, "halt")
-                msg = session.wait_for(lambda m: m.get("state") == "halted", timeout_s=10)
+                msg = session.wait_for(lambda m: m.get("state") == "halted", timeout_s=HANG_S)
                 assert msg["version"] == 2 and session.connects >= 2
                 assert session.send_state("idle", x=1.0, seq=1)
-                session.wait_for(lambda m: m.get("type") == "ack")
+                session.wait_for(lambda m: m.get("type") == "ack", timeout_s=HANG_S)
             finally:
                 session.stop()
     finally:
@@ -225,7 +229,7 @@ def test_quiet_client_session_heartbeats_keep_the_agent_alive(app: FastAPI,
         with PikeClient(server.url) as fleet:
             reg = fleet.register("quiet", "test-fleet-key-0123456789")
         with AgentSession(server.url, reg.id, reg.token, heartbeat_s=0.1) as session:
-            session.wait_for(lambda m: m.get("type") == "command")
+            session.wait_for(lambda m: m.get("type") == "command", timeout_s=HANG_S)
             clock.advance(25)
             moved = to_datetime(clock())
             assert moved is not None
@@ -236,7 +240,7 @@ def test_quiet_client_session_heartbeats_keep_the_agent_alive(app: FastAPI,
                 seen = app.state.pike.get_agent(reg.id).last_seen
                 if seen is not None and seen >= moved:
                     break
-                session.wait_for(lambda m: m.get("type") == "pong", timeout_s=30)
+                session.wait_for(lambda m: m.get("type") == "pong", timeout_s=HANG_S)
             else:
                 raise AssertionError("no ping heard after the clock moved")
             clock.advance(25)  # 50 s after registration, but heard from 25 s ago
