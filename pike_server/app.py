@@ -19,6 +19,7 @@ from pike_server.domain import Clock
 from pike_server.errors import BodyLimitMiddleware, install_error_handlers
 from pike_server.hub import Hub
 from pike_server.metrics import Metrics, MetricsMiddleware
+from pike_server.overload import InFlightLimit
 from pike_server.routes import router
 from pike_server.schemas import Health
 from pike_server.services import Pike
@@ -71,11 +72,22 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
     log.info("PIKE %s on %s; settings: %s", __version__,
              mask_url(settings.effective_database_url), settings.masked())
     met = Metrics()
-    pike = Pike(settings, engine, clock, Hub(), met, operator_key, fleet_key, local_clock=local)
+    hub = Hub()
+    pike = Pike(settings, engine, clock, hub, met, operator_key, fleet_key, local_clock=local)
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        relay = None
+        if settings.fanout and engine.dialect.name == "postgresql":
+            from pike_server.fanout import PgRelay
+
+            relay = PgRelay(settings.effective_database_url, hub).start()
+            hub.relay = relay
         yield
+        hub.relay = None
+        pike.live.close()  # a clean stop writes every state taken
+        if relay is not None:
+            relay.close()
         engine.dispose()
 
     app = FastAPI(
@@ -100,5 +112,6 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
     app.add_api_route("/metrics", metrics, methods=["GET"], tags=["meta"],
                       response_class=Response)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    app.add_middleware(InFlightLimit, limit=settings.max_in_flight)
     app.add_middleware(MetricsMiddleware, metrics=met)
     return app

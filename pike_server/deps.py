@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Annotated
 
 from fastapi import Depends, Path, Request
@@ -10,7 +11,7 @@ from starlette.concurrency import run_in_threadpool
 
 from pike_server.schemas import MAX_ID, clean_text
 from pike_server.services import Caller, Pike
-from shared.errors import Forbidden, InvalidInput, NotAuthorized
+from shared.errors import Forbidden, InvalidInput, NotAuthorized, TooManyRequests
 
 _bearer = HTTPBearer(auto_error=False, description="operator key, fleet key or agent token")
 
@@ -40,15 +41,27 @@ async def clean_query(request: Request) -> None:
 
 
 async def get_caller(
+    request: Request,
     pike: PikeDep,
     cred: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> Caller:
-    """401 unless the bearer is the operator key, the fleet key or an agent's token."""
+    """401 unless the bearer is the operator key, the fleet key or an agent's token; 429,
+    unchecked, from an address that failed too often of late (guessing is slowed down)."""
     if cred is None or not cred.credentials:
         raise NotAuthorized("send Authorization: Bearer <key or token>")
-    caller = pike.authenticate_fast(cred.credentials)
-    if caller is None:
-        caller = await run_in_threadpool(pike.authenticate, cred.credentials)
+    address = request.client.host if request.client else "unknown"
+    per = pike.settings.rate_auth_failures_per_min
+    wait = pike.limits.wait_s("failed authentications", address, per)
+    if wait > 0:
+        raise TooManyRequests(f"too many failed authentications from {address}; try again "
+                              f"in {wait:.0f} s", retry_after_s=max(1, math.ceil(wait)))
+    try:
+        caller = pike.authenticate_fast(cred.credentials)
+        if caller is None:
+            caller = await run_in_threadpool(pike.authenticate, cred.credentials)
+    except NotAuthorized:
+        pike.limits.take("failed authentications", address, per)
+        raise
     return caller
 
 

@@ -44,6 +44,8 @@ _BY_STATUS: dict[int, type[PikeError]] = {
 def error_response(exc: PikeError) -> JSONResponse:
     """The JSON answer for one of our errors."""
     headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
+    if exc.status == 429:  # when the limit lets the caller in again (whole seconds)
+        headers = {"Retry-After": str(exc.extra.get("retry_after_s", 1))}
     return JSONResponse(exc.to_payload(), status_code=exc.status, headers=headers)
 
 

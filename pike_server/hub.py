@@ -1,8 +1,14 @@
-"""In-process fan-out of live messages to websocket sessions, safe to publish from any thread.
+"""Fan-out of live messages to websocket sessions, safe to publish from any thread.
 
-This is only the fast path inside one server process. Everything a session must not miss
-(commanded state, new map versions) also lives in the database, and each session polls it, so
-a change made through another server process reaches the agent within the poll interval.
+Every message goes to this process's sessions at once and, when a ``relay`` is attached
+(``pike_server.fanout`` on Postgres), to every other server process on the same database, whose
+relay hands it back through ``deliver_event`` / ``deliver_agent``. Everything a session must
+not miss (commanded state, new map versions) also lives in the database, and each session polls
+it, so a message lost on the way (a relay reconnecting) still arrives within the poll interval.
+
+Agents' state updates are not relayed one by one (a thousand a second): the state store says
+which agents it flushed (``states_flushed``), and a process that has operator feeds reads those
+agents once per flush (``agent_loader``) and tells its feeds.
 """
 
 from __future__ import annotations
@@ -10,7 +16,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import threading
-from typing import Any
+from collections.abc import Callable
+from typing import Any, Protocol
 
 QUEUE_SIZE = 1000
 
@@ -35,6 +42,12 @@ class Subscriber:
             self.loop.call_soon_threadsafe(self._put, msg)
 
 
+class Relay(Protocol):
+    """Carries messages to the other server processes."""
+
+    def publish(self, kind: str, agent_id: int | None, msg: dict[str, Any]) -> None: ...
+
+
 class Hub:
     """Agent sessions by agent id, and operator event feeds."""
 
@@ -42,6 +55,12 @@ class Hub:
         self._lock = threading.Lock()
         self._agents: dict[int, set[Subscriber]] = {}
         self._operators: set[Subscriber] = set()
+        #: to the other server processes (None: this process is alone, or on SQLite)
+        self.relay: Relay | None = None
+        #: who hears of every message to an agent, from any process (the state store)
+        self.agent_observers: list[Callable[[int, dict[str, Any]], None]] = []
+        #: agent ids -> their ``{"type": "agent", ...}`` events, read from the database
+        self.agent_loader: Callable[[list[int]], list[dict[str, Any]]] | None = None
 
     def subscribe_agent(self, agent_id: int) -> Subscriber:
         sub = Subscriber(asyncio.get_running_loop())
@@ -76,15 +95,52 @@ class Hub:
             return set(self._agents)
 
     def to_agent(self, agent_id: int, msg: dict[str, Any]) -> None:
-        """Send ``msg`` to every session of one agent in this process."""
+        """Send ``msg`` to every session of one agent, in this process and the others."""
+        self.deliver_agent(agent_id, msg)
+        if self.relay is not None:
+            self.relay.publish("agent", agent_id, msg)
+
+    def event(self, msg: dict[str, Any], *, relay: bool = True) -> None:
+        """Send ``msg`` to every operator event feed, in this process and (``relay``) the
+        others."""
+        self.deliver_event(msg)
+        if relay and self.relay is not None:
+            self.relay.publish("event", None, msg)
+
+    def states_flushed(self, agent_ids: list[int]) -> None:
+        """The state store wrote these agents' states: tell the other processes."""
+        if self.relay is not None and agent_ids:
+            self.relay.publish("states", None, {"ids": agent_ids})
+
+    # --- delivery in this process (also what the relay calls) ----------------------------------
+    def deliver_agent(self, agent_id: int, msg: dict[str, Any]) -> None:
+        """``msg`` to this process's sessions of one agent."""
+        for observe in self.agent_observers:
+            observe(agent_id, msg)
         with self._lock:
             subs = list(self._agents.get(agent_id, ()))
         for sub in subs:
             sub.put(msg)
 
-    def event(self, msg: dict[str, Any]) -> None:
-        """Send ``msg`` to every operator event feed in this process."""
+    def deliver_event(self, msg: dict[str, Any]) -> None:
+        """``msg`` to this process's operator feeds."""
         with self._lock:
             subs = list(self._operators)
         for sub in subs:
             sub.put(msg)
+
+    def deliver_states(self, agent_ids: list[int]) -> None:
+        """Another process flushed these agents' states: tell this process's feeds."""
+        if not self.has_event_feeds() or self.agent_loader is None:
+            return
+        for msg in self.agent_loader(agent_ids):
+            self.deliver_event(msg)
+
+    def resync_events(self) -> None:
+        """Messages may have been missed (a relay reconnected, one was too large): every
+        operator feed starts again from a fresh snapshot."""
+        with self._lock:
+            subs = list(self._operators)
+        for sub in subs:
+            sub.overflowed = True
+            sub.put({"type": "resync"})

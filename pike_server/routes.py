@@ -45,11 +45,10 @@ from pike_server.schemas import (
     OrderPublic,
     PlaceCreate,
     PlacePublic,
-    PlaceUpdate,
 )
 
 _ERRORS: dict[int | str, dict[str, Any]] = {
-    code: {"model": ErrorPublic} for code in (400, 401, 403, 404, 409, 413, 422)
+    code: {"model": ErrorPublic} for code in (400, 401, 403, 404, 409, 413, 422, 429)
 }
 
 router = APIRouter(prefix="/api/v1", responses=_ERRORS, dependencies=[Depends(clean_query)])
@@ -131,13 +130,6 @@ def list_places(
 def get_place(place_id: PlaceId, pike: PikeDep, _caller: ReaderDep) -> PlacePublic:
     """One place."""
     return pike.get_place(place_id)
-
-
-@router.patch("/places/{place_id}", tags=["places"])
-def rename_place(place_id: PlaceId, body: PlaceUpdate, pike: PikeDep,
-                 caller: ReaderDep) -> PlacePublic:
-    """Rename a place (the operator, or the agent holding its refinement token)."""
-    return pike.rename_place(caller, place_id, body)
 
 
 @router.post("/places/{place_id}/lease", status_code=status.HTTP_201_CREATED, tags=["leases"])

@@ -36,6 +36,7 @@ from sqlalchemy.orm import Session
 from pike_server import domain
 from pike_server.db import session_factory
 from pike_server.hub import Hub
+from pike_server.limits import Limiter
 from pike_server.metrics import Metrics
 from pike_server.models import Agent, Gateway, Lease, MapVersion, MapWatch, Place
 from pike_server.schemas import (
@@ -131,6 +132,8 @@ class Pike:
         #: this process's own clock, for what only this process cares about (how often it
         #: records an agent's last_seen): no database round trip per request
         self._local = local_clock or clock
+        #: rate limits and quotas per credential (this process's share)
+        self.limits = Limiter(self._local)
         self.hub = hub
         self.metrics = metrics
         self._operator_key = operator_key
@@ -257,6 +260,7 @@ class Pike:
     # --- agents ---------------------------------------------------------------------------
     def register_agent(self, name: str) -> AgentRegistered:
         """A new agent with a fresh token (only its hash is kept); NameTaken when it exists."""
+        self.limits.take("registrations", "fleet", self.settings.rate_registrations_per_min)
         token = domain.new_token()
         now = self.clock()
         try:
@@ -541,6 +545,8 @@ class Pike:
 
     def create_place(self, caller: Caller, body: PlaceCreate) -> PlacePublic:
         """A new place (and its free refinement token); NameTaken when the name exists."""
+        self.limits.take("places", f"{caller.role} {caller.agent_id}",
+                         self.settings.rate_places_per_min)
         now = self.clock()
         try:
             with self.tx() as s:
@@ -674,6 +680,10 @@ class Pike:
 
     def post_map(self, place_id: int, agent_id: int, body: GridIn) -> MapCreated:
         """Append a map version, if the writer holds the place's token with this fencing."""
+        who, per = f"agent {agent_id}", self.settings
+        if self.limits.wait_s("map versions", who, per.rate_map_versions_per_min) == 0:
+            self.limits.take("map bytes", who, per.rate_map_bytes_per_min, len(body.data))
+        self.limits.take("map versions", who, per.rate_map_versions_per_min)
         grid = self._check_grid(body)
         cells = zlib.compress(grid.to_int8().tobytes(), 6)
         now = self.clock()

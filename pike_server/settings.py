@@ -61,6 +61,15 @@ class Settings(BaseSettings):
     #: left out of it (with a warning) instead.
     max_building_cells: int = Field(default=4_000_000, gt=0, le=100_000_000)
     apply_migrations: bool = True
+    #: rate limits and quotas, per credential (the fleet key, the operator key, each agent's
+    #: token) and per minute; over one a request is answered 429 with Retry-After.
+    rate_registrations_per_min: int = Field(default=60, ge=1, le=1_000_000)
+    rate_places_per_min: int = Field(default=120, ge=1, le=1_000_000)
+    rate_map_versions_per_min: int = Field(default=600, ge=1, le=1_000_000)
+    rate_map_bytes_per_min: int = Field(default=256 * 1024 * 1024, ge=1024, le=1 << 40)
+    #: failed authentications per client address and minute; past it every request from
+    #: that address that carries a key is refused (429) unchecked until the bucket refills.
+    rate_auth_failures_per_min: int = Field(default=30, ge=1, le=1_000_000)
     #: whose clock decides when leases and reservations lapse and agents are lost:
     #: ``database`` (Postgres: the database server's, one clock for every server process;
     #: SQLite: this process's) or ``process`` (this process's, even on Postgres).

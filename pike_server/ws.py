@@ -160,7 +160,8 @@ async def _agent_reader(websocket: WebSocket, pike: Pike, agent_id: int, send: _
                         f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors()
                     )
                     raise InvalidInput(reason) from None
-                await run_in_threadpool(pike.report_state, agent_id, body)
+                if pike.put_state_fast(agent_id, body) is None:
+                    await run_in_threadpool(pike.report_state, agent_id, body)
                 if seq is not None:
                     await send({"type": "ack", "seq": seq})
             elif kind == "ping":

@@ -150,6 +150,13 @@ class InvalidInput(PikeError):
     status = 422
 
 
+class TooManyRequests(PikeError):
+    """Over a rate limit or quota; ``retry_after_s`` says when to come back."""
+
+    code = "rate_limited"
+    status = 429
+
+
 class ServerError(PikeError):
     """The server failed unexpectedly."""
 
@@ -183,6 +190,7 @@ _BY_STATUS: dict[int, type[PikeError]] = {
     409: Conflict,
     413: PayloadTooLarge,
     422: InvalidInput,
+    429: TooManyRequests,
     503: ServerUnavailable,
 }
 
