@@ -45,6 +45,7 @@ from pike_server.schemas import (
     OrderPublic,
     PlaceCreate,
     PlacePublic,
+    PlaceUpdate,
 )
 
 _ERRORS: dict[int | str, dict[str, Any]] = {
@@ -75,12 +76,19 @@ def get_agent(agent_id: AgentId, pike: PikeDep, caller: ReaderDep) -> AgentPubli
     return pike.get_agent(agent_id)
 
 
-@router.put("/agents/{agent_id}/state", tags=["agents"])
+@router.put("/agents/{agent_id}/state", tags=["agents"], response_model=AgentPublic)
 async def put_state(agent_id: AgentId, body: AgentStateIn, pike: PikeDep, caller: AgentDep
-                    ) -> AgentPublic:
-    """The agent reports its mode, place and pose (only about itself)."""
+                    ) -> Response:
+    """The agent reports its mode, place and pose (only about itself). Taken in memory and
+    written to the database within ``PIKE_STATE_FLUSH_INTERVAL_S``; 503 with Retry-After
+    while the database does not take them."""
     require_self(caller, agent_id)
-    return await run_in_threadpool(pike.put_state, agent_id, body)
+    # the hot path runs on the event loop (no database, no thread hop); the answer is
+    # serialised once here, not validated again against the response model
+    public = pike.put_state_fast(agent_id, body)
+    if public is None:
+        public = await run_in_threadpool(pike.put_state, agent_id, body)
+    return Response(public.model_dump_json(), media_type="application/json")
 
 
 @router.post("/agents/{agent_id}/commands", status_code=status.HTTP_202_ACCEPTED,
@@ -130,6 +138,13 @@ def list_places(
 def get_place(place_id: PlaceId, pike: PikeDep, _caller: ReaderDep) -> PlacePublic:
     """One place."""
     return pike.get_place(place_id)
+
+
+@router.patch("/places/{place_id}", tags=["places"])
+def rename_place(place_id: PlaceId, body: PlaceUpdate, pike: PikeDep,
+                 caller: ReaderDep) -> PlacePublic:
+    """Rename a place (the operator, or the agent holding its refinement token)."""
+    return pike.rename_place(caller, place_id, body)
 
 
 @router.post("/places/{place_id}/lease", status_code=status.HTTP_201_CREATED, tags=["leases"])

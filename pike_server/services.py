@@ -37,6 +37,7 @@ from pike_server import domain
 from pike_server.db import session_factory
 from pike_server.hub import Hub
 from pike_server.limits import Limiter
+from pike_server.live import ROW_FIELDS, STATE_FIELDS, StateStore
 from pike_server.metrics import Metrics
 from pike_server.models import Agent, Gateway, Lease, MapVersion, MapWatch, Place
 from pike_server.schemas import (
@@ -147,6 +148,11 @@ class Pike:
         self._tokens: dict[str, tuple[int, str]] = {}
         #: when this process last recorded each agent's last_seen (at most one write a second).
         self._touched: dict[int, float] = {}
+        #: agents' newest states, in memory first and in the database in batches
+        self.live = StateStore(engine, clock, self._local, settings.state_flush_interval_s,
+                               on_flushed=hub.states_flushed, on_revoked=self._forget_agent)
+        hub.agent_observers.append(self.live.agent_message)
+        hub.agent_loader = self.agent_events
 
     # --- plumbing -------------------------------------------------------------------------
     @contextmanager
@@ -159,23 +165,35 @@ class Pike:
         return now - self.settings.agent_timeout_s
 
     def _agent_public(self, a: Agent, now: float) -> AgentPublic:
+        """The agent as shown: its row, with the newer state this process holds over it."""
+        fields = {k: getattr(a, k) for k in STATE_FIELDS}
+        last_seen = a.last_seen
+        newer = self.live.overlay(a.id, a.last_seen)
+        if newer is not None:
+            fields.update(newer[0])
+            last_seen = newer[1]
+        return self._shown(a.id, {k: getattr(a, k) for k in ROW_FIELDS}, fields,
+                           last_seen, now)
+
+    def _shown(self, agent_id: int, row: dict[str, Any], fields: dict[str, Any],
+               last_seen: float | None, now: float) -> AgentPublic:
         return AgentPublic(
-            id=a.id,
-            name=a.name,
-            mode=a.mode,
+            id=agent_id,
+            name=row["name"],
+            mode=fields["mode"],
             state=domain.shown_state(  # type: ignore[arg-type]
-                a.commanded, a.last_seen, now, self.settings.agent_timeout_s
+                row["commanded"], last_seen, now, self.settings.agent_timeout_s
             ),
-            commanded=a.commanded,  # type: ignore[arg-type]
-            command_version=a.command_version,
-            order_version=a.order_version or 0,
-            place_id=a.place_id,
-            x=a.x,
-            y=a.y,
-            theta=a.theta,
-            battery=a.battery,
-            status=a.status,
-            last_seen=domain.to_datetime(a.last_seen),
+            commanded=row["commanded"],
+            command_version=row["command_version"],
+            order_version=row["order_version"] or 0,
+            place_id=fields["place_id"],
+            x=fields["x"],
+            y=fields["y"],
+            theta=fields["theta"],
+            battery=fields["battery"],
+            status=fields["status"],
+            last_seen=domain.to_datetime(last_seen),
         )
 
     def _lease_public(self, lease: Lease, holder: Agent | None, now: float) -> LeasePublic | None:
@@ -304,19 +322,58 @@ class Pike:
                 raise NotFound(f"no agent named {name!r}")
             return self._agent_public(a, now)
 
+    def put_state_fast(self, agent_id: int, body: AgentStateIn) -> AgentPublic | None:
+        """The hot path of a state report (10 Hz per agent), without the database: accepted
+        into the state store (``pike_server.live``: written in the next flush) when this
+        process heard from the agent lately (so it is not lost, and its row is cached) and
+        knows the place; None when the database must decide (``put_state``).
+
+        The answer's commanded state is as fresh as this process knows it (commands given
+        through any server process reach it through the hub and every flush)."""
+        last = self._touched.get(agent_id)
+        fresh_s = min(TOUCH_INTERVAL_S, self.settings.agent_timeout_s / 2)
+        if last is None or self._local() - last > fresh_s or not self.live.calibrated():
+            return None
+        row = self.live.row(agent_id)
+        if row is None or (body.place_id is not None and not self.live.knows_place(body.place_id)):
+            return None
+        entry = self.live.accept(agent_id, _state_values(body))
+        self._touched[agent_id] = entry.heard
+        self.metrics.state_updates.inc()
+        fields = dict.fromkeys(STATE_FIELDS) | entry.shown
+        public = self._shown(agent_id, row, fields, entry.last_seen, entry.last_seen)
+        if self.hub.has_event_feeds():
+            # the other processes hear of it from the flush (hub.states_flushed)
+            self.hub.event({"type": "agent", "agent": public.model_dump(mode="json")},
+                           relay=False)
+        return public
+
+    def agent_events(self, agent_ids: list[int]) -> list[dict[str, Any]]:
+        """``{"type": "agent"}`` events for these agents as stored (another process wrote
+        their states)."""
+        now = self.clock()
+        with self._sessions() as s:
+            agents = s.scalars(select(Agent).where(Agent.id.in_(agent_ids)).order_by(Agent.id))
+            return [{"type": "agent", "agent": self._agent_public(a, now).model_dump(mode="json")}
+                    for a in agents]
+
+    def _forget_agent(self, agent_id: int) -> None:
+        """This process stops taking the agent's token (revoked through another process)."""
+        self._tokens = {k: v for k, v in self._tokens.items() if v[0] != agent_id}
+        self._touched.pop(agent_id, None)
+
     def put_state(self, agent_id: int, body: AgentStateIn) -> AgentPublic:
         """Record what the agent reports about itself, and that it was heard from.
 
-        The hot path (10 Hz per agent): one transaction, a conditional lapse of the leases of
-        an agent that was lost, then one UPDATE ... RETURNING.
-        """
+        In memory when it can (``put_state_fast``); otherwise one transaction: a conditional
+        lapse of the leases of an agent that was lost, then one UPDATE ... RETURNING, after
+        which the state store knows the agent and its place and takes the next reports."""
+        fast = self.put_state_fast(agent_id, body)
+        if fast is not None:
+            return fast
         now = self.clock()
-        values: dict[str, Any] = {"mode": body.mode, "place_id": body.place_id, "x": body.x,
-                                  "y": body.y, "theta": body.theta, "last_seen": now}
-        if body.battery is not None:
-            values["battery"] = body.battery
-        if body.status is not None:
-            values["status"] = dict(body.status)
+        local_now = self._local()
+        values: dict[str, Any] = {**_state_values(body), "last_seen": now}
         try:
             with self.tx() as s:
                 # An agent back from being lost finds its leases lapsed (same statement count
@@ -339,11 +396,11 @@ class Pike:
             raise InvalidInput(f"place_id {body.place_id} does not exist") from None
         if row is None:
             raise NotFound(f"no agent {agent_id}")
-        self._touched[agent_id] = self._local()
+        self.live.remember(row, now, local_now)
+        self._touched[agent_id] = local_now
         public = self._agent_public(row, now)  # type: ignore[arg-type]
         self.metrics.state_updates.inc()
-        if self.hub.has_event_feeds():
-            self.hub.event({"type": "agent", "agent": public.model_dump(mode="json")})
+        self.hub.event({"type": "agent", "agent": public.model_dump(mode="json")})
         return public
 
     def report_state(self, agent_id: int, body: AgentStateIn) -> AgentPublic:
@@ -1153,6 +1210,17 @@ class Pike:
         """Raise if the database does not answer."""
         with self.engine.connect() as conn:
             conn.execute(text("SELECT 1"))
+
+
+def _state_values(body: AgentStateIn) -> dict[str, Any]:
+    """The fields a state report sets (battery and status only when given)."""
+    values: dict[str, Any] = {"mode": body.mode, "place_id": body.place_id, "x": body.x,
+                              "y": body.y, "theta": body.theta}
+    if body.battery is not None:
+        values["battery"] = body.battery
+    if body.status is not None:
+        values["status"] = dict(body.status)
+    return values
 
 
 def _decode(m: MapVersion) -> tuple[bytes, OccupancyGrid]:

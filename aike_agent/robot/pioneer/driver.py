@@ -27,8 +27,10 @@ from __future__ import annotations
 
 import atexit
 import collections
+import contextlib
 import logging
 import math
+import socket
 import statistics
 import threading
 import time
@@ -52,7 +54,7 @@ from aike_agent.robot.pioneer.protocol import Command, ConversionTable
 
 log = logging.getLogger(__name__)
 
-APPROACH_SIPS = 2.5  # the way left (after what is still coming) is covered in this many SIPs
+MIN_SAMPLE = {"mm": 10.0, "deg": 4.0}  # runs measurable to a few % (0.05 mm, 0.35 deg units)
 
 
 @dataclass(frozen=True)
@@ -73,8 +75,8 @@ class PioneerConfig:
     max_turn_deg_s: float = 60.0
     min_speed_mm_s: float = 40.0  # the slowest useful command at real time...
     min_turn_deg_s: float = 6.0  # ...lowered when one SIP covers more simulated time
-    # until the session has measured it, assume one SIP may cover this much motion time
-    # (a simulator at 10x): the first motion starts slowly rather than overshoot
+    # until the session has measured it, assume one SIP of a simulator may cover this much
+    # motion time (one at 10x): the first motion starts slowly rather than overshoot
     assumed_step_s: float = 1.0
     latency_sips: int = 3  # SIPs until a command shows (0.3 s), until measured
     max_latency_sips: int = 12
@@ -134,8 +136,8 @@ class PioneerRobot(Robot):
         self._last_cmd: dict[int, int | None] = {}
         self._stop_gen = 0  # bumped by stop(): an ongoing move or turn gives up
         # what the session has measured about the robot's timing
-        self._step_samples: collections.deque[float] = collections.deque(maxlen=9)
-        self._latency_samples: collections.deque[int] = collections.deque(maxlen=6)
+        self._step_samples: collections.deque[float] = collections.deque(maxlen=25)
+        self._latency_samples: collections.deque[int] = collections.deque(maxlen=8)
         self._clock_s = 0.0
         self._prev_clock_pose: tuple[float, float, float] | None = None
         self._turn_goal: float | None = None  # unwrapped heading the last turn aimed at
@@ -181,6 +183,12 @@ class PioneerRobot(Robot):
             )
         except (serial.SerialException, OSError, ValueError) as exc:
             raise RobotError(f"cannot open {url}: {exc}") from exc
+        # pyserial leaves Nagle's algorithm on for socket://: our small commands would wait
+        # for the robot's delayed ACK (40 ms on Linux), four SIPs of a simulator run fast
+        sock = getattr(port, "_socket", None)
+        if isinstance(sock, socket.socket):
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         robot = cls(port, url, config)
         try:
             robot._handshake()
@@ -633,30 +641,46 @@ class PioneerRobot(Robot):
     ) -> tuple[_Snapshot, bool]:
         """Drive ``progress`` to ``target`` with command ``cmd``, closed on the odometry.
 
-        Each SIP: the motion still to come from the commands sent but not yet shown (the
-        latency) comes off the way left, and the rest sets the next command, to be covered in
-        ``APPROACH_SIPS`` SIPs. At rest within ``tol`` of the target it is done; past
-        it, it drives back. Returns the final snapshot and whether the wheels stalled."""
+        Each SIP the way left sets the next command: a fraction of it per SIP, smaller the
+        longer the latency, so the delayed loop stays stable. At rest within ``tol`` of the
+        target it is done; past it, it stops, and drives back from rest (a reversal never
+        starts in motion, so a latency longer than measured cannot build up a swing, and
+        the latency assumed grows). Returns the final snapshot and whether it stalled."""
         cfg = self.config
         gen = self._stop_gen
+        tol_asked = tol
         budget = 3.0 * abs(target) / top + 8.0  # SIP-cycle seconds
         snap, prev = start, progress(start)
         sent = 0
-        history: collections.deque[int] = collections.deque(maxlen=cfg.max_latency_sips)
         sent_at = start.count  # when the command in force was sent
+        pending: list[tuple[int, int]] = []  # commands sent, not yet seen: (value, SIP count)
+        heading_for = 0  # the sign of the last motion commanded
+        overshot = False
+        run: _Run | None = None
+        last_count = start.count
         stall_run = idle_run = 0
         stalled = False
         self._last_cmd.clear()
         try:
             while True:
-                last = snap
                 snap = self._next(snap.count)
                 done = progress(snap)
                 moved = done - prev
                 prev = done
-                self._learn(last, snap, moved, sent, sent_at, unit)
+                run = self._learn_step(run, snap, done, sent, sent_at, unit)
+                # latency: the first SIP reporting a command sent (a value unlike the ones
+                # before it); a SIP this loop did not see leaves the lag unknown
+                if snap.count != last_count + 1:
+                    pending.clear()
+                shown = self._reported(snap, unit)
+                for k, (value, at) in enumerate(pending):
+                    if shown is not None and abs(shown - value) <= 0.5:
+                        self._latency_samples.append(snap.count - at)
+                        del pending[: k + 1]
+                        break
                 lat = self.latency_sips
-                step = self._step_s(cfg.assumed_step_s)
+                # a robot runs in real time; only a simulator may be run faster
+                step = self._step_s(cfg.assumed_step_s if self.simulator else cfg.sip_period_s)
                 remaining = target - done
                 at_rest = moved == 0.0 and _still(snap)
                 if self._stop_gen != gen:
@@ -672,21 +696,38 @@ class PioneerRobot(Robot):
                     log.warning("motion of %.1f %s timed out at %.1f", target, unit, done)
                     stalled = cmd == Command.VEL
                     break
+                # the slowest command moves the robot this much in a SIP: the goal must be
+                # wider than that, or pulses would step over it back and forth
+                floor = min(slowest, max(1.0, 0.5 * tol / step))
+                tol = max(tol_asked, 0.6 * floor * step)
                 if at_rest and abs(remaining) <= tol and sent == 0:
                     break
-                # commands decided at the last lat - 1 SIPs have yet to show: the motion they
-                # will still cause comes off the way left (a Smith predictor)
-                coming = step * sum(list(history)[-(lat - 1):]) if lat > 1 else 0.0
-                ahead = remaining - coming
-                floor = min(slowest, max(1.0, 0.5 * tol / step))
-                if abs(ahead) <= 0.5 * tol or (abs(remaining) <= tol and not at_rest):
+                # proportional, per SIP: a gain of 1 / (latency + 2) stays stable (and close
+                # to critically damped) for a latency up to twice the one assumed. Near the
+                # goal the slowest command is sent as a pulse: one SIP, then wait at rest
+                rate = abs(remaining) / (step * (lat + 2))
+                passed = heading_for != 0 and remaining * heading_for < -tol
+                if passed and not overshot:
+                    overshot = True
+                    self._latency_samples.append(min(cfg.max_latency_sips, lat + 1))
+                if abs(remaining) <= tol or (rate < floor and sent != 0):
                     want = 0
+                elif passed and not at_rest:
+                    want = 0  # past the goal: stop, and come back from rest
+                elif rate < floor and not at_rest:
+                    want = 0  # a pulse still coasting
                 else:
-                    rate = min(top, max(floor, abs(ahead) / (step * APPROACH_SIPS)))
-                    want = limit(math.copysign(rate, ahead))
+                    want = limit(math.copysign(min(top, max(floor, rate)), remaining))
+                if want:
+                    heading_for = 1 if want > 0 else -1
+                    overshot = False
                 if want != sent:
+                    distinct = shown is not None and abs(shown - want) > 1.5
+                    if distinct and all(abs(v - want) > 1.5 for v, _ in pending):
+                        pending.append((want, snap.count))
+                        del pending[:-4]
                     sent, sent_at = want, snap.count
-                history.append(want)
+                last_count = snap.count
                 self._cmd(cmd, want)
                 if hold is not None:
                     hold(snap, lat, step)
@@ -702,42 +743,42 @@ class PioneerRobot(Robot):
             raise
         return snap, stalled
 
-    def _learn(
-        self, last: _Snapshot, snap: _Snapshot, moved: float, sent: int, sent_at: int,
+    def _learn_step(
+        self, run: _Run | None, snap: _Snapshot, done: float, sent: int, sent_at: int,
         unit: str,
-    ) -> None:
-        """Learn the simulated seconds per SIP and the command latency from one SIP."""
-        if snap.count != last.count + 1:
-            return  # a SIP was lost: no clean sample
+    ) -> _Run | None:
+        """Learn the simulated seconds per SIP: over SIPs in a row, the motion they add up to
+        over the sum of the velocities they report (each SIP's motion went at the velocity
+        it reports: no quantisation builds up, as the total motion is exact), taken once it
+        adds up to many odometry units. Where the robot reports no turn rate, a command in
+        force long enough stands for it. Returns the run now under way."""
         conv = self._dec.vel_conv
         if unit == "mm":
-            v_last = (last.speed_raw[0] + last.speed_raw[1]) * conv / 2.0
-            v_now = (snap.speed_raw[0] + snap.speed_raw[1]) * conv / 2.0
-            known = True
-        elif snap.speed_raw[2] is not None and last.speed_raw[2] is not None:
-            v_last, v_now = last.speed_raw[2] / 10.0, snap.speed_raw[2] / 10.0
-            known = True
-        else:  # no rotational velocity on the wire: trust a command in force long enough
-            v_last = v_now = float(sent)
-            known = snap.count - sent_at > self.latency_sips + 1
-        if known and v_now and v_last == v_now and abs(moved) > 0.0:
-            sample = moved / v_now
+            v: float | None = (snap.speed_raw[0] + snap.speed_raw[1]) * conv / 2.0
+        elif snap.speed_raw[2] is not None:
+            v = snap.speed_raw[2] / 10.0
+        elif snap.count - sent_at > self.latency_sips + 1:
+            v = float(sent)  # no turn rate on the wire: the command, long in force
+        else:
+            v = None
+        if v is None or run is None or snap.count != run.count + 1:
+            # a new run: the motion since the last SIP already went at this velocity
+            return _Run(snap.count, done, 0.0) if v else None
+        run.count = snap.count
+        run.velocity_sum += v
+        moved = done - run.done
+        if abs(moved) >= MIN_SAMPLE[unit] and run.velocity_sum:
+            sample = moved / run.velocity_sum
             if 0.01 <= sample <= 5.0:
                 self._step_samples.append(sample)
-        # latency: SIPs from a command to the first SIP showing it (a start or a stop)
-        lag = snap.count - sent_at
-        if lag >= 1 and self._shows(last, sent, unit) is False and self._shows(snap, sent, unit):
-            self._latency_samples.append(lag)
+            return _Run(snap.count, done, 0.0)
+        return run
 
-    def _shows(self, s: _Snapshot, sent: int, unit: str) -> bool | None:
-        """Whether the velocity reported in ``s`` is the command ``sent`` (None: unknown)."""
-        conv = self._dec.vel_conv
+    def _reported(self, s: _Snapshot, unit: str) -> float | None:
+        """The velocity the SIP reports, in command units (None: not reported)."""
         if unit == "mm":
-            v = (s.speed_raw[0] + s.speed_raw[1]) * conv / 2.0
-            return abs(v - sent) <= max(2.0, 0.05 * abs(sent))
-        if s.speed_raw[2] is None:
-            return None
-        return abs(s.speed_raw[2] / 10.0 - sent) <= max(0.5, 0.05 * abs(sent))
+            return (s.speed_raw[0] + s.speed_raw[1]) * self._dec.vel_conv / 2.0
+        return None if s.speed_raw[2] is None else s.speed_raw[2] / 10.0
 
     def _settle(self, snap: _Snapshot) -> _Snapshot:
         """Wait (bounded, in SIPs) until both wheels are at rest."""
@@ -800,6 +841,16 @@ class PioneerRobot(Robot):
 
     def __repr__(self) -> str:
         return f"PioneerRobot({self.url!r}, {self.info.subclass or '?'})"
+
+
+@dataclass
+class _Run:
+    """SIPs in a row with known velocities: where the run began, its last SIP, the sum of the
+    velocities reported after the first."""
+
+    count: int
+    done: float
+    velocity_sum: float
 
 
 def _still(s: _Snapshot) -> bool:
