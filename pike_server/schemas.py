@@ -191,6 +191,12 @@ class PlaceCreate(In):
     ] = {}
 
 
+class PlaceUpdate(In):
+    """A new name for a place (operator, or the agent holding its refinement token)."""
+
+    name: Name
+
+
 class LeasePublic(Out):
     kind: Literal["place", "gateway"]
     resource_id: int

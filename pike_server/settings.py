@@ -60,6 +60,16 @@ class Settings(BaseSettings):
     #: the most cells the building map may hold; a place that would stretch it further is
     #: left out of it (with a warning) instead.
     max_building_cells: int = Field(default=4_000_000, gt=0, le=100_000_000)
+    #: how often agents' newest states, taken in memory, are written to the database in one
+    #: batch: what a crash can lose (at most this long of acknowledged state updates), and how
+    #: late other server processes see an update.
+    state_flush_interval_s: float = Field(default=0.1, ge=0.005, le=3600)
+    #: the most HTTP requests in flight at once; past it the server answers 503 with
+    #: Retry-After at once instead of queueing without bound.
+    max_in_flight: int = Field(default=256, ge=1, le=100_000)
+    #: live events between server processes on one Postgres (LISTEN/NOTIFY); off: each
+    #: process's feeds see other processes' changes only in their periodic snapshots.
+    fanout: bool = True
     apply_migrations: bool = True
     #: rate limits and quotas, per credential (the fleet key, the operator key, each agent's
     #: token) and per minute; over one a request is answered 429 with Retry-After.
