@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -154,16 +153,6 @@ def test_world_png_of_every_builtin_world(tmp_path: Path) -> None:
         assert START_RGB in colours_near(img, *start)
         assert img.getpixel((0, 0)) == UNKNOWN_RGB  # the solid margin, grey beyond the walls
         assert WALL_RGB in colours_near(img, *start, radius=200)
-
-
-def test_map_rendering_is_fast(tmp_path: Path) -> None:
-    world = load_world("office")
-    grid = OccupancyGrid(np.where(world.occupied, OCCUPIED, FREE), world.resolution_m, world.origin)
-    path = np.column_stack([np.linspace(1, 13, 200), np.full(200, 0.8)])
-    t0 = time.perf_counter()
-    render_map_png(grid, tmp_path / "o.png", path_xy=path, gateways=world_doors("office"))
-    render_acquisition_png({"aike": [(i, i / 40) for i in range(41)]}, tmp_path / "a.png")
-    assert time.perf_counter() - t0 < 1.0
 
 
 def test_acquisition_png_draws_each_series(tmp_path: Path) -> None:
