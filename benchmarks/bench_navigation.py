@@ -1,12 +1,21 @@
 """Navigation to a named place (issue 5): seeded trials on the built-in office.
 
-One agent explores the office first (the library: places, maps, linked gateways). Each trial
+Agents explore the office first (the library: places, maps, linked gateways). Each trial
 then puts a new simulated robot at a random pose in a mapped place, facing north, and runs
 ``navigate --goal PLACE`` for a random other mapped place: it localises by matching what it
 maps around itself against the library, plans over the place graph and crosses gateway by
 gateway. A trial succeeds when the robot's true pose ends inside the goal's room.
 
-Usage: python benchmarks/bench_navigation.py [--trials 10] [--out docs/NAVIGATION.md]
+Tuning apart from judging (issue 16). ``DEV`` is the development set: the trials on which
+the agent's constants were chosen (the doorway feel's run lengths and slip in
+``aike_agent/doorway.py``, one try per gateway in ``aike_agent/agent.py``): a library one agent
+mapped with seed 0, trials drawn with seed 0. ``HELD_OUT`` sets were never looked at while
+tuning: libraries mapped by three agents (robot seeds 10-12 and 20-22), trials drawn with
+other seeds (robots and agents seeded apart from the development set's). Change a constant
+on ``DEV`` only; judge it on ``HELD_OUT``. ``tests/test_navigation.py`` runs ``HELD_OUT[0]``.
+
+Usage: python benchmarks/bench_navigation.py [--trials 10] [--sets dev,held-out-a,...]
+                                             [--out docs/NAVIGATION.md]
 """
 
 from __future__ import annotations
@@ -16,6 +25,7 @@ import logging
 import sys
 import tempfile
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -40,10 +50,33 @@ FLEET = "fleet-key-for-the-navigation-benchmark-1"
 Row = tuple[int, str, str, str, bool]
 
 
-def build_library(url: str, fleet_key: str) -> tuple[float, float]:
-    """One agent explores the office through the server at ``url``; returns where the start
-    place's frame lies in the world."""
-    fleet = DemoFleet(url, fleet_key, "office", 1).start()
+@dataclass(frozen=True)
+class TrialSet:
+    """A library (``library_agents`` agents, robot seeds from ``library_seed``) and the seed
+    that draws the trials' starts and goals (robots and agents seeded from it too)."""
+
+    name: str
+    library_agents: int
+    library_seed: int
+    trial_seed: int
+
+
+#: The development set: the constants were tuned on these trials.
+DEV = TrialSet("dev", library_agents=1, library_seed=0, trial_seed=0)
+#: Held out: never used for tuning.
+HELD_OUT = (
+    TrialSet("held-out-a", library_agents=3, library_seed=10, trial_seed=1),
+    TrialSet("held-out-b", library_agents=3, library_seed=20, trial_seed=2),
+)
+SETS = {s.name: s for s in (DEV, *HELD_OUT)}
+
+
+def build_library(
+    url: str, fleet_key: str, agents: int = 1, seed: int = 0
+) -> tuple[float, float]:
+    """``agents`` agents (robot seeds ``seed``, ``seed + 1``, ...) explore the office through
+    the server at ``url``; returns where the start place's frame lies in the world."""
+    fleet = DemoFleet(url, fleet_key, "office", agents, seed=seed).start()
     fleet.join(600.0)
     fleet.stop()
     return fleet.frame_origin
@@ -56,9 +89,11 @@ def run_trials(
     trials: int,
     frame_origin: tuple[float, float],
     handlers: dict[str, Callable[[FleetAgent, int], None]] | None = None,
+    trial_seed: int = 0,
 ) -> list[Row]:
     """Seeded trials: each puts a new robot at a random pose in a random mapped place and
-    navigates to another; reached when the true pose ends in the goal's room."""
+    navigates to another; reached when the true pose ends in the goal's room. The trials of
+    ``trial_seed`` 0 are the development set's."""
     world = load_world("office")
     labels = room_labels(world, world_doors("office"))
 
@@ -75,7 +110,8 @@ def run_trials(
         names = {p["id"]: p["name"] for p in op.places()}
     finally:
         op.close()
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(trial_seed)
+    seeds = 1000 * trial_seed  # the robots' and agents' seeds: apart for each trial seed
     rows: list[Row] = []
     clear = ndimage.distance_transform_edt(~world.occupied) * world.resolution_m
     for k in range(trials):
@@ -85,10 +121,10 @@ def run_trials(
         r, c = cand[rng.integers(len(cand))]
         start = (world.origin[0] + (c + 0.5) * world.resolution_m,
                  world.origin[1] + (r + 0.5) * world.resolution_m)
-        robot = SimRobot(world, start, seed=100 + k)
+        robot = SimRobot(world, start, seed=seeds + 100 + k)
         client = PikeClient(url)
         reg = client.register(f"nav-{k}", fleet_key)
-        agent = FleetAgent(client, reg.id, f"nav-{k}", robot, seed=k, handlers=handlers)
+        agent = FleetAgent(client, reg.id, f"nav-{k}", robot, seed=seeds + k, handlers=handlers)
         agent.start()
         try:
             outcome = agent.run("navigate", names[int(goal)])
@@ -104,40 +140,69 @@ def run_trials(
     return rows
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--trials", type=int, default=10)
-    ap.add_argument("--out", default="docs/NAVIGATION.md")
-    args = ap.parse_args()
-    logging.basicConfig(level=logging.ERROR)
+def run_set(ts: TrialSet, trials: int) -> tuple[list[Row], int]:
+    """Build ``ts``'s library on a fresh server and run its trials; the rows and how many
+    places the library holds."""
     with tempfile.TemporaryDirectory() as d:
         settings = Settings(data_dir=Path(d), operator_key=OP, fleet_key=FLEET, dev=True)
         srv = ServerThread(create_app(settings)).start()
         try:
-            origin = build_library(srv.url, FLEET)
-            rows = run_trials(srv.url, OP, FLEET, args.trials, origin)
+            origin = build_library(srv.url, FLEET, ts.library_agents, ts.library_seed)
+            op = PikeClient(srv.url, OP)
+            try:
+                places = len(op.places())
+            finally:
+                op.close()
+            print(ts.name, "library:", places, "places")
+            rows = run_trials(srv.url, OP, FLEET, trials, origin, trial_seed=ts.trial_seed)
+            return rows, places
         finally:
             srv.stop()
-    wins = sum(1 for r in rows if r[4])
-    false_arrivals = sum(1 for r in rows if r[3] == "done" and not r[4])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--trials", type=int, default=10)
+    ap.add_argument("--sets", default=",".join(SETS), help="comma-separated: " + ", ".join(SETS))
+    ap.add_argument("--out", default="docs/NAVIGATION.md")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.ERROR)
+    chosen = [SETS[n] for n in args.sets.split(",")]
+    results = [(ts, run_set(ts, args.trials)) for ts in chosen]
     lines = [
         "# Navigation to a named place",
         "",
-        f"Measured by `python benchmarks/bench_navigation.py --trials {args.trials}` on: "
-        f"{describe()}.",
-        "The office explored first by one agent; then each trial starts a new robot at a random "
-        "pose in a mapped place and navigates to another. Success: the true pose ends in the "
-        "goal's room.",
+        f"Measured by `python benchmarks/bench_navigation.py --trials {args.trials} "
+        f"--sets {args.sets}` on: {describe()}.",
+        "The office explored first (the library); then each trial starts a new robot at a "
+        "random pose in a mapped place and navigates to another. Success: the true pose ends "
+        "in the goal's room. `dev` is the development set the agent's constants were tuned on "
+        "(a library one agent mapped with seed 0); the `held-out` sets were never used for "
+        "tuning (libraries mapped by three agents, robot seeds 10-12 and 20-22, trials drawn "
+        "with other seeds). The sets are named in `benchmarks/bench_navigation.py`.",
         "",
-        f"**{wins} of {len(rows)} trials reached the goal.** "
-        f"{false_arrivals} ended `done` in another room than the goal's: the agent took a "
-        "look-alike room for the one it believed it was in.",
-        "",
-        "| trial | from | goal | outcome | reached |",
+        "| set | library | places in library | reached | ended `done` elsewhere |",
         "|---|---|---|---|---|",
     ]
-    lines += [f"| {k} | {a} | {b} | {o[:60]} | {'yes' if ok else 'no'} |"
-              for k, a, b, o, ok in rows]
+    for ts, (rows, places) in results:
+        wins = sum(1 for r in rows if r[4])
+        false_arrivals = sum(1 for r in rows if r[3] == "done" and not r[4])
+        lines.append(
+            f"| {ts.name} | {ts.library_agents} agent(s), seed {ts.library_seed} | "
+            f"{places} of 7 | **{wins} of {len(rows)}** | {false_arrivals} |"
+        )
+    lines += ["", "A trial that ends `done` in another room: the agent took a look-alike room "
+              "for the one it believed it was in."]
+    for ts, (rows, _) in results:
+        lines += [
+            "",
+            f"## {ts.name}",
+            "",
+            "| trial | from | goal | outcome | reached |",
+            "|---|---|---|---|---|",
+        ]
+        lines += [f"| {k} | {a} | {b} | {o[:60]} | {'yes' if ok else 'no'} |"
+                  for k, a, b, o, ok in rows]
     Path(args.out).write_text("\n".join(lines) + "\n")
 
 
