@@ -6,12 +6,15 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
+import pytest
 from fastapi.testclient import TestClient
 
+from pike_server.settings import Settings
 from shared.grid import OccupancyGrid
-from tests.server.conftest import FLEET, OP, register
+from tests.server.conftest import FLEET, OP, make_settings, register
 
 WHO = ("none", "wrong", "fleet", "other", "op", "self")  # self last: its writes stick
 _n = itertools.count()
@@ -91,6 +94,13 @@ def _rows(client: TestClient, pid: int, gid: int, a_id: int) -> list[Row]:
     ]
 
 
+@pytest.fixture
+def settings(db_url: str, tmp_path: Path) -> Settings:
+    # every route is tried with a wrong key: far more failures than the default allowance
+    # of failed authentications, which test_limits proves on its own
+    return make_settings(db_url, tmp_path / "data", rate_auth_failures_per_min=100_000)
+
+
 def test_every_route_checks_its_caller(client: TestClient) -> None:
     a, b = register(client, "alpha"), register(client, "beta")
     pid = client.post("/api/v1/places", json={"name": "hall"}, headers=a.headers).json()["id"]
@@ -109,7 +119,7 @@ def test_every_route_checks_its_caller(client: TestClient) -> None:
         for who in WHO:
             want = expect.get(who, 401 if who in ("none", "wrong") else 403)
             kw = {"json": body()} if body is not None else {}
-            r = client.request(method, path, headers=headers[who], **kw)  # type: ignore[arg-type]
+            r = client.request(method, path, headers=headers[who], **kw)
             if r.status_code != want:
                 failures.append(f"{method} {path} as {who}: {r.status_code} != {want} {r.text}")
             elif r.status_code >= 400:
