@@ -189,6 +189,12 @@ class Control:
         with self._cv:
             return self._heard_at
 
+    def confirmed_at(self, kind: str, resource_id: int) -> float | None:
+        """When (agent clock) the request that last confirmed a held lease (``place``) or
+        reservation (``gateway``) was sent; None when none is held."""
+        with self._cv:
+            return (self._leases if kind == "place" else self._reservations).get(resource_id)
+
     @property
     def pending_order(self) -> Order | None:
         with self._cv:

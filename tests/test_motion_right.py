@@ -21,7 +21,6 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-import httpx
 import pytest
 
 from aike_agent.agent import FleetAgent
@@ -33,7 +32,13 @@ from shared.errors import LeaseExpired, StaleFencing
 from shared.grid import FREE, OCCUPIED, OccupancyGrid
 from shared.rosmap import load_world
 from tests.server.conftest import DEPENDENCY_WARNINGS, FakeClock
-from tests.simtime import TickingSim, assert_still_within_bound, travel_after
+from tests.simtime import (
+    Freezable,
+    TickingSim,
+    assert_still_within_bound,
+    freeze_in_motion,
+    travel_after,
+)
 
 with warnings.catch_warnings():
     for _spec in DEPENDENCY_WARNINGS:
@@ -48,18 +53,6 @@ pytestmark = [pytest.mark.filterwarnings(spec) for spec in DEPENDENCY_WARNINGS]
 OP_KEY = "op-key-for-motion-tests-0123456789abcdef"
 FLEET_KEY = "fleet-key-for-motion-tests-0123456789a"
 BEAT_S = 0.5  # simulated seconds between heartbeats
-
-
-class Freezable(TestClient):
-    """The app in-process; once ``frozen``, no request gets an answer (as from a server
-    stopped with SIGSTOP, or behind a dropped network: the call times out)."""
-
-    frozen = False
-
-    def request(self, *a: Any, **kw: Any) -> httpx.Response:
-        if self.frozen:
-            raise httpx.ReadTimeout("no answer")
-        return super().request(*a, **kw)
 
 
 @pytest.fixture
@@ -83,22 +76,6 @@ def _agent(http: TestClient, robot: TickingSim, name: str = "mover", **kw: Any) 
     agent = FleetAgent(client, reg.id, name, robot, clock=lambda: robot.clock_s,
                        deadlines=Deadlines(link_s=2.0, doorway_s=1.5, lease_s=3.0), **kw)
     return agent
-
-
-def freeze_in_motion(robot: TickingSim, http: Freezable, after_s: float
-                     ) -> Callable[[float], None]:
-    """A fault schedule: the server stops answering at the first moment after ``after_s``
-    of simulated time that the robot is driving (a fault in motion, not at rest)."""
-    at: list[float] = []
-
-    def fault(now: float) -> None:
-        if not at and now >= after_s and len(robot.trace) > 1:
-            (_, p), (_, q) = robot.trace[-2], robot.trace[-1]
-            if (p.x, p.y) != (q.x, q.y):
-                at.append(now)
-                http.frozen = True
-
-    return fault
 
 
 def _beat_on_sim_time(agent: FleetAgent, robot: TickingSim,

@@ -8,19 +8,12 @@ import pytest
 from fastapi.testclient import TestClient
 
 from tests.server.conftest import OP, new_place, register
+from tests.server.test_ws import _next
 
 
 def _order(client: TestClient, agent_id: int, body: dict[str, Any],
            who: dict[str, str] = OP) -> Any:
     return client.post(f"/api/v1/agents/{agent_id}/orders", json=body, headers=who)
-
-
-def _next(ws: Any, kind: str, limit: int = 20) -> dict[str, Any]:
-    for _ in range(limit):
-        msg = ws.receive_json()
-        if msg.get("type") == kind:
-            return dict(msg)
-    raise AssertionError(f"no {kind} message in {limit}")
 
 
 def test_an_order_names_its_goal_by_id_or_by_name(client: TestClient) -> None:
