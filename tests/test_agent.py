@@ -562,3 +562,34 @@ def test_a_new_place_mapped_without_a_step_is_mapped_again(
         assert int((stored.grid.data == FREE).sum()) == 100  # the second map, not the first
     finally:
         _close(agent)
+
+
+def test_an_order_over_the_session_is_taken_up_without_a_restart(server: ServerThread) -> None:
+    # the whole path: the operator's POST /orders, the server's session, the agent's serve
+    world = load_world("gateway")
+    robot = SimRobot(world, world.default_start, seed=2)
+    agent = _agent(server, "worker", robot)
+    agent.max_steps = 6
+    op = PikeClient(server.url, OP_KEY)
+    done = threading.Event()
+    t = threading.Thread(target=agent.serve, args=("explore",),
+                         kwargs={"stay": True, "should_exit": done.is_set}, daemon=True)
+    t.start()
+    try:
+        _wait(lambda: any(p["latest_version"] for p in op.places()), 120.0)
+        start = next(p for p in op.places() if p["latest_version"])
+        assert op.order(agent.agent_id, "refine", start["name"])["version"] == 1
+        _wait(lambda: any(e.get("order") == 1 for e in agent.events), 120.0)
+        done.set()
+        t.join(60.0)
+        ran = [(e["mode"], e["outcome"], e.get("order")) for e in agent.events if "outcome" in e]
+        assert ran[0][0] == "explore" and ran[0][1] in ("done", "preempted")
+        assert ran[-1] == ("refine", "done", 1)
+        authors = [m["author"] for m in op.maps(start["id"])]
+        assert authors[-1] == "worker" and len(authors) >= 2  # the refined version
+    finally:
+        done.set()
+        agent.control.set("halted")
+        t.join(30.0)
+        _close(agent)
+        op.close()
