@@ -1,17 +1,20 @@
-"""PIKE server load benchmark: N agents each reporting state at 10 Hz, over HTTP and websocket.
+"""PIKE server load benchmark with a lean generator (``benchmarks/loadgen.py``).
 
-For every backend (SQLite, and Postgres when a URL is given) it starts a real ``pike serve``
-process on 127.0.0.1 with a fresh database, registers N agents, and for N = 10, 50, 100 runs:
+In one run, on one machine:
 
-* ``noop``     GET /api/v1/noop (the yardstick: same server, same client, no auth, no DB);
-* ``http``     PUT /api/v1/agents/{id}/state (auth + one write transaction);
-* ``ws``       {"type": "state", "seq": k} over the agent session, timed until its ack.
+1. the generator's own ceiling: as many requests as it can against a responder that does
+   nothing (``loadgen.py --serve-bare``), so the rows below measure the server, not the client;
+2. per backend (SQLite; Postgres with ``--postgres-url`` / ``PIKE_TEST_POSTGRES_URL``), one
+   ``pike serve`` process: the no-op route's maximum rate, the state route's maximum rate
+   (both closed loop), then N agents × 10 Hz over HTTP and over the websocket session (paced,
+   latency from the schedule);
+3. on Postgres, two ``pike serve`` processes: the state route's maximum rate through both, and
+   how long an update posted to one takes to reach an operator's feed on the other.
 
-Each agent keeps at most one request in flight and follows a 10 Hz schedule (a late agent sends
-at once, it never bursts). Reported: sustained updates/s, p50/p99 latency, and the ratio of each
-to the no-op run of the same N. Measured, not asserted; results go to docs/SERVER_BENCH.md.
+Everything it writes to ``docs/SERVER_BENCH.md`` is computed by this run (machine, load,
+ratios, the command). Measured, never asserted.
 
-    python benchmarks/bench_server.py [--seconds 3] [--postgres-url URL] [--out FILE.md]
+    python benchmarks/bench_server.py [--seconds 5] [--agents 100] [--postgres-url URL]
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import asyncio
 import json
 import os
 import secrets
+import shlex
 import socket
 import subprocess
 import sys
@@ -28,40 +32,48 @@ import tempfile
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import httpx
 import websockets
 from sqlalchemy import create_engine, text
 from sqlalchemy.engine import make_url
 
-from shared.machine import describe
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from loadgen import (  # noqa: E402
+    Run,
+    drive,
+    http_conns,
+    http_exchange,
+    new_loop_policy,
+    request_bytes,
+    ws_exchange,
+)
+
+from pike_server.settings import mask_url  # noqa: E402
+from shared.machine import describe  # noqa: E402
 
 RATE_HZ = 10.0
+TARGET_PER_S = 1000.0
 OPERATOR_KEY = "bench-operator-key-0123456789"
 FLEET_KEY = "bench-fleet-key-0123456789"
-SIZES = (10, 50, 100)
-
-
-@dataclass
-class Result:
-    backend: str
-    n: int
-    kind: str
-    seconds: float
-    done: int
-    errors: int
-    per_s: float
-    p50_ms: float
-    p99_ms: float
+#: connections of a closed-loop (maximum rate) row
+CLOSED_CONNS = 32
+HERE = Path(__file__).resolve().parent
 
 
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def proc_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 @contextmanager
@@ -78,236 +90,369 @@ def postgres_db(admin_url: str) -> Iterator[str]:
         engine.dispose()
 
 
+def _wait_up(url: str, proc: subprocess.Popen[bytes]) -> None:
+    deadline = time.monotonic() + 90
+    while True:
+        if proc.poll() is not None:
+            raise RuntimeError("pike serve exited")
+        try:
+            if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        if time.monotonic() > deadline:
+            raise RuntimeError("pike serve did not start")
+        time.sleep(0.1)
+
+
 @contextmanager
-def pike_serve(database_url: str, data_dir: Path) -> Iterator[str]:
-    port = free_port()
+def pike_serve(database_url: str, data_dir: Path, count: int = 1
+               ) -> Iterator[list[tuple[str, int]]]:
+    """``count`` ``pike serve`` processes on one database: [(url, pid)]."""
     env = {**os.environ, "PIKE_DATA_DIR": str(data_dir), "PIKE_OPERATOR_KEY": OPERATOR_KEY,
            "PIKE_FLEET_KEY": FLEET_KEY, "PIKE_AGENT_TIMEOUT_S": "600"}
     script = Path(sys.executable).parent / "pike"
     cmd = [str(script)] if script.exists() else [sys.executable, "-m", "pike_server.cli"]
-    proc = subprocess.Popen(
-        [*cmd, "serve", "--database-url", database_url, "--port", str(port),
-         "--log-level", "warning"],
-        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    url = f"http://127.0.0.1:{port}"
+    procs: list[subprocess.Popen[bytes]] = []
+    out: list[tuple[str, int]] = []
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            if proc.poll() is not None:
-                raise RuntimeError("pike serve exited")
-            try:
-                if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError("pike serve did not start")
-            time.sleep(0.1)
-        yield url
+        for _ in range(count):
+            port = free_port()
+            p = subprocess.Popen(
+                [*cmd, "serve", "--database-url", database_url, "--port", str(port),
+                 "--log-level", "warning"],
+                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            procs.append(p)
+            out.append((f"http://127.0.0.1:{port}", p.pid))
+            _wait_up(out[-1][0], p)
+        yield out
     finally:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(15)
+            except subprocess.TimeoutExpired:
+                p.kill()
 
 
-def _summary(backend: str, n: int, kind: str, seconds: float, lat: list[float],
-             errors: int) -> Result:
-    lat.sort()
-
-    def p(q: float) -> float:
-        return lat[min(len(lat) - 1, int(q * len(lat)))] * 1000 if lat else 0.0
-
-    return Result(backend, n, kind, seconds, len(lat), errors, len(lat) / seconds,
-                  p(0.50), p(0.99))
-
-
-async def _paced(seconds: float, i: int, step: object) -> tuple[list[float], int]:
-    lat: list[float] = []
-    errors = 0
-    period = 1.0 / RATE_HZ
-    start = time.perf_counter() + (i % 10) * period / 10  # spread the agents over a period
-    end = start + seconds
-    k = 0
-    while True:
-        due = start + k * period
-        now = time.perf_counter()
-        if due > end or now > end:
-            break
-        if due > now:
-            await asyncio.sleep(due - now)
-        t0 = time.perf_counter()
-        try:
-            ok = await step(k)  # type: ignore[operator]
-        except Exception:
-            ok = False
-        if ok:
-            lat.append(time.perf_counter() - t0)
-        else:
-            errors += 1
-        k += 1
-    return lat, errors
+@contextmanager
+def bare_responder() -> Iterator[tuple[int, int]]:
+    port = free_port()
+    p = subprocess.Popen([sys.executable, str(HERE / "loadgen.py"), "--serve-bare", str(port)])
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                if time.monotonic() > deadline:
+                    raise RuntimeError("bare responder did not start") from None
+                time.sleep(0.05)
+        yield port, p.pid
+    finally:
+        p.terminate()
+        p.wait(10)
 
 
-async def run_http(url: str, agents: list[tuple[int, str]], seconds: float, noop: bool
-                   ) -> tuple[list[float], int]:
-    limits = httpx.Limits(max_connections=len(agents) + 5, max_keepalive_connections=len(agents))
-    async with httpx.AsyncClient(base_url=url, timeout=10, limits=limits) as client:
-
-        async def agent(i: int, agent_id: int, token: str) -> tuple[list[float], int]:
-            headers = {"Authorization": f"Bearer {token}"}
-
-            async def step(k: int) -> bool:
-                if noop:
-                    r = await client.get("/api/v1/noop")
-                else:
-                    r = await client.put(f"/api/v1/agents/{agent_id}/state", headers=headers,
-                                         json={"mode": "exploring", "x": k * 0.01, "y": 1.0,
-                                               "theta": 0.0})
-                return r.status_code == 200
-
-            return await _paced(seconds, i, step)
-
-        results = await asyncio.gather(*(agent(i, a, t) for i, (a, t) in enumerate(agents)))
-    return [x for lat, _ in results for x in lat], sum(e for _, e in results)
+def register(url: str, n: int) -> list[tuple[int, str]]:
+    """n agents, each heard from once (so the server knows them)."""
+    agents = []
+    with httpx.Client(base_url=url, timeout=30) as c:
+        for i in range(n):
+            r = c.post("/api/v1/agents", json={"name": f"bench{i}"},
+                       headers={"Authorization": f"Bearer {FLEET_KEY}"})
+            r.raise_for_status()
+            agents.append((int(r.json()["id"]), str(r.json()["token"])))
+    return agents
 
 
-async def run_ws(url: str, agents: list[tuple[int, str]], seconds: float
-                 ) -> tuple[list[float], int]:
-    ws_base = url.replace("http://", "ws://")
-
-    async def agent(i: int, agent_id: int, token: str) -> tuple[list[float], int]:
-        async with websockets.connect(
-                f"{ws_base}/api/v1/agents/{agent_id}/session",
-                additional_headers={"Authorization": f"Bearer {token}"}) as ws:
-            await ws.recv()  # the commanded state
-
-            async def step(k: int) -> bool:
-                await ws.send(json.dumps({"type": "state", "mode": "exploring", "x": k * 0.01,
-                                          "y": 1.0, "theta": 0.0, "seq": k}))
-                while True:
-                    msg = json.loads(await asyncio.wait_for(ws.recv(), 10))
-                    if msg.get("type") == "ack" and msg.get("seq") == k:
-                        return True
-                    if msg.get("type") == "error":
-                        return False
-
-            return await _paced(seconds, i, step)
-
-    results = await asyncio.gather(*(agent(i, a, t) for i, (a, t) in enumerate(agents)))
-    return [x for lat, _ in results for x in lat], sum(e for _, e in results)
+def _state_body(k: int) -> dict[str, Any]:
+    return {"mode": "exploring", "x": 0.01 * k, "y": 1.0, "theta": 0.0}
 
 
-def bench_backend(backend: str, database_url: str, seconds: float,
-                  sizes: tuple[int, ...] = SIZES) -> list[Result]:
-    out: list[Result] = []
-    with tempfile.TemporaryDirectory() as tmp, pike_serve(database_url, Path(tmp)) as url:
-        agents: list[tuple[int, str]] = []
-        with httpx.Client(base_url=url, timeout=10) as c:
-            for i in range(max(sizes)):
-                r = c.post("/api/v1/agents", json={"name": f"bench{i}"},
-                           headers={"Authorization": f"Bearer {FLEET_KEY}"})
-                r.raise_for_status()
-                agents.append((r.json()["id"], r.json()["token"]))
-        for n in sizes:
-            for kind in ("noop", "http", "ws"):
-                subset = agents[:n]
-                if kind == "ws":
-                    lat, errors = asyncio.run(run_ws(url, subset, seconds))
-                else:
-                    lat, errors = asyncio.run(run_http(url, subset, seconds, kind == "noop"))
-                res = _summary(backend, n, kind, seconds, lat, errors)
-                print(f"{backend:8} N={n:3} {kind:4} {res.per_s:8.1f}/s  p50 {res.p50_ms:7.2f} ms"
-                      f"  p99 {res.p99_ms:7.2f} ms  errors {errors}", flush=True)
-                out.append(res)
+def _port(url: str) -> int:
+    return int(url.rsplit(":", 1)[1])
+
+
+async def _warm(urls: list[str], agents: list[tuple[int, str]]) -> None:
+    """Each agent reports once through each server (its first report meets the database)."""
+    for url in urls:
+        conns = await http_conns("127.0.0.1", _port(url), 1)
+        for aid, token in agents:
+            await conns[0].send(_put_state(aid, token, 0))
+        conns[0].close()
+
+
+def _put_state(aid: int, token: str, k: int) -> bytes:
+    return request_bytes("PUT", f"/api/v1/agents/{aid}/state", "127.0.0.1",
+                         {"Authorization": f"Bearer {token}"},
+                         json.dumps(_state_body(k)).encode())
+
+
+async def closed_http(label: str, targets: list[tuple[str, bytes]], seconds: float) -> Run:
+    """Closed loop: one connection per (url, request)."""
+    conns = []
+    for url, _ in targets:
+        conns += await http_conns("127.0.0.1", _port(url), 1)
+    try:
+        return await drive(label, len(conns), http_exchange(conns, [r for _, r in targets]),
+                           seconds, None)
+    finally:
+        for c in conns:
+            c.close()
+
+
+async def paced_http(label: str, url: str, agents: list[tuple[int, str]], seconds: float
+                     ) -> Run:
+    conns = await http_conns("127.0.0.1", _port(url), len(agents))
+    try:
+        reqs = [_put_state(aid, tok, 1) for aid, tok in agents]
+        return await drive(label, len(agents), http_exchange(conns, reqs), seconds, RATE_HZ)
+    finally:
+        for c in conns:
+            c.close()
+
+
+async def ws_run(label: str, url: str, agents: list[tuple[int, str]], seconds: float,
+                 rate_hz: float | None) -> Run:
+    base = url.replace("http://", "ws://")
+    sockets = []
+    try:
+        for aid, tok in agents:
+            ws = await websockets.connect(f"{base}/api/v1/agents/{aid}/session",
+                                          additional_headers={"Authorization": f"Bearer {tok}"},
+                                          max_queue=None)
+            sockets.append(ws)
+        return await drive(label, len(agents),
+                           ws_exchange(sockets, [_state_body(1) for _ in agents]),
+                           seconds, rate_hz)
+    finally:
+        for ws in sockets:
+            await ws.close()
+
+
+async def cross_process(url_a: str, url_b: str, agent: tuple[int, str], samples: int
+                        ) -> list[float]:
+    """Seconds from an update's answer on A to its event on B's operator feed."""
+    base_b = url_b.replace("http://", "ws://")
+    conn = (await http_conns("127.0.0.1", _port(url_a), 1))[0]
+    out: list[float] = []
+    async with websockets.connect(f"{base_b}/api/v1/events", max_queue=None,
+                                  additional_headers={"Authorization": f"Bearer {OPERATOR_KEY}"}
+                                  ) as feed:
+        await feed.recv()  # the snapshot
+        aid, tok = agent
+        for k in range(samples):
+            x = 1000.0 + k
+            body = json.dumps({"mode": "exploring", "x": x, "y": 0.0, "theta": 0.0}).encode()
+            req = request_bytes("PUT", f"/api/v1/agents/{aid}/state", "127.0.0.1",
+                                {"Authorization": f"Bearer {tok}"}, body)
+            await conn.send(req)
+            t0 = time.perf_counter()
+            while True:
+                msg = json.loads(await asyncio.wait_for(feed.recv(), 10))
+                if msg.get("type") == "agent" and msg["agent"]["id"] == aid \
+                        and msg["agent"]["x"] == x:
+                    out.append(time.perf_counter() - t0)
+                    break
+            await asyncio.sleep(0.03)
+    conn.close()
     return out
 
 
-def write_report(results: list[Result], path: Path, seconds: float) -> None:
-    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+def _row(run: Run, server_cpu_s: float | None, extra: dict[str, Any] | None = None
+         ) -> dict[str, Any]:
+    row = run.summary()
+    row["server_cpu_pct"] = (round(100.0 * server_cpu_s / (run.seconds + 0.5), 1)
+                             if server_cpu_s is not None else None)
+    row.update(extra or {})
+    print(json.dumps(row), flush=True)
+    return row
+
+
+def _timed(pids: list[int], coro: Any) -> tuple[Run, float]:
+    before = sum(proc_cpu_s(p) for p in pids)
+    run = asyncio.run(coro)
+    return run, sum(proc_cpu_s(p) for p in pids) - before
+
+
+def bench_backend(backend: str, database_url: str, seconds: float, n_agents: int
+                  ) -> list[dict[str, Any]]:
+    rows: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory() as tmp, pike_serve(database_url, Path(tmp)) as servers:
+        (url, pid), = servers
+        agents = register(url, n_agents)
+        asyncio.run(_warm([url], agents))
+        noop = request_bytes("GET", "/api/v1/noop", "127.0.0.1")
+        tag = {"backend": backend, "processes": 1}
+        run, cpu = _timed([pid], closed_http("noop max", [(url, noop)] * CLOSED_CONNS, seconds))
+        rows.append(_row(run, cpu, {**tag, "kind": "noop", "load": "closed"}))
+        reqs = [(url, _put_state(aid, tok, 2)) for aid, tok in agents[:CLOSED_CONNS]]
+        run, cpu = _timed([pid], closed_http("state max (http)", reqs, seconds))
+        rows.append(_row(run, cpu, {**tag, "kind": "http", "load": "closed"}))
+        run, cpu = _timed([pid], ws_run("state max (ws)", url, agents[:CLOSED_CONNS],
+                                        seconds, None))
+        rows.append(_row(run, cpu, {**tag, "kind": "ws", "load": "closed"}))
+        run, cpu = _timed([pid], paced_http(f"{n_agents} × 10 Hz (http)", url, agents,
+                                            seconds))
+        rows.append(_row(run, cpu, {**tag, "kind": "http", "load": "paced"}))
+        run, cpu = _timed([pid], ws_run(f"{n_agents} × 10 Hz (ws)", url, agents, seconds,
+                                        RATE_HZ))
+        rows.append(_row(run, cpu, {**tag, "kind": "ws", "load": "paced"}))
+    return rows
+
+
+def bench_two(database_url: str, seconds: float) -> tuple[list[dict[str, Any]], list[float]]:
+    rows: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory() as tmp, \
+            pike_serve(database_url, Path(tmp), 2) as servers:
+        (url_a, pid_a), (url_b, pid_b) = servers
+        agents = register(url_a, CLOSED_CONNS)
+        asyncio.run(_warm([url_a, url_b], agents))
+        reqs = [((url_a, url_b)[i % 2], _put_state(aid, tok, 3))
+                for i, (aid, tok) in enumerate(agents)]
+        run, cpu = _timed([pid_a, pid_b], closed_http("state max, 2 processes", reqs, seconds))
+        rows.append(_row(run, cpu, {"backend": "postgres", "processes": 2, "kind": "http",
+                                    "load": "closed"}))
+        lags = asyncio.run(cross_process(url_a, url_b, agents[0], 100))
+    return rows, lags
+
+
+def _fmt(x: float | None, digits: int = 1) -> str:
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def write_report(path: Path, ceiling: dict[str, Any], rows: list[dict[str, Any]],
+                 lags: list[float], seconds: float, command: str, load_start: str,
+                 load_end: str, started: datetime) -> None:
+    noop = {r["backend"]: r for r in rows if r["kind"] == "noop" and r["processes"] == 1}
     lines = [
         "# PIKE server benchmark",
         "",
-        f"Measured {datetime.now(UTC):%Y-%m-%d %H:%M} UTC on {describe()} (load average at the "
-        f"end: {load}; other work shared the machine, so rows vary by tens of percent from run "
-        "to run); "
-        "the load generator (one asyncio process, httpx / websockets) and the server "
-        "(one `pike serve` process, uvicorn) share the machine.",
+        f"Measured {started:%Y-%m-%d %H:%M} UTC on {describe()}. Load average (1, 5, 15 min) "
+        f"at the start: {load_start}; at the end: {load_end}"
+        + (f" — above the {os.cpu_count()} cores: other work shared the machine, so every "
+           "figure here is lower than on a quiet one."
+           if float(load_start.split(",")[0]) > (os.cpu_count() or 1) * 0.5 else ".")
+        + " The load generator (one asyncio process on uvloop, `benchmarks/loadgen.py`) and "
+        "the server processes share the machine.",
         "",
-        f"N agents each send a state update at {RATE_HZ:.0f} Hz (offered load 10·N/s) for "
-        f"{seconds:g} s per row, at most one request in flight per agent. `noop` is "
-        "GET /api/v1/noop on the same server in the same run (no auth, no database); "
-        "`http` is PUT /agents/{id}/state; `ws` is a state message on the agent's websocket "
-        "session, timed until the server's ack. Ratios compare with the `noop` row of the "
-        "same N (throughput: higher is better; latency: how many times slower).",
+        f"Rerun: `{command}`",
         "",
-        "Reproduce: `python benchmarks/bench_server.py --postgres-url "
-        "postgresql+psycopg://postgres@127.0.0.1:5432/postgres`",
+        "## The generator's ceiling",
         "",
-        "| backend | N | transport | updates/s | p50 ms | p99 ms | errors "
-        "| ×noop updates/s | ×noop p50 | ×noop p99 |",
-        "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|",
+        f"Closed loop, {ceiling['conns']} keep-alive connections against a responder that "
+        f"answers every request with a fixed 200 and does nothing else: "
+        f"**{ceiling['ok_per_s']:.0f} requests/s** "
+        f"({ceiling['ok_per_s'] / TARGET_PER_S:.1f}× the {TARGET_PER_S:.0f} updates/s target), "
+        f"the generator at {ceiling['client_cpu_pct']:.0f} % of a core, "
+        f"p50 {ceiling['p50_ms']:.2f} ms, p99 {ceiling['p99_ms']:.2f} ms.",
+        "",
+        "## One `pike serve` process",
+        "",
+        f"`closed`: {CLOSED_CONNS} connections, each sending again as soon as answered (the "
+        "most the server does). `paced`: every agent one update every "
+        f"{1000 / RATE_HZ:.0f} ms on its own connection, latency counted from the scheduled "
+        "moment. `×noop` compares with the no-op route's closed-loop rate of the same "
+        f"backend. Each row {seconds:g} s after 0.5 s warm-up. CPU: % of one core over the row.",
+        "",
+        "| backend | route | load | ok/s | ×noop | p50 ms | p99 ms | non-2xx | errors "
+        "| server CPU % | generator CPU % |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    base = {(r.backend, r.n): r for r in results if r.kind == "noop"}
-    for r in results:
-        b = base[(r.backend, r.n)]
-
-        def ratio(x: float, y: float) -> str:
-            return f"{x / y:.2f}" if y else "-"
-
+    names = {"noop": "GET /noop", "http": "PUT /agents/{id}/state",
+             "ws": "state message on the session"}
+    for r in rows:
+        if r["processes"] != 1:
+            continue
+        base = noop[r["backend"]]["ok_per_s"]
+        bad = sum(v for k, v in r["statuses"].items() if not k.startswith("2"))
         lines.append(
-            f"| {r.backend} | {r.n} | {r.kind} | {r.per_s:.0f} | {r.p50_ms:.2f} | "
-            f"{r.p99_ms:.2f} | {r.errors} | {ratio(r.per_s, b.per_s)} | "
-            f"{ratio(r.p50_ms, b.p50_ms)} | {ratio(r.p99_ms, b.p99_ms)} |")
-    lines += [
-        "",
-        "Notes:",
-        "- A sustained rate below 10·N/s means the server (or the single-process load "
-        "generator on the same 2 cores) could not keep up; latency then includes queueing.",
-        "- Latency is measured from the actual send, so a late schedule is not counted as "
-        "latency (no coordinated-omission correction).",
-        "- SQLite runs every transaction as BEGIN IMMEDIATE (writers serialised); Postgres "
-        "uses READ COMMITTED with a connection pool of 10 (+40 overflow).",
-        "- One `pike serve` process is bound by one core (the GIL): with N = 50 and 100 the "
-        "server process runs at ~90 % of a core. A state update costs about 1.2 ms (SQLite) / "
-        "2.5 ms (Postgres) of database work in-process; the HTTP route adds routing, "
-        "authentication, validation and serialisation on top, which is why the websocket "
-        "session carries about 1.5-3x more updates per second than PUT /state. For more agents run "
-        "several `pike serve` processes on one Postgres (the lease invariants hold across "
-        "them) behind a load balancer, and prefer the websocket session for state.",
-        "",
-        "Raw results:",
-        "",
-        "```json",
-        json.dumps([asdict(r) for r in results], indent=1),
-        "```",
-        "",
-    ]
+            f"| {r['backend']} | {names[r['kind']]} | {r['load']} | {r['ok_per_s']:.0f} | "
+            f"{r['ok_per_s'] / base:.2f} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | {bad} | "
+            f"{r['errors']} | {_fmt(r['server_cpu_pct'], 0)} | {r['client_cpu_pct']:.0f} |")
+    lines.append("")
+    for backend in noop:
+        closed = {r["kind"]: r for r in rows if r["backend"] == backend
+                  and r["processes"] == 1 and r["load"] == "closed"}
+        paced = {r["kind"]: r for r in rows if r["backend"] == backend
+                 and r["processes"] == 1 and r["load"] == "paced"}
+        base = closed["noop"]["ok_per_s"]
+        lines.append(
+            f"- {backend}: state route at {closed['http']['ok_per_s'] / base:.2f} (HTTP) and "
+            f"{closed['ws']['ok_per_s'] / base:.2f} (websocket) of the no-op route's maximum; "
+            f"{paced['http']['label'].split(' (')[0]}: "
+            f"{paced['http']['ok_per_s']:.0f}/s at p99 {paced['http']['p99_ms']:.1f} ms "
+            f"(HTTP), {paced['ws']['ok_per_s']:.0f}/s at p99 {paced['ws']['p99_ms']:.1f} ms "
+            "(websocket).")
+    two = [r for r in rows if r["processes"] == 2]
+    if two:
+        one = next(r for r in rows if r["backend"] == "postgres" and r["processes"] == 1
+                   and r["kind"] == "http" and r["load"] == "closed")
+        t = two[0]
+        xs = sorted(lags)
+        lines += [
+            "",
+            "## Two `pike serve` processes on one Postgres",
+            "",
+            f"State route, closed loop, {CLOSED_CONNS} connections split between the two: "
+            f"{t['ok_per_s']:.0f}/s ({t['ok_per_s'] / one['ok_per_s']:.2f}× one process), "
+            f"p99 {t['p99_ms']:.1f} ms, servers at {_fmt(t['server_cpu_pct'], 0)} % of a core "
+            f"together, generator at {t['client_cpu_pct']:.0f} % (all on "
+            f"{os.cpu_count()} cores).",
+            "",
+            f"An update answered by process A reaches an operator's feed on process B "
+            f"(flush, then NOTIFY, then B reads the agent): {len(xs)} updates, "
+            f"p50 {1000 * xs[len(xs) // 2]:.0f} ms, "
+            f"p99 {1000 * xs[min(len(xs) - 1, int(0.99 * len(xs)))]:.0f} ms, "
+            f"max {1000 * xs[-1]:.0f} ms (flush interval 100 ms, the default)."
+            if xs else "No cross-process sample came back.",
+        ]
+    lines += ["", "Raw rows:", "", "```json",
+              json.dumps({"ceiling": ceiling, "rows": rows,
+                          "cross_process_s": [round(x, 4) for x in lags]}, indent=1),
+              "```", ""]
     path.write_text("\n".join(lines))
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--seconds", type=float, default=3.0)
-    parser.add_argument("--sizes", default=",".join(map(str, SIZES)),
-                        help="comma-separated agent counts")
-    parser.add_argument("--sqlite-only", action="store_true")
+    parser.add_argument("--seconds", type=float, default=5.0)
+    parser.add_argument("--agents", type=int, default=100)
     parser.add_argument("--postgres-url", default=os.environ.get("PIKE_TEST_POSTGRES_URL"))
-    parser.add_argument("--out", default=str(Path(__file__).parent.parent / "docs" /
-                                             "SERVER_BENCH.md"))
+    parser.add_argument("--out", default=str(HERE.parent / "docs" / "SERVER_BENCH.md"))
     args = parser.parse_args()
-    sizes = tuple(int(x) for x in args.sizes.split(","))
-    results: list[Result] = []
+    new_loop_policy()
+    started = datetime.now(UTC)
+    load_start = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    command = f"python benchmarks/bench_server.py --seconds {args.seconds:g} --agents {args.agents}"
+    if args.postgres_url:
+        command += f" --postgres-url {shlex.quote(mask_url(args.postgres_url))}"
+    with bare_responder() as (port, _pid):
+        req = request_bytes("GET", "/", "127.0.0.1")
+        run = asyncio.run(closed_http("generator ceiling",
+                                      [(f"http://127.0.0.1:{port}", req)] * CLOSED_CONNS,
+                                      args.seconds))
+        ceiling = {**run.summary(), "conns": CLOSED_CONNS}
+        print(json.dumps(ceiling), flush=True)
+    rows: list[dict[str, Any]] = []
+    lags: list[float] = []
     with tempfile.TemporaryDirectory() as tmp:
-        results += bench_backend("sqlite", f"sqlite:///{tmp}/bench.sqlite3", args.seconds,
-                                 sizes)
-    if args.postgres_url and not args.sqlite_only:
+        rows += bench_backend("sqlite", f"sqlite:///{tmp}/bench.sqlite3", args.seconds,
+                              args.agents)
+    if args.postgres_url:
         with postgres_db(args.postgres_url) as url:
-            results += bench_backend("postgres", url, args.seconds, sizes)
+            rows += bench_backend("postgres", url, args.seconds, args.agents)
+        with postgres_db(args.postgres_url) as url:
+            two, lags = bench_two(url, args.seconds)
+            rows += two
     else:
         print("no --postgres-url / PIKE_TEST_POSTGRES_URL: Postgres skipped")
-    write_report(results, Path(args.out), args.seconds)
+    load_end = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    write_report(Path(args.out), ceiling, rows, lags, args.seconds, command, load_start,
+                 load_end, started)
     print(f"wrote {args.out}")
     return 0
 

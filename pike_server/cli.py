@@ -109,6 +109,8 @@ def _configure_serve(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--log-level", default="info",
                    choices=["critical", "error", "warning", "info", "debug"])
+    p.add_argument("--workers", type=int, default=1,
+                   help="server processes on this port (on Postgres they share live events)")
 
 
 def _serve(args: argparse.Namespace) -> int:
@@ -133,7 +135,28 @@ def _serve(args: argparse.Namespace) -> int:
     out.print(f"PIKE on {base}: dashboard {base}/ , API docs {base}/docs ; operator and fleet "
               f"keys in {settings.data_dir / 'keys.json'} unless set in the environment",
               markup=False, highlight=False, soft_wrap=True)
+    if args.workers != 1:
+        return _serve_workers(args, settings, app)
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level,
+                ws="websockets-sansio", lifespan="on")
+    return 0
+
+
+def _serve_workers(args: argparse.Namespace, settings: Any, app: Any) -> int:
+    """``--workers N``: N processes on one port, each building its app from the environment
+    (this process migrated the schema and settled the keys first, so they find both)."""
+    import uvicorn
+
+    if not 1 < args.workers <= 64:
+        raise CliError(f"--workers {args.workers}: give 1 to 64", 2)
+    app.state.pike.engine.dispose()  # the workers open their own
+    if app.state.pike.engine.dialect.name != "postgresql":
+        log.warning("--workers on SQLite: each worker's live feeds see the others' changes "
+                    "only in their periodic snapshots (Postgres shares live events)")
+    os.environ["PIKE_DATABASE_URL"] = settings.effective_database_url
+    os.environ["PIKE_DATA_DIR"] = str(settings.data_dir)
+    uvicorn.run("pike_server.app:create_app", factory=True, workers=args.workers,
+                host=args.host, port=args.port, log_level=args.log_level,
                 ws="websockets-sansio", lifespan="on")
     return 0
 

@@ -1,0 +1,136 @@
+"""Several server processes as one (Postgres LISTEN/NOTIFY, ``pike_server.fanout``): an update
+posted to process A reaches an operator's feed on process B as an event (not only in B's next
+periodic snapshot), and so does a command; ``pike serve --workers 2`` serves as one server."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+from websockets.sync.client import ClientConnection, connect
+
+from tests.server.conftest import FLEET, OP, OPERATOR_KEY, free_port, fresh_postgres
+from tests.server.test_two_servers import _pike_command, _serve_two
+
+#: how long one read of a feed may hang before the test calls it lost (a hang bound on a
+#: loaded machine, not a timing expectation)
+HANG_S = 60.0
+#: updates posted before giving up (B's listener may not listen yet when the first lands)
+TRIES = 20
+
+
+def _feed(url: str) -> ClientConnection:
+    ws = connect(url.replace("http://", "ws://") + "/api/v1/events",
+                 additional_headers={"Authorization": f"Bearer {OPERATOR_KEY}"})
+    assert json.loads(ws.recv(timeout=HANG_S))["type"] == "snapshot"
+    return ws
+
+
+def _until(ws: ClientConnection, match: Any, limit: int = 200) -> dict[str, Any] | None:
+    """The first event ``match`` accepts among the next ``limit``; None when not among them
+    or when a periodic snapshot came first (the feed resynced: post again)."""
+    for _ in range(limit):
+        msg = json.loads(ws.recv(timeout=HANG_S))
+        if match(msg):
+            return dict(msg)
+        if msg.get("type") == "snapshot":
+            return None
+    return None
+
+
+def _register(url: str, name: str) -> tuple[int, dict[str, str]]:
+    r = httpx.post(f"{url}/api/v1/agents", json={"name": name}, headers=FLEET, timeout=30)
+    assert r.status_code == 201, r.text
+    return int(r.json()["id"]), {"Authorization": f"Bearer {r.json()['token']}"}
+
+
+def test_an_update_posted_to_one_process_is_an_event_on_the_others_feed(
+        tmp_path: Path) -> None:
+    with _serve_two(tmp_path) as (url_a, url_b):
+        aid, headers = _register(url_a, "alpha")
+        with _feed(url_b) as feed:
+            got = None
+            for k in range(TRIES):
+                x = 10.0 + k
+                r = httpx.put(f"{url_a}/api/v1/agents/{aid}/state", headers=headers,
+                              json={"mode": "exploring", "x": x, "y": 2.0, "theta": 0.5},
+                              timeout=30)
+                assert r.status_code == 200, r.text
+                # the agent's event on B's feed (the periodic snapshot does not count)
+                got = _until(feed, lambda m, x=x: m.get("type") == "agent"
+                             and m["agent"]["id"] == aid and m["agent"]["x"] == x, limit=20)
+                if got is not None:
+                    break
+            assert got is not None, "no update posted to A reached B's feed as an event"
+            assert (got["agent"]["mode"], got["agent"]["y"], got["agent"]["theta"]) == (
+                "exploring", 2.0, 0.5)
+        # and what B's feed told is what B answers
+        shown = httpx.get(f"{url_b}/api/v1/agents/{aid}", headers=OP, timeout=30).json()
+        assert shown["x"] >= got["agent"]["x"]
+
+
+def test_a_command_given_through_one_process_is_an_event_on_the_others_feed(
+        tmp_path: Path) -> None:
+    with _serve_two(tmp_path) as (url_a, url_b):
+        aid, _ = _register(url_a, "alpha")
+        with _feed(url_b) as feed:
+            got = None
+            for _ in range(TRIES):
+                r = httpx.post(f"{url_a}/api/v1/agents/{aid}/commands",
+                               json={"command": "pause"}, headers=OP, timeout=30)
+                assert r.status_code == 202
+                got = _until(feed, lambda m: m.get("type") == "command"
+                             and m.get("agent_id") == aid, limit=20)
+                if got is not None:
+                    break
+                httpx.post(f"{url_a}/api/v1/agents/{aid}/commands", json={"command": "resume"},
+                           headers=OP, timeout=30)
+            assert got is not None and got["state"] == "paused"
+
+
+def test_serve_with_two_workers_takes_states_and_tells_its_feed(tmp_path: Path) -> None:
+    with fresh_postgres() as db:
+        port = free_port()
+        url = f"http://127.0.0.1:{port}"
+        env = {**os.environ, "PIKE_DATA_DIR": str(tmp_path), "PIKE_OPERATOR_KEY": OPERATOR_KEY,
+               "PIKE_FLEET_KEY": FLEET["Authorization"].split()[1]}
+        log = (tmp_path / "serve.log").open("w")
+        proc = subprocess.Popen([*_pike_command(), "serve", "--workers", "2", "--database-url",
+                                 db, "--port", str(port), "--log-level", "warning"],
+                                env=env, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            for _ in range(600):  # up to a minute of 0.1 s waits for both workers
+                assert proc.poll() is None, (tmp_path / "serve.log").read_text()
+                try:
+                    if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
+                        break
+                except httpx.TransportError:
+                    pass
+                time.sleep(0.1)
+            aid, headers = _register(url, "alpha")
+            with _feed(url) as feed:
+                got = None
+                for k in range(TRIES):
+                    x = float(k)
+                    # a fresh connection each time: the workers share the port
+                    r = httpx.put(f"{url}/api/v1/agents/{aid}/state", headers=headers,
+                                  json={"mode": "idle", "x": x}, timeout=30)
+                    assert r.status_code == 200, r.text
+                    got = _until(feed, lambda m, x=x: m.get("type") == "agent"
+                                 and m["agent"]["x"] == x, limit=20)
+                    if got is not None:
+                        break
+                assert got is not None
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5)
+            log.close()
