@@ -14,6 +14,8 @@ from pike_server.services import Caller, Pike
 from shared.errors import Forbidden, InvalidInput, NotAuthorized, TooManyRequests
 
 _bearer = HTTPBearer(auto_error=False, description="operator key, fleet key or agent token")
+#: the bearer credential as sent (None without one)
+BearerDep = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
 
 
 # The dependencies are coroutines: they do no blocking I/O (authentication only reaches for the
@@ -43,7 +45,7 @@ async def clean_query(request: Request) -> None:
 async def get_caller(
     request: Request,
     pike: PikeDep,
-    cred: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+    cred: BearerDep,
 ) -> Caller:
     """401 unless the bearer is the operator key, the fleet key or an agent's token; 429,
     unchecked, from an address that failed too often of late (guessing is slowed down)."""

@@ -44,6 +44,8 @@ class Agent(Base):
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     name: Mapped[str] = mapped_column(String(NAME_LEN), unique=True)
     token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    #: when the token stops working (epoch seconds); None: never (agents from before 0003)
+    token_expires_at: Mapped[float | None] = mapped_column(Float, nullable=True)
     mode: Mapped[str] = mapped_column(String(MODE_LEN), default="idle")
     place_id: Mapped[int | None] = mapped_column(ForeignKey("places.id"), nullable=True)
     x: Mapped[float | None] = mapped_column(Float, nullable=True)

@@ -11,6 +11,7 @@ from pike_server import render
 from pike_server.deps import (
     AgentDep,
     AgentId,
+    BearerDep,
     FleetDep,
     GatewayId,
     OperatorDep,
@@ -330,6 +331,16 @@ def revoke_lease(kind: Literal["place", "gateway"],
     """Take a refinement token (``place``) or a doorway's reservation (``gateway``) back from
     its holder (operator); answers the lease as it was (null: nobody held it)."""
     return pike.revoke_lease(kind, resource_id)
+
+
+@router.post("/agents/{agent_id}/token", tags=["agents"])
+def rotate_token(agent_id: AgentId, pike: PikeDep, caller: AgentDep, cred: BearerDep
+                 ) -> AgentRegistered:
+    """A fresh token for the agent itself, good for another term; the one it asked with
+    stops working (agents rotate before ``token_expires_at``)."""
+    require_self(caller, agent_id)
+    assert cred is not None  # an agent caller has sent its token
+    return pike.rotate_token(agent_id, cred.credentials)
 
 
 @router.post("/agents/{agent_id}/revoke", tags=["agents"])

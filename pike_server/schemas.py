@@ -99,6 +99,8 @@ class AgentRegistered(Out):
     id: int
     name: str
     token: str
+    #: when the token stops working: rotate it before (POST /agents/{id}/token)
+    token_expires_at: datetime | None = None
 
 
 class AgentStateIn(In):

@@ -253,11 +253,16 @@ class Pike:
         digest = domain.hash_token(key)
         with self._sessions() as s:
             row = s.execute(
-                select(Agent.id, Agent.name).where(Agent.token_hash == digest)
+                select(Agent.id, Agent.name, Agent.token_expires_at)
+                .where(Agent.token_hash == digest)
             ).first()
         if row is None:
             self._tokens.pop(digest, None)
             raise NotAuthorized("unknown key or token")
+        if row[2] is not None and row[2] <= self.clock():
+            self._tokens.pop(digest, None)
+            raise NotAuthorized("this token has expired: rotate tokens before they lapse "
+                                "(POST /agents/{id}/token), or register the agent anew")
         known = self._tokens[digest] = (int(row[0]), str(row[1]))
         agent_id, name = known
         self.heard_from(agent_id)
@@ -286,6 +291,7 @@ class Pike:
                 a = Agent(
                     name=name,
                     token_hash=domain.hash_token(token),
+                    token_expires_at=now + self.settings.agent_token_ttl_s,
                     mode="idle",
                     commanded="running",
                     command_version=0,
@@ -299,7 +305,31 @@ class Pike:
             raise NameTaken(f"an agent named {name!r} is already registered") from None
         log.info("registered agent %s as %d", name, public.id)
         self.hub.event({"type": "agent", "agent": public.model_dump(mode="json")})
-        return AgentRegistered(id=public.id, name=name, token=token)
+        return AgentRegistered(id=public.id, name=name, token=token,
+                               token_expires_at=domain.to_datetime(a.token_expires_at))
+
+    def rotate_token(self, agent_id: int, old: str) -> AgentRegistered:
+        """A fresh token for the agent (asked with its current one, ``old``), good for
+        another ``agent_token_ttl_s``; the old one stops working at once here, and on
+        other servers at their next look in the database."""
+        token = domain.new_token()
+        now = self.clock()
+        with self.tx() as s:
+            row = s.execute(
+                update(Agent)
+                .where(Agent.id == agent_id, Agent.token_hash == domain.hash_token(old))
+                .values(token_hash=domain.hash_token(token),
+                        token_expires_at=now + self.settings.agent_token_ttl_s)
+                .returning(Agent.name, Agent.token_expires_at),
+                execution_options={"synchronize_session": False},
+            ).first()
+        if row is None:
+            raise NotAuthorized("unknown key or token")
+        self._tokens.pop(domain.hash_token(old), None)
+        log.info("agent %s rotated its token", row[0])
+        return AgentRegistered(id=agent_id, name=str(row[0]), token=token,
+                               token_expires_at=domain.to_datetime(float(row[1])))
+
 
     def list_agents(self) -> list[AgentPublic]:
         now = self.clock()

@@ -71,6 +71,8 @@ class Settings(BaseSettings):
     #: process's feeds see other processes' changes only in their periodic snapshots.
     fanout: bool = True
     apply_migrations: bool = True
+    #: how long an agent's token works from its registration or its last rotation
+    agent_token_ttl_s: float = Field(default=30 * 86400.0, gt=0, le=10 * 365 * 86400.0)
     #: rate limits and quotas, per credential (the fleet key, the operator key, each agent's
     #: token) and per minute; over one a request is answered 429 with Retry-After.
     rate_registrations_per_min: int = Field(default=60, ge=1, le=1_000_000)

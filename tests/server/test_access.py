@@ -197,3 +197,38 @@ def test_pike_agents_revoke_name(live_server: ThreadServer, capsys: pytest.Captu
     assert "no agent named 'nobody'" in capsys.readouterr().err
     assert main([*base, "agents", "revoke"]) == 2
     assert main([*base, "agents"]) == 0 and "beta" in capsys.readouterr().out
+
+
+@pytest.fixture
+def short_tokens(db_url: str, tmp_path: Path, clock: FakeClock) -> Iterator[TestClient]:
+    app = create_app(make_settings(db_url, tmp_path / "data", agent_token_ttl_s=100.0,
+                                   agent_timeout_s=1000.0), clock=clock)
+    with TestClient(app) as c:
+        yield c
+    app.state.pike.engine.dispose()
+
+
+def test_agent_tokens_expire_and_rotate(short_tokens: TestClient, clock: FakeClock) -> None:
+    c = short_tokens
+    a, b = register(c, "alpha"), register(c, "beta")
+    reg = c.post("/api/v1/agents", json={"name": "gamma"}, headers=FLEET).json()
+    assert reg["token_expires_at"] is not None  # the agent is told when
+    clock.advance(60)
+    # alpha rotates before its token lapses: the new one works, the old one at once not
+    r = c.post(f"/api/v1/agents/{a.id}/token", headers=a.headers)
+    assert r.status_code == 200, r.text
+    fresh = {"Authorization": f"Bearer {r.json()['token']}"}
+    assert r.json()["token"] != a.token
+    assert c.get(f"/api/v1/agents/{a.id}", headers=fresh).status_code == 200
+    assert c.get(f"/api/v1/agents/{a.id}", headers=a.headers).status_code == 401
+    # an agent rotates only its own token; the operator has none to rotate
+    assert c.post(f"/api/v1/agents/{a.id}/token", headers=b.headers).status_code == 403
+    assert c.post(f"/api/v1/agents/{a.id}/token", headers=OP).status_code == 403
+    clock.advance(50)  # 110 s: beta's token (100 s) lapsed, alpha's new one has 50 s left
+    r = c.get(f"/api/v1/agents/{b.id}", headers=b.headers)
+    assert r.status_code == 401 and "expired" in r.json()["detail"]
+    assert c.put(f"/api/v1/agents/{b.id}/state", json={"mode": "idle"},
+                 headers=b.headers).status_code == 401
+    assert c.get(f"/api/v1/agents/{a.id}", headers=fresh).status_code == 200
+    clock.advance(60)  # and the rotated one lapses a term after its rotation
+    assert c.get(f"/api/v1/agents/{a.id}", headers=fresh).status_code == 401

@@ -58,6 +58,8 @@ def _rows(client: TestClient, pid: int, gid: int, a_id: int) -> list[Row]:
         ("POST", f"/api/v1/agents/{spare}/orders", lambda: {"mode": "explore"},
          {"op": 202, "self": 403, "other": 403}),
         ("POST", f"/api/v1/agents/{spare}/revoke", None, operator),
+        # only an agent itself rotates its token (the spare one: "self" keeps its own)
+        ("POST", f"/api/v1/agents/{spare}/token", None, {"op": 403, "self": 403, "other": 403}),
         ("POST", "/api/v1/places", name, {"op": 201, "self": 201, "other": 201}),
         ("PATCH", place, name, {"op": 200, "self": 200, "other": 403}),
         ("GET", "/api/v1/places", None, read),

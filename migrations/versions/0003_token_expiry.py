@@ -1,0 +1,26 @@
+"""Agent tokens expire: when each agent's token stops working (rotated before then).
+
+Revision ID: 0003
+Revises: 0002
+Create Date: 2026-12-16
+"""
+
+from __future__ import annotations
+
+import sqlalchemy as sa
+from alembic import op
+
+revision = "0003"
+down_revision = "0002"
+branch_labels = None
+depends_on = None
+
+
+def upgrade() -> None:
+    with op.batch_alter_table("agents") as batch:
+        batch.add_column(sa.Column("token_expires_at", sa.Float(), nullable=True))
+
+
+def downgrade() -> None:
+    with op.batch_alter_table("agents") as batch:
+        batch.drop_column("token_expires_at")
