@@ -672,9 +672,8 @@ class PioneerRobot(Robot):
                 # before it); a SIP this loop did not see leaves the lag unknown
                 if snap.count != last_count + 1:
                     pending.clear()
-                shown = self._reported(snap, unit)
                 for k, (value, at) in enumerate(pending):
-                    if shown is not None and abs(shown - value) <= 0.5:
+                    if self._shows(snap, value, unit):
                         self._latency_samples.append(snap.count - at)
                         del pending[: k + 1]
                         break
@@ -722,8 +721,8 @@ class PioneerRobot(Robot):
                     heading_for = 1 if want > 0 else -1
                     overshot = False
                 if want != sent:
-                    distinct = shown is not None and abs(shown - want) > 1.5
-                    if distinct and all(abs(v - want) > 1.5 for v, _ in pending):
+                    distinct = self._shows(snap, want, unit) is False
+                    if distinct and all(not _alike(v, want, unit, self) for v, _ in pending):
                         pending.append((want, snap.count))
                         del pending[:-4]
                     sent, sent_at = want, snap.count
@@ -774,11 +773,18 @@ class PioneerRobot(Robot):
             return _Run(snap.count, done, 0.0)
         return run
 
-    def _reported(self, s: _Snapshot, unit: str) -> float | None:
-        """The velocity the SIP reports, in command units (None: not reported)."""
+    def _shows(self, s: _Snapshot, value: int, unit: str) -> bool:
+        """Whether the SIP reports the velocity ``value`` (command units). A robot that
+        reports no turn rate shows a turn command by its wheels: still for 0, else turning
+        that way."""
         if unit == "mm":
-            return (s.speed_raw[0] + s.speed_raw[1]) * self._dec.vel_conv / 2.0
-        return None if s.speed_raw[2] is None else s.speed_raw[2] / 10.0
+            return abs((s.speed_raw[0] + s.speed_raw[1]) * self._dec.vel_conv / 2.0 - value) <= 1.0
+        if s.speed_raw[2] is not None:
+            return abs(s.speed_raw[2] / 10.0 - value) <= 0.5
+        if value == 0:
+            return _still(s)
+        diff = s.speed_raw[1] - s.speed_raw[0]
+        return diff != 0 and (diff > 0) == (value > 0)
 
     def _settle(self, snap: _Snapshot) -> _Snapshot:
         """Wait (bounded, in SIPs) until both wheels are at rest."""
@@ -851,6 +857,13 @@ class _Run:
     count: int
     done: float
     velocity_sum: float
+
+
+def _alike(a: int, b: int, unit: str, robot: PioneerRobot) -> bool:
+    """Whether two commands would look the same in a SIP (so a lag cannot tell them apart)."""
+    if unit == "deg" and robot.last_sip is not None and robot.last_sip.rotvel_x10 is None:
+        return (a > 0) == (b > 0) and (a == 0) == (b == 0)
+    return abs(a - b) <= 1.5
 
 
 def _still(s: _Snapshot) -> bool:
