@@ -345,3 +345,50 @@ def test_halt_ends_a_full_turn_scan_within_one_step() -> None:
     # one sonar reading (0.28 s) or one turn increment at most: well within the 1 s asked
     assert robot.clock_s - halted_at[0] <= 1.0
     assert_still_within_bound(robot.trace, halted_at[0])
+
+
+def test_a_robot_that_does_not_poll_is_stopped_by_the_watchdog() -> None:
+    # a driver like the Pioneer's: move() runs until the goal or until stop() is called
+    from aike_agent.robot.base import MoveResult, Pose, Robot, SonarReading
+
+    class Blocking(Robot):
+        def __init__(self) -> None:
+            self.stopped = threading.Event()
+            self.moving = threading.Event()
+
+        def sense(self) -> list[SonarReading]:
+            return []
+
+        def move(self, distance_m: float) -> MoveResult:
+            self.moving.set()
+            assert self.stopped.wait(60.0), "never stopped"  # a hang bound, not a timing
+            return MoveResult(0.0, False)
+
+        def rotate(self, angle_rad: float) -> float:
+            return 0.0
+
+        def odometry(self) -> Pose:
+            return Pose(0.0, 0.0, 0.0)
+
+        @property
+        def clock_s(self) -> float:
+            return 0.0
+
+        def stop(self) -> None:
+            self.stopped.set()
+
+    clock = _Clock()
+    control = Control(clock=clock, deadlines=Deadlines(link_s=2.0))
+    control.heard(clock.now)
+    inner = Blocking()
+    guarded = GuardedRobot(inner, control)
+    try:
+        t = threading.Thread(target=guarded.move, args=(1.0,), daemon=True)
+        t.start()
+        assert inner.moving.wait(60.0)
+        assert not inner.stopped.is_set()  # the right holds: it drives on
+        clock.now += 2.5  # no answer for longer than the link deadline
+        t.join(60.0)
+        assert inner.stopped.is_set() and not t.is_alive()
+    finally:
+        guarded.close()
