@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Depends, Path, Query, Response, status
+from fastapi import APIRouter, Depends, Path, Query, Request, Response, status
 from starlette.concurrency import run_in_threadpool
 
 from pike_server import render
@@ -22,6 +22,7 @@ from pike_server.deps import (
     clean_query,
     require_self,
 )
+from pike_server.paging import After, Limit, fetch_size, paged
 from pike_server.schemas import (
     MAX_ID,
     AgentCreate,
@@ -42,11 +43,13 @@ from pike_server.schemas import (
     MapCreated,
     MapInfo,
     MapPublic,
+    Mode,
     OrderIn,
     OrderPublic,
     PlaceCreate,
     PlacePublic,
     PlaceUpdate,
+    Shown,
 )
 
 _ERRORS: dict[int | str, dict[str, Any]] = {
@@ -64,9 +67,21 @@ def register_agent(body: AgentCreate, pike: PikeDep, _fleet: FleetDep) -> AgentR
 
 
 @router.get("/agents", tags=["agents"])
-def list_agents(pike: PikeDep, _op: OperatorDep) -> list[AgentPublic]:
-    """Every agent with its mode, pose, commanded state and liveness (operator)."""
-    return pike.list_agents()
+def list_agents(
+    request: Request,
+    response: Response,
+    pike: PikeDep,
+    _op: OperatorDep,
+    limit: Limit = None,
+    after: After = None,
+    mode: Annotated[Mode | None, Query()] = None,
+    place_id: Annotated[int | None, Query(ge=1, le=MAX_ID)] = None,
+    state: Annotated[Shown | None, Query()] = None,
+) -> list[AgentPublic]:
+    """Every agent with its mode, pose, commanded state and liveness (operator), by id;
+    ``limit`` / ``after`` page (Link header), ``mode`` / ``place_id`` / ``state`` filter."""
+    items = pike.list_agents(after, fetch_size(limit), mode, place_id, state)
+    return paged(request, response, items, limit, lambda a: a.id)
 
 
 @router.get("/agents/{agent_id}", tags=["agents"])
@@ -127,12 +142,18 @@ def create_place(body: PlaceCreate, pike: PikeDep, caller: ReaderDep) -> PlacePu
 
 @router.get("/places", tags=["places"])
 def list_places(
+    request: Request,
+    response: Response,
     pike: PikeDep,
     _caller: ReaderDep,
     name: Annotated[str | None, Query(min_length=1, max_length=100)] = None,
+    limit: Limit = None,
+    after: After = None,
 ) -> list[PlacePublic]:
-    """Every place (or the one named) with its newest map version and refinement token."""
-    return pike.list_places(name)
+    """Every place (or the one named) with its newest map version and refinement token, by
+    id; ``limit`` / ``after`` page (Link header)."""
+    items = pike.list_places(name, after, fetch_size(limit))
+    return paged(request, response, items, limit, lambda p: p.id)
 
 
 @router.get("/places/{place_id}", tags=["places"])
@@ -179,9 +200,13 @@ def post_map(place_id: PlaceId, body: GridIn, pike: PikeDep, caller: AgentDep) -
 
 
 @router.get("/places/{place_id}/maps", tags=["maps"])
-def list_maps(place_id: PlaceId, pike: PikeDep, _caller: ReaderDep) -> list[MapInfo]:
-    """The place's map history, oldest first (without cells)."""
-    return pike.list_maps(place_id)
+def list_maps(place_id: PlaceId, request: Request, response: Response, pike: PikeDep,
+              _caller: ReaderDep, limit: Limit = None, after: After = None,
+              author: Annotated[int | None, Query(ge=1, le=MAX_ID)] = None) -> list[MapInfo]:
+    """The place's map history, oldest first (without cells); ``limit`` / ``after`` (a
+    version) page (Link header), ``author`` (an agent id) filters."""
+    items = pike.list_maps(place_id, after, fetch_size(limit), author)
+    return paged(request, response, items, limit, lambda m: m.version)
 
 
 @router.get("/places/{place_id}/maps/latest", tags=["maps"])
@@ -277,12 +302,18 @@ def create_gateway(body: GatewayCreate, pike: PikeDep, caller: ReaderDep) -> Gat
 
 @router.get("/gateways", tags=["gateways"])
 def list_gateways(
+    request: Request,
+    response: Response,
     pike: PikeDep,
     _caller: ReaderDep,
     place_id: Annotated[int | None, Query(ge=1, le=MAX_ID)] = None,
+    limit: Limit = None,
+    after: After = None,
 ) -> list[GatewayPublic]:
-    """Every gateway (or those of one place) with its reservation."""
-    return pike.list_gateways(place_id)
+    """Every gateway (or those of one place) with its reservation, by id; ``limit`` /
+    ``after`` page (Link header)."""
+    items = pike.list_gateways(place_id, after, fetch_size(limit))
+    return paged(request, response, items, limit, lambda g: g.id)
 
 
 @router.put("/gateways/{gateway_id}", tags=["gateways"])

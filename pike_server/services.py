@@ -330,11 +330,29 @@ class Pike:
         return AgentRegistered(id=agent_id, name=str(row[0]), token=token,
                                token_expires_at=domain.to_datetime(float(row[1])))
 
-
-    def list_agents(self) -> list[AgentPublic]:
+    def list_agents(self, after: int | None = None, limit: int | None = None,
+                    mode: str | None = None, place_id: int | None = None,
+                    state: str | None = None) -> list[AgentPublic]:
+        """Agents by id (those after ``after``, at most ``limit``), filtered by what is shown:
+        mode, place and state as this process knows them (its newest states included)."""
         now = self.clock()
         with self._sessions() as s:
-            return [self._agent_public(a, now) for a in s.scalars(select(Agent).order_by(Agent.id))]
+            q = select(Agent).order_by(Agent.id)
+            if after is not None:
+                q = q.where(Agent.id > after)
+            filtered = mode is not None or place_id is not None or state is not None
+            if limit is not None and not filtered:
+                q = q.limit(limit)
+            out = []
+            for a in s.scalars(q):
+                shown = self._agent_public(a, now)
+                if ((mode is None or shown.mode == mode)
+                        and (place_id is None or shown.place_id == place_id)
+                        and (state is None or shown.state == state)):
+                    out.append(shown)
+                    if limit is not None and len(out) >= limit:
+                        break
+            return out
 
     def get_agent(self, agent_id: int) -> AgentPublic:
         now = self.clock()
@@ -678,12 +696,17 @@ class Pike:
         self.hub.event({"type": "place", "place": public.model_dump(mode="json")})
         return public
 
-    def list_places(self, name: str | None = None) -> list[PlacePublic]:
+    def list_places(self, name: str | None = None, after: int | None = None,
+                    limit: int | None = None) -> list[PlacePublic]:
         now = self.clock()
         with self._sessions() as s:
             q = select(Place).order_by(Place.id)
             if name is not None:
                 q = q.where(Place.name == name)
+            if after is not None:
+                q = q.where(Place.id > after)
+            if limit is not None:
+                q = q.limit(limit)
             places = s.scalars(q).all()
             latest = dict(
                 s.execute(
@@ -843,16 +866,24 @@ class Pike:
             "created_at": domain.to_datetime(m.created_at),
         }
 
-    def list_maps(self, place_id: int) -> list[MapInfo]:
+    def list_maps(self, place_id: int, after: int | None = None, limit: int | None = None,
+                  author: int | None = None) -> list[MapInfo]:
+        """The place's versions oldest first (after version ``after``, at most ``limit``,
+        by one author)."""
         with self._sessions() as s:
             if s.get(Place, place_id) is None:
                 raise NotFound(f"no place {place_id}")
-            rows = s.execute(
+            q = (
                 select(MapVersion, Agent.name)
                 .outerjoin(Agent, Agent.id == MapVersion.author_id)
                 .where(MapVersion.place_id == place_id)
                 .order_by(MapVersion.version)
-            ).tuples()
+            )
+            if after is not None:
+                q = q.where(MapVersion.version > after)
+            if author is not None:
+                q = q.where(MapVersion.author_id == author)
+            rows = s.execute(q.limit(limit) if limit is not None else q).tuples()
             return [MapInfo(**self._map_info(m, name)) for m, name in rows]
 
     def get_map(self, place_id: int, version: int | None, watcher: int | None
@@ -1039,12 +1070,17 @@ class Pike:
             reservation=reservation,
         )
 
-    def list_gateways(self, place_id: int | None = None) -> list[GatewayPublic]:
+    def list_gateways(self, place_id: int | None = None, after: int | None = None,
+                      limit: int | None = None) -> list[GatewayPublic]:
         now = self.clock()
         with self._sessions() as s:
             q = select(Gateway).order_by(Gateway.id)
             if place_id is not None:
                 q = q.where(or_(Gateway.place_a == place_id, Gateway.place_b == place_id))
+            if after is not None:
+                q = q.where(Gateway.id > after)
+            if limit is not None:
+                q = q.limit(limit)
             gateways = s.scalars(q).all()
             leases = self._leases(s, "gateway", [g.id for g in gateways], now)
             return [self._gateway_public(g, leases.get(g.id)) for g in gateways]
