@@ -98,7 +98,9 @@ def test_cli_db_upgrade_reports_the_revision(db_url: str, tmp_path: Path,
                                              capsys: pytest.CaptureFixture[str]) -> None:
     code, out, _ = _pike(capsys, "db", "upgrade", "--database-url", db_url, "--data-dir",
                          str(tmp_path))
-    assert code == 0 and "revision 0002" in out
+    from pike_server import db
+
+    assert code == 0 and f"revision {db.head_revision()} (head {db.head_revision()})" in out
 
 
 def test_a_plugin_imported_first_does_not_hide_the_builtin_commands() -> None:
