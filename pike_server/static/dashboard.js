@@ -17,6 +17,7 @@
   const MAP_REFRESH_MS = 1000;   // at most one building-map fetch a second
   const TRAIL_POINTS = 40;
   const TRAIL_STEP_M = 0.05;
+  const TRAIL_JUMP_M = 1.0;      // farther than a robot goes between two reports
   const LOG_LINES = 200;
   const REFUSED_CODES = new Set([4401, 4403]);
 
@@ -379,7 +380,9 @@
     if (!p) return;
     const t = trails.get(a.id) || [];
     const last = t[t.length - 1];
-    if (!last || Math.hypot(last[0] - p.x, last[1] - p.y) >= TRAIL_STEP_M) {
+    const step = last ? Math.hypot(last[0] - p.x, last[1] - p.y) : Infinity;
+    if (last && step > TRAIL_JUMP_M) t.length = 0;  // a new place's frame, not a drive
+    if (step >= TRAIL_STEP_M) {
       t.push([p.x, p.y]);
       if (t.length > TRAIL_POINTS) t.shift();
     }
@@ -656,7 +659,10 @@
       const off = building.offsets.get(g.place_a);
       if (!off) continue;
       const [st, holder] = gatewayState(g);
-      const x = sx(off.x + g.x), y = sy(off.y + g.y), r = Math.max(g.width * view.k / 2, 4);
+      // a mark at the doorway's centre, sized by its width but kept small: a wide opening
+      // must not hide the robots that pass it
+      const x = sx(off.x + g.x), y = sy(off.y + g.y);
+      const r = Math.min(Math.max(g.width * view.k / 2, 5), 11);
       byState[st].push([x, y, r, holder]);
       const h = hook(hooks.gateways, g.id, "gateway");
       placeHook(h, x - r, y - r, 2 * r, 2 * r);
