@@ -7,15 +7,23 @@ import signal
 import subprocess
 import sys
 import threading
+from pathlib import Path
 
 import pytest
 
 from aike_agent.cli import main
 
-# a partial run (a full run takes about two minutes); part-way, accuracy
-# varies by about +-0.06 between random draws, so the tolerance is 0.1
-EXPLORE_STEPS = 8
-TIME_SCALE = "40"
+from .replay import need_recordings
+
+# A partial run, without noise on either side, so that both explore the same room from the
+# same pose with the same sonar: the driver ends each motion on the reported pose (within 1
+# degree and 5 mm, whatever the latency the machine's load adds), so the maps differ only by
+# that. The emulator sends a SIP every 10 ms of wall time (100 ms simulated), slow enough for a
+# loaded machine to answer each, and the driver measures the latency it sees.
+EXPLORE_STEPS = 4
+TIME_SCALE = "10"
+ACCURACY_TOLERANCE = 0.1  # the maps differ where a sonar meets a wall near its echo limit
+ROOM_TOLERANCE = 0.05  # the bound for the recorded room (ray sonar)
 
 
 def _aike(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
@@ -61,32 +69,53 @@ class _Sim:
                     f.close()
 
 
-@pytest.fixture(scope="module")
-def in_process_accuracy(tmp_path_factory) -> float:
-    out_dir = tmp_path_factory.mktemp("in-process")
-    out = _aike("explore", "--world", "gateway", "--max-steps", str(EXPLORE_STEPS), "--json",
-                "--out", str(out_dir))
+def _in_process(tmp: Path, *world: str) -> float:
+    out = _aike("explore", *world, "--noise", "none", "--max-steps", str(EXPLORE_STEPS),
+                "--json", "--out", str(tmp))
     assert out.returncode == 0, out.stderr
     return float(json.loads(out.stdout)["accuracy"])
+
+
+def _through(sim: _Sim, target: str, tmp: Path, *world: str) -> dict:
+    try:
+        out = _aike("explore", *world, "--robot", f"pioneer:{target}", "--max-steps",
+                    str(EXPLORE_STEPS), "--json", "--out", str(tmp), timeout=300.0)
+        assert out.returncode == 0, out.stderr
+        return dict(json.loads(out.stdout))
+    finally:
+        assert sim.stop() == 0  # SIGTERM stops the emulator cleanly
+
+
+@pytest.fixture(scope="module")
+def in_process_accuracy(tmp_path_factory) -> float:
+    return _in_process(tmp_path_factory.mktemp("in-process"), "--world", "gateway")
 
 
 @pytest.mark.parametrize("link", ["tcp", "pty"])
 def test_explore_through_the_emulator_matches_the_in_process_simulator(
     link, tmp_path, in_process_accuracy
 ):
-    sim = _Sim("--world", "gateway", "--port", "0", "--time-scale", TIME_SCALE, "--pty")
-    try:
-        target = sim.url if link == "tcp" else sim.pty
-        out = _aike("explore", "--world", "gateway", "--robot", f"pioneer:{target}",
-                    "--max-steps", str(EXPLORE_STEPS), "--json", "--out", str(tmp_path))
-        assert out.returncode == 0, out.stderr
-        summary = json.loads(out.stdout)
-        assert summary["steps"] == EXPLORE_STEPS
-        # the same accuracy as in process, up to the noise of a different random draw
-        assert summary["accuracy"] == pytest.approx(in_process_accuracy, abs=0.1)
-        assert (tmp_path / "map.pgm").exists() and (tmp_path / "trace.json").exists()
-    finally:
-        assert sim.stop() == 0  # SIGTERM stops the emulator cleanly
+    sim = _Sim("--world", "gateway", "--port", "0", "--time-scale", TIME_SCALE, "--pty",
+               "--noise", "none")
+    target = sim.url if link == "tcp" else sim.pty
+    assert target is not None
+    summary = _through(sim, target, tmp_path, "--world", "gateway")
+    assert summary["steps"] == EXPLORE_STEPS
+    assert summary["accuracy"] == pytest.approx(in_process_accuracy, abs=ACCURACY_TOLERANCE)
+    assert (tmp_path / "map.pgm").exists() and (tmp_path / "trace.json").exists()
+
+
+def test_explore_of_the_recorded_room_through_the_amrisim_flavour(tmp_path):
+    d = need_recordings()
+    room = ["--world", str(d / "room.yaml"), "--start", "4.78,3.72"]
+    expected = _in_process(tmp_path / "in-process", *room)
+    # AMRISim at 10x as recorded: each SIP covers 1 s of simulated motion, here every 10 ms
+    sim = _Sim(*room, "--port", "0", "--flavour", "amrisim", "--model", "pion1x",
+               "--noise", "none", "--time-scale", "100", "--sip-interval", "0.01")
+    assert sim.url is not None
+    summary = _through(sim, sim.url, tmp_path / "emulated", *room)
+    assert summary["steps"] == EXPLORE_STEPS
+    assert summary["accuracy"] == pytest.approx(expected, abs=ROOM_TOLERANCE)
 
 
 def test_probe_prints_identity_battery_pose_and_sonars(make_emulator, capsys):
@@ -130,6 +159,7 @@ def test_pioneer_sim_serves_until_sim_exit(tmp_path):
     sim = _Sim("--world", "gateway", "--port", "0", "--time-scale", "5", "--flavour",
                "mobilesim", "--model", "p3dx")
     try:
+        assert sim.url is not None
         robot = PioneerRobot.connect(sim.url)
         assert robot.mobilesim and robot.info.subclass == "p3dx"
         robot.sim_exit()

@@ -302,3 +302,11 @@ def test_reader_survives_a_long_random_stream():
     # whatever state the garbage left, a few good packets get through
     out = reader.feed(good * 100)
     assert out.count(good[3:-2]) >= 98
+
+
+def test_wrap_delta15_takes_a_fast_simulators_step_as_motion_not_a_wrap():
+    # AMRISim at 10x: 300 mm between two SIPs is 5922 units, more than the notes' 0x1000
+    step = round(300 / 0.05066)
+    assert p.wrap_delta15(step, 0) == step
+    assert p.wrap_delta15((0x7FF0 + step) & 0x7FFF, 0x7FF0) == step
+    assert p.wrap_delta15(0x7FF0, (0x7FF0 + step) & 0x7FFF) == -step

@@ -523,11 +523,14 @@ def encode_sync2(name: str, cls: str, subclass: str) -> bytes:
 
 # --- odometry ----------------------------------------------------------------------------------
 def wrap_delta15(raw: int, last: int) -> int:
-    """Signed change of a 15-bit wrapping counter (pioneer-protocol.md, "Odometry")."""
+    """Signed change of a 15-bit wrapping counter (pioneer-protocol.md, "Odometry"): the
+    shorter way round, so up to half the counter (830 mm on a Pioneer 1) per SIP. The notes'
+    +-0x1000 (207 mm) is too little for a simulator run fast: AMRISim at 10x moves 300 mm
+    between two SIPs, and a smaller bound takes such a step for a wrap the other way."""
     d = (raw & 0x7FFF) - (last & 0x7FFF)
-    if d > 0x1000:
+    if d >= 0x4000:
         d -= 0x8000
-    if d < -0x1000:
+    if d < -0x4000:
         d += 0x8000
     return d
 
