@@ -39,9 +39,10 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import httpx
 
@@ -75,6 +76,7 @@ class Result:
     dist_m: float
     turn_deg: float
     note: str = ""
+    trace: list[tuple[float, Any]] = field(default_factory=list, repr=False)
 
 
 def _moving(robot: TickingSim) -> bool:
@@ -119,7 +121,9 @@ TAKEN: dict[str, Callable[[FleetAgent, PikeClient], tuple[str, set[int], Callabl
 }
 
 
-def in_process(fault: str, seed: int, tmp: Path) -> Result:
+def in_process(fault: str, seed: int, tmp: Path, at_s: float | None = None) -> Result:
+    """One in-process run; the fault at the first moment in motion past 20 s, or, with
+    ``at_s``, at that simulated moment (``none``: no fault, the run halted there)."""
     clock = FakeClock()
     settings = Settings(data_dir=tmp, operator_key=OP_KEY, fleet_key=FLEET_KEY, dev=True,
                         lease_ttl_s=TTL_S, reservation_ttl_s=TTL_S)
@@ -137,7 +141,13 @@ def in_process(fault: str, seed: int, tmp: Path) -> Result:
         last = [-math.inf]
 
         def tick(now: float) -> None:
-            if not made and now >= 20.0 and _moving(robot):
+            if at_s is not None and not made and now >= at_s:
+                if fault == "none":
+                    agent.control.set("halted")
+                else:
+                    http.frozen = True
+                made["at"] = now
+            elif at_s is None and not made and now >= 20.0 and _moving(robot):
                 if fault == "network dropped":
                     http.frozen = True
                     made["at"] = now
@@ -169,7 +179,48 @@ def in_process(fault: str, seed: int, tmp: Path) -> Result:
             heard = agent.control.heard_at
             made["deadline"] = (heard if heard is not None else made["at"]) + DEADLINES.link_s
     app.state.pike.engine.dispose()
-    return _measure(fault, seed, robot, made.get("deadline"))
+    result = _measure(fault, seed, robot, made.get("deadline"))
+    result.trace = list(robot.trace)
+    return result
+
+
+def first_drive(trace: list[tuple[float, Any]], after_s: float, length_s: float) -> float | None:
+    """The start of the first stretch past ``after_s`` in which the robot drives (its
+    position changes at every sample) for at least ``length_s``."""
+    start = None
+    for (_, p), (t, q) in zip(trace, trace[1:], strict=False):
+        if t < after_s:
+            continue
+        if (p.x, p.y) != (q.x, q.y):
+            start = t if start is None else start
+            if t - start >= length_s:
+                return start
+        else:
+            start = None
+    return None
+
+
+def deadline_mid_drive(seed: int, tmp: Path) -> Result:
+    """The same run twice (in-process runs are deterministic): once to find a drive of 1.5 s
+    or more, again with the server silent from just before it, so that the deadline falls
+    in the middle of the drive."""
+    name = "network dropped, deadline mid-drive"
+    for sub in ("probe", "run"):
+        (tmp / sub).mkdir()
+    probe = in_process("none", seed, tmp / "probe", at_s=400.0)
+    start = first_drive(probe.trace, 20.0, 1.5)
+    if start is None:
+        return Result(name, seed, None, None, 0.0, 0.0, "no drive of 1.5 s found")
+    # the last answer is to the beat at or before the silence, at most BEAT_S earlier
+    silent_at = start + 0.75 - DEADLINES.link_s + BEAT_S / 2
+    r = in_process("network dropped", seed, tmp / "run", at_s=silent_at)
+    r.fault = name
+    if r.deadline is not None:
+        before = [t for t, _ in r.trace if t <= r.deadline]
+        moving = travel_after([x for x in r.trace if x[0] <= r.deadline],
+                              r.deadline - 0.1)[0] > 0 and bool(before)
+        r.note = "driving at the deadline" if moving else "not driving at the deadline"
+    return r
 
 
 # --- a real server process -------------------------------------------------------------------
@@ -184,7 +235,7 @@ def pike_serve(data_dir: Path) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
     try:
-        ok = _wait(lambda: _healthy(url) or proc.poll() is not None, 60)
+        ok = _wait(lambda: _healthy(url) or proc.poll() is not None, 300)
         if not ok or proc.poll() is not None:
             raise RuntimeError("pike serve did not start")
         yield url, proc
@@ -244,7 +295,8 @@ def real_server(fault: str, seed: int, tmp: Path, speed: float) -> Result:
     return _measure(fault, seed, robot, deadline)
 
 
-FAULTS_IN_PROCESS = ("network dropped", "lease taken", "reservation taken", "halt", "pause")
+FAULTS_IN_PROCESS = ("network dropped", "network dropped, deadline mid-drive", "lease taken",
+                     "reservation taken", "halt", "pause")
 FAULTS_REAL = ("server frozen (SIGSTOP)", "server killed (SIGKILL)")
 
 
@@ -263,8 +315,15 @@ def main() -> None:
             continue
         for seed in range(1, args.seeds + 1):
             with tempfile.TemporaryDirectory() as d:
-                r = (real_server(fault, seed, Path(d), args.speed) if fault in FAULTS_REAL
-                     else in_process(fault, seed, Path(d)))
+                try:
+                    if fault in FAULTS_REAL:
+                        r = real_server(fault, seed, Path(d), args.speed)
+                    elif "mid-drive" in fault:
+                        r = deadline_mid_drive(seed, Path(d))
+                    else:
+                        r = in_process(fault, seed, Path(d))
+                except RuntimeError as exc:  # the server did not start: say so, go on
+                    r = Result(fault, seed, None, None, 0.0, 0.0, str(exc))
             results.append(r)
             print(r, flush=True)  # noqa: T201 - benchmark progress
     write(results, args, time.monotonic() - started)
@@ -289,6 +348,7 @@ def write(results: list[Result], args: argparse.Namespace, wall_s: float) -> Non
         "server frozen (SIGSTOP)": "last answer + link",
         "server killed (SIGKILL)": "last answer + link",
         "network dropped": "last answer + link",
+        "network dropped, deadline mid-drive": "last answer + link",
         "lease taken": "last renewal + token",
         "reservation taken": "last renewal + doorway",
         "halt": "the command",
@@ -309,7 +369,15 @@ def write(results: list[Result], args: argparse.Namespace, wall_s: float) -> Non
             f"| {fault} | {basis[fault]} | {len(got)} of {len(rows)} | {worst:+.3f} | "
             f"{max(r.dist_m for r in got):.3f} | {max(r.turn_deg for r in got):.1f} | "
             f"{'yes' if ok else 'NO'} |")
+    notes = [f"{r.fault}, seed {r.seed}: {r.note}" for r in results if r.note]
+    if notes:
+        lines += ["", "Notes: " + "; ".join(notes) + "."]
     lines += [
+        "",
+        "In the rows above the fault comes at a moment of driving, so the deadline falls some",
+        "seconds later, often while the robot senses between moves: the guard then refuses",
+        "its next motion. The mid-drive row times the silence so that the deadline falls in",
+        "the middle of a drive: there the simulator's per-centimetre check stops it.",
         "",
         f"Measured by `{cmd}` on: {describe()}, "
         f"{datetime.now(UTC):%Y-%m-%d}; {wall_s / 60:.1f} min in all.",
