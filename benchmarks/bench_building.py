@@ -2,7 +2,10 @@
 a thread, simulated agents sharing one world at full speed.
 
 Usage: python benchmarks/bench_building.py [--dev-seeds 0,1,2,3] [--held-out-seeds 10,20,30,40]
-                                           [--agents 1,2,3] [--out docs/BUILDING_BENCH.md]
+                                           [--agents 1,2,3] [--jobs 1]
+                                           [--out docs/BUILDING_BENCH.md]
+(``--jobs N`` runs up to N explorations at once, each in its own process with its own server:
+then each run's wall time includes sharing the CPU with the others.)
 
 Tuning apart from judging (issue 16): ``DEV_SEEDS`` are the development set, the runs the
 agent's constants were chosen on (the doorway feel in ``aike_agent/doorway.py``, the
@@ -22,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import multiprocessing
 import statistics
 import sys
 import tempfile
@@ -85,19 +89,26 @@ def main() -> None:
     ap.add_argument("--dev-seeds", type=_seeds, default=DEV_SEEDS)
     ap.add_argument("--held-out-seeds", type=_seeds, default=HELD_OUT_SEEDS)
     ap.add_argument("--agents", type=_seeds, default=(1, 2, 3))
+    ap.add_argument("--jobs", type=int, default=1, help="explorations run at once (processes)")
     ap.add_argument("--out", default="docs/BUILDING_BENCH.md")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
+    configs = [(label, seeds, n)
+               for label, seeds in (("dev", args.dev_seeds), ("held-out", args.held_out_seeds))
+               for n in args.agents if seeds]
+    jobs = [(n, s) for _, seeds, n in configs for s in seeds]
+    if args.jobs > 1:
+        with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
+            done = dict(zip(jobs, pool.starmap(one_run, jobs), strict=True))
+    else:
+        done = {job: one_run(*job) for job in jobs}
     rows = []
-    for label, seeds in (("dev", args.dev_seeds), ("held-out", args.held_out_seeds)):
-        for n in args.agents:
-            if not seeds:
-                continue
-            runs = [one_run(n, s) for s in seeds]
-            mean = {k: statistics.mean(r[k] for r in runs) for k in runs[0]}
-            spread = {k: (min(r[k] for r in runs), max(r[k] for r in runs)) for k in runs[0]}
-            rows.append((label, seeds, n, mean, spread))
-            print(label, n, mean, spread, flush=True)
+    for label, seeds, n in configs:
+        runs = [done[(n, s)] for s in seeds]
+        mean = {k: statistics.mean(r[k] for r in runs) for k in runs[0]}
+        spread = {k: (min(r[k] for r in runs), max(r[k] for r in runs)) for k in runs[0]}
+        rows.append((label, seeds, n, mean, spread))
+        print(label, n, mean, spread, flush=True)
 
     def listed(seeds: tuple[int, ...]) -> str:
         return ",".join(str(s) for s in seeds)
@@ -106,8 +117,8 @@ def main() -> None:
         "# Building exploration: 1, 2 and 3 agents",
         "",
         f"Measured by `python benchmarks/bench_building.py --dev-seeds {listed(args.dev_seeds)} "
-        f"--held-out-seeds {listed(args.held_out_seeds)} --agents {listed(args.agents)}` on: "
-        f"{machine()}.",
+        f"--held-out-seeds {listed(args.held_out_seeds)} --agents {listed(args.agents)} "
+        f"--jobs {args.jobs}` on: {machine()}.",
         "The built-in `office` (a corridor and six rooms, seven places), realistic noise, agents "
         "sharing one simulated world at full speed against a PIKE server on SQLite. Simulated "
         "time is the longest agent clock (real Pioneer time); means over the runs, the range "

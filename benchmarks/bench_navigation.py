@@ -15,13 +15,15 @@ other seeds (robots and agents seeded apart from the development set's). Change 
 on ``DEV`` only; judge it on ``HELD_OUT``. ``tests/test_navigation.py`` runs ``HELD_OUT[0]``.
 
 Usage: python benchmarks/bench_navigation.py [--trials 10] [--sets dev,held-out-a,...]
-                                             [--out docs/NAVIGATION.md]
+                                             [--jobs 1] [--out docs/NAVIGATION.md]
+(``--jobs N`` runs up to N sets at once, each in its own process with its own server.)
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import multiprocessing
 import sys
 import tempfile
 from collections.abc import Callable
@@ -114,8 +116,11 @@ def run_trials(
     seeds = 1000 * trial_seed  # the robots' and agents' seeds: apart for each trial seed
     rows: list[Row] = []
     clear = ndimage.distance_transform_edt(~world.occupied) * world.resolution_m
+    pids = sorted(place_room)
+    if len(pids) < 2:  # the library's exploration failed: every trial fails, none can start
+        why = f"no trial: the library holds {len(pids)} place(s)"
+        return [(k, "-", "-", why, False) for k in range(trials)]
     for k in range(trials):
-        pids = sorted(place_room)
         here, goal = rng.choice(pids, size=2, replace=False)
         cand = np.argwhere((labels == place_room[here]) & (clear >= 0.5))
         r, c = cand[rng.integers(len(cand))]
@@ -164,16 +169,22 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--sets", default=",".join(SETS), help="comma-separated: " + ", ".join(SETS))
+    ap.add_argument("--jobs", type=int, default=1, help="sets run at once (processes)")
     ap.add_argument("--out", default="docs/NAVIGATION.md")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
     chosen = [SETS[n] for n in args.sets.split(",")]
-    results = [(ts, run_set(ts, args.trials)) for ts in chosen]
+    if args.jobs > 1:
+        with multiprocessing.get_context("spawn").Pool(min(args.jobs, len(chosen))) as pool:
+            outs = pool.starmap(run_set, [(ts, args.trials) for ts in chosen])
+    else:
+        outs = [run_set(ts, args.trials) for ts in chosen]
+    results = list(zip(chosen, outs, strict=True))
     lines = [
         "# Navigation to a named place",
         "",
         f"Measured by `python benchmarks/bench_navigation.py --trials {args.trials} "
-        f"--sets {args.sets}` on: {describe()}.",
+        f"--sets {args.sets} --jobs {args.jobs}` on: {describe()}.",
         "The office explored first (the library); then each trial starts a new robot at a "
         "random pose in a mapped place and navigates to another. Success: the true pose ends "
         "in the goal's room. `dev` is the development set the agent's constants were tuned on "
