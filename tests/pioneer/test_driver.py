@@ -87,9 +87,9 @@ def test_full_turn_scan_through_the_driver(make_emulator, connect):
     assert len(rays) == 8 * 7
     assert sum(r.range_m is not None for r in rays) > 40
     err = robot.odometry().theta - math.pi / 2
-    # the emulator integrates its motion in wall-clock ticks: on a loaded machine each of the
-    # eight turns may end a tick late, a degree or so each way
-    assert abs(math.degrees(math.atan2(math.sin(err), math.cos(err)))) < 8.0
+    # each turn aims at the last one's goal plus its step, and ends at rest within a degree
+    # of it however late the SIPs came: the full turn closes within a degree (and a unit)
+    assert abs(math.degrees(math.atan2(math.sin(err), math.cos(err)))) < 1.4
 
 
 def test_driver_over_a_pty_connects_moves_rotates_and_senses(make_emulator, connect):

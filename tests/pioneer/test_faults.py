@@ -6,7 +6,6 @@ from __future__ import annotations
 import _thread
 import math
 import threading
-import time
 
 import pytest
 
@@ -29,18 +28,19 @@ def test_dropped_bytes_corrupt_checksums_and_garbage_are_survived(make_emulator,
     emu = make_emulator(faults=faults, seed=3)
     robot = connect(emu.url)
     assert len(robot.sense()) == 7
-    # a lost SIP leaves the driver blind for 100 ms, so the stops are a little less precise
-    assert robot.move(0.6).distance_m == pytest.approx(0.6, abs=0.06)
-    assert math.degrees(robot.rotate(math.radians(90))) == pytest.approx(90, abs=6.0)
+    # a motion ends at rest on the reported pose, lost SIPs or not: within the driver's
+    # tolerances (5 mm, 1 degree) and one odometry unit
+    assert robot.move(0.6).distance_m == pytest.approx(0.6, abs=0.006)
+    assert math.degrees(robot.rotate(math.radians(90))) == pytest.approx(90, abs=1.4)
     stats = robot.stats
     assert stats["bad_checksum"] > 0 and stats["garbage_bytes"] > 0
     assert robot.fault is None
-    # no damaged packet was taken for data: the odometry is exactly the robot's own
-    time.sleep(0.1)
+    # no damaged packet was taken for data: the odometry is exactly the robot's own (the
+    # robot is at rest, so the next whole SIP says where)
+    assert not emu.motors_running
     pose, own = robot.odometry(), emu.sim.odometry()
     assert (pose.x, pose.y) == pytest.approx((own.x, own.y), abs=0.002)
     assert math.cos(pose.theta - own.theta) > math.cos(math.radians(0.5))
-    assert not emu.motors_running
 
 
 def test_stalled_wheels_end_the_move_with_a_stall_and_stop(make_emulator, connect):
@@ -58,10 +58,10 @@ def test_robot_that_stops_answering_mid_move_is_stopped_and_reported(make_emulat
     emu = make_emulator()
     robot = connect(emu.url, answer_timeout_s=0.5)
     _later(0.15, lambda: setattr(emu.faults, "mute", True))
-    t0 = time.monotonic()
     with pytest.raises(RobotError, match="stopped answering"):
         robot.move(3.0)
-    assert time.monotonic() - t0 < 3.0
+    # the fault ended the move: the robot got nowhere near the 3 m it was sent
+    assert robot.odometry().y < 2.5
     # the driver sent STOP although the robot no longer talks back
     assert wait_until(lambda: emu.stops >= 1) and not emu.motors_running
     with pytest.raises(RobotError, match="stopped answering"):
@@ -95,10 +95,10 @@ def test_disconnect_mid_move_over_a_pty_is_reported(make_emulator, connect):
 
 def test_silent_robot_fails_to_connect_with_a_clear_error(make_emulator):
     emu = make_emulator(faults=Faults(mute=True))
-    t0 = time.monotonic()
     with pytest.raises(RobotError, match="no answer from a Pioneer"):
         PioneerRobot.connect(emu.url, PioneerConfig(sync_timeout_s=0.2, sync_tries=3))
-    assert time.monotonic() - t0 < 3.0
+    # it gave up after its three tries, each a SYNC0 the silent robot heard
+    assert wait_until(lambda: [c for _, c, _ in emu.commands].count(0) == 3)
 
 
 def test_unopenable_port_fails_with_a_clear_error(tmp_path):

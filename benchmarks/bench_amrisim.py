@@ -1,0 +1,156 @@
+"""The recorded AMRISim room explored through the emulator's amrisim flavour at AMRISim's time
+scales 1, 4 and 10, against the built-in simulator on the same room: accuracy of each (the
+target: within 0.05 of the built-in simulator's), distance, simulated and wall time.
+
+Usage: python benchmarks/bench_amrisim.py [--steps 10] [--scales 1,4,10] [--sip-interval 0.1]
+                                          [--out docs/AMRISIM.md]
+
+The room and its start come from ``../shared/reference/amrisim`` (or ``$AIKE_AMRISIM_DIR``),
+used from there. Each run is a fresh process, as a user runs them: ``aike pioneer-sim
+--flavour amrisim --model pion1x`` and ``aike explore --robot pioneer:socket://...``. Neither
+side has noise, so the two see the same room from the same start.
+
+At time scale S, AMRISim sends a SIP every 100 ms of wall time, each covering 0.1 x S s of
+simulated motion. ``--sip-interval`` shortens the wall time between SIPs while keeping what each
+SIP covers (the time scale passed to the emulator is 0.1 x S / interval): what the driver sees
+(simulated time and latency per SIP) is the same, the run is just quicker. The document says
+which interval was used.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from shared.machine import describe as machine  # noqa: E402
+
+START = "4.78,3.72"
+TARGET = 0.05
+
+
+def recordings() -> Path:
+    env = os.environ.get("AIKE_AMRISIM_DIR")
+    return Path(env) if env else ROOT / ".." / "shared" / "reference" / "amrisim"
+
+
+def aike(*args: str, timeout: float) -> dict:
+    out = subprocess.run(
+        [sys.executable, "-m", "aike_agent.cli", *args], capture_output=True, text=True,
+        timeout=timeout, check=False, cwd=ROOT,
+    )
+    if out.returncode != 0:
+        raise SystemExit(f"aike {' '.join(args[:1])} failed: {out.stderr.strip()[-400:]}")
+    return dict(json.loads(out.stdout))
+
+
+def through_emulator(room: str, scale: float, interval: float, steps: int) -> dict:
+    emu_scale = 0.1 * scale / interval
+    sim = subprocess.Popen(
+        [sys.executable, "-m", "aike_agent.cli", "pioneer-sim", "--world", room, "--start",
+         START, "--port", "0", "--flavour", "amrisim", "--model", "pion1x", "--noise", "none",
+         "--time-scale", f"{emu_scale:g}", "--sip-interval", f"{interval:g}"],
+        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT,
+    )
+    try:
+        url = None
+        assert sim.stdout is not None
+        for line in sim.stdout:
+            if line.startswith("listening "):
+                url = line.split()[1]
+                break
+        if url is None:
+            raise SystemExit("aike pioneer-sim did not start")
+        with tempfile.TemporaryDirectory() as d:
+            t0 = time.perf_counter()
+            res = aike("explore", "--world", room, "--start", START, "--robot", f"pioneer:{url}",
+                       "--max-steps", str(steps), "--json", "--out", d, timeout=7200.0)
+            res["wall_s"] = time.perf_counter() - t0
+        return res
+    finally:
+        sim.terminate()
+        sim.wait(timeout=30)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--scales", default="1,4,10")
+    ap.add_argument("--sip-interval", type=float, default=0.1,
+                    help="wall seconds between SIPs (AMRISim: 0.1)")
+    ap.add_argument("--out", default=str(ROOT / "docs" / "AMRISIM.md"))
+    args = ap.parse_args()
+    d = recordings()
+    room = str(d / "room.yaml")
+    if not Path(room).is_file():
+        raise SystemExit(f"the AMRISim recordings are not at {d} (set AIKE_AMRISIM_DIR)")
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        base = aike("explore", "--world", room, "--start", START, "--noise", "none",
+                    "--max-steps", str(args.steps), "--json", "--out", tmp, timeout=3600.0)
+        base["wall_s"] = time.perf_counter() - t0
+    rows = []
+    for s in (float(v) for v in args.scales.split(",")):
+        res = through_emulator(room, s, args.sip_interval, args.steps)
+        rows.append((s, res))
+        print(f"x{s:g}: accuracy {res['accuracy']} (built-in {base['accuracy']}), "
+              f"{res['wall_s']:.0f} s", flush=True)
+    real_s = lambda r: r["wall_s"] * 0.1 / args.sip_interval  # noqa: E731
+    lines = [
+        "# AMRISim's room through the emulator (amrisim flavour) at 1x, 4x and 10x",
+        "",
+        f"Produced by `python benchmarks/bench_amrisim.py --steps {args.steps} --scales "
+        f"{args.scales} --sip-interval {args.sip_interval:g}` on {dt.date.today().isoformat()}; "
+        f"machine: {machine()}.",
+        "",
+        f"The recorded room (`room.yaml` of the AMRISim recordings), start ({START}) facing "
+        f"north, {args.steps} exploration steps, no noise on either side. Through the "
+        "emulator: `aike pioneer-sim --flavour amrisim --model pion1x` (command latency, no "
+        "ramps, one ray per sonar with side sonars at 130 mm, 3500 mm no echo) and "
+        "`aike explore --robot pioneer:socket://...` (a fresh process each). The target: "
+        f"accuracy within {TARGET} of the built-in simulator's.",
+        "",
+        f"SIPs came every {args.sip_interval * 1000:g} ms of wall time"
+        + (" (AMRISim's own rate)." if args.sip_interval >= 0.1 else
+           f", not AMRISim's 100 ms: each still covered 0.1 x scale s of simulated motion, so "
+           f"the driver saw what it sees at AMRISim's rate, {0.1 / args.sip_interval:g} times "
+           "sooner. The last column is the wall time at AMRISim's own rate (SIPs times 0.1 s)."),
+        "",
+        "| run | accuracy | within target | coverage | distance m | simulated s | wall s | "
+        "wall s at 100 ms SIPs |",
+        "|---|---|---|---|---|---|---|---|",
+        f"| built-in simulator | {base['accuracy']:.4f} | - | {base['coverage']:.4f} | "
+        f"{base['distance_m']:.2f} | {base['sim_time_s']:.0f} | {base['wall_s']:.1f} | - |",
+    ]
+    for s, r in rows:
+        diff = abs(r["accuracy"] - base["accuracy"])
+        ok = "yes" if diff <= TARGET else f"**no** ({diff:.3f})"
+        lines.append(
+            f"| emulator, AMRISim x{s:g} | {r['accuracy']:.4f} | {ok} | {r['coverage']:.4f} | "
+            f"{r['distance_m']:.2f} | {r['sim_time_s']:.0f} | {r['wall_s']:.0f} | "
+            f"{real_s(r):.0f} |"
+        )
+    lines += [
+        "",
+        "Simulated time is the driver's clock: SIPs times the simulated seconds per SIP it "
+        "measured. The driver waits on SIPs (a command shows two or three SIPs later at 1x, "
+        "one at 4x and 10x, and every sense waits for a fresh SIP), so a faster simulator "
+        "mostly saves the motion time, not the waiting: a step costs about the same number of "
+        "SIPs at any scale.",
+        "",
+    ]
+    Path(args.out).write_text("\n".join(lines), encoding="utf-8")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
