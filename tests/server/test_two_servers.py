@@ -52,7 +52,9 @@ def _serve_two(tmp_path: Path, second_env: dict[str, str] | None = None
                     stdout=log, stderr=subprocess.STDOUT))
                 log.close()
                 urls.append(f"http://127.0.0.1:{port}")
-            deadline = time.monotonic() + 60
+            # a bound on waiting, not a speed claim: two servers migrating one database on
+            # a loaded 2-core machine have taken over a minute to answer
+            deadline = time.monotonic() + 240
             for u, p in zip(urls, procs, strict=True):
                 while True:
                     assert p.poll() is None, (tmp_path / "server0.log").read_text()
