@@ -110,7 +110,9 @@ def pike_serve(database_url: str, data_dir: Path, count: int = 1
                ) -> Iterator[list[tuple[str, int]]]:
     """``count`` ``pike serve`` processes on one database: [(url, pid)]."""
     env = {**os.environ, "PIKE_DATA_DIR": str(data_dir), "PIKE_OPERATOR_KEY": OPERATOR_KEY,
-           "PIKE_FLEET_KEY": FLEET_KEY, "PIKE_AGENT_TIMEOUT_S": "600"}
+           "PIKE_FLEET_KEY": FLEET_KEY, "PIKE_AGENT_TIMEOUT_S": "600",
+           # the benchmark registers its agents at once: past the default registration limit
+           "PIKE_RATE_REGISTRATIONS_PER_MIN": "100000"}
     script = Path(sys.executable).parent / "pike"
     cmd = [str(script)] if script.exists() else [sys.executable, "-m", "pike_server.cli"]
     procs: list[subprocess.Popen[bytes]] = []

@@ -164,9 +164,11 @@ async def drive(label: str, n: int, exchange: Exchange, seconds: float,
 
     cpu0 = _cpu()
     await asyncio.gather(*(worker(i) for i in range(n)))
+    # a server that fell behind answers after the window: the rate is over the time it took
+    run.seconds = max(seconds, loop.time() - start)
     run.client_cpu_s = _cpu() - cpu0
     # the warm-up's CPU is in there too: charge it per second of the whole run
-    run.client_cpu_s *= seconds / (seconds + warmup_s)
+    run.client_cpu_s *= run.seconds / (run.seconds + warmup_s)
     return run
 
 
