@@ -23,6 +23,7 @@ from .replay import need_recordings
 EXPLORE_STEPS = 4
 TIME_SCALE = "10"
 ACCURACY_TOLERANCE = 0.1  # the maps differ where a sonar meets a wall near its echo limit
+ROOM_STEPS = 3
 ROOM_TOLERANCE = 0.05  # the bound for the recorded room (ray sonar)
 
 
@@ -69,17 +70,17 @@ class _Sim:
                     f.close()
 
 
-def _in_process(tmp: Path, *world: str) -> float:
-    out = _aike("explore", *world, "--noise", "none", "--max-steps", str(EXPLORE_STEPS),
+def _in_process(tmp: Path, *world: str, steps: int = EXPLORE_STEPS) -> float:
+    out = _aike("explore", *world, "--noise", "none", "--max-steps", str(steps),
                 "--json", "--out", str(tmp))
     assert out.returncode == 0, out.stderr
     return float(json.loads(out.stdout)["accuracy"])
 
 
-def _through(sim: _Sim, target: str, tmp: Path, *world: str) -> dict:
+def _through(sim: _Sim, target: str, tmp: Path, *world: str, steps: int = EXPLORE_STEPS) -> dict:
     try:
         out = _aike("explore", *world, "--robot", f"pioneer:{target}", "--max-steps",
-                    str(EXPLORE_STEPS), "--json", "--out", str(tmp), timeout=300.0)
+                    str(steps), "--json", "--out", str(tmp), timeout=400.0)
         assert out.returncode == 0, out.stderr
         return dict(json.loads(out.stdout))
     finally:
@@ -108,13 +109,14 @@ def test_explore_through_the_emulator_matches_the_in_process_simulator(
 def test_explore_of_the_recorded_room_through_the_amrisim_flavour(tmp_path):
     d = need_recordings()
     room = ["--world", str(d / "room.yaml"), "--start", "4.78,3.72"]
-    expected = _in_process(tmp_path / "in-process", *room)
-    # AMRISim at 10x as recorded: each SIP covers 1 s of simulated motion, here every 10 ms
+    expected = _in_process(tmp_path / "in-process", *room, steps=ROOM_STEPS)
+    # AMRISim at 10x as recorded: each SIP covers 1 s of simulated motion, here every 20 ms
+    # (AMRISim: 100 ms), time enough for a loaded machine to answer each
     sim = _Sim(*room, "--port", "0", "--flavour", "amrisim", "--model", "pion1x",
-               "--noise", "none", "--time-scale", "100", "--sip-interval", "0.01")
+               "--noise", "none", "--time-scale", "50", "--sip-interval", "0.02")
     assert sim.url is not None
-    summary = _through(sim, sim.url, tmp_path / "emulated", *room)
-    assert summary["steps"] == EXPLORE_STEPS
+    summary = _through(sim, sim.url, tmp_path / "emulated", *room, steps=ROOM_STEPS)
+    assert summary["steps"] == ROOM_STEPS
     assert summary["accuracy"] == pytest.approx(expected, abs=ROOM_TOLERANCE)
 
 

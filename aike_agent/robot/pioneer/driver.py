@@ -54,6 +54,7 @@ from aike_agent.robot.pioneer.protocol import Command, ConversionTable
 
 log = logging.getLogger(__name__)
 
+MAX_PER_SIP = {"mm": 60.0, "deg": 4.0}  # at real time: 600 mm/s, 40 deg/s; at 10x: a tenth
 MIN_SAMPLE = {"mm": 10.0, "deg": 4.0}  # runs measurable to a few % (0.05 mm, 0.35 deg units)
 
 
@@ -716,7 +717,10 @@ class PioneerRobot(Robot):
                 elif rate < floor and not at_rest:
                     want = 0  # a pulse still coasting
                 else:
-                    want = limit(math.copysign(min(top, max(floor, rate)), remaining))
+                    # no more than MAX_PER_SIP in one SIP: a SIP answered late (a loaded
+                    # machine) then costs a little overshoot, not a swing
+                    fastest = min(top, MAX_PER_SIP[unit] / step)
+                    want = limit(math.copysign(min(fastest, max(floor, rate)), remaining))
                 if want:
                     heading_for = 1 if want > 0 else -1
                     overshot = False
