@@ -201,9 +201,10 @@ def first_drive(trace: list[tuple[float, Any]], after_s: float, length_s: float)
 
 
 def deadline_mid_drive(seed: int, tmp: Path) -> Result:
-    """The same run twice (in-process runs are deterministic): once to find a drive of 1.5 s
-    or more, again with the server silent from just before it, so that the deadline falls
-    in the middle of the drive."""
+    """The same run twice (in-process, on simulated time: the second repeats the first up to
+    the silence, nearly always): once to find a drive of 1.5 s or more, again with the
+    server silent from just before it, so that the deadline falls in the middle of the
+    drive. Whether it did is checked on the second run's trace and noted."""
     name = "network dropped, deadline mid-drive"
     for sub in ("probe", "run"):
         (tmp / sub).mkdir()
