@@ -382,6 +382,7 @@ def revoke_agent(agent_id: AgentId, pike: PikeDep, _op: OperatorDep) -> AgentPub
 
 
 @router.get("/noop", tags=["meta"], include_in_schema=False)
-def noop() -> dict[str, bool]:
-    """A bare endpoint, the benchmark's yardstick."""
+async def noop() -> dict[str, bool]:
+    """A bare endpoint, the benchmark's yardstick (async: no thread hop, the cheapest route
+    FastAPI serves)."""
     return {"ok": True}
