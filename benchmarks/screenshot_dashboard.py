@@ -270,6 +270,10 @@ def _metrics(cdp: Any) -> dict[str, float]:
                                 "LayoutDuration")}
 
 
+def _shot_line(shot: str, cmd: str) -> str:
+    return f"Screenshot (`docs/dashboard.png`, the demo, by `{cmd}`): {shot}."
+
+
 def _report(rows: list[dict[str, Any]], cmd: str, shot: str | None) -> str:
     places, gateways, robots = rows[0]["shown"]
     lines = [
@@ -304,7 +308,7 @@ def _report(rows: list[dict[str, Any]], cmd: str, shot: str | None) -> str:
     lines += ["", "The goal is a frame in under 16 ms (issue 12). Timings on a shared machine "
               "vary from run to run; rerun the command to compare."]
     if shot:
-        lines += ["", f"Screenshot (`docs/dashboard.png`, the demo): {shot}."]
+        lines += ["", _shot_line(shot, cmd)]
     return "\n".join(lines) + "\n"
 
 
@@ -335,6 +339,12 @@ def main(argv: list[str] | None = None) -> int:
             if args.only in (None, "screenshot"):
                 shot = screenshot(browser, args.png, args.places, args.timeout, args.speed)
                 print(f"{args.png}: {shot}")  # noqa: T201
+                if args.only == "screenshot" and args.out.exists():  # keep the note current
+                    kept = [ln for ln in args.out.read_text().splitlines()
+                            if not ln.startswith("Screenshot (")]
+                    while kept and not kept[-1]:
+                        kept.pop()
+                    args.out.write_text("\n".join(kept) + "\n\n" + _shot_line(shot, cmd) + "\n")
             if args.only in (None, "frames"):
                 rows = frames(browser, args.frames, args.side, args.agents)
                 args.out.write_text(_report(rows, cmd, shot))
