@@ -11,7 +11,6 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import ndimage
 
 from aike_agent.mapping.cleanup import clean_map, crop_known
 from aike_agent.mapping.direction import STEP_M, Direction
@@ -24,6 +23,7 @@ from aike_agent.mapping.gateways import (
     separating,
 )
 from aike_agent.mapping.local_grid import apply_scan
+from aike_agent.mapping.planning import home_region
 from aike_agent.mapping.wall_odometry import shift_walls, slip_between, wall_coordinates
 from aike_agent.robot.base import (
     Pose,
@@ -126,11 +126,7 @@ HEADING_GAIN = 0.5
 def _place_cells(view: OccupancyGrid, blocked: np.ndarray, home: tuple[float, float]) -> int:
     """Free cells connected to ``home`` without crossing ``blocked``: the place's mapped area
     (space seen through a doorway does not grow the budget)."""
-    labels, _ = ndimage.label((view.data == FREE) & ~blocked)
-    r, c = view.world_to_cell(*home)
-    if not view.in_bounds(r, c) or labels[r, c] == 0:
-        return int((labels > 0).sum())
-    return int((labels == labels[r, c]).sum())
+    return int(home_region((view.data == FREE) & ~blocked, view, home).sum())
 
 
 class Explorer:
@@ -281,7 +277,9 @@ class Explorer:
         if self.wall_odometry:
             rays = self._track(rays)
         pose = self.robot.odometry()
-        apply_scan(self.grid, pose.x, pose.y, rays)
+        apply_scan(
+            self.grid, pose.x, pose.y, rays, self.strategy.local_grid_m, self.strategy.wall_within_m
+        )
 
     def _track(self, rays: list[ScanRay]) -> list[ScanRay]:
         """Wall odometry: correct the belief by the slip the walls show since the last scan,

@@ -19,6 +19,7 @@ import numpy as np
 from scipy import ndimage
 
 from aike_agent.mapping.cleanup import SMOOTHING_CELLS
+from aike_agent.mapping.planning import home_region
 from shared.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 
 MIN_WIDTH_M = 0.5
@@ -230,15 +231,9 @@ def place_gateways(
     place on both sides (between a free-standing obstacle and a wall, say) is not a way to
     another place, nor is one with a wall behind it."""
     blocked = gateway_mask(grid, gateways) | narrow_mask(grid)
-    labels, _ = ndimage.label((grid.data == FREE) & ~blocked)
-    hr, hc = grid.world_to_cell(*home)
-    if not grid.in_bounds(hr, hc) or labels[hr, hc] == 0:
-        near = np.argwhere(labels > 0)
-        if len(near) == 0:
-            return []
-        k = int(np.argmin((near[:, 0] - hr) ** 2 + (near[:, 1] - hc) ** 2))
-        hr, hc = int(near[k][0]), int(near[k][1])
-    home_label = labels[hr, hc]
+    place = home_region((grid.data == FREE) & ~blocked, grid, home)
+    if not place.any():
+        return []
     out = []
     for g in gateways:
         dx, dy = (0.0, probe_m) if g.axis == "x" else (probe_m, 0.0)
@@ -250,7 +245,7 @@ def place_gateways(
             elif grid.data[r, c] == OCCUPIED:
                 sides.append("wall")
             else:
-                sides.append("place" if labels[r, c] == home_label else "beyond")
+                sides.append("place" if place[r, c] else "beyond")
         # the place on one side; on the other, space beyond or space not seen yet (a sonar
         # rarely sees far through a doorway it passes at an angle; an agent checks by
         # feeling for the opening before it crosses)

@@ -19,6 +19,13 @@ from aike_agent.robot.base import SONAR_CONE_RAD, ScanRay
 from shared.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 
 LOCAL_SIZE_M = 2.0
+#: The local grid of the default explorer (issue 9): 3 m each way, well inside the sonar's
+#: 5 m. With the paper's 2 m a 10 x 10 m room needs some 400 steps to be seen at all; with
+#: this one about 100 (docs/REALMAPS.md), at the same accuracy on the rooms measured.
+WIDE_LOCAL_SIZE_M = 6.0
+#: In the wide local grid, walls come only from echoes this near (the paper's local grid
+#: reaches 1 m each way); farther echoes mapped phantom walls across open corridors.
+WIDE_WALL_WITHIN_M = 1.5
 #: The echo's arc covers cells whose centre lies from ``ARC_NEAR_M`` short of the range to
 #: ``ARC_FAR_M`` beyond it: the cell holding the wall's face. The band leans outward because
 #: the lowest of several noisy readings falls a little short of the true range.
@@ -48,7 +55,10 @@ def update_local_grid(grid: OccupancyGrid, window: tuple[slice, slice]) -> np.nd
 
 
 def scan_evidence(
-    grid: OccupancyGrid, window: tuple[slice, slice], rays: Sequence[ScanRay]
+    grid: OccupancyGrid,
+    window: tuple[slice, slice],
+    rays: Sequence[ScanRay],
+    wall_within_m: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per local-grid cell, how many beams of the scan saw it as an echo and as free space.
 
@@ -58,7 +68,9 @@ def scan_evidence(
     the wall lies on the line at perpendicular distance ``d`` and the occupied evidence is that
     line (not the arc, which bends into free space). Free space is the cone short of that
     line. A beam far from every axis heard a corner or an edge: its evidence is the arc near
-    its axis, free space the cone short of the range."""
+    its axis, free space the cone short of the range. With ``wall_within_m``, echoes farther
+    than that give no wall evidence (a far echo is often a multipath or a smeared cone: free
+    space is trusted further than walls)."""
     rs, cs = window
     rows = np.arange(rs.start, rs.stop)
     cols = np.arange(cs.start, cs.stop)
@@ -97,7 +109,10 @@ def scan_evidence(
     axis = np.abs(_wrap(ang - phi)) <= AXIS_HALF_RAD
     arc = ~walled & axis & (rho > rng - ARC_NEAR_M) & (rho <= rng + ARC_FAR_M)
     arc_free = ~walled & in_cone & (rho <= rng - ARC_NEAR_M)
-    n_occ = (line | arc).sum(axis=0).astype(np.int32)
+    occ = line | arc
+    if wall_within_m is not None:
+        occ &= rho <= wall_within_m
+    n_occ = occ.sum(axis=0).astype(np.int32)
     n_free = (line_free | arc_free).sum(axis=0).astype(np.int32)
     return n_occ, n_free
 
@@ -121,12 +136,20 @@ def update_local_map(grid: OccupancyGrid, window: tuple[slice, slice], local: np
     grid.data[window] = local
 
 
-def apply_scan(grid: OccupancyGrid, x: float, y: float, rays: Sequence[ScanRay]) -> np.ndarray:
-    """One MapPlace mapping pass at (x, y): map -> local grid -> sonar evidence -> map.
-    Returns the updated local grid."""
-    window = local_window(grid, x, y)
+def apply_scan(
+    grid: OccupancyGrid,
+    x: float,
+    y: float,
+    rays: Sequence[ScanRay],
+    size_m: float = LOCAL_SIZE_M,
+    wall_within_m: float | None = None,
+) -> np.ndarray:
+    """One MapPlace mapping pass at (x, y): map -> local grid -> sonar evidence -> map, the
+    local grid ``size_m`` square (the paper's: 2 m), walls only from echoes within
+    ``wall_within_m`` when given. Returns the updated local grid."""
+    window = local_window(grid, x, y, size_m)
     local = update_local_grid(grid, window)
-    n_occ, n_free = scan_evidence(grid, window, rays)
+    n_occ, n_free = scan_evidence(grid, window, rays, wall_within_m)
     local = map_local_grid(local, n_occ, n_free)
     update_local_map(grid, window, local)
     return local

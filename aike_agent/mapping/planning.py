@@ -105,3 +105,17 @@ def _line_clear(space: np.ndarray, a: tuple[int, int], b: tuple[int, int]) -> bo
     rr = np.rint(np.linspace(a[0], b[0], n)).astype(int)
     cc = np.rint(np.linspace(a[1], b[1], n)).astype(int)
     return bool(space[rr, cc].all())
+
+
+def home_region(open_: np.ndarray, grid: OccupancyGrid, home: tuple[float, float]) -> np.ndarray:
+    """The 4-connected component of ``open_`` cells holding ``home`` (x, y), or the one
+    nearest to it when home's cell is not open; empty when no cell is open."""
+    labels, _ = ndimage.label(open_)
+    r, c = grid.world_to_cell(*home)
+    if not grid.in_bounds(r, c) or labels[r, c] == 0:
+        pts = np.argwhere(labels > 0)
+        if len(pts) == 0:
+            return np.zeros_like(open_, dtype=bool)
+        k = int(np.argmin((pts[:, 0] - r) ** 2 + (pts[:, 1] - c) ** 2))
+        r, c = int(pts[k][0]), int(pts[k][1])
+    return labels == labels[r, c]

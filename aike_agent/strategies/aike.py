@@ -7,6 +7,7 @@ import math
 
 from aike_agent.mapping.direction import STEP_M, Direction, determine_move_direction
 from aike_agent.mapping.gateways import PAPER_MAX_WIDTH_M
+from aike_agent.mapping.local_grid import LOCAL_SIZE_M
 from aike_agent.strategies.base import (
     Action,
     Context,
@@ -80,3 +81,5 @@ class PaperStrategy(AikeStrategy):
     name = "paper"
     gateway_max_m = PAPER_MAX_WIDTH_M
     paper_gateways = True
+    local_grid_m = LOCAL_SIZE_M
+    wall_within_m = None

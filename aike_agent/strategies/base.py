@@ -16,7 +16,8 @@ from scipy import ndimage
 from aike_agent.mapping.direction import Direction
 from aike_agent.mapping.frontier import frontier_cells, frontier_clusters, spiral_search
 from aike_agent.mapping.gateways import MAX_WIDTH_M
-from aike_agent.mapping.planning import astar, free_space, reachable, simplify
+from aike_agent.mapping.local_grid import LOCAL_SIZE_M
+from aike_agent.mapping.planning import astar, free_space, home_region, reachable, simplify
 from shared.grid import FREE, OccupancyGrid
 
 #: A frontier counts as seen from a cell within this distance.
@@ -75,6 +76,10 @@ class Strategy(ABC):
     #: does not look through one. Otherwise (issue 9) a gap with the place on both sides is
     #: none, and the robot looks once through each gateway (record it, leave it for later).
     paper_gateways: bool = False
+    #: The side of the local grid a scan is mapped into (the paper's: 2 m).
+    local_grid_m: float = LOCAL_SIZE_M
+    #: Walls only from echoes this near (None: any echo in the local grid, as the paper).
+    wall_within_m: float | None = None
 
     def reset(self) -> None:  # noqa: B027 - optional hook
         """Forget per-run state (called before a run)."""
@@ -112,17 +117,7 @@ def place_region(ctx: Context) -> np.ndarray:
 def own_side(ctx: Context) -> np.ndarray:
     """Free cells on the place's side of its gateways (connected to the start without crossing
     a gateway or a narrow passage), with the cells touching them."""
-    grid = ctx.grid
-    free = (grid.data == FREE) & ~ctx.blocked
-    labels, _ = ndimage.label(free)
-    r, c = grid.world_to_cell(*ctx.home)
-    if not grid.in_bounds(r, c) or labels[r, c] == 0:
-        pts = np.argwhere(labels > 0)
-        if len(pts) == 0:
-            return np.zeros_like(free)
-        k = int(np.argmin((pts[:, 0] - r) ** 2 + (pts[:, 1] - c) ** 2))
-        r, c = int(pts[k][0]), int(pts[k][1])
-    own = labels == labels[r, c]
+    own = home_region((ctx.grid.data == FREE) & ~ctx.blocked, ctx.grid, ctx.home)
     return ndimage.binary_dilation(own, structure=np.ones((3, 3), dtype=bool))
 
 

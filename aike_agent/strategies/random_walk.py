@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from aike_agent.mapping.direction import ORDER, direction_info
 from aike_agent.mapping.gateways import PAPER_MAX_WIDTH_M
+from aike_agent.mapping.local_grid import LOCAL_SIZE_M
 from aike_agent.strategies.base import (
     Action,
     Context,
@@ -22,6 +23,8 @@ class RandomStrategy(Strategy):
     name = "random"
     gateway_max_m = PAPER_MAX_WIDTH_M  # the paper's baseline, with the paper's doorways
     paper_gateways = True
+    local_grid_m = LOCAL_SIZE_M
+    wall_within_m = None
 
     def next_action(self, ctx: Context) -> Action:
         if not in_place(ctx):
