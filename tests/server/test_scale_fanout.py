@@ -8,6 +8,7 @@ import json
 import os
 import subprocess
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +44,18 @@ def _until(ws: ClientConnection, match: Any, limit: int = 200) -> dict[str, Any]
     return None
 
 
+def _post_until_seen(post: Callable[[int], None], feed: ClientConnection,
+                     seen: Callable[[int, dict[str, Any]], bool]) -> dict[str, Any] | None:
+    """``post(k)`` for k = 0, 1, ... until the feed shows an event ``seen(k, event)`` accepts
+    (the first ones may land before the other process listens); None after TRIES."""
+    for k in range(TRIES):
+        post(k)
+        got = _until(feed, lambda m, k=k: seen(k, m), limit=20)
+        if got is not None:
+            return got
+    return None
+
+
 def _register(url: str, name: str) -> tuple[int, dict[str, str]]:
     r = httpx.post(f"{url}/api/v1/agents", json={"name": name}, headers=FLEET, timeout=30)
     assert r.status_code == 201, r.text
@@ -53,44 +66,38 @@ def test_an_update_posted_to_one_process_is_an_event_on_the_others_feed(
         tmp_path: Path) -> None:
     with _serve_two(tmp_path) as (url_a, url_b):
         aid, headers = _register(url_a, "alpha")
+        def post(k: int) -> None:
+            r = httpx.put(f"{url_a}/api/v1/agents/{aid}/state", headers=headers,
+                          json={"mode": "exploring", "x": 10.0 + k, "y": 2.0, "theta": 0.5},
+                          timeout=30)
+            assert r.status_code == 200, r.text
+
         with _feed(url_b) as feed:
-            got = None
-            for k in range(TRIES):
-                x = 10.0 + k
-                r = httpx.put(f"{url_a}/api/v1/agents/{aid}/state", headers=headers,
-                              json={"mode": "exploring", "x": x, "y": 2.0, "theta": 0.5},
-                              timeout=30)
-                assert r.status_code == 200, r.text
-                # the agent's event on B's feed (the periodic snapshot does not count)
-                got = _until(feed, lambda m, x=x: m.get("type") == "agent"
-                             and m["agent"]["id"] == aid and m["agent"]["x"] == x, limit=20)
-                if got is not None:
-                    break
+            # the agent's event on B's feed (the periodic snapshot does not count)
+            got = _post_until_seen(post, feed, lambda k, m: m.get("type") == "agent"
+                                   and m["agent"]["id"] == aid and m["agent"]["x"] == 10.0 + k)
             assert got is not None, "no update posted to A reached B's feed as an event"
             assert (got["agent"]["mode"], got["agent"]["y"], got["agent"]["theta"]) == (
                 "exploring", 2.0, 0.5)
-        # and what B's feed told is what B answers
+        # B was told after the update was written: B's answer is the same
         shown = httpx.get(f"{url_b}/api/v1/agents/{aid}", headers=OP, timeout=30).json()
-        assert shown["x"] >= got["agent"]["x"]
+        assert shown["x"] == got["agent"]["x"]
 
 
 def test_a_command_given_through_one_process_is_an_event_on_the_others_feed(
         tmp_path: Path) -> None:
     with _serve_two(tmp_path) as (url_a, url_b):
         aid, _ = _register(url_a, "alpha")
+        def post(k: int) -> None:  # pause, resume, pause, ...: each one a change
+            r = httpx.post(f"{url_a}/api/v1/agents/{aid}/commands", headers=OP, timeout=30,
+                           json={"command": "resume" if k % 2 else "pause"})
+            assert r.status_code == 202
+
         with _feed(url_b) as feed:
-            got = None
-            for _ in range(TRIES):
-                r = httpx.post(f"{url_a}/api/v1/agents/{aid}/commands",
-                               json={"command": "pause"}, headers=OP, timeout=30)
-                assert r.status_code == 202
-                got = _until(feed, lambda m: m.get("type") == "command"
-                             and m.get("agent_id") == aid, limit=20)
-                if got is not None:
-                    break
-                httpx.post(f"{url_a}/api/v1/agents/{aid}/commands", json={"command": "resume"},
-                           headers=OP, timeout=30)
-            assert got is not None and got["state"] == "paused"
+            got = _post_until_seen(post, feed, lambda k, m: m.get("type") == "command"
+                                   and m.get("agent_id") == aid and m["version"] == k + 1)
+            assert got is not None, "no command given through A reached B's feed"
+            assert got["state"] == ("running" if got["version"] % 2 == 0 else "paused")
 
 
 def test_serve_with_two_workers_takes_states_and_tells_its_feed(tmp_path: Path) -> None:
@@ -113,19 +120,14 @@ def test_serve_with_two_workers_takes_states_and_tells_its_feed(tmp_path: Path) 
                     pass
                 time.sleep(0.1)
             aid, headers = _register(url, "alpha")
+            def post(k: int) -> None:  # a fresh connection each time: workers share the port
+                r = httpx.put(f"{url}/api/v1/agents/{aid}/state", headers=headers,
+                              json={"mode": "idle", "x": float(k)}, timeout=30)
+                assert r.status_code == 200, r.text
+
             with _feed(url) as feed:
-                got = None
-                for k in range(TRIES):
-                    x = float(k)
-                    # a fresh connection each time: the workers share the port
-                    r = httpx.put(f"{url}/api/v1/agents/{aid}/state", headers=headers,
-                                  json={"mode": "idle", "x": x}, timeout=30)
-                    assert r.status_code == 200, r.text
-                    got = _until(feed, lambda m, x=x: m.get("type") == "agent"
-                                 and m["agent"]["x"] == x, limit=20)
-                    if got is not None:
-                        break
-                assert got is not None
+                assert _post_until_seen(post, feed, lambda k, m: m.get("type") == "agent"
+                                        and m["agent"]["x"] == float(k)) is not None
         finally:
             proc.terminate()
             try:
