@@ -305,8 +305,12 @@ def _report(rows: list[dict[str, Any]], cmd: str, shot: str | None) -> str:
             f"| {r['cpu_ms']:.2f} ms | {r['main_ms']:.2f} ms "
             f"| {r['script_ms']:.2f} ms | {r['style_layout_ms']:.2f} ms "
             f"| {r['gap_p50']:.1f} ms | {r['gap_p95']:.1f} ms |")
-    lines += ["", "The goal is a frame in under 16 ms (issue 12). Timings on a shared machine "
-              "vary from run to run; rerun the command to compare."]
+    moving = rows[1]
+    met = moving["cpu_ms"] < 16.0 and moving["draw_p95"] < 16.0
+    lines += ["", f"The goal is a frame in under 16 ms (issue 12): with {robots} agents moving "
+              f"this run {'meets' if met else 'does NOT meet'} it (Chromium CPU "
+              f"{moving['cpu_ms']:.1f} ms per frame, draw() p95 {moving['draw_p95']:.1f} ms). "
+              "Timings on a shared machine vary from run to run; rerun the command to compare."]
     if shot:
         lines += ["", _shot_line(shot, cmd)]
     return "\n".join(lines) + "\n"
@@ -347,7 +351,11 @@ def main(argv: list[str] | None = None) -> int:
                     args.out.write_text("\n".join(kept) + "\n\n" + _shot_line(shot, cmd) + "\n")
             if args.only in (None, "frames"):
                 rows = frames(browser, args.frames, args.side, args.agents)
-                args.out.write_text(_report(rows, cmd, shot))
+                report = _report(rows, cmd, shot)
+                if shot is None and args.out.exists():  # keep the screenshot's note
+                    report += "".join(f"\n{ln}\n" for ln in args.out.read_text().splitlines()
+                                      if ln.startswith("Screenshot ("))
+                args.out.write_text(report)
                 print(args.out.read_text())  # noqa: T201
         finally:
             browser.close()
