@@ -204,6 +204,19 @@ def test_global_localisation_picks_the_right_place_of_several() -> None:
         assert pose_error(est.x, est.y, est.theta, robot.true_pose)[0] < 0.15
 
 
+def test_rebase_takes_an_odometry_jump_as_no_motion() -> None:
+    """A correction of the odometry's frame (rebase) moves no particle; the next odometry
+    change moves them all by it."""
+    loc = Localiser({"g": sonar_map("gateway")}, seed=3)
+    loc.start_at("g", 1.0, 1.0, math.pi / 2, odom=Pose(0.0, 0.0, math.pi / 2))
+    before = loc.x.copy(), loc.y.copy()
+    loc.rebase(Pose(5.0, -2.0, 0.3))
+    loc.predict(Pose(5.0, -2.0, 0.3))
+    assert np.array_equal(loc.x, before[0]) and np.array_equal(loc.y, before[1])
+    loc.predict(Pose(5.0 + math.cos(0.3), -2.0 + math.sin(0.3), 0.3))  # 1 m straight ahead
+    assert abs(float(np.mean(loc.y - before[1])) - 1.0) < 0.05  # the particles face north
+
+
 def test_bad_input_is_a_clear_error() -> None:
     with pytest.raises(LocaliseError, match="no maps"):
         Localiser({})
