@@ -12,6 +12,7 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine
+from sqlalchemy.exc import OperationalError
 
 from pike_server.app import create_app
 from pike_server.live import StateStore
@@ -120,7 +121,7 @@ def test_state_store_refuses_updates_while_the_database_refuses_flushes(
     engine = create_engine(f"sqlite:///{tmp_path / 'missing' / 'no.sqlite3'}")
     store = StateStore(engine, lambda: 100.0, lambda: 100.0, interval_s=60)
     store.accept(1, {"mode": "idle"})
-    with pytest.raises(Exception):  # noqa: B017 - whatever the driver raises
+    with pytest.raises(OperationalError):
         store.flush()
     with pytest.raises(ServerUnavailable) as refused:
         store.accept(1, {"mode": "exploring"})
