@@ -14,6 +14,7 @@ from typing import Any
 
 import httpx
 from websockets.sync.client import ClientConnection, connect
+from websockets.sync.connection import Connection
 
 from tests.server.conftest import FLEET, OP, OPERATOR_KEY, free_port, fresh_postgres
 from tests.server.test_two_servers import _pike_command, _serve_two
@@ -32,7 +33,7 @@ def _feed(url: str) -> ClientConnection:
     return ws
 
 
-def _until(ws: ClientConnection, match: Any, limit: int = 200) -> dict[str, Any] | None:
+def _until(ws: Connection, match: Any, limit: int = 200) -> dict[str, Any] | None:
     """The first event ``match`` accepts among the next ``limit``; None when not among them
     or when a periodic snapshot came first (the feed resynced: post again)."""
     for _ in range(limit):
@@ -44,7 +45,7 @@ def _until(ws: ClientConnection, match: Any, limit: int = 200) -> dict[str, Any]
     return None
 
 
-def _post_until_seen(post: Callable[[int], None], feed: ClientConnection,
+def _post_until_seen(post: Callable[[int], None], feed: Connection,
                      seen: Callable[[int, dict[str, Any]], bool]) -> dict[str, Any] | None:
     """``post(k)`` for k = 0, 1, ... until the feed shows an event ``seen(k, event)`` accepts
     (the first ones may land before the other process listens); None after TRIES."""

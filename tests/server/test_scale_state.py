@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import random
+from collections.abc import MutableMapping
 from pathlib import Path
 from typing import Any
 
@@ -145,13 +146,13 @@ def test_past_the_in_flight_limit_requests_get_503_with_retry_after() -> None:
     async def call() -> tuple[int, dict[bytes, bytes], bytes]:
         out: dict[str, Any] = {"body": b""}
 
-        async def send(msg: dict[str, Any]) -> None:
+        async def send(msg: MutableMapping[str, Any]) -> None:
             if msg["type"] == "http.response.start":
                 out["status"], out["headers"] = msg["status"], dict(msg["headers"])
             else:
                 out["body"] += msg["body"]
 
-        async def receive() -> dict[str, Any]:
+        async def receive() -> MutableMapping[str, Any]:
             return {"type": "http.request", "body": b"", "more_body": False}
 
         await limit({"type": "http", "method": "GET", "path": "/"}, receive, send)
