@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from aike_agent.client import PikeClient
+from aike_agent.robot.sim import SimRobot
 from pike_server.app import create_app
 from pike_server.demo import DemoFleet, ServerThread
 from pike_server.settings import Settings
@@ -26,38 +27,44 @@ FLEET_KEY = "fleet-key-for-building-tests-012345678"
 
 
 class DoorwayWatch:
-    """Samples every robot's true pose and counts the times two stood in one doorway."""
+    """Checks, at every motion increment of every robot (each advance of a simulated robot's
+    clock), whether two robots stand in one doorway: an event hook, not a sampling thread."""
 
     def __init__(self, fleet: DemoFleet, doors: list[tuple[float, float, float, bool]]) -> None:
         self.fleet = fleet
         self.doors = doors
-        self.samples = 0
+        self.checks = 0
         self.conflicts: list[tuple[int, list[str]]] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._lock = threading.Lock()
 
     def _inside(self, x: float, y: float, door: tuple[float, float, float, bool]) -> bool:
         dx, dy, width, horizontal = door
         along, across = (x - dx, y - dy) if horizontal else (y - dy, x - dx)
         return abs(along) < width / 2 and abs(across) < 0.25  # the wall's thickness and a bit
 
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            poses = self.fleet.shared.poses()
-            self.samples += 1
+    def check(self) -> None:
+        shared = getattr(self.fleet, "shared", None)
+        if shared is None:
+            return
+        poses = shared.poses()
+        with self._lock:
+            self.checks += 1
             for k, door in enumerate(self.doors):
                 inside = [n for n, p in poses.items() if self._inside(p.x, p.y, door)]
                 if len(inside) > 1:
                     self.conflicts.append((k, inside))
-            time.sleep(0.001)
 
-    def start(self) -> DoorwayWatch:
-        self._thread.start()
+    def install(self, monkeypatch: pytest.MonkeyPatch) -> DoorwayWatch:
+        """Check after every advance of any simulated robot's clock (a robot's pose moves
+        increment by increment, each followed by one)."""
+        advance = SimRobot._advance  # noqa: SLF001 - our simulator's own step, hooked
+
+        def hooked(robot: SimRobot, dt_s: float) -> None:
+            advance(robot, dt_s)
+            self.check()
+
+        monkeypatch.setattr(SimRobot, "_advance", hooked)
         return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(5.0)
 
 
 def _sides(door: tuple[float, float, float, bool]) -> list[tuple[float, float]]:
@@ -73,18 +80,27 @@ def server(tmp_path: Path) -> Iterator[ServerThread]:
     srv.stop()
 
 
-def test_three_agents_explore_office_into_places_joined_at_its_doors(server: ServerThread) -> None:
+#: The merged map's accuracy over the whole building, at least (measured 0.876-0.894 over the
+#: development seeds 0-3 of benchmarks/bench_building.py; this test still runs seed 0 of them:
+#: on held-out seeds the fleet does not yet reach this, see issue 16).
+MIN_BUILDING_ACCURACY = 0.85
+
+
+@pytest.mark.timeout(3600)  # a hang bound for a long simulation, not a speed goal
+def test_three_agents_explore_office_into_places_joined_at_its_doors(
+    server: ServerThread, monkeypatch: pytest.MonkeyPatch
+) -> None:
     world = load_world("office")
     doors = [(d.x, d.y, d.width, d.horizontal) for d in world_doors("office")]
     fleet = DemoFleet(server.url, FLEET_KEY, "office", 3)
+    watch = DoorwayWatch(fleet, doors).install(monkeypatch)
     fleet.start()
-    watch = DoorwayWatch(fleet, doors).start()
     op = PikeClient(server.url, OP_KEY)
     try:
-        assert fleet.join(240.0), "the agents did not finish"
-        watch.stop()
+        # a bound on a hang only (an agent that never finishes), not on speed
+        assert fleet.join(1800.0), "the agents did not finish"
         assert set(fleet.outcomes.values()) == {"done"}, fleet.outcomes
-        assert watch.samples > 100
+        assert watch.checks > 1000  # every motion increment was looked at
         assert watch.conflicts == [], "two robots in one doorway"
 
         places = op.places()
@@ -129,15 +145,14 @@ def test_three_agents_explore_office_into_places_joined_at_its_doors(server: Ser
         # the merged map, by the paper's metric against the whole building
         place_acc, _ = accuracy(grid, world, (sx, sy))
         building_acc, building_cov = accuracy(grid, world, (sx, sy), building=True)
-        # measured: 0.876-0.894 over 4 runs (docs/BUILDING_BENCH.md)
-        assert building_acc >= 0.85, (building_acc, building_cov)
+        assert building_acc >= MIN_BUILDING_ACCURACY, (building_acc, building_cov)
         assert place_acc >= 0.7, place_acc
     finally:
-        watch.stop()
         fleet.stop()
         op.close()
 
 
+@pytest.mark.timeout(1800)  # a hang bound (start-up and shutdown on a loaded machine)
 def test_pike_demo_prints_where_to_look_and_stops_cleanly_on_ctrl_c(tmp_path: Path) -> None:
     """``pike demo`` (what ``make demo`` runs): server and agents start, the URLs are printed,
     the API answers, and Ctrl-C (SIGINT) stops everything with exit status 0."""
@@ -178,7 +193,7 @@ def test_pike_demo_prints_where_to_look_and_stops_cleanly_on_ctrl_c(tmp_path: Pa
     reader = threading.Thread(target=read, daemon=True)
     reader.start()
     try:
-        deadline = time.monotonic() + 60.0
+        deadline = time.monotonic() + 600.0  # a bound on a hang only, not on start-up time
         while time.monotonic() < deadline and "Ctrl-C" not in "".join(lines):
             assert proc.poll() is None, "".join(lines)
             time.sleep(0.1)
@@ -193,8 +208,8 @@ def test_pike_demo_prints_where_to_look_and_stops_cleanly_on_ctrl_c(tmp_path: Pa
         finally:
             op.close()
         proc.send_signal(signal.SIGINT)
-        proc.wait(60.0)
-        reader.join(10.0)
+        proc.wait(600.0)  # bounds a hang only; how fast it stops is not under test
+        reader.join(60.0)
         rest = "".join(lines)
         assert proc.returncode == 0, rest
         assert "Traceback" not in rest
