@@ -269,6 +269,10 @@ def _row(run: Run, server_cpu_s: float | None, extra: dict[str, Any] | None = No
     row = run.summary()
     row["server_cpu_pct"] = (round(100.0 * server_cpu_s / (run.seconds + 0.5), 1)
                              if server_cpu_s is not None else None)
+    # answers per CPU-second: what a core would carry; on a loaded machine the fairer
+    # comparison (the rate above is whatever CPU share the processes got)
+    busy = (server_cpu_s or 0.0) * run.seconds / (run.seconds + 0.5)
+    row["server_per_cpu_s"] = round(run.ok / busy) if busy > 0 else None
     row.update(extra or {})
     print(json.dumps(row), flush=True)
     return row
@@ -322,6 +326,10 @@ def bench_two(database_url: str, seconds: float) -> tuple[list[dict[str, Any]], 
     return rows, lags
 
 
+def _ratio(x: float | None, y: float | None) -> str:
+    return f"{x / y:.2f}" if x and y else "-"
+
+
 def _fmt(x: float | None, digits: int = 1) -> str:
     return "-" if x is None else f"{x:.{digits}f}"
 
@@ -350,7 +358,11 @@ def write_report(path: Path, ceiling: dict[str, Any], rows: list[dict[str, Any]]
         f"**{ceiling['ok_per_s']:.0f} requests/s** "
         f"({ceiling['ok_per_s'] / TARGET_PER_S:.1f}× the {TARGET_PER_S:.0f} updates/s target), "
         f"the generator at {ceiling['client_cpu_pct']:.0f} % of a core, "
-        f"p50 {ceiling['p50_ms']:.2f} ms, p99 {ceiling['p99_ms']:.2f} ms.",
+        f"p50 {ceiling['p50_ms']:.2f} ms, p99 {ceiling['p99_ms']:.2f} ms. Per CPU-second of "
+        f"its own the generator sends {ceiling['client_per_cpu_s']:.0f} requests "
+        f"({ceiling['client_per_cpu_s'] / TARGET_PER_S:.1f}× the target): what it reaches "
+        "with a core to itself; the rate above is bounded by the CPU share the two processes "
+        "got.",
         "",
         "## One `pike serve` process",
         "",
@@ -361,8 +373,8 @@ def write_report(path: Path, ceiling: dict[str, Any], rows: list[dict[str, Any]]
         f"backend. Each row {seconds:g} s after 0.5 s warm-up. CPU: % of one core over the row.",
         "",
         "| backend | route | load | ok/s | ×noop | p50 ms | p99 ms | non-2xx | errors "
-        "| server CPU % | generator CPU % |",
-        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| server CPU % | per server CPU-s | ×noop per CPU-s | generator CPU % |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     names = {"noop": "GET /noop", "http": "PUT /agents/{id}/state",
              "ws": "state message on the session"}
@@ -370,11 +382,14 @@ def write_report(path: Path, ceiling: dict[str, Any], rows: list[dict[str, Any]]
         if r["processes"] != 1:
             continue
         base = noop[r["backend"]]["ok_per_s"]
+        per_cpu = noop[r["backend"]]["server_per_cpu_s"]
         bad = sum(v for k, v in r["statuses"].items() if not k.startswith("2"))
         lines.append(
             f"| {r['backend']} | {names[r['kind']]} | {r['load']} | {r['ok_per_s']:.0f} | "
             f"{r['ok_per_s'] / base:.2f} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | {bad} | "
-            f"{r['errors']} | {_fmt(r['server_cpu_pct'], 0)} | {r['client_cpu_pct']:.0f} |")
+            f"{r['errors']} | {_fmt(r['server_cpu_pct'], 0)} | "
+            f"{_fmt(r['server_per_cpu_s'], 0)} | "
+            f"{_ratio(r['server_per_cpu_s'], per_cpu)} | {r['client_cpu_pct']:.0f} |")
     lines.append("")
     for backend in noop:
         closed = {r["kind"]: r for r in rows if r["backend"] == backend
@@ -382,9 +397,13 @@ def write_report(path: Path, ceiling: dict[str, Any], rows: list[dict[str, Any]]
         paced = {r["kind"]: r for r in rows if r["backend"] == backend
                  and r["processes"] == 1 and r["load"] == "paced"}
         base = closed["noop"]["ok_per_s"]
+        per_cpu = closed["noop"]["server_per_cpu_s"]
         lines.append(
             f"- {backend}: state route at {closed['http']['ok_per_s'] / base:.2f} (HTTP) and "
-            f"{closed['ws']['ok_per_s'] / base:.2f} (websocket) of the no-op route's maximum; "
+            f"{closed['ws']['ok_per_s'] / base:.2f} (websocket) of the no-op route's maximum "
+            f"rate, {_ratio(closed['http']['server_per_cpu_s'], per_cpu)} and "
+            f"{_ratio(closed['ws']['server_per_cpu_s'], per_cpu)} of its answers per server "
+            "CPU-second; "
             f"{paced['http']['label'].split(' (')[0]}: "
             f"{paced['http']['ok_per_s']:.0f}/s at p99 {paced['http']['p99_ms']:.1f} ms "
             f"(HTTP), {paced['ws']['ok_per_s']:.0f}/s at p99 {paced['ws']['p99_ms']:.1f} ms "

@@ -117,7 +117,10 @@ class Run:
                 "p99_ms": round(self.pct_ms(0.99), 2), "errors": self.errors,
                 "statuses": {str(k): v for k, v in sorted(self.statuses.items())},
                 "client_cpu_pct": round(100.0 * self.client_cpu_s / self.seconds, 1)
-                if self.seconds else 0.0}
+                if self.seconds else 0.0,
+                # answers per CPU-second of the generator: its cost, whatever the machine's load
+                "client_per_cpu_s": round(self.ok / self.client_cpu_s)
+                if self.client_cpu_s > 0 else None}
 
 
 def _cpu() -> float:
