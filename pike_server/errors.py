@@ -46,6 +46,8 @@ def error_response(exc: PikeError) -> JSONResponse:
     headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
     if exc.status == 429:  # when the limit lets the caller in again (whole seconds)
         headers = {"Retry-After": str(exc.extra.get("retry_after_s", 1))}
+    if exc.status == 503:  # when to come back (the database away, state updates paused)
+        headers = {"Retry-After": str(exc.extra.get("retry_after_s", 1))}
     return JSONResponse(exc.to_payload(), status_code=exc.status, headers=headers)
 
 

@@ -170,3 +170,10 @@ def test_past_the_in_flight_limit_requests_get_503_with_retry_after() -> None:
         assert limit.refused == 1 and limit.in_flight == 0
 
     asyncio.run(scenario())
+
+
+def test_a_refused_state_update_is_503_with_retry_after() -> None:
+    from pike_server.errors import error_response
+
+    answer = error_response(ServerUnavailable("state updates are paused", retry_after_s=2))
+    assert answer.status_code == 503 and answer.headers["retry-after"] == "2"
