@@ -21,7 +21,7 @@ from pike_server.hub import Hub
 from pike_server.metrics import Metrics, MetricsMiddleware
 from pike_server.overload import InFlightLimit
 from pike_server.routes import router
-from pike_server.schemas import Health
+from pike_server.schemas import ErrorPublic, Health
 from pike_server.services import Pike
 from pike_server.settings import Settings, mask_url, resolve_keys
 from pike_server.ws import ws_router
@@ -110,7 +110,8 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
     app.mount("/static", StaticFiles(packages=[("pike_server", "static")]), name="static")
     app.add_api_route("/healthz", healthz, methods=["GET"], tags=["meta"])
     app.add_api_route("/metrics", metrics, methods=["GET"], tags=["meta"],
-                      response_class=Response)
+                      response_class=Response,
+                      responses={code: {"model": ErrorPublic} for code in (401, 403, 429)})
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
     app.add_middleware(InFlightLimit, limit=settings.max_in_flight)
     app.add_middleware(MetricsMiddleware, metrics=met)
