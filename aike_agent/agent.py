@@ -76,6 +76,12 @@ from shared.merge import fill_unknown
 
 log = logging.getLogger(__name__)
 
+#: The fleet explores each place by the paper's rule: the wider gateways and the place
+#: bounds of issue 9's ``aike`` rule are not yet as good on buildings (held-out building
+#: runs found no gateway to follow; docs/REALMAPS.md, issue 16's note), and the fleet's
+#: doorway crossing was built for doorways of the paper's width.
+FLEET_STRATEGY = "paper"
+
 #: Gateways closer than this (m) in one place's frame are one doorway.
 SAME_GATEWAY_M = 0.8
 #: How far before and beyond a doorway's centre the crossing starts and ends.
@@ -779,7 +785,7 @@ class FleetAgent:
         ``closed`` doorways)."""
         explorer = Explorer(
             self.robot,
-            make_strategy("aike"),
+            make_strategy(FLEET_STRATEGY),
             max_steps=max_steps or self.max_steps,
             seed=self.seed,
             should_stop=self._should_stop,

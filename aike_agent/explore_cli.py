@@ -20,7 +20,7 @@ def register(sub: Any) -> None:
         "--world", help="built-in name (gateway, l-place, complex, office) or a .yaml/.pgm/.png"
     )
     p.add_argument("--start", help="true start X,Y in the world's frame (metres); faces north")
-    p.add_argument("--strategy", default="aike", help=f"one of {', '.join(STRATEGIES)}")
+    p.add_argument("--strategy", default="paper", help=f"one of {', '.join(STRATEGIES)}")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--noise", default="realistic", choices=["realistic", "none"])
     p.add_argument(

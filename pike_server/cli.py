@@ -7,6 +7,7 @@
     pike agents | places | leases
     pike pause|resume|halt NAME|#ID|--all
     pike order NAME|#ID explore | navigate --goal PLACE | refine [--goal PLACE]
+    pike rename PLACE|#ID NEW_NAME
     pike map export PLACE|#ID --format ros|png --out DIR
 
 An agent or place is named by its name; an id is written ``#3``. A bare argument is always a
@@ -245,15 +246,37 @@ def _agents(args: argparse.Namespace) -> int:
         return 0
     with _client(args) as c:
         agents = c.agents()
+        places = {p["id"]: p["name"] for p in c.places()}
     table = Table(title=f"{len(agents)} agents")
     for col in ("id", "name", "state", "mode", "place", "x", "y", "theta", "last seen"):
         table.add_column(col, justify="right" if col in ("id", "x", "y", "theta") else "left")
     for a in agents:
         style = _STATE_STYLE.get(a["state"], "")
         table.add_row(str(a["id"]), a["name"], f"[{style}]{a['state']}[/]", a["mode"],
-                      str(a["place_id"] or "-"), _num(a["x"]), _num(a["y"]), _num(a["theta"]),
-                      _ago(a["last_seen"]))
+                      _place_label(a["place_id"], places), _num(a["x"]), _num(a["y"]),
+                      _num(a["theta"]), _ago(a["last_seen"]))
     out.print(table)
+    return 0
+
+
+def _place_label(place_id: int | None, names: dict[int, str]) -> str:
+    """A place as the dashboard shows it: its name (``#ID`` if it has gone)."""
+    if place_id is None:
+        return "-"
+    return names.get(place_id, f"#{place_id}")
+
+
+def _configure_rename(p: argparse.ArgumentParser) -> None:
+    p.add_argument("place", help="the place: its name, or #ID")
+    p.add_argument("name", help="its new name (letters, digits, - _ . :)")
+
+
+def _rename(args: argparse.Namespace) -> int:
+    with _client(args) as c:
+        place = _find(c.places(), args.place, "place")
+        renamed = c.rename_place(place["id"], args.name)
+    out.print(f"place #{renamed['id']}: {place['name']} -> {renamed['name']}", markup=False,
+              highlight=False)
     return 0
 
 
@@ -408,6 +431,7 @@ def _builtin_commands() -> None:
                             _command(verb))
     register_subcommand("order", "give one agent a new job (explore, navigate, refine)",
                         _configure_order, _order)
+    register_subcommand("rename", "rename a place", _configure_rename, _rename)
     register_subcommand("map", "export a place's map (ros: PGM+YAML, png)", _configure_map, _map)
 
 

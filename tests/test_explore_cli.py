@@ -85,7 +85,9 @@ def test_explore_gateway_json_keeps_the_contract(
     rc, stdout, stderr = explore(capsys, "--world", "gateway", "--json", "--out", str(out))
     assert rc == 0, stderr
     s = one_json_object(stdout)
-    assert (s["world"], s["strategy"], s["seed"]) == ("gateway", "aike", 0)
+    # the default is the paper's rule (issue 9's aike rule is chosen by name until it is as
+    # good on unseen rooms: tests/test_generalise.py)
+    assert (s["world"], s["strategy"], s["seed"]) == ("gateway", "paper", 0)
     assert isinstance(s["steps"], int) and s["steps"] >= 1
     assert s["distance_m"] > 0 and s["sim_time_s"] > 0 and s["wall_time_s"] > 0
     assert 0.0 <= s["accuracy"] <= 1.0 and 0.0 <= s["coverage"] <= 1.0
