@@ -25,10 +25,6 @@ TIME_SCALE = "10"
 ACCURACY_TOLERANCE = 0.1  # the maps differ where a sonar meets a wall near its echo limit
 ROOM_STEPS = 3
 ROOM_TOLERANCE = 0.05  # the issue's bound for the recorded room (ray sonar)
-# The strategy these runs were measured with (the default when they were written). Under the
-# paper's rule, now the default, four steps through the emulator and in process diverge by
-# 0.12 on the gateway place (a move chosen differently early on): an open point of issue 15.
-STRATEGY = ("--strategy", "aike")
 
 
 def _aike(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
@@ -75,7 +71,7 @@ class _Sim:
 
 
 def _in_process(tmp: Path, *world: str, steps: int = EXPLORE_STEPS) -> float:
-    out = _aike("explore", *world, *STRATEGY, "--noise", "none", "--max-steps", str(steps),
+    out = _aike("explore", *world, "--noise", "none", "--max-steps", str(steps),
                 "--json", "--out", str(tmp))
     assert out.returncode == 0, out.stderr
     return float(json.loads(out.stdout)["accuracy"])
@@ -83,8 +79,8 @@ def _in_process(tmp: Path, *world: str, steps: int = EXPLORE_STEPS) -> float:
 
 def _through(sim: _Sim, target: str, tmp: Path, *world: str, steps: int = EXPLORE_STEPS) -> dict:
     try:
-        out = _aike("explore", *world, *STRATEGY, "--robot", f"pioneer:{target}",
-                    "--max-steps", str(steps), "--json", "--out", str(tmp), timeout=400.0)
+        out = _aike("explore", *world, "--robot", f"pioneer:{target}", "--max-steps",
+                    str(steps), "--json", "--out", str(tmp), timeout=400.0)
         assert out.returncode == 0, out.stderr
         return dict(json.loads(out.stdout))
     finally:
