@@ -20,7 +20,9 @@ from .replay import need_recordings
 # degree and 5 mm, whatever the latency the machine's load adds), so the maps differ only by
 # that. The emulator sends a SIP every 10 ms of wall time (100 ms simulated), slow enough for a
 # loaded machine to answer each, and the driver measures the latency it sees.
-EXPLORE_STEPS = 4
+# eight steps, as when this test was written: at four (an earlier change) the emulator run and
+# the in-process one were 0.12 apart on today's explorer (0.27 vs 0.40), an open point of issue 15
+EXPLORE_STEPS = 8
 TIME_SCALE = "10"
 ACCURACY_TOLERANCE = 0.1  # the maps differ where a sonar meets a wall near its echo limit
 ROOM_STEPS = 3

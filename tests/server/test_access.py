@@ -140,9 +140,14 @@ def test_the_operator_revokes_one_lease(client: TestClient) -> None:
 
 
 @pytest.fixture
-def chatty_server(app: FastAPI) -> Iterator[str]:
+def chatty_server(app: FastAPI, monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
     """A real uvicorn with its access log at DEBUG, its records left to propagate (no
     logging config of its own) so the test's capture sees every line it writes."""
+    # an earlier uvicorn in this process (its default logging config) may have left its
+    # loggers not propagating, at WARNING: this one's lines must reach the capture
+    for name in ("uvicorn", "uvicorn.error", "uvicorn.access"):
+        monkeypatch.setattr(logging.getLogger(name), "propagate", True)
+        monkeypatch.setattr(logging.getLogger(name), "level", logging.NOTSET)
     port = free_port()
     config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="debug",
                             log_config=None, access_log=True, lifespan="off",
