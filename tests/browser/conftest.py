@@ -38,8 +38,11 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
                 item.add_marker(pytest.mark.filterwarnings(spec))
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
+    # module scope: Playwright's sync API keeps an event loop running (on a greenlet) in the
+    # main thread while it is open; left open for the session, it broke later tests that run
+    # asyncio themselves or compile code (schemathesis, the in-flight limit test)
     missing = chromium_missing()
     if missing is not None:
         pytest.skip(f"{missing}; CI installs both")

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import random
+import threading
 from collections.abc import MutableMapping
 from pathlib import Path
 from typing import Any
@@ -169,7 +170,20 @@ def test_past_the_in_flight_limit_requests_get_503_with_retry_after() -> None:
         assert (await call())[0] == 200  # in flight again: served
         assert limit.refused == 1 and limit.in_flight == 0
 
-    asyncio.run(scenario())
+    # a thread of its own: the test must not depend on whether this thread has a loop
+    errors: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            asyncio.run(scenario())
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the test's thread
+            errors.append(exc)
+
+    worker = threading.Thread(target=run)
+    worker.start()
+    worker.join()
+    if errors:
+        raise errors[0]
 
 
 def test_a_refused_state_update_is_503_with_retry_after() -> None:
