@@ -22,7 +22,7 @@ import binascii
 import hmac
 import logging
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -653,46 +653,54 @@ class Pike:
         self.limits.take("places", f"{caller.role} {caller.agent_id}",
                          self.settings.rate_places_per_min)
         now = self.clock()
-        try:
-            with self.tx() as s:
-                p = Place(
-                    name=body.name,
-                    gps_lat=body.gps.lat if body.gps else None,
-                    gps_lon=body.gps.lon if body.gps else None,
-                    flags=list(body.flags),
-                    features=dict(body.features),
-                    created_by=caller.agent_id,
-                    created_at=now,
-                )
-                s.add(p)
-                s.flush()
-                s.add(_unheld("place", p.id))
-                s.flush()
-                public = self._place_public(s, p, now)
-        except IntegrityError:
-            raise NameTaken(f"a place named {body.name!r} exists") from None
-        self.hub.event({"type": "place", "place": public.model_dump(mode="json")})
-        return public
+
+        def write(s: Session) -> Place:
+            p = Place(
+                name=body.name,
+                gps_lat=body.gps.lat if body.gps else None,
+                gps_lon=body.gps.lon if body.gps else None,
+                flags=list(body.flags),
+                features=dict(body.features),
+                created_by=caller.agent_id,
+                created_at=now,
+            )
+            s.add(p)
+            s.flush()
+            s.add(_unheld("place", p.id))
+            return p
+
+        return self._place_written(body.name, now, write)
 
     def rename_place(self, caller: Caller, place_id: int, body: PlaceUpdate) -> PlacePublic:
         """Rename a place: the operator, or the agent that holds its refinement token (it
         names the places it maps, "room-4", "corridor-2"); NameTaken when the name exists."""
         now = self.clock()
+
+        def write(s: Session) -> Place:
+            p = s.get(Place, place_id)
+            if p is None:
+                raise NotFound(f"no place {place_id}")
+            if not caller.is_operator:
+                lease = self._leases(s, "place", [place_id], now).get(place_id)
+                if lease is None or lease.holder != caller.agent_id:
+                    raise Forbidden(f"only the operator or the holder of place "
+                                    f"{place_id}'s token may rename it")
+            p.name = body.name
+            return p
+
+        return self._place_written(body.name, now, write)
+
+    def _place_written(self, name: str, now: float, write: Callable[[Session], Place]
+                       ) -> PlacePublic:
+        """``write`` a place in one transaction (a taken ``name`` is NameTaken), then tell
+        the operator feeds of it as it now is."""
         try:
             with self.tx() as s:
-                p = s.get(Place, place_id)
-                if p is None:
-                    raise NotFound(f"no place {place_id}")
-                if not caller.is_operator:
-                    lease = self._leases(s, "place", [place_id], now).get(place_id)
-                    if lease is None or lease.holder != caller.agent_id:
-                        raise Forbidden(f"only the operator or the holder of place "
-                                        f"{place_id}'s token may rename it")
-                p.name = body.name
+                p = write(s)
                 s.flush()
                 public = self._place_public(s, p, now)
         except IntegrityError:
-            raise NameTaken(f"a place named {body.name!r} exists") from None
+            raise NameTaken(f"a place named {name!r} exists") from None
         self.hub.event({"type": "place", "place": public.model_dump(mode="json")})
         return public
 
