@@ -44,8 +44,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from aike_agent.explorer import ExplorationResult, Explorer  # noqa: E402
 from aike_agent.robot.sim import SimRobot  # noqa: E402
 from aike_agent.strategies import make_strategy  # noqa: E402
-from shared.accuracy import EIGHT, Scorer, Truth, rasterize  # noqa: E402
-from shared.grid import FREE, OCCUPIED  # noqa: E402
+from shared.accuracy import EIGHT, Scorer  # noqa: E402
+from shared.grid import OCCUPIED  # noqa: E402
 from shared.machine import describe as machine  # noqa: E402
 from shared.rosmap import decode_image, load_world  # noqa: E402
 from shared.world import World  # noqa: E402
@@ -295,46 +295,31 @@ def sample(places: Sequence[Place], per_kind: dict[str, int]) -> list[Place]:
 
 
 # --- scoring over the true place -------------------------------------------------------------
-class PlaceScorer(Scorer):
+def place_scorer(
+    plan: Plan,
+    room: int,
+    resolution_m: float,
+    origin: tuple[float, float],
+    shape: tuple[int, int],
+    start_world: tuple[float, float],
+    search: int = 2,
+) -> Scorer:
     """The paper's metric (``shared.accuracy.Scorer``) with the true room as the baseline: the
     room's cells and the ring of wall cells around it, on the explorer's lattice."""
+    gt = plan.truth
+    outside = World(~(gt.rooms == room), gt.resolution_m, gt.origin)
 
-    def __init__(
-        self,
-        plan: Plan,
-        room: int,
-        resolution_m: float,
-        origin: tuple[float, float],
-        shape: tuple[int, int],
-        start_world: tuple[float, float],
-        search: int = 2,
-    ) -> None:
-        self.resolution_m = resolution_m
-        self.origin = origin
-        self.shape = shape
-        self.search = search
-        res = resolution_m
-        world_origin = (
-            origin[0] + start_world[0] - search * res,
-            origin[1] + start_world[1] - search * res,
-        )
-        big = (shape[0] + 2 * search, shape[1] + 2 * search)
-        occ = rasterize(plan.world, res, world_origin, big)
-        gt = plan.truth
-        outside = World(~(gt.rooms == room), gt.resolution_m, gt.origin)
+    def interior(
+        occ: np.ndarray,
+        world_origin: tuple[float, float],
+        big: tuple[int, int],
+        start_rc: tuple[int, int],
+    ) -> np.ndarray:
         # a lattice cell belongs to the room when the room covers its centre
-        not_room = rasterize_centres(outside, res, world_origin, big)
-        interior = ~not_room & ~occ
-        ring = occ & ndimage.binary_dilation(interior, structure=EIGHT)
-        base = interior | ring
-        rr, cc = np.nonzero(base)
-        self._r0, self._r1 = int(rr.min()), int(rr.max()) + 1
-        self._c0, self._c1 = int(cc.min()), int(cc.max()) + 1
-        box = (slice(self._r0, self._r1), slice(self._c0, self._c1))
-        self.baseline = base[box]
-        self.truth_cls = np.where(occ[box], OCCUPIED, FREE).astype(np.float32)
-        self.n_base = int(self.baseline.sum())
-        self.truth = Truth(occ, base)
+        del start_rc
+        return ~rasterize_centres(outside, resolution_m, world_origin, big) & ~occ
+
+    return Scorer(plan.world, resolution_m, origin, shape, start_world, search, interior=interior)
 
 
 def rasterize_centres(
@@ -418,7 +403,7 @@ def explore_place(
     t0 = time.perf_counter()
     robot = SimRobot(plan.world, place.start, noise="realistic", seed=seed)
     res, origin, shape = Explorer.lattice()
-    scorer = PlaceScorer(plan, place.room, res, origin, shape, place.start)
+    scorer = place_scorer(plan, place.room, res, origin, shape, place.start)
     # the budget as ``aike explore`` sets it: None lets the explorer scale it with the place
     explorer = Explorer(robot, make_strategy(strategy), max_steps=max_steps, seed=seed)
     result = explorer.run()

@@ -9,6 +9,7 @@ truth's, over baseline cells, at the best-fit translation; coverage = known base
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,6 +20,8 @@ from shared.world import World
 
 GATEWAY_MAX_M = 1.1
 EIGHT = np.ones((3, 3), dtype=bool)
+#: (truth occupied cells, lattice origin, lattice shape, start cell) -> the place's free cells.
+Interior = Callable[[np.ndarray, tuple[float, float], tuple[int, int], tuple[int, int]], np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -107,7 +110,11 @@ class Scorer:
         start_world: tuple[float, float],
         search: int = 2,
         building: bool = False,
+        interior: Interior | None = None,
     ) -> None:
+        """``interior``, when given, says which free cells are the place instead of the start's
+        place (or, with ``building``, every place connected to the start): it is called with the
+        truth's occupied cells, the padded lattice's origin and shape, and the start's cell."""
         self.resolution_m = resolution_m
         self.origin = origin
         self.shape = shape
@@ -124,13 +131,15 @@ class Scorer:
         sc = int(np.floor((start_world[0] - world_origin[0]) / res))
         if not (0 <= sr < big[0] and 0 <= sc < big[1]):
             raise ValueError("the start lies outside the scoring lattice")
-        if building:  # every free cell connected to the start: all places together
+        if interior is not None:
+            inside = interior(occ, world_origin, big, (sr, sc))
+        elif building:  # every free cell connected to the start: all places together
             labels, _ = ndimage.label(~occ)
-            interior = labels == labels[sr, sc]
+            inside = labels == labels[sr, sc]
         else:
-            interior = place_mask(occ, (sr, sc), res)
-        ring = occ & ndimage.binary_dilation(interior, structure=EIGHT)
-        base = interior | ring
+            inside = place_mask(occ, (sr, sc), res)
+        ring = occ & ndimage.binary_dilation(inside, structure=EIGHT)
+        base = inside | ring
         rr, cc = np.nonzero(base)
         # work on the baseline's bounding box only
         self._r0, self._r1 = int(rr.min()), int(rr.max()) + 1
