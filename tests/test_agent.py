@@ -33,18 +33,17 @@ pytestmark = [pytest.mark.filterwarnings(spec) for spec in DEPENDENCY_WARNINGS]
 
 OP_KEY = "op-key-for-agent-tests-0123456789abcdef"
 FLEET_KEY = "fleet-key-for-agent-tests-0123456789ab"
+#: Every wall-clock wait here is a bound on a hang only (it fails when nothing happens at all):
+#: what each test asserts is measured in simulated time or by the order of events.
+HANG_S = 60.0
 
 
 @pytest.fixture
 def server(tmp_path: Path) -> Iterator[ServerThread]:
-    settings = Settings(
-        data_dir=tmp_path,
-        operator_key=OP_KEY,
-        fleet_key=FLEET_KEY,
-        dev=True,
-        lease_ttl_s=2.0,
-        reservation_ttl_s=2.0,
-    )
+    # the server's own (wall) clock: leases and reservations keep their default TTLs (30 s,
+    # 15 s), far past a heartbeat's period on a loaded machine; a test of a lapse moves a
+    # clock of its own instead
+    settings = Settings(data_dir=tmp_path, operator_key=OP_KEY, fleet_key=FLEET_KEY, dev=True)
     srv = ServerThread(create_app(settings)).start()
     yield srv
     srv.stop()
@@ -58,7 +57,7 @@ def _agent(server: ServerThread, name: str, robot: SimRobot, session: bool = Tru
         agent.session = AgentSession(
             server.url, reg.id, reg.token, on_message=agent.on_message
         ).start()
-        assert agent.session.connected.wait(5.0)
+        assert agent.session.connected.wait(HANG_S), "the session never connected"
     agent.start()
     return agent
 
@@ -70,10 +69,10 @@ def _close(agent: FleetAgent) -> None:
     agent.client.close()
 
 
-def _wait(pred: object, timeout_s: float = 20.0) -> None:
+def _wait(pred: object, timeout_s: float = HANG_S) -> None:
     deadline = time.monotonic() + timeout_s
     while not pred():  # type: ignore[operator]
-        assert time.monotonic() < deadline, "condition not met in time"
+        assert time.monotonic() < deadline, f"nothing happened in {timeout_s:g} s (a hang bound)"
         time.sleep(0.02)
 
 
@@ -101,23 +100,23 @@ def test_pause_stops_motion_at_once_resume_continues_halt_releases(server: Serve
     try:
         _wait(lambda: robot.clock_s > 20.0)
         op.command(agent.agent_id, "pause")
-        _wait(lambda: agent.control.holding == "paused", 10.0)  # held: nothing moves now
+        _wait(lambda: agent.control.holding == "paused")  # held: nothing moves now
         # stopped within 0.5 s of simulated motion after the pause took effect
         assert_still_within_bound(list(robot.trace), applied["paused"])
         held_at = robot.clock_s
         op.command(agent.agent_id, "resume")
-        _wait(lambda: robot.clock_s > held_at + 5.0, 20.0)
+        _wait(lambda: robot.clock_s > held_at + 5.0)
         dist, turn, _ = travel_after(list(robot.trace), held_at)
         assert dist + turn > 0  # it carried on
         op.command(agent.agent_id, "halt")
-        t.join(30.0)
+        t.join(HANG_S)
         assert outcome.get("r") == "halted"
         assert_still_within_bound(list(robot.trace), applied["halted"])
         assert agent.held_leases == set() and agent.held_reservations == set()
         assert all(lease.get("holder") != agent.agent_id for lease in op.leases())
     finally:
         agent.control.set("halted")
-        t.join(30.0)
+        t.join(HANG_S)
         _close(agent)
         op.close()
 
@@ -145,7 +144,8 @@ def test_exploration_uploads_the_place_and_refinement_adds_a_version(server: Ser
         op.close()
 
 
-def test_a_dead_agents_lease_lapses_and_another_takes_the_work(tmp_path: Path) -> None:
+def test_a_dead_agents_lease_lapses_and_another_takes_the_work(db_url: str,
+                                                              tmp_path: Path) -> None:
     # the server's clock is the test's: the lease is held for exactly its TTL
     from fastapi.testclient import TestClient
 
@@ -153,8 +153,8 @@ def test_a_dead_agents_lease_lapses_and_another_takes_the_work(tmp_path: Path) -
     from tests.server.conftest import FakeClock
 
     clock = FakeClock()
-    settings = Settings(data_dir=tmp_path, operator_key=OP_KEY, fleet_key=FLEET_KEY, dev=True,
-                        lease_ttl_s=2.0)
+    settings = Settings(database_url=db_url, data_dir=tmp_path, operator_key=OP_KEY,
+                        fleet_key=FLEET_KEY, dev=True, lease_ttl_s=2.0)
     app = create_app(settings, clock=clock)
     with TestClient(app) as http:
         dead, heir = (PikeClient("http://testserver", http=http) for _ in range(2))
@@ -170,6 +170,62 @@ def test_a_dead_agents_lease_lapses_and_another_takes_the_work(tmp_path: Path) -
         assert lease.fencing > first.fencing
         with pytest.raises(LeaseError):  # held by the heir now: the renewal is refused
             dead.renew_lease(place)
+    app.state.pike.engine.dispose()
+
+
+def test_a_lease_that_lapses_while_the_agent_works_keeps_its_map_out_and_ends_its_mode(
+        db_url: str, tmp_path: Path) -> None:
+    # the real server on SQLite and on Postgres, its clock the test's; the agent's clock is
+    # the simulator's, which also drives its heartbeat. The agent maps the start place, then
+    # stops renewing before its upload (a stalled process): past the lease's TTL another
+    # agent takes the place. The server refuses the stale holder's map (its fencing number is
+    # not the live grant's), nothing of it is stored, and the mode ends with that reason,
+    # holding nothing. (Found before: ``run()`` let StaleFencing escape.)
+    from fastapi.testclient import TestClient
+
+    from tests.server.conftest import FakeClock
+
+    clock = FakeClock()
+    settings = Settings(database_url=db_url, data_dir=tmp_path, operator_key=OP_KEY,
+                        fleet_key=FLEET_KEY, dev=True, lease_ttl_s=30.0)
+    app = create_app(settings, clock=clock)
+    world = load_world("gateway")
+    robot = TickingSim(world, world.default_start, seed=3)
+    with TestClient(app) as http:
+        client = PikeClient("http://testserver", http=http)
+        reg = client.register("stalled", FLEET_KEY)
+        heir = PikeClient("http://testserver", http=http)
+        heir.register("heir", FLEET_KEY)
+        op = PikeClient("http://testserver", OP_KEY, http=http)
+        agent = FleetAgent(client, reg.id, "stalled", robot, clock=lambda: robot.clock_s,
+                           max_steps=4)
+        beat = [-math.inf]
+
+        def tick(now: float) -> None:  # a heartbeat every 0.5 s of simulated time
+            if now - beat[0] >= 0.5:
+                beat[0] = now
+                agent.heartbeat()
+
+        robot.on_tick = tick
+        upload = client.post_map
+        stalled: list[int] = []
+
+        def stalled_upload(place: int, grid: OccupancyGrid, fencing: int) -> int:
+            robot.on_tick = None  # no more renewals ...
+            clock.advance(31.0)  # ... past the TTL: the lease lapses ...
+            heir.acquire_lease(place)  # ... and another agent takes the place
+            stalled.append(place)
+            return upload(place, grid, fencing)
+
+        client.post_map = stalled_upload  # type: ignore[method-assign]
+        outcome = agent.run("explore")
+        assert outcome.startswith("failed: stale_fencing"), outcome
+        assert agent.held_leases == set() and agent.held_reservations == set()
+        (place,) = stalled
+        assert op.maps(place) == []  # the stale holder's map was not stored
+        assert {x["holder_name"] for x in op.leases()} == {"heir"}
+        for c in (client, heir, op):
+            c.close()
     app.state.pike.engine.dispose()
 
 
@@ -192,7 +248,7 @@ def test_control_pause_holds_resume_frees_halt_raises() -> None:
         time.sleep(0.01)
     assert not passed.is_set()
     c.set("running")
-    t.join(10.0)
+    t.join(HANG_S)
     assert passed.is_set()
     c.set("halted")
     with pytest.raises(HaltedError):
@@ -581,7 +637,7 @@ def test_an_order_over_the_session_is_taken_up_without_a_restart(server: ServerT
         assert op.order(agent.agent_id, "refine", start["name"])["version"] == 1
         _wait(lambda: any(e.get("order") == 1 for e in agent.events), 120.0)
         done.set()
-        t.join(60.0)
+        t.join(HANG_S)
         ran = [(e["mode"], e["outcome"], e.get("order")) for e in agent.events if "outcome" in e]
         assert ran[0][0] == "explore" and ran[0][1] in ("done", "preempted")
         assert ran[-1] == ("refine", "done", 1)
@@ -590,6 +646,6 @@ def test_an_order_over_the_session_is_taken_up_without_a_restart(server: ServerT
     finally:
         done.set()
         agent.control.set("halted")
-        t.join(30.0)
+        t.join(HANG_S)
         _close(agent)
         op.close()

@@ -102,14 +102,7 @@ def fresh_postgres() -> Iterator[str]:
         engine.dispose()
 
 
-@pytest.fixture(params=["sqlite", "postgres"])
-def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
-    """The database URL of one test, on each backend in turn."""
-    if request.param == "sqlite":
-        yield f"sqlite:///{tmp_path / 'pike.sqlite3'}"
-    else:
-        with fresh_postgres() as url:
-            yield url
+# ``db_url`` (each test on SQLite and on Postgres) is in tests/conftest.py, for every directory.
 
 
 @pytest.fixture

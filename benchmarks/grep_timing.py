@@ -1,0 +1,398 @@
+"""Every use of the wall clock in ``tests/``, found by pattern and judged one by one.
+
+No test may assert on wall time or thread timing (it must hold on a loaded 2-core machine).
+This script finds each place a test reads the clock, sleeps, or waits with a wall-clock limit,
+and says what it is:
+
+- **hang bound**: a wait that fails (with a message, or an exception) only when nothing happens
+  at all, with a limit of at least ``HANG_FLOOR_S``; how fast it happens is not under test;
+- **poll**: a sleep inside a loop that waits for an event (the loop's exit is the event);
+- **off**: a wall-clock check switched off (hypothesis's ``deadline=None``);
+- **reviewed**: read by hand; the reason is in ``REVIEWED`` below or in a ``# wall-clock:``
+  comment on the line or just above it;
+- **open**: a wall-clock dependence still to remove, with its owner; listed, not hidden;
+- **unreviewed**: none of the above. ``--check`` exits 1 when there is one (the test
+  ``tests/test_timing_audit.py`` runs it).
+
+A limit is read from the code: a number, a module constant, or a parameter's default. A limit
+below ``HANG_FLOOR_S`` or one the script cannot read needs a review.
+
+Usage: python benchmarks/grep_timing.py [--out docs/TESTING.md] [--check]
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import datetime
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+TESTS = ROOT / "tests"
+
+#: The shortest wall-clock limit taken as a bound on a hang without a review: 100 times and
+#: more what each awaited thing (an HTTP answer, a websocket message, a thread's end) takes
+#: on an idle machine, so a loaded one (load 10-23 on 2 cores seen in this project) meets it.
+HANG_FLOOR_S = 10.0
+
+CLOCKS = {("time", "time"), ("time", "monotonic"), ("time", "perf_counter"),
+          ("time", "process_time"), ("datetime", "now"), ("datetime", "utcnow")}
+SLEEPS = {("time", "sleep"), ("asyncio", "sleep")}
+WAIT_METHODS = {"wait", "join", "recv", "result", "acquire", "get"}
+MARKER = "wall-clock:"
+
+#: Hits read by hand: (path under tests/, a fragment of the line) -> (verdict, reason).
+#: A fragment must match exactly one hit; one that matches none is reported as stale.
+REVIEWED: dict[tuple[str, str], tuple[str, str]] = {
+    ("server/conftest.py", "self.now = time.time()"): (
+        "reviewed", "FakeClock's starting epoch; the tests move it by hand"),
+    ("server/test_client.py", "timeout=httpx.Timeout(2.0, connect=1.0)"): (
+        "reviewed", "the server at 127.0.0.1:9 refuses at once: the test asserts the "
+        "refusal's error, the timeout only stops a hang if something listens there"),
+    ("test_motion_right.py", "time.sleep(min(timeout or 0.05, 0.05))"): (
+        "reviewed", "a fake websocket's recv that has nothing to say: paces its caller's "
+        "loop, no assertion on time"),
+    ("pioneer/conftest.py", 'kw.setdefault("answer_timeout_s", 1.0)'): (
+        "open", "issue 15: the driver's fault detection runs on the wall clock against an "
+        "emulator in wall-clock ticks (time_scale 5); a loaded machine that delays a SIP "
+        "1 s fails a test that is not about faults. Move the emulator tests to the stepped "
+        "clock"),
+    ("pioneer/conftest.py", 'kw.setdefault("sync_timeout_s", 0.5)'): (
+        "open", "issue 15: as answer_timeout_s: a wall-clock limit under test load"),
+    ("pioneer/conftest.py", "end = time.monotonic() + timeout_s"): (
+        "open", "issue 15: wait_until's 5 s wall-clock default for emulator waits; callers "
+        "assert its result. Raise it to a hang bound or step the emulator's clock"),
+    ("pioneer/conftest.py", "while time.monotonic() < end:"): (
+        "open", "issue 15: wait_until's check of that 5 s limit"),
+    ("server/test_two_servers.py", 'httpx.get(f"{u}/healthz", timeout=1)'): (
+        "reviewed", "one try of a start-up poll (a refusal or a timeout is caught and tried "
+        "again); the poll's own limit is the 240 s deadline"),
+    ("server/test_scale_fanout.py", 'httpx.get(f"{url}/healthz", timeout=1)'): (
+        "reviewed", "one try of a start-up poll (caught and tried again, up to 600 times)"),
+    ("server/test_two_servers.py", "p.wait(5)"): (
+        "reviewed", "reaping a process just killed, in clean-up; nothing is asserted"),
+    ("server/test_scale_fanout.py", "proc.wait(5)"): (
+        "reviewed", "reaping a process just killed, in clean-up; nothing is asserted"),
+    ("pioneer/test_faults.py", "robot = connect(emu.url, answer_timeout_s=0.5)"): (
+        "open", "issue 15: the fault under test (no SIPs) is detected on the wall clock; "
+        "the test asserts the fault, not its timing, but a loaded machine can make it early"),
+    ("pioneer/test_faults.py", "robot = connect(emu.pty_path, answer_timeout_s=0.5)"): (
+        "open", "issue 15: as above, on the pty"),
+    ("pioneer/test_faults.py", "PioneerConfig(sync_timeout_s=0.2, sync_tries=3)"): (
+        "open", "issue 15: a sync that must fail; it fails whatever the load (no answer), "
+        "the limit only sets how long it takes"),
+    ("pioneer/test_faults.py", 'PioneerConfig(answer_timeout_s=0.3)'): (
+        "open", "issue 15: loop:// never answers, so the fault comes whatever the load; "
+        "the limit only sets how long it takes"),
+    ("pioneer/test_driver.py", "baudrate=9600, timeout=0.5"): (
+        "open", "issue 15: a serial read limit on the emulator's pty under test load"),
+}
+
+
+#: Helpers read by hand whose every call with a short limit shares one verdict.
+WAITERS: dict[str, tuple[str, str]] = {
+    "wait_until": ("open", "issue 15: an emulator wait on the wall clock (the emulator runs "
+                   "in wall-clock ticks at time_scale 5) whose result is asserted; raise the "
+                   "default to a hang bound or run the emulator on its stepped clock"),
+}
+
+
+@dataclass
+class Hit:
+    path: str  # under tests/
+    line: int
+    what: str
+    source: str
+    verdict: str = "unreviewed"
+    reason: str = ""
+
+
+def _dotted(node: ast.AST) -> tuple[str, str] | None:
+    """('time', 'sleep') for ``time.sleep``; ('', 'sleep') for a bare name."""
+    if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name):
+        return node.value.id, node.attr
+    if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Attribute):
+        return node.value.attr, node.attr  # datetime.datetime.now
+    if isinstance(node, ast.Name):
+        return "", node.id
+    return None
+
+
+def _number(node: ast.AST | None, names: dict[str, float]) -> float | None:
+    """The value of a limit: a number, a known name, or arithmetic of those."""
+    if node is None:
+        return None
+    if isinstance(node, ast.Constant) and isinstance(node.value, (int, float)) \
+            and not isinstance(node.value, bool):
+        return float(node.value)
+    if isinstance(node, ast.Name):
+        return names.get(node.id)
+    if isinstance(node, ast.BinOp):
+        a, b = _number(node.left, names), _number(node.right, names)
+        if a is None or b is None:
+            return None
+        ops = {ast.Add: a + b, ast.Mult: a * b, ast.Sub: a - b}
+        return ops.get(type(node.op))
+    return None
+
+
+def _names(tree: ast.Module) -> dict[str, float]:
+    """Module constants and parameter defaults (the smallest where a name repeats)."""
+    out: dict[str, float] = {}
+
+    def put(name: str, value: float | None) -> None:
+        if value is not None:
+            out[name] = min(value, out.get(name, value))
+
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and len(node.targets) == 1 \
+                and isinstance(node.targets[0], ast.Name):
+            put(node.targets[0].id, _number(node.value, out))
+        elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            put(node.target.id, _number(node.value, out))
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            args = node.args.posonlyargs + node.args.args
+            for arg, default in zip(args[len(args) - len(node.args.defaults):],
+                                    node.args.defaults, strict=True):
+                put(arg.arg, _number(default, out))
+            for arg, kwd in zip(node.args.kwonlyargs, node.args.kw_defaults, strict=True):
+                put(arg.arg, _number(kwd, out))
+    return out
+
+
+def _waiters(trees: dict[str, ast.Module]) -> dict[str, tuple[int, str, float | None]]:
+    """Test helpers that wait with a wall-clock limit: name -> (position, name, default)."""
+    out: dict[str, tuple[int, str, float | None]] = {}
+    for tree in trees.values():
+        names = _names(tree)
+        for node in ast.walk(tree):
+            if not isinstance(node, ast.FunctionDef):
+                continue
+            args = node.args.posonlyargs + node.args.args
+            defaults = [None] * (len(args) - len(node.args.defaults)) + node.args.defaults
+            for k, (arg, default) in enumerate(zip(args, defaults, strict=True)):
+                if "timeout" in arg.arg:
+                    out[node.name] = (k, arg.arg, _number(default, names))
+    return out
+
+
+def _seconds(node: ast.AST | None, names: dict[str, float]) -> float | None:
+    """A limit in seconds: a name ending in ``_MS`` (Playwright's) is in milliseconds."""
+    value = _number(node, names)
+    if value is not None and isinstance(node, ast.Name) and node.id.upper().endswith("_MS"):
+        return value / 1000.0
+    return value
+
+
+def _bound(verdict_of: float | None) -> tuple[str, str]:
+    if verdict_of is None:
+        return "unreviewed", "a limit the script cannot read"
+    if verdict_of >= HANG_FLOOR_S:
+        return "hang bound", f"{verdict_of:g} s"
+    return "unreviewed", f"a limit of {verdict_of:g} s, under the {HANG_FLOOR_S:g} s floor"
+
+
+def scan_file(rel: str, text: str, tree: ast.Module,
+              waiters: dict[str, tuple[int, str, float | None]]) -> list[Hit]:
+    names = _names(tree)
+    lines = text.splitlines()
+    parents: dict[ast.AST, ast.AST] = {}
+    for node in ast.walk(tree):
+        for child in ast.iter_child_nodes(node):
+            parents[child] = node
+    hang_vars: dict[str, tuple[int, float | None]] = {}  # deadline = clock() + limit
+    hits: dict[int, Hit] = {}
+
+    def add(node: ast.AST, what: str, verdict: str, reason: str) -> None:
+        line = getattr(node, "lineno", 0)
+        if line in hits:
+            return  # one row a line: its first finding
+        hits[line] = Hit(rel, line, what, lines[line - 1].strip(), verdict, reason)
+
+    def in_loop(node: ast.AST) -> bool:
+        up = parents.get(node)
+        while up is not None and not isinstance(up, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            if isinstance(up, (ast.While, ast.For, ast.AsyncFor)):
+                return True
+            up = parents.get(up)
+        return False
+
+    def own_clock(node: ast.AST) -> bool:
+        """Whether the function around ``node`` hands a clock of its own to what it builds."""
+        up = parents.get(node)
+        while up is not None and not isinstance(up, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            up = parents.get(up)
+        return up is not None and any(
+            isinstance(n, ast.keyword) and n.arg == "clock" for n in ast.walk(up))
+
+    for node in ast.walk(tree):  # first the deadlines, so their checks can refer to them
+        if isinstance(node, ast.Assign) and isinstance(node.value, ast.BinOp) \
+                and isinstance(node.value.left, ast.Call) \
+                and _dotted(node.value.left.func) in CLOCKS \
+                and len(node.targets) == 1 and isinstance(node.targets[0], ast.Name):
+            limit = _number(node.value.right, names)
+            hang_vars[node.targets[0].id] = (node.lineno, limit)
+            add(node, "wall deadline", *_bound(limit))
+    for node in sorted(ast.walk(tree), key=lambda n: getattr(n, "lineno", 0)):
+        if isinstance(node, ast.Call):
+            name = _dotted(node.func)
+            if name in CLOCKS:
+                stmt = parents.get(node)
+                checked = [n.id for n in ast.walk(stmt) if isinstance(n, ast.Name)
+                           and n.id in hang_vars] if stmt is not None else []
+                if checked:
+                    line, limit = hang_vars[checked[0]]
+                    verdict, _ = _bound(limit)
+                    add(node, "deadline check", verdict, f"checks the limit set on line {line}")
+                else:
+                    add(node, "clock read", "unreviewed", "")
+            elif name in SLEEPS:
+                if in_loop(node):
+                    add(node, "sleep", "poll", "paces a loop that waits for an event")
+                else:
+                    add(node, "sleep", "unreviewed", "a sleep outside a waiting loop")
+            elif name is not None and name[1] in waiters and name[0] == "":
+                pos, kw, default = waiters[name[1]]
+                given = next((k.value for k in node.keywords if k.arg == kw), None)
+                if given is None and len(node.args) > pos:
+                    given = node.args[pos]
+                limit = _number(given, names) if given is not None else default
+                verdict, reason = _bound(limit)
+                if verdict == "unreviewed" and name[1] in WAITERS:
+                    verdict, reason = WAITERS[name[1]][0], f"{WAITERS[name[1]][1]} ({reason})"
+                add(node, f"wait ({name[1]})", verdict, reason)
+            elif isinstance(node.func, ast.Attribute) and node.func.attr in WAIT_METHODS \
+                    and not isinstance(node.func.value, ast.Constant):  # not "".join(...)
+                arg = next((k.value for k in node.keywords if k.arg == "timeout"), None)
+                if arg is None and node.args and node.func.attr in {"wait", "join"}:
+                    arg = node.args[0]  # Event.wait(s), Thread.join(s), Popen.wait(s)
+                if arg is not None:
+                    add(node, f"wait (.{node.func.attr})", *_bound(_seconds(arg, names)))
+            elif isinstance(node.func, ast.Attribute) and "timeout" in node.func.attr \
+                    and node.args:  # page.set_default_timeout(ms)
+                add(node, f"limit (.{node.func.attr})", *_bound(_seconds(node.args[0], names)))
+            elif isinstance(node.func, ast.Attribute) and node.func.attr == "setdefault" \
+                    and len(node.args) == 2 and isinstance(node.args[0], ast.Constant) \
+                    and "timeout" in str(node.args[0].value):
+                add(node, f"limit ({node.args[0].value})",
+                    *_bound(_number(node.args[1], names)))
+            if isinstance(node.func, ast.Attribute) and node.func.attr == "timeout" \
+                    and _dotted(node.func.value) == ("pytest", "mark") \
+                    or _dotted(node.func) == ("mark", "timeout"):
+                add(node, "pytest-timeout", "hang bound",
+                    "pytest-timeout fails a hung test; no speed is under test")
+            for k in node.keywords:
+                if k.arg == "deadline" and isinstance(k.value, ast.Constant) \
+                        and k.value.value is None:
+                    add(k.value, "hypothesis deadline", "off",
+                        "hypothesis's per-example wall-clock limit switched off")
+                elif k.arg is not None and ("timeout" in k.arg or "ttl" in k.arg
+                                            or k.arg == "deadline"):
+                    if k.arg != "timeout" and own_clock(node):
+                        add(k.value, f"limit ({k.arg}=)", "reviewed",
+                            "a setting on the test's own clock (clock=...): simulated time")
+                    else:
+                        add(k.value, f"limit ({k.arg}=)", *_bound(_seconds(k.value, names)))
+        elif isinstance(node, ast.Name) and "elapsed" in node.id.lower():
+            add(node, "elapsed time", "unreviewed", "")
+    out = sorted(hits.values(), key=lambda h: h.line)
+    for h in out:  # a justification where the code is
+        above = lines[h.line - 2].strip() if h.line > 1 else ""
+        here = lines[h.line - 1]
+        for text_ in (here, above if above.startswith("#") else ""):
+            if MARKER in text_:
+                h.verdict, h.reason = "reviewed", text_.split(MARKER, 1)[1].strip()
+                break
+    return out
+
+
+def scan(root: Path = TESTS) -> tuple[list[Hit], list[tuple[str, str]]]:
+    """Every hit under ``root``, judged; and the REVIEWED entries that matched nothing."""
+    files = sorted(root.rglob("*.py"))
+    texts = {str(p.relative_to(root)): p.read_text() for p in files}
+    trees = {rel: ast.parse(t) for rel, t in texts.items()}
+    waiters = _waiters(trees)
+    hits = [h for rel in texts for h in scan_file(rel, texts[rel], trees[rel], waiters)]
+    used: set[tuple[str, str]] = set()
+    for h in hits:
+        for (path, fragment), (verdict, reason) in REVIEWED.items():
+            if path == h.path and fragment in h.source:
+                h.verdict, h.reason = verdict, reason
+                used.add((path, fragment))
+    return hits, [key for key in REVIEWED if key not in used]
+
+
+def report(hits: list[Hit], stale: list[tuple[str, str]]) -> str:
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
+                            capture_output=True, text=True).stdout.strip()
+    order = ["unreviewed", "open", "reviewed", "hang bound", "poll", "off"]
+    count = {v: sum(h.verdict == v for h in hits) for v in order}
+    out = [
+        "# Wall-clock uses in tests/",
+        "",
+        f"Written by `python benchmarks/grep_timing.py` at {commit} "
+        f"on {datetime.date.today().isoformat()} (reads source only; any machine gives "
+        "the same table). Rules and verdicts: the script's docstring. A hang bound is a "
+        f"wall-clock limit of at least {HANG_FLOOR_S:g} s that fails only when nothing "
+        "happens; no test asserts how fast anything happens.",
+        "",
+        "| verdict | hits |",
+        "|---|---|",
+        *(f"| {v} | {count[v]} |" for v in order),
+        "",
+        "## Read one by one (every hit that is not a plain hang bound, poll or switched off)",
+        "",
+        "| file | line | what | verdict | why |",
+        "|---|---|---|---|---|",
+    ]
+    for h in hits:
+        if h.verdict in ("unreviewed", "open", "reviewed"):
+            src = h.source.replace("|", "\\|")
+            out.append(f"| tests/{h.path} | {h.line} | {h.what}: `{src}` | {h.verdict} | "
+                       f"{h.reason.replace('|', '/')} |")
+    out += ["", "## Hang bounds, polls and switched-off limits, by file", "",
+            "| file | hang bound (line: limit) | poll (lines) | off (lines) |", "|---|---|---|---|"]
+    for path in sorted({h.path for h in hits}):
+        mine = [h for h in hits if h.path == path]
+        hang = ", ".join(f"{h.line}: {h.reason}" for h in mine if h.verdict == "hang bound")
+        poll = ", ".join(str(h.line) for h in mine if h.verdict == "poll")
+        off = ", ".join(str(h.line) for h in mine if h.verdict == "off")
+        if hang or poll or off:
+            out.append(f"| tests/{path} | {hang} | {poll} | {off} |")
+    out += ["", "## What this grep cannot see", "",
+            "- An assertion that holds only if one thread runs before another, with no clock "
+            "or wait on its line (a race). Such tests are read by hand: they wait for an event "
+            "(`Control.holding`, an Event, a message) before they assert.",
+            "- Tolerances that a wall-clock simulation widens: the Pioneer emulator moves in "
+            "wall-clock ticks (`tests/pioneer`, time_scale 5), so its distance and angle "
+            "tolerances (0.01 m, 1.5 degrees) may depend on how late a tick comes; no clock "
+            "is on those lines, so they are not in the table. The emulator's waits and the "
+            "driver's fault limits are listed above as open (issue 15): the emulator's "
+            "stepped clock, used by its replay tests, would remove both."]
+    if stale:
+        out += ["", "Review entries that matched nothing (stale): "
+                + "; ".join(f"{p}: `{f}`" for p, f in stale)]
+    return "\n".join(out) + "\n"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "TESTING.md")
+    ap.add_argument("--check", action="store_true", help="exit 1 on an unreviewed hit")
+    args = ap.parse_args()
+    hits, stale = scan()
+    args.out.write_text(report(hits, stale))
+    bad = [h for h in hits if h.verdict == "unreviewed"]
+    for h in bad:
+        print(f"tests/{h.path}:{h.line}: {h.what}: {h.source} ({h.reason or 'no reason'})")
+    print(f"{len(hits)} hits, {len(bad)} unreviewed, {len(stale)} stale review entries; "
+          f"wrote {args.out}")
+    return 1 if args.check and bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,21 @@
+"""Fixtures for every test directory: the database backends a DB-backed test runs on."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from tests.server.conftest import fresh_postgres
+
+
+@pytest.fixture(params=["sqlite", "postgres"])
+def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+    """The database URL of one test, on each backend in turn (Postgres from
+    ``PIKE_TEST_POSTGRES_URL``; without it the Postgres case skips, saying so)."""
+    if request.param == "sqlite":
+        yield f"sqlite:///{tmp_path / 'pike.sqlite3'}"
+    else:
+        with fresh_postgres() as url:
+            yield url

@@ -1,0 +1,59 @@
+"""No test asserts on wall time: every wall-clock use in tests/ is a hang bound, a poll, a
+check switched off, or read by hand with its reason (``benchmarks/grep_timing.py``, which
+writes the table in docs/TESTING.md)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from tests.bench_module import load_benchmark
+
+grep_timing = load_benchmark("grep_timing")
+
+PLANTED = '''
+import threading
+import time
+
+HANG_S = 60.0
+
+
+def test_speed(ev: threading.Event, t: threading.Thread) -> None:
+    t0 = time.monotonic()
+    time.sleep(0.2)
+    elapsed = time.monotonic() - t0
+    assert elapsed < 0.5
+    assert ev.wait(2.0)
+    assert ev.wait(HANG_S)
+    t.join(timeout=1)
+    print("".join(["a", "b"]))
+    while not ev.is_set():
+        time.sleep(0.01)
+'''
+
+
+def test_the_scan_flags_wall_clock_assertions_and_passes_hang_bounds(tmp_path: Path) -> None:
+    # a file made for the purpose: what each line is, is known by construction
+    (tmp_path / "test_planted.py").write_text(PLANTED)
+    hits, _ = grep_timing.scan(tmp_path)
+    verdict = {h.line: h.verdict for h in hits}
+    lines = PLANTED.splitlines()
+
+    def at(fragment: str) -> str:
+        return verdict.get(next(k + 1 for k, s in enumerate(lines) if fragment in s), "none")
+
+    assert at("t0 = time.monotonic()") == "unreviewed"
+    assert at("time.sleep(0.2)") == "unreviewed"  # a sleep that is not a poll
+    assert at("elapsed = ") == "unreviewed"
+    assert at("ev.wait(2.0)") == "unreviewed"  # under the floor: a timing, not a hang bound
+    assert at("ev.wait(HANG_S)") == "hang bound"
+    assert at("t.join(timeout=1)") == "unreviewed"
+    assert at('"".join') == "none"  # a string's join is no wait
+    assert at("time.sleep(0.01)") == "poll"
+
+
+def test_no_wall_clock_use_in_tests_is_left_unreviewed() -> None:
+    hits, _ = grep_timing.scan()  # (review entries gone stale are listed in the doc only)
+    bad = [f"tests/{h.path}:{h.line}: {h.what}: {h.source} ({h.reason})"
+           for h in hits if h.verdict == "unreviewed"]
+    assert not bad, "wall-clock uses with no verdict (see benchmarks/grep_timing.py):\n" + \
+        "\n".join(bad)
