@@ -18,7 +18,7 @@ growing with it.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Hashable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -180,6 +180,68 @@ def _as_list(maps: PlaceMaps) -> list[OccupancyGrid]:
     return [maps] if isinstance(maps, OccupancyGrid) else list(maps)
 
 
+@dataclass
+class MergeMemo:
+    """What ``merge_building`` may reuse from its last call, so that a new map of one place
+    redoes only what that place touches: each place's prepared maps (resampled, its own part),
+    under the caller's key for that place's maps, and each placement's refinement, under
+    everything the refinement reads (the place's maps and estimate, and which laid maps, where,
+    fall in its window). The answer is the one ``merge_building`` gives without a memo. One
+    entry a place: it holds no more than the places' maps once. A memo serves one ``refine``
+    and one resolution (another resolution starts it afresh)."""
+
+    resolution_m: float | None = None
+    #: place id -> (its key, its maps at the resolution, its own part)
+    prepared: dict[int, tuple[Hashable, list[OccupancyGrid], OccupancyGrid]] = field(
+        default_factory=dict)
+    #: place id -> (what its refinement read, the placement it gave)
+    refined: dict[int, tuple[Hashable, tuple[float, float]]] = field(default_factory=dict)
+    #: refinements computed (memo misses) and reused, over the memo's life
+    refines: int = 0
+    reused: int = 0
+
+    def nbytes(self) -> int:
+        """The bytes of cell data the memo holds."""
+        total = 0
+        for _key, grids, part in self.prepared.values():
+            held = {id(g): g for g in (*grids, part)}
+            total += sum(int(g.data.nbytes) for g in held.values())
+        return total
+
+
+def _prepare(pid: int, maps: PlaceMaps, res: float, memo: MergeMemo | None,
+             key: Hashable | None) -> tuple[list[OccupancyGrid], OccupancyGrid]:
+    """A place's maps at ``res`` and its own part (its authors' own parts fused)."""
+    if memo is not None and key is not None:
+        hit = memo.prepared.get(pid)
+        if hit is not None and hit[0] == key:
+            return hit[1], hit[2]
+    grids = [resample(g, res) for g in _as_list(maps)]
+    own = [own_part(g) for g in grids]
+    part = own[0] if len(own) == 1 else fuse([(g, (0.0, 0.0)) for g in own])
+    if memo is not None and key is not None:
+        memo.prepared[pid] = (key, grids, part)
+    return grids, part
+
+
+def _window_key(laid: Sequence[tuple[OccupancyGrid, tuple[float, float]]],
+                laid_boxes: Sequence[Box], laid_keys: Sequence[Hashable], window: Box,
+                res: float) -> Hashable:
+    """Everything ``fuse(laid, within=window)`` depends on: the lattice's anchor, the box it
+    covers, and the laid maps (by key and placement) that reach into that box (two cells of
+    margin for the rounding of the box to cells)."""
+    boxes = np.array(laid_boxes, dtype=np.float64)
+    lo, hi = boxes[:, :2].min(axis=0), boxes[:, 2:].max(axis=0)
+    ux0, uy0 = max(float(lo[0]), window[0]), max(float(lo[1]), window[1])
+    ux1, uy1 = max(min(float(hi[0]), window[2]), ux0), max(min(float(hi[1]), window[3]), uy0)
+    anchor = (float(np.floor(lo[0] / res)), float(np.floor(lo[1] / res)))
+    m = 2 * res
+    near = ((boxes[:, 0] < ux1 + m) & (boxes[:, 2] > ux0 - m)
+            & (boxes[:, 1] < uy1 + m) & (boxes[:, 3] > uy0 - m))
+    inside = tuple((laid_keys[i], laid[i][1]) for i in np.flatnonzero(near).tolist())
+    return (anchor, (ux0, uy0, ux1, uy1), inside)
+
+
 def merge_building(
     maps: Mapping[int, PlaceMaps],
     gateways: Sequence[Mapping[str, Any]],
@@ -187,45 +249,76 @@ def merge_building(
     refine: Refine | None = None,
     resolution_m: float | None = None,
     max_cells: int | None = None,
+    memo: MergeMemo | None = None,
+    keys: Mapping[int, Hashable] | None = None,
 ) -> Merged:
     """The building map in ``root``'s frame (default: the lowest place id) at
     ``resolution_m`` (default: the root's first map's), from each place's maps (several
     authors' maps of one place are fused). Places not joined to the root by linked gateways
     are left out silently; a place whose maps would stretch the building map past
-    ``max_cells`` cells is left out with the reason (the root is always kept)."""
+    ``max_cells`` cells is left out with the reason (the root is always kept).
+
+    With ``memo`` and ``keys`` (place id -> a key that changes whenever that place's maps
+    change, e.g. their version ids), what the last call with this memo computed for places
+    whose key and surroundings did not change is reused (see ``MergeMemo``)."""
     if not maps:
         raise ValueError("no place maps to merge")
     root = min(maps) if root is None else root
-    per_place = {pid: _as_list(m) for pid, m in maps.items()}
-    res = resolution_m or per_place[root][0].resolution_m
-    per_place = {pid: [resample(g, res) for g in grids] for pid, grids in per_place.items()}
+    res = resolution_m or _as_list(maps[root])[0].resolution_m
+    if memo is not None and memo.resolution_m != res:
+        memo.prepared.clear()
+        memo.refined.clear()
+        memo.resolution_m = res
+    keys = keys or {}
     offsets = place_offsets(list(maps), gateways, root)
     order = sorted(offsets, key=lambda p: (p != root, p))
     laid: list[tuple[OccupancyGrid, tuple[float, float]]] = []
+    laid_keys: list[Hashable] = []
+    laid_boxes: list[Box] = []
     raw: list[tuple[OccupancyGrid, tuple[float, float]]] = []
     placed: dict[int, tuple[float, float]] = {}
     left_out: dict[int, str] = {}
     boxes: list[Box] = []
     for pid in order:
         est = offsets[pid]
-        own = [own_part(g) for g in per_place[pid]]
-        mine = [_box(g, est) for g in per_place[pid]]
+        key = keys.get(pid)
+        grids, part = _prepare(pid, maps[pid], res, memo, key)
+        mine = [_box(g, est) for g in grids]
         if max_cells is not None and pid != root:
             needed = cells_of(_union([*boxes, *mine]), res)
             if needed > max_cells:
                 left_out[pid] = (f"place {pid} would stretch the building map to {needed} cells "
                                  f"(at most {max_cells}): its maps or links lie too far away")
                 continue
-        part = own[0] if len(own) == 1 else fuse([(g, (0.0, 0.0)) for g in own])
         if refine is not None and laid:
             x0, y0, x1, y1 = _union(mine)
             reach = REFINE_REACH_M
-            near = fuse(laid, within=(x0 - reach, y0 - reach, x1 + reach, y1 + reach))
-            est = refine(part, near, est)
+            window = (x0 - reach, y0 - reach, x1 + reach, y1 + reach)
+            read: Hashable = None
+            if memo is not None and key is not None and None not in laid_keys:
+                read = ((pid, key), est, _window_key(laid, laid_boxes, laid_keys, window, res))
+            hit = memo.refined.get(pid) if memo is not None and read is not None else None
+            if memo is not None and hit is not None and hit[0] == read:
+                memo.reused += 1
+                est = hit[1]
+            else:
+                est = refine(part, fuse(laid, within=window), est)
+                if memo is not None and read is not None:
+                    memo.refines += 1
+                    memo.refined[pid] = (read, est)
         placed[pid] = est
-        boxes.extend(_box(g, est) for g in per_place[pid])
+        boxes.extend(_box(g, est) for g in grids)
         laid.append((part, est))
-        raw.extend((g, est) for g in per_place[pid])
+        laid_boxes.append(_box(part, est))
+        laid_keys.append((pid, key) if key is not None else None)
+        raw.extend((g, est) for g in grids)
+    if memo is not None:
+        for pid in list(memo.prepared):
+            if pid not in maps:
+                del memo.prepared[pid]
+        for pid in list(memo.refined):
+            if pid not in placed:
+                del memo.refined[pid]
     # each place speaks for its own part; what one glimpsed of another place through a
     # doorway fills in only where no place's own map says anything (own parts keep their
     # maps' lattices, so both fusions share one)
