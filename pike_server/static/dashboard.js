@@ -37,6 +37,7 @@
   const building = { meta: null, offsets: new Map(), picture: null, version: 0 };
   const extents = new Map();   // place id -> {version, x0, y0, x1, y1} in the place's frame
   const trails = new Map();    // agent id -> [[x, y], ...] in the building frame
+  const goals = new Map();     // agent id -> the place it was ordered to (seen by this page)
   const view = { k: 20, tx: 0, ty: 0, fitted: false, touched: false };
   const stats = { draws: 0, buildingDraws: 0, lastMs: 0, totalMs: 0, maxMs: 0, sockets: 0,
                   mapFetches: 0 };
@@ -152,9 +153,10 @@
     if (goal) body.goal = Number.isInteger(Number(goal)) ? Number(goal) : goal;
     showResult(resultNode, true, `${mode} …`);
     try {
-      await api("POST", `/agents/${agentId}/orders`, body);
-      showResult(resultNode, true, `order ${mode}: accepted`);
-      log(`order ${agentName(agentId)}: ${mode}${goal ? " " + placeName(Number(goal)) : ""}`);
+      const res = await api("POST", `/agents/${agentId}/orders`, body);
+      const to = res.goal_name ? ` ${res.goal_name}` : "";
+      showResult(resultNode, true, `order ${mode}${to}: accepted`);
+      log(`order ${agentName(agentId)}: ${mode}${to}`);
     } catch (err) {
       showResult(resultNode, false, `order failed: ${err.message}`);
     }
@@ -213,6 +215,7 @@
         model.agents.set(msg.agent.id, msg.agent);
         noteAgent(before, msg.agent);
         addTrailPoint(msg.agent);
+        if (goals.get(msg.agent.id) === msg.agent.place_id) goals.delete(msg.agent.id);
         break;
       }
       case "place": {
@@ -256,6 +259,8 @@
         break;
       }
       case "order": {
+        if (msg.mode === "navigate" && msg.goal) goals.set(msg.agent_id, msg.goal);
+        else goals.delete(msg.agent_id);
         log(`order ${msg.mode}${msg.goal_name ? " " + msg.goal_name : ""} → ` +
             (msg.name || agentName(msg.agent_id)));
         break;
@@ -449,7 +454,8 @@
       if (drag && !drag.moved) {  // a click: the place under it, if any
         const box = map.getBoundingClientRect();
         const pid = placeAt(e.clientX - box.left, e.clientY - box.top);
-        if (pid !== null) showPlace(pid);
+        if (picking) pickGoal(pid);
+        else if (pid !== null) showPlace(pid);
       }
       end();
     });
@@ -608,6 +614,12 @@
              w: (e.x1 - e.x0) * view.k, h: (e.y1 - e.y0) * view.k };
   }
 
+  // a place with no outline yet: the box around its name
+  function fallbackBox(p) {
+    const off = building.offsets.get(p.id);
+    return off ? { x: sx(off.x) - 20, y: sy(off.y) - 26, w: 40, h: 28 } : null;
+  }
+
   function drawPlaces(ctx) {
     ctx.save();
     ctx.setLineDash([5, 3]);
@@ -639,7 +651,7 @@
         label(ctx, `◆ ${holder}`, x, y - 2, "11px system-ui, sans-serif", "#8a6500");
       }
       const h = hook(hooks.places, p.id, "place");
-      const b = placeBox(p) || { x: x - 20, y: y - 26, w: 40, h: 28 };
+      const b = placeBox(p) || fallbackBox(p);
       placeHook(h, b.x, b.y, b.w, b.h);
       setData(h.node, "place", p.name);
       setData(h.node, "token", holder);
@@ -689,47 +701,89 @@
     }
   }
 
-  function drawRobots(ctx) {
-    const r = Math.max(0.2 * view.k, 6);  // a Pioneer is about 0.45 m across
+  // The robots' layer is the one drawn in every frame that has a change: one path per colour
+  // for the trails, the bodies and the noses (a handful of fills and strokes, whatever the
+  // number of robots). Their hooks follow at most every HOOK_MS (and once after the last
+  // change): moving fifty elements in each frame cost more than drawing the robots.
+  const robotGlyph = (x, y, r, theta) => {
+    // the heading: counter-clockwise from east in the world, so -theta on a y-down screen
+    const c = Math.cos(-theta), s = Math.sin(-theta);
+    const pt = (u, v) => [x + u * c - v * s, y + u * s + v * c];
+    return [pt(r * 0.95, 0), pt(-r * 0.3, -r * 0.5), pt(-r * 0.3, r * 0.5)];
+  };
+  const robotRadius = () => Math.max(0.2 * view.k, 6);  // a Pioneer is about 0.45 m across
+
+  function shownRobots() {
     const shown = [];
     for (const a of model.agents.values()) {
       const p = agentPose(a);
       if (p) shown.push([a, p, sx(p.x), sy(p.y)]);
     }
+    return shown;
+  }
+
+  function drawRobots(ctx) {
+    const r = robotRadius();
+    const shown = shownRobots();
+    const byColour = new Map();
+    for (const item of shown) {
+      const c = STATE_COLOURS[item[0].state] || "#444";
+      if (!byColour.has(c)) byColour.set(c, []);
+      byColour.get(c).push(item);
+    }
     ctx.save();
     ctx.lineJoin = "round";
     ctx.lineWidth = 2;
     ctx.globalAlpha = 0.55;
-    for (const [a] of shown) {
-      const t = trails.get(a.id);
-      if (!t || t.length < 2) continue;
-      ctx.strokeStyle = STATE_COLOURS[a.state] || "#444";
+    for (const [c, list] of byColour) {
+      ctx.strokeStyle = c;
       ctx.beginPath();
-      ctx.moveTo(sx(t[0][0]), sy(t[0][1]));
-      for (let i = 1; i < t.length; i++) ctx.lineTo(sx(t[i][0]), sy(t[i][1]));
+      for (const [a] of list) {
+        const t = trails.get(a.id);
+        if (!t || t.length < 2) continue;
+        ctx.moveTo(sx(t[0][0]), sy(t[0][1]));
+        for (let i = 1; i < t.length; i++) ctx.lineTo(sx(t[i][0]), sy(t[i][1]));
+      }
       ctx.stroke();
     }
     ctx.restore();
     ctx.lineWidth = 1.5;
     ctx.strokeStyle = "#fff";
-    for (const [a, p, x, y] of shown) {
-      ctx.fillStyle = STATE_COLOURS[a.state] || "#444";
+    for (const [c, list] of byColour) {
+      ctx.fillStyle = c;
       ctx.beginPath();
-      ctx.arc(x, y, r, 0, 2 * Math.PI);
+      for (const [, , x, y] of list) { ctx.moveTo(x + r, y); ctx.arc(x, y, r, 0, 2 * Math.PI); }
       ctx.fill();
       ctx.stroke();
-      // the heading: counter-clockwise from east in the world, so -theta on a y-down screen
-      const c = Math.cos(-p.theta), s = Math.sin(-p.theta);
-      const pt = (u, v) => [x + u * c - v * s, y + u * s + v * c];
-      ctx.fillStyle = "#fff";
-      ctx.beginPath();
-      ctx.moveTo(...pt(r * 0.95, 0));
-      ctx.lineTo(...pt(-r * 0.3, -r * 0.5));
-      ctx.lineTo(...pt(-r * 0.3, r * 0.5));
-      ctx.fill();
     }
-    for (const [a, p, x, y] of shown) {
+    ctx.fillStyle = "#fff";
+    ctx.beginPath();
+    for (const [, p, x, y] of shown) {
+      const [n, b1, b2] = robotGlyph(x, y, r, p.theta);
+      ctx.moveTo(...n); ctx.lineTo(...b1); ctx.lineTo(...b2); ctx.closePath();
+    }
+    ctx.fill();
+    for (const [a, , x, y] of shown) {
       label(ctx, a.name, x, y - r - 4, "600 11px system-ui, sans-serif", "#111");
+    }
+    drawGoals(ctx, shown);
+    robotHooksSoon();
+  }
+
+  const HOOK_MS = 200;
+  let hooksAt = -Infinity;
+  let hooksTimer = null;
+  function robotHooksSoon() {
+    if (hooksTimer !== null) return;
+    const wait = hooksAt + HOOK_MS - performance.now();
+    if (wait <= 0) { robotHooks(); return; }
+    hooksTimer = setTimeout(() => { hooksTimer = null; robotHooks(); }, wait);
+  }
+
+  function robotHooks() {
+    hooksAt = performance.now();
+    const r = robotRadius();
+    for (const [a, p, x, y] of shownRobots()) {
       const h = hook(hooks.robots, a.id, "robot");
       placeHook(h, x - r, y - r, 2 * r, 2 * r);
       setData(h.node, "agent", a.name);
@@ -737,14 +791,34 @@
       setData(h.node, "x", p.x.toFixed(3));
       setData(h.node, "y", p.y.toFixed(3));
       setData(h.node, "theta", p.theta.toFixed(3));
+      setData(h.node, "goal", goals.has(a.id) ? placeName(goals.get(a.id)) : null);
     }
     sweep(hooks.robots);
+  }
+
+  // a navigation goal: a dashed line from the robot to the place it was sent to, and a flag
+  function drawGoals(ctx, shown) {
+    if (!goals.size) return;
+    ctx.save();
+    ctx.setLineDash([6, 4]);
+    ctx.lineWidth = 1.5;
+    ctx.strokeStyle = "#1f5fd6";
+    ctx.fillStyle = "#1f5fd6";
+    for (const [a, , x, y] of shown) {
+      const off = building.offsets.get(goals.get(a.id));
+      if (!off) continue;
+      const gx = sx(off.x), gy = sy(off.y);
+      ctx.beginPath(); ctx.moveTo(x, y); ctx.lineTo(gx, gy); ctx.stroke();
+      ctx.beginPath(); ctx.moveTo(gx, gy); ctx.lineTo(gx, gy - 16); ctx.lineTo(gx + 10, gy - 12);
+      ctx.lineTo(gx, gy - 8); ctx.fill();
+    }
+    ctx.restore();
   }
 
   function placeAt(px, py) {
     let best = null;
     for (const p of model.places.values()) {
-      const b = placeBox(p);
+      const b = placeBox(p) || fallbackBox(p);
       if (b && px >= b.x && px <= b.x + b.w && py >= b.y && py <= b.y + b.h &&
           (!best || b.w * b.h < best.area)) best = { id: p.id, area: b.w * b.h };
     }
@@ -791,7 +865,11 @@
     const goal = el("select", { "aria-label": "goal place" });
     const go = el("button", { type: "button", "data-order": "" }, "order");
     go.onclick = () => order(a.id, mode.value, goal.value, result);
-    td.append(" ", mode, goal, go, result);
+    const pick = el("button", { type: "button", "data-pick-goal": "",
+                                title: "click a place on the map to send the robot there" },
+                    "goal on map");
+    pick.onclick = () => startPicking(a.id, result);
+    td.append(" ", mode, goal, go, " ", pick, result);
     ctl.appendChild(td);
     $("agents").append(info, ctl);
     r = { info, ctl, cells, goal, goalsKey: "" };
@@ -843,6 +921,7 @@
       }
       const lease = leaseOf("place", p.id, p.lease);
       setText(r.cells.name, p.name);
+      if (r.tr.dataset.placeRow !== p.name) r.tr.dataset.placeRow = p.name;
       setText(r.cells.versions, String(p.latest_version || "-"));
       setText(r.cells.token, lease ? lease.holder_name || agentName(lease.holder) : "-");
       setText(r.cells.flags, (p.flags || []).join(", "));
@@ -864,10 +943,10 @@
     const list = el("table");
     list.appendChild(el("tr")).append(el("th", {}, "version"), el("th", {}, "when"),
                                       el("th", {}, "author"), el("th", {}, ""));
-    const picture = el("div");
+    const picture = el("div", { class: "version-view" });
     for (const v of versions.slice().reverse()) {
-      const tr = el("tr");
-      const b = el("button", { type: "button" }, "show");
+      const tr = el("tr", { "data-version-row": String(v.version) });
+      const b = el("button", { type: "button", "data-show-version": String(v.version) }, "show");
       b.onclick = () => showVersion(pid, v.version, picture);
       tr.append(el("td", {}, String(v.version)),
                 el("td", {}, new Date(v.created_at).toLocaleString()),
@@ -876,8 +955,52 @@
       list.appendChild(tr);
     }
     box.replaceChildren(el("h2", {}, `${p ? p.name : pid}: ${versions.length} versions`),
-                        versions.length ? list : el("p", {}, "no map yet"), picture);
+                        renameForm(pid, p ? p.name : ""),
+                        versions.length ? list : el("p", {}, "no map yet"));
+    if (versions.length > 1) box.appendChild(diffForm(pid, versions, picture));
+    box.appendChild(picture);
     if (versions.length) showVersion(pid, versions[versions.length - 1].version, picture);
+  }
+
+  function renameForm(pid, name) {
+    const form = el("form", { "data-rename": "", autocomplete: "off" });
+    const input = el("input", { name: "name", value: name, size: "18", maxlength: "100",
+                                "aria-label": "new name", spellcheck: "false" });
+    const result = el("span", { class: "result", role: "status" });
+    form.append(input, el("button", { type: "submit" }, "rename"), result);
+    form.onsubmit = async (e) => {
+      e.preventDefault();
+      const before = placeName(pid);
+      showResult(result, true, "rename …");
+      try {
+        const res = await api("PATCH", `/places/${pid}`, { name: input.value.trim() });
+        showResult(result, true, `renamed to ${res.name}`);
+        log(`place ${before} renamed to ${res.name}`);
+      } catch (err) {
+        showResult(result, false, `rename failed: ${err.message}`);
+      }
+    };
+    return form;
+  }
+
+  function diffForm(pid, versions, into) {
+    const form = el("form", { "data-diff-form": "" });
+    const pickV = (label, chosen) => {
+      const sel = el("select", { "aria-label": label });
+      for (const v of versions) sel.appendChild(el("option", { value: v.version }, `v${v.version}`));
+      sel.value = String(chosen);
+      return sel;
+    };
+    const n = versions.length;
+    const from = pickV("from version", versions[n - 2].version);
+    const to = pickV("to version", versions[n - 1].version);
+    form.append("compare ", from, " with ", to, " ",
+                el("button", { type: "submit", "data-diff": "" }, "difference"));
+    form.onsubmit = (e) => {
+      e.preventDefault();
+      showDiff(pid, Number(from.value), Number(to.value), into);
+    };
+    return form;
   }
 
   async function showVersion(pid, version, into) {
@@ -886,9 +1009,118 @@
       const canvas = gridCanvas(m.data, m.width, m.height);
       canvas.style.width = `${Math.min(m.width * 3, 440)}px`;
       into.replaceChildren(el("p", {}, `version ${version} by ${m.author || "-"}`), canvas);
+      into.dataset.shows = `v${version}`;
     } catch (err) {
       into.replaceChildren(el("p", { class: "error" }, err.message));
     }
+  }
+
+  // ---- the difference between two versions of a place's map ----------------------------
+  // Each cell of the union of both grids (the place's frame; a cell outside a grid is
+  // unknown there) falls in one class; unchanged cells are drawn faded, changed ones in colour.
+  const DIFF_CLASSES = {
+    same: null,
+    "newly-free": [46, 160, 67],   // unknown before, free now: explored
+    "newly-wall": [120, 40, 160],  // unknown before, a wall now
+    "now-free": [31, 119, 180],    // a wall before, free now (a door opened, a wrong wall)
+    "now-wall": [214, 39, 40],     // free before, a wall now (something put there)
+    forgotten: [230, 120, 0],      // known before, unknown now
+  };
+  const cellKind = (v) => (v === 0 ? 0 : v === 100 ? 1 : 2);  // free, wall, unknown (byte 255)
+  const diffClass = (a, b) => {
+    if (a === b) return "same";
+    if (b === 2) return "forgotten";
+    if (a === 2) return b === 0 ? "newly-free" : "newly-wall";
+    return b === 0 ? "now-free" : "now-wall";
+  };
+
+  function diffGrids(a, b) {
+    if (Math.abs(a.resolution - b.resolution) > 1e-9) {
+      throw new Error(`the versions have different resolutions (${a.resolution} m, ` +
+                      `${b.resolution} m)`);
+    }
+    const res = a.resolution;
+    const cellOf = (g) => [Math.round(g.origin[0] / res), Math.round(g.origin[1] / res)];
+    const [ac, ar] = cellOf(a), [bc, br] = cellOf(b);
+    const c0 = Math.min(ac, bc), r0 = Math.min(ar, br);
+    const w = Math.max(ac + a.width, bc + b.width) - c0;
+    const h = Math.max(ar + a.height, br + b.height) - r0;
+    const rawA = atob(a.data), rawB = atob(b.data);
+    const at = (g, raw, gc, gr, c, r) => {
+      const i = c - (gc - c0), j = r - (gr - r0);
+      return i < 0 || j < 0 || i >= g.width || j >= g.height ? 2
+        : cellKind(raw.charCodeAt(j * g.width + i));
+    };
+    const canvas = document.createElement("canvas");
+    canvas.width = w; canvas.height = h;
+    const ctx = canvas.getContext("2d");
+    const img = ctx.createImageData(w, h);
+    const px = img.data;
+    const counts = Object.fromEntries(Object.keys(DIFF_CLASSES).map((k) => [k, 0]));
+    const faded = [250, 232, 214];  // free, wall, unknown as they were in both
+    for (let r = 0; r < h; r++) {
+      for (let c = 0; c < w; c++) {
+        const va = at(a, rawA, ac, ar, c, r), vb = at(b, rawB, bc, br, c, r);
+        const k = diffClass(va, vb);
+        counts[k] += 1;
+        const rgb = DIFF_CLASSES[k] || [faded[vb], faded[vb], faded[vb]];
+        const i = ((h - 1 - r) * w + c) * 4;  // north up
+        px[i] = rgb[0]; px[i + 1] = rgb[1]; px[i + 2] = rgb[2]; px[i + 3] = 255;
+      }
+    }
+    ctx.putImageData(img, 0, 0);
+    return { canvas, counts };
+  }
+
+  async function showDiff(pid, va, vb, into) {
+    into.dataset.shows = `v${va}-v${vb}`;
+    try {
+      if (va === vb) throw new Error("pick two different versions");
+      const [a, b] = await Promise.all([api("GET", `/places/${pid}/maps/${va}`),
+                                        api("GET", `/places/${pid}/maps/${vb}`)]);
+      const { canvas, counts } = diffGrids(a, b);
+      canvas.style.width = `${Math.min(canvas.width * 3, 440)}px`;
+      const legend = el("p", { class: "diff-legend" });
+      for (const [k, rgb] of Object.entries(DIFF_CLASSES)) {
+        if (!rgb) continue;
+        const sw = el("span", { class: "sw" });
+        sw.style.background = `rgb(${rgb.join(",")})`;
+        legend.append(sw, `${k.replace("-", " ")} ${counts[k]} `);
+      }
+      const changed = Object.entries(counts).filter(([k]) => k !== "same")
+        .reduce((n, [, v]) => n + v, 0);
+      const head = el("p", { "data-diff-result": `v${va}-v${vb}` },
+                      `v${va} → v${vb} (${a.author || "-"} → ${b.author || "-"}): ` +
+                      `${changed} cells changed of ${canvas.width * canvas.height}`);
+      for (const [k, v] of Object.entries(counts)) head.dataset[k.replace(/-(\w)/, (_, c) => c.toUpperCase())] = String(v);
+      into.replaceChildren(head, legend, canvas);
+    } catch (err) {
+      into.replaceChildren(el("p", { class: "error" }, `difference failed: ${err.message}`));
+    }
+  }
+
+  // ---- a navigation goal picked on the map ---------------------------------------------
+  let picking = null;  // {agentId, result} while the operator picks a goal place
+  function startPicking(agentId, result) {
+    picking = { agentId, result };
+    document.body.dataset.picking = agentName(agentId);
+    $("pick-banner").textContent =
+      `Click the place ${agentName(agentId)} should go to (Esc cancels)`;
+    $("pick-banner").hidden = false;
+    showResult(result, true, "pick a place on the map");
+  }
+
+  function stopPicking() {
+    picking = null;
+    delete document.body.dataset.picking;
+    $("pick-banner").hidden = true;
+  }
+
+  function pickGoal(pid) {
+    const { agentId, result } = picking;
+    if (pid === null) { showResult(result, false, "no place there: click inside a place"); return; }
+    stopPicking();
+    order(agentId, "navigate", pid, result);
   }
 
   function log(text, isError = false) {
@@ -911,6 +1143,12 @@
     b.addEventListener("click", () => command(null, b.dataset.all, $("all-result")));
   }
   installPanZoom();
+  document.addEventListener("keydown", (e) => {
+    if (e.key === "Escape" && picking) {
+      showResult(picking.result, true, "goal not picked");
+      stopPicking();
+    }
+  });
   setInterval(schedulePanels, 1000);  // keep "seen" fresh
   // for tools and benchmarks: counters, and the event path the socket uses
   window.pikeDashboard = { stats, view, fit, draw, apply, model, extents };

@@ -7,10 +7,11 @@ import math
 from typing import Any
 
 import httpx
+import numpy as np
 import pytest
 from PIL import Image
 
-from shared.grid import OccupancyGrid
+from shared.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 from tests.browser.conftest import OP, OPERATOR_KEY, Watch, log_in, register
 from tests.server.conftest import AgentCred, ThreadServer
 
@@ -211,3 +212,155 @@ def test_a_lost_server_shows_lost_then_live_again(
     # while it was down, the browser said that sockets failed to connect: nothing else
     assert all("WebSocket connection to" in e for e in watch.console_errors), watch.console_errors
     assert watch.blocked == []
+
+
+def _linked_place(api: httpx.Client, agent: AgentCred, from_pid: int, name: str,
+                  door: tuple[float, float], door_b: tuple[float, float]) -> int:
+    """A second mapped place joined to ``from_pid`` by a linked doorway (so the building map
+    holds both): the doorway at ``door`` in ``from_pid``'s frame, ``door_b`` in the new one's."""
+    pid = _mapped_place(api, agent, name)
+    gid = api.post("/gateways", json={"place_a": from_pid, "x": door[0], "y": door[1],
+                                      "width": 0.8}, headers=agent.headers).json()["id"]
+    api.post(f"/gateways/{gid}/reservation", headers=agent.headers)
+    r = api.put(f"/gateways/{gid}", json={"place_b": pid, "x_b": door_b[0], "y_b": door_b[1]},
+                headers=agent.headers)
+    assert r.status_code == 200, r.text
+    api.delete(f"/gateways/{gid}/reservation", headers=agent.headers)
+    return pid
+
+
+def _map_box_centre(p: Any, place: str) -> tuple[float, float]:
+    """The centre of a place's outline on screen, once its outline is drawn."""
+    hook = p.locator(f'[data-place="{place}"]')
+    p.wait_for_function("""(n) => { const e = document.querySelector(`[data-place="${n}"]`);
+        return e && e.getBoundingClientRect().width > 60; }""", arg=place)
+    return _centre(p, f'[data-place="{place}"]') if hook.count() else (0.0, 0.0)
+
+
+BLUE_RGB = (0x1F, 0x5F, 0xD6)  # the goal's flag
+
+
+def test_a_goal_picked_on_the_map_orders_the_agent_there(
+        page: tuple[Any, Watch], server: ThreadServer, api: httpx.Client) -> None:
+    p, watch = page
+    alpha = register(api, "alpha")
+    hall = _mapped_place(api, alpha, "hall")
+    lab = _linked_place(api, alpha, hall, "lab", door=(5.0, 1.0), door_b=(-1.0, 1.0))
+    _put_state(api, alpha, place_id=hall, x=1.0, y=1.0, theta=0.0)
+    log_in(p, server.url)
+    expect(p.locator("body")).to_have_attribute("data-connection", "live")
+    target = _map_box_centre(p, "lab")
+    controls = p.locator('[data-agent-controls="alpha"]')
+    result = controls.locator(".result")
+    # Esc leaves the picking without an order
+    controls.locator("[data-pick-goal]").click()
+    expect(p.locator("#pick-banner")).to_be_visible()
+    expect(p.locator("#pick-banner")).to_contain_text("alpha")
+    p.keyboard.press("Escape")
+    expect(p.locator("#pick-banner")).to_be_hidden()
+    expect(result).to_have_text("goal not picked")
+    # a click outside every place says so and keeps picking; a click in lab sends the order
+    controls.locator("[data-pick-goal]").click()
+    box = p.locator("#map").bounding_box()
+    p.mouse.click(box["x"] + 5, box["y"] + box["height"] - 5)
+    expect(result).to_have_text("no place there: click inside a place")
+    expect(p.locator("#pick-banner")).to_be_visible()
+    p.mouse.click(*target)
+    expect(result).to_have_text("order navigate lab: accepted")
+    expect(p.locator("#pick-banner")).to_be_hidden()
+    assert api.get(f"/agents/{alpha.id}", headers=OP).json()["order_version"] == 1
+    order = server.app.state.pike.current_order(alpha.id)
+    assert (order["mode"], order["goal"]) == ("navigate", lab)
+    # the map shows the goal: the robot's hook names it, a flag stands at lab's frame
+    expect(p.locator('[data-agent="alpha"]')).to_have_attribute("data-goal", "lab")
+    building = api.get("/map", headers=OP).json()
+    off = {q["place_id"]: (q["x"], q["y"]) for q in building["places"]}[lab]
+    fx, fy = _screen_of(p, off[0], off[1], building)
+    assert _pixel(p, fx + 2, fy - 13) == pytest.approx(BLUE_RGB, abs=12)
+    # arrived: the goal is done
+    _put_state(api, alpha, place_id=lab, x=0.0, y=0.0, theta=0.0)
+    expect(p.locator('[data-agent="alpha"]')).not_to_have_attribute("data-goal", "lab")
+    _assert_clean(watch)
+
+
+def test_a_place_is_renamed_in_the_page_and_a_taken_name_shows_the_servers_error(
+        page: tuple[Any, Watch], server: ThreadServer, api: httpx.Client) -> None:
+    p, watch = page
+    alpha = register(api, "alpha")
+    hall = _mapped_place(api, alpha, "hall")
+    _linked_place(api, alpha, hall, "lab", door=(5.0, 1.0), door_b=(-1.0, 1.0))
+    log_in(p, server.url)
+    p.locator('[data-place-row="hall"]').click()
+    form = p.locator("form[data-rename]")
+    form.locator("input").fill("lab")
+    form.locator("button").click()
+    expect(form.locator(".result")).to_contain_text("rename failed: 409")
+    assert api.get(f"/places/{hall}", headers=OP).json()["name"] == "hall"
+    form.locator("input").fill("main hall")  # names have no spaces: the server's words
+    form.locator("button").click()
+    expect(form.locator(".result")).to_contain_text("rename failed: 422: body.name: String "
+                                                    "should match pattern")
+    form.locator("input").fill("main-hall")
+    form.locator("button").click()
+    expect(form.locator(".result")).to_have_text("renamed to main-hall")
+    assert api.get(f"/places/{hall}", headers=OP).json()["name"] == "main-hall"
+    # the map's label and the table follow the server's place event
+    expect(p.locator('[data-place="main-hall"]')).to_be_attached()
+    expect(p.locator('[data-place="hall"]')).to_have_count(0)
+    expect(p.locator('[data-place-row="main-hall"] [data-field="name"]')).to_have_text(
+        "main-hall")
+    _assert_clean(watch, refused=(409, 422))
+
+
+def test_the_difference_between_two_versions_counts_and_shows_each_changed_cell(
+        page: tuple[Any, Watch], server: ThreadServer, api: httpx.Client) -> None:
+    p, watch = page
+    alpha = register(api, "alpha")
+    hall = _mapped_place(api, alpha, "hall")
+    v1 = OccupancyGrid.from_wire(api.get(f"/places/{hall}/maps/1", headers=OP).json())
+    # version 2 reaches 0.5 m farther west (5 unknown columns; the frame is the same), and:
+    data = np.full((40, 65), UNKNOWN)
+    data[:, 5:] = v1.data
+    old = data.copy()
+    data[10:20, 5 + 30] = OCCUPIED        # 10 free cells now a wall
+    data[4, 5 + 20:5 + 25] = FREE         # 5 wall cells now free
+    data[0:2, 5:5 + 4] = FREE             # 8 unknown cells explored free
+    data[38, 5 + 10:5 + 13] = OCCUPIED    # 3 unknown cells explored as wall
+    data[35, 5 + 50:5 + 52] = UNKNOWN     # 2 wall cells forgotten
+    assert (old[10:20, 35] == FREE).all() and (old[4, 25:30] == OCCUPIED).all()
+    assert (old[35, 55:57] == OCCUPIED).all() and (old[38, 15:18] == UNKNOWN).all()
+    v2 = OccupancyGrid(data, 0.1, (-1.5, -1.0))
+    fencing = api.put(f"/places/{hall}/lease", headers=alpha.headers).json()["fencing"]
+    r = api.post(f"/places/{hall}/maps", json={**v2.to_wire(), "fencing": fencing},
+                 headers=alpha.headers)
+    assert r.status_code == 201, r.text
+    log_in(p, server.url)
+    p.locator('[data-place-row="hall"]').click()
+    expect(p.locator(".version-view")).to_have_attribute("data-shows", "v2")
+    p.locator("[data-diff]").click()
+    head = p.locator('[data-diff-result="v1-v2"]')
+    want = {"now-wall": 10, "now-free": 5, "newly-free": 8, "newly-wall": 3, "forgotten": 2,
+            "same": 40 * 65 - 28}
+    for k, n in want.items():
+        expect(head).to_have_attribute(f"data-{k}", str(n))
+    expect(head).to_contain_text("28 cells changed of 2600")
+    # each class in its colour where it is: read the diff picture's pixels (north up)
+    colours = p.evaluate("""() => {
+        const c = document.querySelector('.version-view canvas');
+        const g = c.getContext('2d');
+        const at = (col, row) =>
+            [...g.getImageData(col, c.height - 1 - row, 1, 1).data.slice(0, 3)];
+        return {nowWall: at(35, 12), nowFree: at(27, 4), newlyFree: at(6, 1),
+                newlyWall: at(16, 38), forgotten: at(55, 35), same: at(30, 30),
+                size: [c.width, c.height]};
+    }""")
+    assert colours["size"] == [65, 40]
+    assert colours["nowWall"] == [214, 39, 40] and colours["nowFree"] == [31, 119, 180]
+    assert colours["newlyFree"] == [46, 160, 67] and colours["newlyWall"] == [120, 40, 160]
+    assert colours["forgotten"] == [230, 120, 0] and colours["same"] == [250, 250, 250]
+    # the same version twice is refused in words
+    p.locator('select[aria-label="from version"]').select_option("2")
+    p.locator("[data-diff]").click()
+    expect(p.locator(".version-view .error")).to_have_text(
+        "difference failed: pick two different versions")
+    _assert_clean(watch)
