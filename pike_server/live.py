@@ -219,6 +219,10 @@ class StateStore:
                     self._thread = None
                     return
 
+    def held(self) -> int:
+        """How many agents' newest states this process holds (one entry an agent at most)."""
+        return len(self._latest)
+
     def pending(self) -> int:
         """How many agents' states wait for the next flush."""
         return len(self._dirty)

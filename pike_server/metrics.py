@@ -3,9 +3,17 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client import (
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    ProcessCollector,
+    generate_latest,
+)
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 
@@ -33,6 +41,12 @@ class Metrics:
         self.stale_writes = Counter("pike_stale_fencing_total", "map writes refused as stale",
                                     registry=r)
         self.map_versions = Counter("pike_map_versions_total", "map versions stored", registry=r)
+        # the process's memory and CPU (process_resident_memory_bytes, ...; Linux /proc)
+        ProcessCollector(registry=r)
+
+    def gauge(self, name: str, doc: str, read: Callable[[], float]) -> None:
+        """A gauge whose value ``read`` gives at each scrape (keep it cheap and thread-safe)."""
+        Gauge(name, doc, registry=self.registry).set_function(read)
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

@@ -60,6 +60,9 @@ class Settings(BaseSettings):
     #: the most cells the building map may hold; a place that would stretch it further is
     #: left out of it (with a warning) instead.
     max_building_cells: int = Field(default=4_000_000, gt=0, le=100_000_000)
+    #: the most bytes the building map's cache may hold (prepared place maps and the last
+    #: answer); past it the cache keeps only the answer and the next change merges in full.
+    map_cache_max_bytes: int = Field(default=256 * 1024 * 1024, ge=1 << 20, le=1 << 36)
     #: how often agents' newest states, taken in memory, are written to the database in one
     #: batch: what a crash can lose (at most this long of acknowledged state updates), and how
     #: late other server processes see an update.

@@ -1,0 +1,263 @@
+"""The building map (``GET /api/v1/map``) as a cache that each new map version updates.
+
+What a request costs:
+
+- **Nothing new** (no version, no gateway change since the last answer, in this process or
+  any other on the database): two small queries (the versions' count and highest id, the
+  gateways' poses) and the answer rendered once, as bytes.
+- **New versions**: only the new versions' rows are read (by id above the highest seen, or, when
+  a version with a lower id committed late, the newest version of each place and author),
+  only their places are prepared again (decoded, resampled, own part), and only the
+  placements whose refinement reads a changed map are matched again (``merge.MergeMemo``).
+  The building grid is then fused again from the prepared maps. The answer is the one a
+  merge from scratch gives (the tests compare them).
+
+Memory: the cache holds each place's newest map per author (not its history), prepared once,
+and the last answer (grid, and its JSON). ``nbytes()`` counts all of it (in ``/metrics``,
+``pike_map_cache_bytes``). Past ``max_bytes`` (``PIKE_MAP_CACHE_MAX_BYTES``) it keeps only the
+answer and prepares every place again at the next change (a full merge): slower, never
+larger.
+"""
+
+from __future__ import annotations
+
+import base64
+import logging
+import threading
+import zlib
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from pike_server.models import Gateway, MapVersion
+from pike_server.schemas import BuildingMapPublic, PlaceOffset
+from shared import merge
+from shared.errors import NotFound
+from shared.grid import OccupancyGrid
+
+log = logging.getLogger(__name__)
+
+#: (place id, author id): whose newest version counts
+Source = tuple[int, int | None]
+
+
+@dataclass
+class Built:
+    """The building map as last merged: the answer, its grid, and the answer's JSON."""
+
+    public: BuildingMapPublic
+    grid: OccupancyGrid
+    body: bytes
+
+
+@dataclass
+class _Newest:
+    """The newest version of one place by one author."""
+
+    id: int
+    version: int
+    #: the author's first version of the place (orders a place's authors as a full merge does)
+    first: int
+    #: the version at the library's resolution, or why it is left out
+    grid: OccupancyGrid | None = None
+    problem: str | None = None
+
+
+@dataclass
+class CacheStats:
+    """What the cache did, for /metrics and tests."""
+
+    hits: int = 0
+    merges: int = 0
+    full_merges: int = 0
+    versions_read: int = 0
+    refines: int = 0
+    reused: int = 0
+    trimmed: int = 0
+
+
+class BuildingMapCache:
+    """See the module docstring. Thread-safe: one merge at a time; answers are shared."""
+
+    def __init__(self, sessions: Callable[[], Session], resolution_m: float, max_cells: int,
+                 max_bytes: int, decode: Callable[[MapVersion], OccupancyGrid],
+                 outside: Callable[[OccupancyGrid], str | None]) -> None:
+        self._sessions = sessions
+        self.resolution_m = resolution_m
+        self.max_cells = max_cells
+        self.max_bytes = max_bytes
+        self._decode = decode
+        self._outside = outside
+        self._lock = threading.Lock()
+        self._refine = merge.refine_by_matching()
+        self._memo = merge.MergeMemo()
+        self._newest: dict[Source, _Newest] = {}
+        #: the versions folded in: how many, and the highest id
+        self._count = 0
+        self._max_id = 0
+        self._gateways: list[dict[str, Any]] | None = None
+        self._built: Built | None = None
+        self.stats = CacheStats()
+        #: ``nbytes()`` as of the last merge (what /metrics reads, without the lock)
+        self.bytes_held = 0
+
+    # --- the answer ----------------------------------------------------------------------------
+    def get(self) -> Built:
+        """The building map as of now (NotFound while no place has a usable map)."""
+        with self._lock:
+            with self._sessions() as s:
+                count, max_id = s.execute(
+                    select(func.count(MapVersion.id), func.max(MapVersion.id))).one()
+                gateways = [dict(r._mapping) for r in s.execute(
+                    select(Gateway.place_a, Gateway.place_b, Gateway.x, Gateway.y, Gateway.x_b,
+                           Gateway.y_b).order_by(Gateway.id))]
+                if not count:
+                    raise NotFound("no place has a map yet")
+                changed = self._read_new(s, int(count), int(max_id))
+            if self._built is not None and not changed and gateways == self._gateways:
+                self.stats.hits += 1
+                return self._built
+            self._gateways = gateways
+            self._built = self._merge(gateways)
+            self._trim()
+            self.bytes_held = self.nbytes()
+            return self._built
+
+    def nbytes(self) -> int:
+        """Bytes of map data the cache holds: prepared maps, the last grid and its JSON
+        (call it under the lock, or when nothing merges)."""
+        held: dict[int, OccupancyGrid] = {}
+        for n in self._newest.values():
+            if n.grid is not None:
+                held[id(n.grid)] = n.grid
+        for _key, grids, part in self._memo.prepared.values():
+            for g in (*grids, part):
+                held[id(g)] = g
+        total = sum(int(g.data.nbytes) for g in held.values())
+        if self._built is not None:
+            total += int(self._built.grid.data.nbytes) + len(self._built.body)
+        return total
+
+    # --- reading what is new -------------------------------------------------------------------
+    def _read_new(self, s: Session, count: int, max_id: int) -> bool:
+        """Fold in the versions not seen yet; whether any newest version changed."""
+        if count == self._count and max_id == self._max_id:
+            return False
+        meta = select(MapVersion.id, MapVersion.place_id, MapVersion.author_id,
+                      MapVersion.version).order_by(MapVersion.id)
+        rows = s.execute(meta.where(MapVersion.id > self._max_id)).all()
+        top = max((int(r.id) for r in rows), default=self._max_id)
+        upto = int(s.scalar(select(func.count(MapVersion.id)).where(MapVersion.id <= top)) or 0)
+        if self._count + len(rows) != upto:
+            # a version with a lower id than one seen committed later: every place's newest
+            # per author again (metadata only; folding a version twice changes nothing)
+            rows = s.execute(meta).all()
+            top, upto = max(int(r.id) for r in rows), len(rows)
+        changed: list[Source] = []
+        for r in rows:
+            src = (int(r.place_id), r.author_id)
+            old = self._newest.get(src)
+            if old is not None and old.version >= r.version:
+                continue
+            first = old.first if old is not None else int(r.version)
+            self._newest[src] = _Newest(int(r.id), int(r.version), first)
+            changed.append(src)
+        self._count, self._max_id = upto, top
+        todo = {self._newest[src].id: src for src in changed}
+        for m in s.scalars(select(MapVersion).where(MapVersion.id.in_(list(todo)))):
+            self._prepare(self._newest[todo[m.id]], m)
+        self.stats.versions_read += len(todo)
+        return bool(todo)
+
+    def _prepare(self, n: _Newest, m: MapVersion) -> None:
+        try:
+            grid = merge.resample(self._decode(m), self.resolution_m)
+        except (ValueError, zlib.error) as exc:
+            n.problem = f"place {m.place_id} version {m.version} cannot be read: {exc}"
+            return
+        reason = self._outside(grid)
+        if reason:
+            n.problem = f"place {m.place_id} version {m.version}: {reason}"
+        else:
+            n.grid = grid
+
+    def _reload_all(self) -> None:
+        """Prepare every newest version again (after the cache let go of them)."""
+        with self._sessions() as s:
+            ids = {n.id: n for n in self._newest.values() if n.grid is None and not n.problem}
+            for m in s.scalars(select(MapVersion).where(MapVersion.id.in_(list(ids)))):
+                self._prepare(ids[m.id], m)
+            self.stats.versions_read += len(ids)
+
+    # --- merging -------------------------------------------------------------------------------
+    def _merge(self, gateways: list[dict[str, Any]]) -> Built:
+        if any(n.grid is None and not n.problem for n in self._newest.values()):
+            self._reload_all()
+            self.stats.full_merges += 1
+        self.stats.merges += 1
+        per_place: dict[int, list[OccupancyGrid]] = {}
+        keys: dict[int, tuple[int, ...]] = {}
+        versions: dict[int, int] = {}
+        warnings: dict[int, str] = {}
+        # a place's authors in the order of their first version (as a full merge takes them)
+        for (pid, _author), n in sorted(self._newest.items(), key=lambda kv: (kv[0][0],
+                                                                             kv[1].first)):
+            if pid in warnings:
+                continue
+            if n.grid is None:
+                warnings[pid] = n.problem or f"place {pid} version {n.version} is not prepared"
+                continue
+            per_place.setdefault(pid, []).append(n.grid)
+            keys[pid] = (*keys.get(pid, ()), n.id)
+            versions[pid] = max(versions.get(pid, 0), n.version)
+        for pid in warnings:
+            per_place.pop(pid, None)
+        if not per_place:
+            raise NotFound("no place has a usable map: " + "; ".join(warnings.values()))
+        root = min(per_place)
+        before = (self._memo.refines, self._memo.reused)
+        merged = merge.merge_building(per_place, gateways, root, self._refine, self.resolution_m,
+                                      self.max_cells, memo=self._memo, keys=keys)
+        self.stats.refines += self._memo.refines - before[0]
+        self.stats.reused += self._memo.reused - before[1]
+        warnings.update(merged.left_out)
+        for why in warnings.values():
+            log.warning("building map: %s", why)
+        grid = merged.grid
+        public = BuildingMapPublic(
+            root_place=root,
+            places=[PlaceOffset(place_id=pid, version=versions[pid], x=ox, y=oy)
+                    for pid, (ox, oy) in sorted(merged.offsets.items())],
+            resolution=grid.resolution_m,
+            origin=[grid.origin[0], grid.origin[1], 0.0],
+            width=grid.cols,
+            height=grid.rows,
+            data=base64.b64encode(grid.to_int8().tobytes()).decode("ascii"),
+            left_out=sorted(warnings),
+            warnings=[warnings[pid] for pid in sorted(warnings)],
+        )
+        return Built(public, grid, public.model_dump_json().encode())
+
+    def reset(self) -> None:
+        """Forget everything (the next answer is merged from scratch)."""
+        with self._lock:
+            self._memo = merge.MergeMemo()
+            self._newest.clear()
+            self._count = self._max_id = 0
+            self._gateways = self._built = None
+            self.bytes_held = 0
+
+    def _trim(self) -> None:
+        """Past the budget, let go of the prepared maps (the next change merges in full)."""
+        if self.nbytes() <= self.max_bytes:
+            return
+        self._memo.prepared.clear()
+        self._memo.refined.clear()
+        for n in self._newest.values():
+            n.grid = None
+        self.stats.trimmed += 1
+        log.warning("building map cache over %d bytes: prepared maps dropped (the next new "
+                    "version merges every place again)", self.max_bytes)
