@@ -2,8 +2,16 @@
 scales 1, 4 and 10, against the built-in simulator on the same room: accuracy of each (the
 target: within 0.05 of the built-in simulator's), distance, simulated and wall time.
 
-Usage: python benchmarks/bench_amrisim.py [--steps 10] [--scales 1,4,10] [--sip-interval 0.1]
-                                          [--out docs/AMRISIM.md]
+Usage: python benchmarks/bench_amrisim.py [--steps 0] [--scales 1,4,10] [--sip-interval 0.1]
+                                          [--jobs 1] [--out docs/AMRISIM.md]
+
+``--steps 0`` (the default) explores until the explorer calls the place done (its own step
+budget), as a user's ``aike explore`` does: the place's map is what is compared. A fixed step
+count compares partial maps, and those depend on the path: the explorer's direction choices
+are ties on its 0.1 m lattice that the robot's start decides to a fraction of a millimetre
+(the built-in simulator's own path changes with a 0.1 mm offset of its odometry), so two
+correct robots may take different paths for a while. ``--jobs`` runs the time scales side by
+side (each run mostly waits for SIPs).
 
 The room and its start come from ``../shared/reference/amrisim`` (or ``$AIKE_AMRISIM_DIR``),
 used from there. Each run is a fresh process, as a user runs them: ``aike pioneer-sim
@@ -20,6 +28,7 @@ which interval was used.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import datetime as dt
 import json
 import os
@@ -53,6 +62,24 @@ def aike(*args: str, timeout: float) -> dict:
     return dict(json.loads(out.stdout))
 
 
+def commit() -> str:
+    """The short hash of the code measured (with ``+`` when the working tree differs)."""
+    def git(*a: str) -> str:
+        out = subprocess.run(["git", *a], capture_output=True, text=True, cwd=ROOT, check=False)
+        return out.stdout.strip()
+
+    head = git("rev-parse", "--short", "HEAD")
+    if not head:  # an exported tree (git archive): the caller says what it was
+        return os.environ.get("AIKE_BENCH_COMMIT", "unknown")
+    dirty = git("status", "--porcelain", "--untracked-files=no", "--", "aike_agent", "shared")
+    return head + ("+" if dirty else "")
+
+
+def budget(steps: int) -> list[str]:
+    """``--max-steps`` for a fixed count; nothing (the explorer's own budget) for 0."""
+    return ["--max-steps", str(steps)] if steps > 0 else []
+
+
 def through_emulator(room: str, scale: float, interval: float, steps: int) -> dict:
     emu_scale = 0.1 * scale / interval
     sim = subprocess.Popen(
@@ -73,7 +100,7 @@ def through_emulator(room: str, scale: float, interval: float, steps: int) -> di
         with tempfile.TemporaryDirectory() as d:
             t0 = time.perf_counter()
             res = aike("explore", "--world", room, "--start", START, "--robot", f"pioneer:{url}",
-                       "--max-steps", str(steps), "--json", "--out", d, timeout=7200.0)
+                       *budget(steps), "--json", "--out", d, timeout=14400.0)
             res["wall_s"] = time.perf_counter() - t0
         return res
     finally:
@@ -83,10 +110,11 @@ def through_emulator(room: str, scale: float, interval: float, steps: int) -> di
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--steps", type=int, default=0, help="0: until the place is done")
     ap.add_argument("--scales", default="1,4,10")
     ap.add_argument("--sip-interval", type=float, default=0.1,
                     help="wall seconds between SIPs (AMRISim: 0.1)")
+    ap.add_argument("--jobs", type=int, default=1, help="time scales run side by side")
     ap.add_argument("--out", default=str(ROOT / "docs" / "AMRISIM.md"))
     args = ap.parse_args()
     d = recordings()
@@ -96,24 +124,31 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         base = aike("explore", "--world", room, "--start", START, "--noise", "none",
-                    "--max-steps", str(args.steps), "--json", "--out", tmp, timeout=3600.0)
+                    *budget(args.steps), "--json", "--out", tmp, timeout=3600.0)
         base["wall_s"] = time.perf_counter() - t0
-    rows = []
-    for s in (float(v) for v in args.scales.split(",")):
-        res = through_emulator(room, s, args.sip_interval, args.steps)
-        rows.append((s, res))
-        print(f"x{s:g}: accuracy {res['accuracy']} (built-in {base['accuracy']}), "
-              f"{res['wall_s']:.0f} s", flush=True)
+    scales = [float(v) for v in args.scales.split(",")]
+    with concurrent.futures.ThreadPoolExecutor(max(1, args.jobs)) as pool:
+        futures = [
+            pool.submit(through_emulator, room, s, args.sip_interval, args.steps) for s in scales
+        ]
+        rows = []
+        for s, fut in zip(scales, futures, strict=True):
+            res = fut.result()
+            rows.append((s, res))
+            print(f"x{s:g}: accuracy {res['accuracy']} (built-in {base['accuracy']}), "
+                  f"{res['steps']} steps, {res['wall_s']:.0f} s", flush=True)
     real_s = lambda r: r["wall_s"] * 0.1 / args.sip_interval  # noqa: E731
+    steps = (f"{args.steps} exploration steps" if args.steps > 0 else
+             "explored until the explorer called the place done (its own step budget)")
     lines = [
         "# AMRISim's room through the emulator (amrisim flavour) at 1x, 4x and 10x",
         "",
         f"Produced by `python benchmarks/bench_amrisim.py --steps {args.steps} --scales "
-        f"{args.scales} --sip-interval {args.sip_interval:g}` on {dt.date.today().isoformat()}; "
-        f"machine: {machine()}.",
+        f"{args.scales} --sip-interval {args.sip_interval:g} --jobs {args.jobs}` on "
+        f"{dt.date.today().isoformat()} at commit {commit()}; machine: {machine()}.",
         "",
         f"The recorded room (`room.yaml` of the AMRISim recordings), start ({START}) facing "
-        f"north, {args.steps} exploration steps, no noise on either side. Through the "
+        f"north, {steps}, no noise on either side. Through the "
         "emulator: `aike pioneer-sim --flavour amrisim --model pion1x` (command latency, no "
         "ramps, one ray per sonar with side sonars at 130 mm, 3500 mm no echo) and "
         "`aike explore --robot pioneer:socket://...` (a fresh process each). The target: "
@@ -125,19 +160,20 @@ def main() -> None:
            f"the driver saw what it sees at AMRISim's rate, {0.1 / args.sip_interval:g} times "
            "sooner. The last column is the wall time at AMRISim's own rate (SIPs times 0.1 s)."),
         "",
-        "| run | accuracy | within target | coverage | distance m | simulated s | wall s | "
-        "wall s at 100 ms SIPs |",
-        "|---|---|---|---|---|---|---|---|",
+        "| run | accuracy | within target | coverage | steps | distance m | simulated s | "
+        "wall s | wall s at 100 ms SIPs |",
+        "|---|---|---|---|---|---|---|---|---|",
         f"| built-in simulator | {base['accuracy']:.4f} | - | {base['coverage']:.4f} | "
-        f"{base['distance_m']:.2f} | {base['sim_time_s']:.0f} | {base['wall_s']:.1f} | - |",
+        f"{base['steps']} | {base['distance_m']:.2f} | {base['sim_time_s']:.0f} | "
+        f"{base['wall_s']:.1f} | - |",
     ]
     for s, r in rows:
         diff = abs(r["accuracy"] - base["accuracy"])
         ok = "yes" if diff <= TARGET else f"**no** ({diff:.3f})"
         lines.append(
             f"| emulator, AMRISim x{s:g} | {r['accuracy']:.4f} | {ok} | {r['coverage']:.4f} | "
-            f"{r['distance_m']:.2f} | {r['sim_time_s']:.0f} | {r['wall_s']:.0f} | "
-            f"{real_s(r):.0f} |"
+            f"{r['steps']} | {r['distance_m']:.2f} | {r['sim_time_s']:.0f} | "
+            f"{r['wall_s']:.0f} | {real_s(r):.0f} |"
         )
     lines += [
         "",
@@ -146,6 +182,14 @@ def main() -> None:
         "one at 4x and 10x, and every sense waits for a fresh SIP), so a faster simulator "
         "mostly saves the motion time, not the waiting: a step costs about the same number of "
         "SIPs at any scale.",
+        "",
+        "Paths differ between the runs: the explorer's direction choices are ties on its "
+        "0.1 m lattice, and the robot starts on a cell boundary, so a fraction of a "
+        "millimetre or a degree decides them (the built-in simulator's own first choice "
+        "changes with a 0.1 mm offset of its odometry). The driver ends each turn within 1 "
+        "degree and each move within 5 mm of the reported pose, so its path soon differs "
+        "from the built-in simulator's; maps part way through differ with the path, the "
+        "place's finished map should not.",
         "",
     ]
     Path(args.out).write_text("\n".join(lines), encoding="utf-8")

@@ -7,8 +7,9 @@ import math
 import pytest
 import serial
 
-from aike_agent.robot.base import PIONEER1_SONARS, RobotError, scan_full_turn
+from aike_agent.robot.base import PIONEER1_SONARS, RobotError, normalize_angle, scan_full_turn
 from aike_agent.robot.pioneer import protocol as p
+from aike_agent.robot.pioneer.driver import turn_goal
 
 from .conftest import wait_until
 
@@ -215,3 +216,35 @@ def test_odometry_through_the_emulator_survives_counter_wraps(make_emulator, con
     assert total == pytest.approx(3.6, abs=0.02)
     assert (pose.x, pose.y) == pytest.approx((own.x, own.y), abs=0.002)
     assert emu.sim.true_pose.x == pytest.approx(4.6, abs=0.03)
+
+
+def test_a_repeated_turn_continues_from_the_last_goal_any_other_from_the_pose():
+    step = math.radians(15.0)
+    chain = math.radians(5.0)
+    # the next step of a scan: from the goal, so the steps' errors do not add up
+    assert turn_goal(0.01, step, 0.0, step, chain) == pytest.approx(step)
+    assert turn_goal(step + 0.01, step, step, step, chain) == pytest.approx(2 * step)
+    # a turn by another angle (a caller turning from its odometry to a heading): from the pose
+    assert turn_goal(step + 0.01, -0.5, step, step, chain) == pytest.approx(step + 0.01 - 0.5)
+    # far from the last goal (something moved the robot), or no last turn: from the pose
+    assert turn_goal(step + 0.2, step, step, step, chain) == pytest.approx(2 * step + 0.2)
+    assert turn_goal(0.3, step, None, None, chain) == pytest.approx(0.3 + step)
+
+
+def test_a_turn_to_a_heading_from_the_odometry_reaches_it_after_a_scan_step(
+    make_emulator, connect
+):
+    # the explorer turns by (heading - odometry) after a scan: the robot must end at that
+    # heading, not at the last scan goal plus the turn (which repeats the scan's error)
+    emu = make_emulator()
+    robot = connect(emu.url)
+    robot.rotate(math.radians(45.0))
+    with emu._lock:  # a push of 3 degrees between the two turns, as a turn's error would be
+        emu.sim.step(0.0, math.radians(3.0), 1.0)
+    before = robot.odometry().theta
+    wait_until(lambda: robot.odometry().theta - before > math.radians(2.0))
+    target = math.pi / 2 - math.radians(90.0)
+    robot.rotate(normalize_angle(target - robot.odometry().theta))
+    err = normalize_angle(robot.odometry().theta - target)
+    assert abs(math.degrees(err)) <= robot.config.angle_tolerance_deg + 0.36  # and a unit
+    assert not emu.motors_running

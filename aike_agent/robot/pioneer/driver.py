@@ -16,8 +16,10 @@ Motion is closed on the odometry received, never timed: each SIP the remaining d
 angle sets the next command, knowing that a command shows only a few SIPs later (0.2-0.3 s on
 AMRISim, learned per session) and that one SIP may cover up to a second of motion (learned, and
 assumed until learned). A motion ends on the reported pose, at rest, within tolerance; an
-overshoot is driven back. Consecutive turns with nothing between them chain their goals, so a
-full-turn scan of 24 steps ends where it began, whatever each step's error.
+overshoot is driven back. A turn by the same angle as the turn just before it continues that
+series from its goal, so a full-turn scan of 24 steps ends where it began, whatever each step's
+error; any other turn is from where the robot is, so a caller that turns by the angle from its
+odometry to a heading reaches that heading.
 
 Frames: odometry starts at (0, 0) facing ``start_heading_rad`` (pi/2, north, as ``SimRobot``),
 whatever the robot's own counters say; see ``protocol.Odometer``.
@@ -84,7 +86,7 @@ class PioneerConfig:
     heading_max_deg_s: float = 10.0  # heading hold while driving
     dist_tolerance_mm: float = 5.0
     angle_tolerance_deg: float = 1.0
-    chain_turns_deg: float = 5.0  # a turn right after a turn chains its goal within this
+    chain_turns_deg: float = 5.0  # a repeated turn chains its goal when still within this
     stall_sips: int = 2  # consecutive SIPs with a stall bit before we call it a stall
     no_progress_sips: int = 15  # SIPs commanded (past the latency) without moving: a stall
     settle_sips: int = 10  # SIPs allowed to come to rest after a motion
@@ -142,6 +144,7 @@ class PioneerRobot(Robot):
         self._clock_s = 0.0
         self._prev_clock_pose: tuple[float, float, float] | None = None
         self._turn_goal: float | None = None  # unwrapped heading the last turn aimed at
+        self._turn_angle: float | None = None  # the angle that turn was asked for
 
     # --- identity --------------------------------------------------------------------------------
     @property
@@ -342,7 +345,10 @@ class PioneerRobot(Robot):
                     )
                 return
             # robot time since the last command: SIPs times the simulated time each covers
-            quiet = (self._dec.sip_count - self._last_tx_count) * self._step_s(cfg.sip_period_s)
+            # (until measured, a simulator's SIP may cover up to ``assumed_step_s``: at 10x a
+            # SIP is a second, and AMRISim's watchdog counts simulated seconds)
+            unmeasured = cfg.assumed_step_s if self.simulator else cfg.sip_period_s
+            quiet = (self._dec.sip_count - self._last_tx_count) * self._step_s(unmeasured)
             if now - self._last_tx_wall >= cfg.keepalive_s or quiet >= cfg.keepalive_s:
                 try:
                     self._send(Command.PULSE)
@@ -519,24 +525,32 @@ class PioneerRobot(Robot):
             self._send(cmd, arg)
             self._last_cmd[cmd] = arg
 
+    def _forget_turn(self) -> None:
+        """The next turn starts from the pose, not from the last turn's goal."""
+        self._turn_goal = self._turn_angle = None
+
     def vel(self, mm_s: float) -> None:
         """VEL: translational velocity (mm/s, clipped to the model's and the config's limit)."""
         self._check()
+        self._forget_turn()
         self._cmd(Command.VEL, self._limit_speed(mm_s), force=True)
 
     def rvel(self, deg_s: float) -> None:
         """RVEL: rotational velocity (deg/s, CCW positive)."""
         self._check()
+        self._forget_turn()
         self._cmd(Command.RVEL, self._limit_turn(deg_s), force=True)
 
     def head(self, deg: float) -> None:
         """HEAD: turn to an absolute heading of the robot's own odometry (degrees)."""
         self._check()
+        self._forget_turn()
         self._send(Command.HEAD, int(round(deg)) % 360)
 
     def dhead(self, deg: float) -> None:
         """DHEAD: turn by ``deg`` relative to the current heading setpoint."""
         self._check()
+        self._forget_turn()
         self._send(Command.DHEAD, int(round(max(-180.0, min(180.0, deg)))))
 
     def move_mm(self, mm: float) -> None:
@@ -544,6 +558,7 @@ class PioneerRobot(Robot):
         self._check()
         if not (self.table.has_move or self.mobilesim):
             raise RobotError(f"a {self.table.name} has no MOVE command; use move()")
+        self._forget_turn()
         self._send(Command.MOVE, int(round(mm)))
 
     def enable_motors(self, on: bool = True) -> None:
@@ -561,7 +576,7 @@ class PioneerRobot(Robot):
         thread ends at its next SIP."""
         self._stop_gen += 1
         self._last_cmd.clear()
-        self._turn_goal = None
+        self._forget_turn()
         try:
             self._send(Command.STOP)
         except RobotError as exc:
@@ -574,7 +589,7 @@ class PioneerRobot(Robot):
         cfg = self.config
         start = self._now()
         ux, uy = math.cos(start.theta), math.sin(start.theta)
-        self._turn_goal = None
+        self._forget_turn()
 
         def progress(s: _Snapshot) -> float:
             return ((s.x - start.x) * ux + (s.y - start.y) * uy) * 1000.0
@@ -598,23 +613,25 @@ class PioneerRobot(Robot):
     def rotate(self, angle_rad: float) -> float:
         """Turn in place by ``angle_rad`` by odometry (RVEL); return the measured turn.
 
-        Right after another turn the goal is the last goal plus ``angle_rad`` (when the robot
-        is still within ``chain_turns_deg`` of it), so the steps of a full-turn scan add up to
-        exactly a full turn."""
+        Right after a turn by the same angle the goal is that turn's goal plus ``angle_rad``
+        (when the robot is still within ``chain_turns_deg`` of it), so the steps of a
+        full-turn scan add up to exactly a full turn. Any other turn is by ``angle_rad`` from
+        the pose now: a caller that asks for the angle from its odometry to a heading (having
+        seen where the last turn really ended) gets that heading, not the last turn's error
+        again."""
         self._check()
         cfg = self.config
         start = self._now()
-        goal = self._turn_goal
-        base = start.theta
-        if goal is not None and abs(math.degrees(start.theta - goal)) <= cfg.chain_turns_deg:
-            base = goal
-        goal = base + angle_rad
+        goal = turn_goal(
+            start.theta, angle_rad, self._turn_goal, self._turn_angle,
+            math.radians(cfg.chain_turns_deg),
+        )
         target = math.degrees(goal - start.theta)
 
         def progress(s: _Snapshot) -> float:
             return math.degrees(s.theta - start.theta)
 
-        self._turn_goal = goal
+        self._turn_goal, self._turn_angle = goal, angle_rad
         if abs(target) <= cfg.angle_tolerance_deg:
             return 0.0
         top = min(cfg.max_turn_deg_s, self.table.max_rotvel_deg_s)
@@ -624,7 +641,7 @@ class PioneerRobot(Robot):
             cfg.min_turn_deg_s, cfg.angle_tolerance_deg, "deg", None,
         )
         if stalled:
-            self._turn_goal = None
+            self._forget_turn()
         return end.theta - start.theta
 
     def _servo(
@@ -851,6 +868,24 @@ class PioneerRobot(Robot):
 
     def __repr__(self) -> str:
         return f"PioneerRobot({self.url!r}, {self.info.subclass or '?'})"
+
+
+def turn_goal(
+    heading: float, angle: float, last_goal: float | None, last_angle: float | None,
+    chain_rad: float,
+) -> float:
+    """The unwrapped heading a turn by ``angle`` from ``heading`` aims at: the last turn's
+    goal plus ``angle`` when that turn was by the same angle and the robot is still within
+    ``chain_rad`` of its goal (the next step of a series, such as a full-turn scan, whose
+    total then stays exact), else ``heading`` plus ``angle``."""
+    if (
+        last_goal is not None
+        and last_angle is not None
+        and math.isclose(angle, last_angle, rel_tol=1e-9, abs_tol=1e-12)
+        and abs(heading - last_goal) <= chain_rad
+    ):
+        return last_goal + angle
+    return heading + angle
 
 
 @dataclass
