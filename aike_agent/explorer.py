@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from aike_agent.mapping.cleanup import clean_map, crop_known
+from aike_agent.mapping.critical_points import building_gateways
 from aike_agent.mapping.direction import STEP_M, Direction
 from aike_agent.mapping.gateways import (
     Gateway,
@@ -255,7 +256,7 @@ class Explorer:
             path.append((pose.x, pose.y))
             trace.append(self._record(steps, label))
         cleaned = crop_known(clean_map(self.grid))
-        gateways = place_gateways(cleaned, self._gateways(cleaned), home)
+        gateways = place_gateways(cleaned, self._final_gateways(cleaned), home)
         return ExplorationResult(
             grid=cleaned,
             raw=self.grid,
@@ -307,6 +308,13 @@ class Explorer:
             )
         found = find_gateways(cleaned, max_width_m=self.strategy.gateway_max_m)
         return separating(cleaned, found)
+
+    def _final_gateways(self, cleaned: OccupancyGrid) -> list[Gateway]:
+        """The openings of the finished place map: the paper's gaps under its rule; else
+        (issue 9) every opening where the free space narrows, found on its skeleton."""
+        if self.strategy.paper_gateways:
+            return self._gateways(cleaned)
+        return building_gateways(cleaned, self.strategy.gateway_max_m)
 
     def _blocked(self, view: OccupancyGrid) -> tuple[np.ndarray, np.ndarray | None]:
         """The gateways and narrow passages found so far, and the doorways closed from the

@@ -47,11 +47,16 @@ class Gateway:
     axis: str
     cells: tuple[tuple[int, int], ...] = ()
     confidence: float = 1.0  # 0..1: how much of the gap is seen free, and both sides seen
+    #: The heading across the gap (radians, CCW from east) when the gap is not along a grid
+    #: axis or its way out of the place is known; None: given by ``axis``.
+    across: float | None = None
 
     @property
     def direction(self) -> float:
-        """The heading (radians, CCW from east) of a crossing: across the gap, northwards for
-        a gap along x, eastwards for one along y."""
+        """The heading (radians, CCW from east) of a crossing: across the gap (out of the place
+        when known), else northwards for a gap along x, eastwards for one along y."""
+        if self.across is not None:
+            return self.across
         return math.pi / 2 if self.axis == "x" else 0.0
 
     @property
@@ -236,7 +241,7 @@ def place_gateways(
         return []
     out = []
     for g in gateways:
-        dx, dy = (0.0, probe_m) if g.axis == "x" else (probe_m, 0.0)
+        dx, dy = probe_m * math.cos(g.direction), probe_m * math.sin(g.direction)
         sides: list[str] = []
         for sgn in (-1, 1):
             r, c = grid.world_to_cell(g.x + sgn * dx, g.y + sgn * dy)
@@ -249,9 +254,13 @@ def place_gateways(
         # the place on one side; on the other, space beyond or space not seen yet (a sonar
         # rarely sees far through a doorway it passes at an angle; an agent checks by
         # feeling for the opening before it crosses)
-        if sorted(sides) == ["beyond", "place"]:
-            out.append(g)
-        elif sorted(sides) == ["place", "unseen"]:
+        if sorted(sides) not in (["beyond", "place"], ["place", "unseen"]):
+            continue
+        out_heading = g.direction if sides[1] != "place" else g.direction + math.pi
+        if g.across is not None:  # the way out of the place, when the heading is free
+            g = replace(g, across=math.atan2(math.sin(out_heading), math.cos(out_heading)))
+        if "unseen" in sides:
             # nothing seen behind it yet: a doorway, or a gap between wall fragments
-            out.append(replace(g, confidence=g.confidence * UNSEEN_CONFIDENCE))
+            g = replace(g, confidence=g.confidence * UNSEEN_CONFIDENCE)
+        out.append(g)
     return out
