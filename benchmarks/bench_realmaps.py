@@ -27,11 +27,13 @@ from __future__ import annotations
 import argparse
 import itertools
 import math
+import multiprocessing
 import os
 import statistics
 import sys
 import time
 from collections.abc import Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -580,6 +582,34 @@ def render_building(plan: Plan, runs: Sequence[RunResult], path: Path) -> None:
     img.save(path)
 
 
+def _commit() -> str:
+    """The checkout's commit (short), with "+changes" when the tree differs from it."""
+    import subprocess
+
+    try:
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            [
+                "git",
+                "status",
+                "--porcelain",
+                "--untracked-files=no",
+                "--",
+                "aike_agent",
+                "shared",
+                "benchmarks/bench_realmaps.py",
+            ],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+        ).stdout.strip()
+    except OSError:
+        return "unknown"
+    return (head or "unknown") + (" +changes" if dirty else "")
+
+
 def write_report(
     args: argparse.Namespace,
     runs: list[RunResult],
@@ -610,10 +640,18 @@ def write_report(
     cmd = "python benchmarks/bench_realmaps.py" + (
         " --quick" if args.quick else f" --seeds {args.seeds}"
     )
+    cmd += f" --strategies {args.strategies}" + (f" --jobs {args.jobs}" if args.jobs > 1 else "")
+    when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     lines = [
         "# Real floor plans (issue 9)",
         "",
-        f"Measured by `{cmd}` on: {machine()}; {total / 60:.0f} min in all.",
+        f"Measured by `{cmd}` on: {machine()}; {when}, at commit {_commit()}; "
+        f"{total / 60:.0f} min in all"
+        + (
+            f" ({args.jobs} explorations at once: wall times are each run's own)."
+            if args.jobs > 1
+            else "."
+        ),
         "",
         "Plans: the room-segmentation benchmark maps of Fraunhofer IPA (`../shared/maps/ipa`, "
         "0.05 m/px), read as their evaluation reads them (rooms: 8-connected regions white in map "
@@ -659,6 +697,27 @@ def write_report(
     Path(args.out).write_text("\n".join(lines))
 
 
+#: The plans loaded by ``main``, by name (worker processes inherit them).
+_PLANS: dict[str, Plan] = {}
+
+
+def _run_task(task: tuple[Place, str, int], max_steps: int | None) -> RunResult:
+    """One exploration of the run's list: (place, strategy, seed)."""
+    place, strategy, seed = task
+    return explore_place(_PLANS[place.building], place, strategy, seed, max_steps)
+
+
+def _done(r: RunResult) -> RunResult:
+    """Print one finished run's line and hand it back."""
+    print(
+        f"{r.place.name:28s} {r.place.kind:10s} {r.strategy:8s} seed {r.seed}: "
+        f"acc {r.accuracy:.3f} cov {r.coverage:.3f} steps {r.steps} ({r.stop_reason}) gw "
+        f"{r.gateways.matched}/{r.gateways.detected} of {r.gateways.true} {r.wall_time_s:.1f} s",
+        flush=True,
+    )
+    return r
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="a few places, one seed (development)")
@@ -668,6 +727,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         "--max-steps", type=int, default=None, help="the explorer's budget (default: its own)"
     )
     ap.add_argument("--places", default="", help="only these places (NAME#ROOM,...)")
+    ap.add_argument("--jobs", type=int, default=1, help="explorations run at once (processes)")
     ap.add_argument("--out", default="docs/REALMAPS.md")
     ap.add_argument("--img", default="docs/img/realmaps")
     args = ap.parse_args(argv)
@@ -697,20 +757,22 @@ def main(argv: Sequence[str] | None = None) -> None:
     chosen = [p for pair in itertools.zip_longest(dev, held) for p in pair if p is not None]
     runs: list[RunResult] = []
     t0 = time.perf_counter()
-    for place in chosen:
-        for s in strategies:
-            for seed in seeds:
-                r = explore_place(plans[place.building], place, s, seed, args.max_steps)
-                runs.append(r)
-                print(
-                    f"{place.name:28s} {place.kind:10s} {s:8s} seed {seed}: acc {r.accuracy:.3f} "
-                    f"cov {r.coverage:.3f} steps {r.steps} ({r.stop_reason}) gw "
-                    f"{r.gateways.matched}/{r.gateways.detected} of {r.gateways.true} "
-                    f"{r.wall_time_s:.1f} s",
-                    flush=True,
-                )
-        # the report so far, so a long run leaves its numbers even when cut short
-        write_report(args, runs, plans, chosen, per_kind, every, seeds, t0, pictures=False)
+    tasks = [(place, s, seed) for place in chosen for s in strategies for seed in seeds]
+    _PLANS.update(plans)
+    if args.jobs > 1:
+        ctx = multiprocessing.get_context("fork")  # the workers share the loaded plans
+        with ProcessPoolExecutor(args.jobs, mp_context=ctx) as pool:
+            futures = [pool.submit(_run_task, t, args.max_steps) for t in tasks]
+            for fut in as_completed(futures):
+                runs.append(_done(fut.result()))
+                write_report(args, runs, plans, chosen, per_kind, every, seeds, t0, False)
+    else:
+        for t in tasks:
+            runs.append(_done(_run_task(t, args.max_steps)))
+            # the report so far, so a long run leaves its numbers even when cut short
+            write_report(args, runs, plans, chosen, per_kind, every, seeds, t0, False)
+    order = {(t[0].name, t[1], t[2]): i for i, t in enumerate(tasks)}
+    runs.sort(key=lambda r: order[(r.place.name, r.strategy, r.seed)])
     write_report(args, runs, plans, chosen, per_kind, every, seeds, t0, pictures=True)
 
 
