@@ -278,14 +278,15 @@ def merge_building(
     raw: list[tuple[OccupancyGrid, tuple[float, float]]] = []
     placed: dict[int, tuple[float, float]] = {}
     left_out: dict[int, str] = {}
-    boxes: list[Box] = []
+    #: the box of every map laid so far
+    extent: list[Box] = []
     for pid in order:
         est = offsets[pid]
         key = keys.get(pid)
         grids, part = _prepare(pid, maps[pid], res, memo, key)
         mine = [_box(g, est) for g in grids]
         if max_cells is not None and pid != root:
-            needed = cells_of(_union([*boxes, *mine]), res)
+            needed = cells_of(_union([*extent, *mine]), res)
             if needed > max_cells:
                 left_out[pid] = (f"place {pid} would stretch the building map to {needed} cells "
                                  f"(at most {max_cells}): its maps or links lie too far away")
@@ -307,7 +308,7 @@ def merge_building(
                     memo.refines += 1
                     memo.refined[pid] = (read, est)
         placed[pid] = est
-        boxes.extend(_box(g, est) for g in grids)
+        extent[:] = [_union([*extent, *(_box(g, est) for g in grids)])]
         laid.append((part, est))
         laid_boxes.append(_box(part, est))
         laid_keys.append((pid, key) if key is not None else None)
