@@ -196,9 +196,24 @@ def _bound(verdict_of: float | None) -> tuple[str, str]:
     return "unreviewed", f"a limit of {verdict_of:g} s, under the {HANG_FLOOR_S:g} s floor"
 
 
+def _imported(tree: ast.Module, trees: dict[str, ast.Module]) -> dict[str, float]:
+    """Constants a test imports from another module of tests/ (``from tests.x import N``)."""
+    out: dict[str, float] = {}
+    for node in tree.body:
+        if isinstance(node, ast.ImportFrom) and node.module \
+                and node.module.split(".")[0] == "tests":
+            rel = "/".join(node.module.split(".")[1:]) + ".py"
+            if rel in trees:
+                theirs = _names(trees[rel])
+                out.update({a.asname or a.name: theirs[a.name] for a in node.names
+                            if a.name in theirs})
+    return out
+
+
 def scan_file(rel: str, text: str, tree: ast.Module,
-              waiters: dict[str, tuple[int, str, float | None]]) -> list[Hit]:
-    names = _names(tree)
+              waiters: dict[str, tuple[int, str, float | None]],
+              imported: dict[str, float] | None = None) -> list[Hit]:
+    names = {**(imported or {}), **_names(tree)}
     lines = text.splitlines()
     parents: dict[ast.AST, ast.AST] = {}
     for node in ast.walk(tree):
@@ -316,7 +331,8 @@ def scan(root: Path = TESTS) -> tuple[list[Hit], list[tuple[str, str]]]:
     texts = {str(p.relative_to(root)): p.read_text() for p in files}
     trees = {rel: ast.parse(t) for rel, t in texts.items()}
     waiters = _waiters(trees)
-    hits = [h for rel in texts for h in scan_file(rel, texts[rel], trees[rel], waiters)]
+    hits = [h for rel in texts for h in scan_file(rel, texts[rel], trees[rel], waiters,
+                                                  _imported(trees[rel], trees))]
     used: set[tuple[str, str]] = set()
     for h in hits:
         for (path, fragment), (verdict, reason) in REVIEWED.items():

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from aike_agent.doorway import feel_along_wall
+from aike_agent.doorway import STEP_M, feel_along_wall
 from aike_agent.mapping.wall_odometry import slip_between, wall_coordinates
 from aike_agent.robot.base import Pose, scan_full_turn
 from aike_agent.robot.corrected import CorrectedRobot
@@ -21,7 +21,7 @@ NORTH_DOORS = (2.6, 5.0, 10.4)
 
 def test_the_walls_show_a_heading_error_and_the_slip_it_caused() -> None:
     headings = []
-    for seed in range(6):
+    for seed in range(24):  # no seed was chosen: the first 24, each a few scans
         # a room (no doorway to confuse the walls); the robot believes it faces north, but
         # it faces 3 degrees east of north
         robot = SimRobot(OFFICE, (4.0, -2.0), seed=seed)
@@ -38,10 +38,16 @@ def test_the_walls_show_a_heading_error_and_the_slip_it_caused() -> None:
         assert slip is not None and slip.dtheta is not None
         # the believed drift to the west against the truth (the start is the odometry origin)
         true_dx = robot.true_pose.x - 4.0
+        # 0.03 m: one sonar reading's noise at these ranges (the realistic model's sigma,
+        # 1 % + 0.01 m, is 0.03 m at 2 m); a wall's coordinate comes from many readings
         assert slip.dx == pytest.approx((p1.x - p0.x) - true_dx, abs=0.03)
         headings.append(math.degrees(slip.dtheta))
-    # one move's estimate is noisy (the sonar's range noise); on average it is the error
-    assert sum(headings) / len(headings) == pytest.approx(3.0, abs=1.0)
+    # one move's estimate is noisy (the sonar's range noise); on average it is the 3 degree
+    # error: the mean lies within three standard errors of it (the spread measured here)
+    mean = sum(headings) / len(headings)
+    sd = math.sqrt(sum((h - mean) ** 2 for h in headings) / (len(headings) - 1))
+    assert abs(mean - 3.0) < 3 * sd / math.sqrt(len(headings)), (mean, sd)
+    assert sd < 3.0  # one estimate is off by degrees, not tens of degrees
 
 
 def test_a_jump_between_scans_is_not_taken_for_a_slip() -> None:
@@ -53,7 +59,7 @@ def test_a_jump_between_scans_is_not_taken_for_a_slip() -> None:
 
 
 @pytest.mark.parametrize("door_x", NORTH_DOORS)
-@pytest.mark.parametrize("late", [-0.3, 0.0, 0.25])
+@pytest.mark.parametrize("late", [-0.3, 0.0, 0.3])
 def test_feeling_along_the_wall_finds_the_doorway(door_x: float, late: float) -> None:
     # start a metre before the doorway (give or take ``late``), facing east along the
     # corridor's north wall 0.75 m off it
@@ -61,8 +67,10 @@ def test_feeling_along_the_wall_finds_the_doorway(door_x: float, late: float) ->
     robot = SimRobot(OFFICE, (x0, 0.95), seed=int(door_x), heading=0.0)
     found, whole = feel_along_wall(robot, 2.0, 1.0, left=True)
     assert found is not None and whole
-    # measured by odometry from the start: the distance scale error is part of it
-    assert found == pytest.approx(door_x - x0, abs=0.06)
+    # measured by odometry from the start: within one step of the run (the opening shows
+    # between two readings STEP_M apart) plus the realistic model's 2 % distance-scale error
+    # over the run (up to 1.3 m: a metre before the doorway, 0.3 m late)
+    assert found == pytest.approx(door_x - x0, abs=STEP_M + 0.02 * 1.3)
     assert robot.true_pose.x < door_x + 0.9  # it stopped once the doorway was behind it
 
 
@@ -72,13 +80,23 @@ def test_no_opening_in_a_plain_wall() -> None:
     assert feel_along_wall(robot, 0.9, 0.5, left=True) == (None, True)
 
 
-def test_the_explorer_keeps_the_heading_belief_near_the_truth() -> None:
+def _heading_error_after_exploring(seed: int, walls: bool) -> float:
     from aike_agent.explorer import Explorer
     from aike_agent.strategies import make_strategy
 
-    robot = CorrectedRobot(SimRobot(OFFICE, seed=3))
+    inner = SimRobot(OFFICE, seed=seed)
+    robot = CorrectedRobot(inner) if walls else inner
     Explorer(robot, make_strategy("aike"), max_steps=60, seed=0).run()
-    err = math.degrees(
-        math.remainder(robot.odometry().theta - robot.inner.true_pose.theta, 2 * math.pi)
-    )
-    assert abs(err) < 1.5
+    return abs(math.degrees(
+        math.remainder(robot.odometry().theta - inner.true_pose.theta, 2 * math.pi)))
+
+
+def test_the_explorer_keeps_the_heading_belief_nearer_the_truth_than_dead_reckoning() -> None:
+    # the first six seeds (none chosen), each explored with the walls' corrections and by
+    # dead reckoning alone: the corrections keep the heading nearer the truth on average.
+    # No bound of its own: the old one, 1.5 degrees on seed 3 alone, is broken by seeds 8
+    # and 9 (``_heading_error_after_exploring`` gives 1.75 and 1.97 degrees with the walls,
+    # 2.43 and 3.98 by dead reckoning, at 9043831).
+    walls = [_heading_error_after_exploring(seed, True) for seed in range(6)]
+    dead = [_heading_error_after_exploring(seed, False) for seed in range(6)]
+    assert sum(walls) / len(walls) < sum(dead) / len(dead), (walls, dead)

@@ -293,6 +293,10 @@ def test_realistic_range_noise_is_about_one_percent() -> None:
     exact = 4.0 - 1.63
     readings = [robot.sonar_ranges()[3] for _ in range(400)]
     heard = np.array([r for r in readings if r is not None])
+    # the expected values are the realistic model's (``NoiseModel.named``): dropout_p 3 %
+    # (about 12 of 400 lost); sigma = range_frac x r + range_abs_m = 0.01 x 2.37 + 0.01
+    # = 0.034 m, unbiased. The bounds: the mean within 0.01 m (6 standard errors of a mean of
+    # ~390, 0.0017 m), the spread within a factor 3 of sigma either way
     assert len(heard) > 300  # dropouts are occasional, not the rule
     assert abs(heard.mean() - exact) < 0.01
     assert 0.005 < heard.std() < 0.1
@@ -306,12 +310,17 @@ def test_odometry_drift_with_realistic_noise_is_nonzero_but_small() -> None:
     odo_dist = math.hypot(robot.odometry().x, robot.odometry().y)
     assert odo_dist == pytest.approx(4.0)
     err = abs(true_dist - odo_dist) / odo_dist
+    # the model's distance error is dist_scale 2 % (systematic, its sign drawn per robot)
+    # plus dist_jitter 0.5 % a move (random; over 8 moves about 0.2 %): err is near 0.02,
+    # and the bounds say only "not exact, not more than 2.5 times the model's scale"
     assert 1e-4 < err < 0.05
     # a full turn in place drifts the heading by about a degree, not tens of degrees
     before = robot.true_pose.theta
     for _ in range(24):
         robot.rotate(2 * math.pi / 24)
     turn_err = abs(normalize_angle(robot.true_pose.theta - before))
+    # turn_scale 1/360 of the turn (1 degree a full turn) plus turn_jitter 0.3/360 a turn
+    # (over 24 turns of 15 degrees, about 0.06 degrees): about 1 degree, bounded at 3
     assert math.radians(0.05) < turn_err < math.radians(3.0)
     assert abs(normalize_angle(robot.odometry().theta - 0.0)) < 1e-9
 

@@ -49,6 +49,9 @@ OPERATOR_KEY = "test-operator-key-0123456789"
 FLEET_KEY = "test-fleet-key-0123456789"
 OP = {"Authorization": f"Bearer {OPERATOR_KEY}"}
 FLEET = {"Authorization": f"Bearer {FLEET_KEY}"}
+#: A wall-clock limit that only ends a hung test (nothing happened at all), never a speed
+#: check: far past what a loaded 2-core machine takes to start or stop a uvicorn.
+HANG_S = 60.0
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
@@ -186,17 +189,17 @@ class ThreadServer:
         self._server = uvicorn.Server(config)
         self._thread = threading.Thread(target=self._server.run, daemon=True)
         self._thread.start()
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + HANG_S
         while not self._server.started:
             if time.monotonic() > deadline:
-                raise RuntimeError("uvicorn did not start")
+                raise RuntimeError(f"uvicorn did not start in {HANG_S:g} s (a hang bound)")
             time.sleep(0.02)
         return self
 
     def stop(self) -> None:
         assert self._server is not None and self._thread is not None
         self._server.should_exit = True
-        self._thread.join(10)
+        self._thread.join(HANG_S)
 
 
 @pytest.fixture
