@@ -20,8 +20,13 @@ from .replay import need_recordings
 # degree and 5 mm, whatever the latency the machine's load adds), so the maps differ only by
 # that. The emulator sends a SIP every 10 ms of wall time (100 ms simulated), slow enough for a
 # loaded machine to answer each, and the driver measures the latency it sees.
-# eight steps, as when this test was written: at four (an earlier change) the emulator run and
-# the in-process one were 0.12 apart on today's explorer (0.27 vs 0.40), an open point of issue 15
+# Eight steps: at four the two runs were 0.12 apart (0.27 vs 0.395), and that is the path, not
+# the link. The explorer's direction choices are ties on its 0.1 m lattice with the robot on a
+# cell boundary: the in-process robot's own choices change with a 0.1 mm offset of its
+# odometry (4 steps: 0.386 to 0.395, 6 steps: 0.386 to 0.516, for offsets of -0.1, 0, +0.1
+# and +3 mm), and the driver, which ends a move within 5 mm and a turn within 1 degree, stood
+# 3 mm east after its first move where the in-process robot stood 1.7e-15 m west, so it turned
+# west, not east. At eight steps the maps agree within ACCURACY_TOLERANCE.
 EXPLORE_STEPS = 8
 TIME_SCALE = "10"
 ACCURACY_TOLERANCE = 0.1  # the maps differ where a sonar meets a wall near its echo limit
