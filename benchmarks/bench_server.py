@@ -9,12 +9,15 @@ In one run, on one machine:
    (both closed loop), then N agents × 10 Hz over HTTP and over the websocket session (paced,
    latency from the schedule);
 3. on Postgres, two ``pike serve`` processes: the state route's maximum rate through both, and
-   how long an update posted to one takes to reach an operator's feed on the other.
+   how long an update posted to one takes to reach an operator's feed on the other;
+4. reads at scale per backend (``bench_server_reads.py``): ``GET /api/v1/map`` from its cache
+   with nothing new and after new versions, paged lists, the server's memory.
 
 Everything it writes to ``docs/SERVER_BENCH.md`` is computed by this run (machine, load,
 ratios, the command). Measured, never asserted.
 
     python benchmarks/bench_server.py [--seconds 5] [--agents 100] [--postgres-url URL]
+        [--reads-agents 1000 --places 200 --versions 20 --rounds 30 | --no-reads] [--note TEXT]
 """
 
 from __future__ import annotations
@@ -106,13 +109,13 @@ def _wait_up(url: str, proc: subprocess.Popen[bytes]) -> None:
 
 
 @contextmanager
-def pike_serve(database_url: str, data_dir: Path, count: int = 1
-               ) -> Iterator[list[tuple[str, int]]]:
+def pike_serve(database_url: str, data_dir: Path, count: int = 1,
+               extra_env: dict[str, str] | None = None) -> Iterator[list[tuple[str, int]]]:
     """``count`` ``pike serve`` processes on one database: [(url, pid)]."""
     env = {**os.environ, "PIKE_DATA_DIR": str(data_dir), "PIKE_OPERATOR_KEY": OPERATOR_KEY,
            "PIKE_FLEET_KEY": FLEET_KEY, "PIKE_AGENT_TIMEOUT_S": "600",
            # the benchmark registers its agents at once: past the default registration limit
-           "PIKE_RATE_REGISTRATIONS_PER_MIN": "100000"}
+           "PIKE_RATE_REGISTRATIONS_PER_MIN": "100000", **(extra_env or {})}
     script = Path(sys.executable).parent / "pike"
     cmd = [str(script)] if script.exists() else [sys.executable, "-m", "pike_server.cli"]
     procs: list[subprocess.Popen[bytes]] = []
@@ -326,6 +329,16 @@ def bench_two(database_url: str, seconds: float) -> tuple[list[dict[str, Any]], 
     return rows, lags
 
 
+def _commit() -> str:
+    """The commit measured, and whether the server's code differed from it."""
+    def git(*a: str) -> str:
+        return subprocess.run(["git", *a], cwd=HERE.parent, capture_output=True, text=True,
+                              check=False).stdout.strip()
+    head = git("rev-parse", "--short", "HEAD") or "an unknown commit"
+    dirty = git("status", "--porcelain", "--", "pike_server", "shared", "benchmarks")
+    return f"commit {head}" + (" with uncommitted changes to the server" if dirty else "")
+
+
 def _ratio(x: float | None, y: float | None) -> str:
     return f"{x / y:.2f}" if x and y else "-"
 
@@ -336,16 +349,19 @@ def _fmt(x: float | None, digits: int = 1) -> str:
 
 def write_report(path: Path, ceiling: dict[str, Any], rows: list[dict[str, Any]],
                  lags: list[float], seconds: float, command: str, load_start: str,
-                 load_end: str, started: datetime) -> None:
+                 load_end: str, started: datetime, reads: list[dict[str, Any]] | None = None,
+                 note: str = "") -> None:
     noop = {r["backend"]: r for r in rows if r["kind"] == "noop" and r["processes"] == 1}
     lines = [
         "# PIKE server benchmark",
         "",
-        f"Measured {started:%Y-%m-%d %H:%M} UTC on {describe()}. Load average (1, 5, 15 min) "
+        f"Measured {started:%Y-%m-%d %H:%M} UTC at {_commit()} on {describe()}. Load average "
+        "(1, 5, 15 min) "
         f"at the start: {load_start}; at the end: {load_end}"
         + (f" — above the {os.cpu_count()} cores: other work shared the machine, so every "
            "figure here is lower than on a quiet one."
            if float(load_start.split(",")[0]) > (os.cpu_count() or 1) * 0.5 else ".")
+        + (f" {note}" if note else "")
         + " The load generator (one asyncio process on uvloop, `benchmarks/loadgen.py`) and "
         "the server processes share the machine.",
         "",
@@ -431,9 +447,18 @@ def write_report(path: Path, ceiling: dict[str, Any], rows: list[dict[str, Any]]
             f"max {1000 * xs[-1]:.0f} ms (flush interval 100 ms, the default)."
             if xs else "No cross-process sample came back.",
         ]
+    if reads:
+        from bench_server_reads import report_lines
+
+        lines += ["", "## Reads at scale: the building map, paged lists, memory", "",
+                  "One `pike serve` process; `benchmarks/bench_server_reads.py` (called by this "
+                  "run) seeds the library, then reads it over HTTP with the same generator.", ""]
+        for r in reads:
+            lines += report_lines(r)
     lines += ["", "Raw rows:", "", "```json",
               json.dumps({"ceiling": ceiling, "rows": rows,
-                          "cross_process_s": [round(x, 4) for x in lags]}, indent=1),
+                          "cross_process_s": [round(x, 4) for x in lags],
+                          "reads": reads or []}, indent=1),
               "```", ""]
     path.write_text("\n".join(lines))
 
@@ -444,11 +469,24 @@ def main() -> int:
     parser.add_argument("--agents", type=int, default=100)
     parser.add_argument("--postgres-url", default=os.environ.get("PIKE_TEST_POSTGRES_URL"))
     parser.add_argument("--out", default=str(HERE.parent / "docs" / "SERVER_BENCH.md"))
+    parser.add_argument("--reads-agents", type=int, default=1000)
+    parser.add_argument("--places", type=int, default=200)
+    parser.add_argument("--versions", type=int, default=20)
+    parser.add_argument("--rounds", type=int, default=30,
+                        help="new versions posted, each followed by a map read")
+    parser.add_argument("--no-reads", action="store_true", help="skip the reads at scale")
+    parser.add_argument("--note", default="",
+                        help="what else ran on the machine, said in the report")
     args = parser.parse_args()
     new_loop_policy()
     started = datetime.now(UTC)
     load_start = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     command = f"python benchmarks/bench_server.py --seconds {args.seconds:g} --agents {args.agents}"
+    if args.no_reads:
+        command += " --no-reads"
+    else:
+        command += (f" --reads-agents {args.reads_agents} --places {args.places} "
+                    f"--versions {args.versions} --rounds {args.rounds}")
     if args.postgres_url:
         command += f" --postgres-url {shlex.quote(mask_url(args.postgres_url))}"
     with bare_responder() as (port, _pid):
@@ -471,9 +509,19 @@ def main() -> int:
             rows += two
     else:
         print("no --postgres-url / PIKE_TEST_POSTGRES_URL: Postgres skipped")
+    reads: list[dict[str, Any]] = []
+    if not args.no_reads:
+        from bench_server_reads import run as run_reads
+
+        shape = (args.reads_agents, args.places, args.versions, args.seconds, args.rounds)
+        with tempfile.TemporaryDirectory() as tmp:
+            reads.append(run_reads("sqlite", f"sqlite:///{tmp}/reads.sqlite3", *shape))
+        if args.postgres_url:
+            with postgres_db(args.postgres_url) as url:
+                reads.append(run_reads("postgres", url, *shape))
     load_end = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     write_report(Path(args.out), ceiling, rows, lags, args.seconds, command, load_start,
-                 load_end, started)
+                 load_end, started, reads, args.note)
     print(f"wrote {args.out}")
     return 0
 

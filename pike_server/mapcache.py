@@ -77,6 +77,8 @@ class CacheStats:
     refines: int = 0
     reused: int = 0
     trimmed: int = 0
+    #: times every version's metadata was read again (a lower id committed late)
+    rescans: int = 0
 
 
 class BuildingMapCache:
@@ -156,6 +158,7 @@ class BuildingMapCache:
             # per author again (metadata only; folding a version twice changes nothing)
             rows = s.execute(meta).all()
             top, upto = max(int(r.id) for r in rows), len(rows)
+            self.stats.rescans += 1
         changed: list[Source] = []
         for r in rows:
             src = (int(r.place_id), r.author_id)
