@@ -10,9 +10,13 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from fastapi.routing import APIRoute, APIWebSocketRoute
 from fastapi.testclient import TestClient
+from starlette.websockets import WebSocketDisconnect
 
+from pike_server.routes import router
 from pike_server.settings import Settings
+from pike_server.ws import ws_router
 from shared.grid import OccupancyGrid
 from tests.server.conftest import FLEET, OP, make_settings, register
 
@@ -92,6 +96,8 @@ def _rows(client: TestClient, pid: int, gid: int, a_id: int) -> list[Row]:
         ("GET", "/api/v1/map.pgm", None, read),
         ("GET", "/api/v1/map.yaml", None, read),
         ("GET", "/healthz", None, dict.fromkeys(WHO, 200)),
+        # the load benchmark's yardstick: open to all on purpose, and it tells nothing
+        ("GET", "/api/v1/noop", None, dict.fromkeys(WHO, 200)),
         ("GET", "/metrics", None, operator),
     ]
 
@@ -130,7 +136,41 @@ def test_every_route_checks_its_caller(client: TestClient) -> None:
     covered = {(m, _template(p)) for m, p, _, _ in rows}
     in_schema = {(m.upper(), p) for p, ops in client.get("/openapi.json").json()["paths"].items()
                  for m in ops}
-    assert in_schema <= covered, in_schema - covered
+    # ... and the API's routes left out of the schema (include_in_schema=False) as well
+    routed = {(m, r.path) for r in router.routes if isinstance(r, APIRoute)
+              for m in r.methods}
+    assert in_schema | routed <= covered, (in_schema | routed) - covered
+
+
+def test_every_websocket_route_checks_its_caller(client: TestClient) -> None:
+    # the same callers as above, on each websocket route the server has: a refusal is the
+    # close code (4401 no or wrong key, 4403 a right key for another role or agent); the
+    # right caller's first message is the route's own. A key comes in the header; with
+    # none, the first message is a bare hello (the route wants an auth message first).
+    a, b = register(client, "alpha"), register(client, "beta")
+    headers = {"none": {}, "wrong": {"Authorization": "Bearer pka_not-a-token"},
+               "fleet": FLEET, "other": b.headers, "op": OP, "self": a.headers}
+    want = {
+        "/api/v1/agents/{agent_id}/session": {"none": 4401, "wrong": 4401, "fleet": 4403,
+                                              "other": 4403, "op": 4403, "self": "command"},
+        "/api/v1/events": {"none": 4401, "wrong": 4401, "fleet": 4403, "other": 4403,
+                           "op": "snapshot", "self": 4403},
+    }
+    assert {r.path for r in ws_router.routes if isinstance(r, APIWebSocketRoute)} == set(want)
+    failures = []
+    for path, expect in want.items():
+        url = path.replace("{agent_id}", str(a.id))
+        for who in WHO:
+            try:
+                with client.websocket_connect(url, headers=headers[who]) as ws:
+                    if not headers[who]:
+                        ws.send_json({"type": "hello"})
+                    got: int | str = str(ws.receive_json().get("type"))
+            except WebSocketDisconnect as exc:
+                got = int(exc.code)
+            if got != expect[who]:
+                failures.append(f"{path} as {who}: {got} != {expect[who]}")
+    assert not failures, "\n".join(failures)
 
 
 def _template(path: str) -> str:
