@@ -29,6 +29,7 @@ import itertools
 import math
 import multiprocessing
 import os
+import pickle
 import statistics
 import sys
 import time
@@ -47,7 +48,7 @@ from aike_agent.explorer import ExplorationResult, Explorer  # noqa: E402
 from aike_agent.robot.sim import SimRobot  # noqa: E402
 from aike_agent.strategies import make_strategy  # noqa: E402
 from shared.accuracy import EIGHT, Scorer  # noqa: E402
-from shared.grid import OCCUPIED  # noqa: E402
+from shared.grid import FREE, OCCUPIED, OccupancyGrid  # noqa: E402
 from shared.machine import describe as machine  # noqa: E402
 from shared.rosmap import decode_image, load_world  # noqa: E402
 from shared.world import World  # noqa: E402
@@ -372,6 +373,10 @@ class RunResult:
     seen_through: GatewayScore  # only the gateways with space seen behind them
     result: ExplorationResult = field(repr=False)
     shift: tuple[int, int] = (0, 0)
+    #: The true doorways as the final map shows them: open (free), unseen, closed (wall).
+    doors_mapped: tuple[int, int, int] = (0, 0, 0)
+    #: The gateways against the true doorways the map shows open only.
+    gateways_open: GatewayScore | None = None
 
 
 def match_gateways(
@@ -396,6 +401,26 @@ def match_gateways(
     return GatewayScore(
         len(det), len(doors), len(used_j), len(wide), sum(1 for j in wide if j in used_j)
     )
+
+
+def door_state(grid: OccupancyGrid, door: Doorway, offset: tuple[float, float]) -> str:
+    """How a map (robot frame; ``offset`` is the world position of its origin) shows a true
+    doorway's line: "open" (half or more of it free), "closed" (a third or more of it wall:
+    a doorway the sonar's echoes at its jambs closed), else "unseen"."""
+    ox, oy = offset
+    n = max(2, int(door.width_m / (grid.resolution_m / 2)))
+    cls = []
+    for t in np.linspace(0.05, 0.95, n):
+        x = door.a[0] + (door.b[0] - door.a[0]) * t - ox
+        y = door.a[1] + (door.b[1] - door.a[1]) * t - oy
+        r, c = grid.world_to_cell(x, y)
+        cls.append(float(grid.data[r, c]) if grid.in_bounds(r, c) else 0.5)
+    v = np.array(cls)
+    if (v == FREE).mean() >= 0.5:
+        return "open"
+    if (v == OCCUPIED).mean() >= 0.3:
+        return "closed"
+    return "unseen"
 
 
 def explore_place(
@@ -426,6 +451,9 @@ def explore_place(
     gws = match_gateways(((g.x + sx + dx, g.y + sy + dy) for g in result.gateways), doors)
     sure = [g for g in result.gateways if g.confidence >= SURE]
     seen = match_gateways(((g.x + sx + dx, g.y + sy + dy) for g in sure), doors)
+    states = [door_state(result.grid, d, (sx + dx, sy + dy)) for d in doors]
+    open_doors = [d for d, st in zip(doors, states, strict=True) if st == "open"]
+    gws_open = match_gateways(((g.x + sx + dx, g.y + sy + dy) for g in result.gateways), open_doors)
     return RunResult(
         place,
         strategy,
@@ -442,6 +470,8 @@ def explore_place(
         seen,
         result,
         shift,
+        (states.count("open"), states.count("unseen"), states.count("closed")),
+        gws_open,
     )
 
 
@@ -485,6 +515,85 @@ def summary_rows(runs: Sequence[RunResult], strategies: Sequence[str]) -> list[s
                 f"{statistics.mean(r.wall_time_s for r in rs):.1f} | "
                 f"{sum(r.stop_reason == 'max_steps' for r in rs)} | "
                 f"{p:.2f} / {rc:.2f} / {f:.2f} | {w:.2f} | {sp:.2f} / {sr:.2f} / {sf:.2f} |"
+            )
+    return lines
+
+
+def target_rows(runs: Sequence[RunResult], strategies: Sequence[str]) -> list[str]:
+    """Each of issue 9's targets per half and strategy: the measured value, met or missed."""
+    lines = ["| target | half | " + " | ".join(strategies) + " |"]
+    lines.append("|---|---|" + "---|" * len(strategies))
+
+    def cell(value: float, ok: bool) -> str:
+        return "-" if math.isnan(value) else f"{value:.3f} {'met' if ok else '**missed**'}"
+
+    for half in ("dev", "held-out"):
+        by = {s: [r for r in runs if r.place.half == half and r.strategy == s] for s in strategies}
+        rows: dict[str, list[str]] = {
+            "mean accuracy ≥ 0.93": [],
+            "every place ≥ 0.85 (lowest)": [],
+            "gateway F1 ≥ 0.85": [],
+            "recall > 1.5 m ≥ 0.8": [],
+        }
+        for s in strategies:
+            rs = by[s]
+            if not rs:
+                for v in rows.values():
+                    v.append("-")
+                continue
+            mean = statistics.mean(r.accuracy for r in rs)
+            low = min(r.accuracy for r in rs)
+            _, _, f, w = f1([r.gateways for r in rs])
+            rows["mean accuracy ≥ 0.93"].append(cell(mean, mean >= 0.93))
+            rows["every place ≥ 0.85 (lowest)"].append(cell(low, low >= 0.85))
+            rows["gateway F1 ≥ 0.85"].append(cell(f, f >= 0.85))
+            rows["recall > 1.5 m ≥ 0.8"].append(cell(w, w >= 0.8))
+        for name, cells in rows.items():
+            lines.append(f"| {name} | {half} | " + " | ".join(cells) + " |")
+        if "aike" in strategies and "frontier" in strategies and by["aike"] and by["frontier"]:
+            a = statistics.mean(r.accuracy for r in by["aike"])
+            fr = statistics.mean(r.accuracy for r in by["frontier"])
+            pa = statistics.mean(r.path_to_95_m for r in by["aike"])
+            pf = statistics.mean(r.path_to_95_m for r in by["frontier"])
+            ok = a >= fr and pa < pf
+            lines.append(
+                f"| aike ≥ frontier, shorter path to 95 % | {half} | "
+                + " | ".join(
+                    (
+                        f"{a:.3f} vs {fr:.3f}, {pa:.1f} m vs {pf:.1f} m "
+                        f"{'met' if ok else '**missed**'}"
+                    )
+                    if s == "aike"
+                    else "-"
+                    for s in strategies
+                )
+                + " |"
+            )
+    return lines
+
+
+def door_rows(runs: Sequence[RunResult], strategies: Sequence[str]) -> list[str]:
+    """How the final maps show the true doorways, and the gateways' recall on those shown
+    open: what the detector could find, against what exploration left unseen."""
+    lines = [
+        "| half | strategy | true doorways | mapped open | unseen | closed (wall) "
+        "| recall on open | recall on all |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for half in ("dev", "held-out"):
+        for s in strategies:
+            rs = [r for r in runs if r.place.half == half and r.strategy == s]
+            if not rs:
+                continue
+            o = sum(r.doors_mapped[0] for r in rs)
+            u = sum(r.doors_mapped[1] for r in rs)
+            c = sum(r.doors_mapped[2] for r in rs)
+            opened = [r.gateways_open for r in rs if r.gateways_open is not None]
+            hit = sum(g.matched for g in opened)
+            _, rc, _, _ = f1([r.gateways for r in rs])
+            lines.append(
+                f"| {half} | {s} | {o + u + c} | {o} | {u} | {c} | "
+                f"{hit / o if o else float('nan'):.2f} | {rc:.2f} |"
             )
     return lines
 
@@ -623,7 +732,12 @@ def write_report(
 ) -> None:
     """Write the report (and, with ``pictures``, a picture per building)."""
     strategies = [s for s in args.strategies.split(",") if s]
-    total = time.perf_counter() - t0
+    meta = dict(_META) or {
+        "total_s": time.perf_counter() - t0,
+        "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "commit": _commit(),
+    }
+    total = float(meta["total_s"])
     done = len({r.place.name for r in runs})
     img_dir = Path(args.img)
     img_dir.mkdir(parents=True, exist_ok=True)
@@ -640,18 +754,15 @@ def write_report(
     cmd = "python benchmarks/bench_realmaps.py" + (
         " --quick" if args.quick else f" --seeds {args.seeds}"
     )
-    cmd += f" --strategies {args.strategies}" + (f" --jobs {args.jobs}" if args.jobs > 1 else "")
-    when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    jobs = int(meta.get("jobs", args.jobs))
+    cmd += f" --strategies {args.strategies}" + (f" --jobs {jobs}" if jobs > 1 else "")
+    when = meta["when"]
     lines = [
         "# Real floor plans (issue 9)",
         "",
-        f"Measured by `{cmd}` on: {machine()}; {when}, at commit {_commit()}; "
+        f"Measured by `{cmd}` on: {machine()}; {when}, at commit {meta['commit']}; "
         f"{total / 60:.0f} min in all"
-        + (
-            f" ({args.jobs} explorations at once: wall times are each run's own)."
-            if args.jobs > 1
-            else "."
-        ),
+        + (f" ({jobs} explorations at once: wall times are each run's own)." if jobs > 1 else "."),
         "",
         "Plans: the room-segmentation benchmark maps of Fraunhofer IPA (`../shared/maps/ipa`, "
         "0.05 m/px), read as their evaluation reads them (rooms: 8-connected regions white in map "
@@ -673,8 +784,18 @@ def write_report(
         "",
         *summary_rows(runs, strategies),
         "",
-        "Targets (issue 9): mean accuracy ≥ 0.93, every place ≥ 0.85; gateway F1 ≥ 0.85, "
-        "recall ≥ 0.8 on openings wider than 1.5 m; aike ≥ frontier with a shorter path to 95 %.",
+        "## Targets (issue 9)",
+        "",
+        *target_rows(runs, strategies),
+        "",
+        "## Doorways in the maps",
+        "",
+        "Each true doorway of an explored place, as its final map shows the doorway's line: "
+        "open (half of it or more free), closed (a third or more wall: the sonar's echoes at "
+        "the jambs closed it), or unseen (exploration left it unknown). A detector can find "
+        "only the open ones.",
+        "",
+        *door_rows(runs, strategies),
         "",
         "## By kind",
         "",
@@ -696,6 +817,9 @@ def write_report(
         lines += [f"### {name}", "", f"![{name}]({rel})", ""]
     Path(args.out).write_text("\n".join(lines))
 
+
+#: When, at which commit and how long a run saved by ``--save`` ran (set by ``--load``).
+_META: dict[str, float | str] = {}
 
 #: The plans loaded by ``main``, by name (worker processes inherit them).
 _PLANS: dict[str, Plan] = {}
@@ -728,6 +852,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     )
     ap.add_argument("--places", default="", help="only these places (NAME#ROOM,...)")
     ap.add_argument("--jobs", type=int, default=1, help="explorations run at once (processes)")
+    ap.add_argument("--save", default="", help="keep the runs in this file (pickle)")
+    ap.add_argument("--load", default="", help="write the report from runs saved by --save")
     ap.add_argument("--out", default="docs/REALMAPS.md")
     ap.add_argument("--img", default="docs/img/realmaps")
     args = ap.parse_args(argv)
@@ -759,10 +885,21 @@ def main(argv: Sequence[str] | None = None) -> None:
     t0 = time.perf_counter()
     tasks = [(place, s, seed) for place in chosen for s in strategies for seed in seeds]
     _PLANS.update(plans)
-    if args.jobs > 1:
+    if args.load:  # the report again from a saved run (no exploring)
+        with open(args.load, "rb") as fh:
+            saved = pickle.load(fh)
+        runs, _META["total_s"] = saved["runs"], saved["total_s"]
+        _META["when"], _META["commit"] = saved["when"], saved["commit"]
+        _META["jobs"] = saved["jobs"]
+        runs = [
+            r
+            for r in runs
+            if (r.place.name, r.strategy, r.seed) in {(t[0].name, t[1], t[2]) for t in tasks}
+        ]
+    elif args.jobs > 1:
         ctx = multiprocessing.get_context("fork")  # the workers share the loaded plans
-        with ProcessPoolExecutor(args.jobs, mp_context=ctx) as pool:
-            futures = [pool.submit(_run_task, t, args.max_steps) for t in tasks]
+        with ProcessPoolExecutor(args.jobs, mp_context=ctx) as executor:
+            futures = [executor.submit(_run_task, t, args.max_steps) for t in tasks]
             for fut in as_completed(futures):
                 runs.append(_done(fut.result()))
                 write_report(args, runs, plans, chosen, per_kind, every, seeds, t0, False)
@@ -773,6 +910,19 @@ def main(argv: Sequence[str] | None = None) -> None:
             write_report(args, runs, plans, chosen, per_kind, every, seeds, t0, False)
     order = {(t[0].name, t[1], t[2]): i for i, t in enumerate(tasks)}
     runs.sort(key=lambda r: order[(r.place.name, r.strategy, r.seed)])
+    if args.save:
+        # the place map as mapped is the bulk of a run: keep the cleaned map only
+        for r in runs:
+            r.result.raw = r.result.grid
+        saved = {
+            "runs": runs,
+            "total_s": time.perf_counter() - t0,
+            "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "commit": _commit(),
+            "jobs": args.jobs,
+        }
+        with open(args.save, "wb") as fh:
+            pickle.dump(saved, fh)
     write_report(args, runs, plans, chosen, per_kind, every, seeds, t0, pictures=True)
 
 
