@@ -681,4 +681,7 @@ def test_accuracy_of_an_inverted_map_is_low() -> None:
     inverted = OccupancyGrid(
         np.where(grid.data == FREE, OCCUPIED, FREE).astype(np.float32), 0.1, grid.origin
     )
+    # worse than a coin toss (0.5, the score of a map guessed cell by cell): free and
+    # occupied swapped agree with the truth only where the best of the shifts within two
+    # cells lines a wall's edge up by chance (0.147 at this commit)
     assert accuracy(inverted, world, start)[0] < 0.5
