@@ -6,7 +6,8 @@ and says what it is:
 
 - **hang bound**: a wait that fails (with a message, or an exception) only when nothing happens
   at all, with a limit of at least ``HANG_FLOOR_S``; how fast it happens is not under test;
-- **poll**: a sleep inside a loop that waits for an event (the loop's exit is the event);
+- **poll**: a sleep inside a loop that waits for an event (a ``while``, or a ``for`` that
+  breaks out: the loop's exit is the event);
 - **off**: a wall-clock check switched off (hypothesis's ``deadline=None``);
 - **reviewed**: read by hand; the reason is in ``REVIEWED`` below or in a ``# wall-clock:``
   comment on the line or just above it;
@@ -229,10 +230,13 @@ def scan_file(rel: str, text: str, tree: ast.Module,
         hits[line] = Hit(rel, line, what, lines[line - 1].strip(), verdict, reason)
 
     def in_loop(node: ast.AST) -> bool:
+        """In a loop that waits for an event: a ``while``, or a ``for`` that breaks out."""
         up = parents.get(node)
         while up is not None and not isinstance(up, (ast.FunctionDef, ast.AsyncFunctionDef)):
-            if isinstance(up, (ast.While, ast.For, ast.AsyncFor)):
+            if isinstance(up, ast.While):
                 return True
+            if isinstance(up, (ast.For, ast.AsyncFor)):
+                return any(isinstance(n, ast.Break) for n in ast.walk(up))
             up = parents.get(up)
         return False
 
@@ -312,7 +316,8 @@ def scan_file(rel: str, text: str, tree: ast.Module,
                             "a setting on the test's own clock (clock=...): simulated time")
                     else:
                         add(k.value, f"limit ({k.arg}=)", *_bound(_seconds(k.value, names)))
-        elif isinstance(node, ast.Name) and "elapsed" in node.id.lower():
+        elif isinstance(node, ast.Name) and any(w in node.id.lower()
+                                                for w in ("elapsed", "duration")):
             add(node, "elapsed time", "unreviewed", "")
     out = sorted(hits.values(), key=lambda h: h.line)
     for h in out:  # a justification where the code is

@@ -28,6 +28,9 @@ def test_speed(ev: threading.Event, t: threading.Thread) -> None:
     print("".join(["a", "b"]))
     while not ev.is_set():
         time.sleep(0.01)
+    for _ in range(3):
+        time.sleep(0.5)  # three sleeps, then a look: a timing
+    assert ev.is_set()
 '''
 
 
@@ -49,6 +52,7 @@ def test_the_scan_flags_wall_clock_assertions_and_passes_hang_bounds(tmp_path: P
     assert at("t.join(timeout=1)") == "unreviewed"
     assert at('"".join') == "none"  # a string's join is no wait
     assert at("time.sleep(0.01)") == "poll"
+    assert at("time.sleep(0.5)") == "unreviewed"  # a for loop that never breaks waits for nothing
 
 
 def test_no_wall_clock_use_in_tests_is_left_unreviewed() -> None:
