@@ -11,29 +11,20 @@ plans are absent.
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
+from tests.bench_module import load_benchmark
+
 PLACE = "lab_f_scan#46"
 FOUND = 1  # true doorways matched at seed 0 in the benchmark
 
 
 def _bench() -> Any:
-    spec = importlib.util.spec_from_file_location(
-        "bench_realmaps", ROOT / "benchmarks" / "bench_realmaps.py"
-    )
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_realmaps"] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("bench_realmaps")
 
 
 def _room_at(truth: Any, x: float, y: float) -> int:

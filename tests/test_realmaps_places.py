@@ -11,14 +11,12 @@ saying why, where the plans are absent.
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
 from typing import Any
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
+from tests.bench_module import load_benchmark
+
 MARGIN = 0.03
 
 #: place -> (kind the benchmark gives it, accuracy at seed 0, true doorways found at seed 0),
@@ -33,14 +31,7 @@ PLACES = {
 
 
 def _bench() -> Any:
-    spec = importlib.util.spec_from_file_location(
-        "bench_realmaps", ROOT / "benchmarks" / "bench_realmaps.py"
-    )
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_realmaps"] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("bench_realmaps")
 
 
 @pytest.fixture(scope="module")

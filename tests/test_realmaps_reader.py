@@ -5,27 +5,18 @@ room's ground truth and a 0.5 m² closet that is too small to be a room."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
+from tests.bench_module import load_benchmark
+
 RES = 0.05
 
 
 def _bench() -> Any:
-    spec = importlib.util.spec_from_file_location(
-        "bench_realmaps", ROOT / "benchmarks" / "bench_realmaps.py"
-    )
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_realmaps"] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("bench_realmaps")
 
 
 def _plan() -> tuple[np.ndarray, np.ndarray]:
