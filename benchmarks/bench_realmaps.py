@@ -489,6 +489,17 @@ def f1(scores: Sequence[GatewayScore]) -> tuple[float, float, float, float]:
     return p, rc, f, (wide_hit / wide if wide else float("nan"))
 
 
+def by_half(
+    runs: Sequence[RunResult], strategies: Sequence[str]
+) -> Iterable[tuple[str, str, list[RunResult]]]:
+    """(half, strategy, its runs) for each half and strategy that has runs."""
+    for half in ("dev", "held-out"):
+        for s in strategies:
+            rs = [r for r in runs if r.place.half == half and r.strategy == s]
+            if rs:
+                yield half, s, rs
+
+
 def summary_rows(runs: Sequence[RunResult], strategies: Sequence[str]) -> list[str]:
     """One table row per half and strategy."""
     lines = [
@@ -497,25 +508,21 @@ def summary_rows(runs: Sequence[RunResult], strategies: Sequence[str]) -> list[s
         "| seen-through P / R / F1 |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for half in ("dev", "held-out"):
-        for s in strategies:
-            rs = [r for r in runs if r.place.half == half and r.strategy == s]
-            if not rs:
-                continue
-            p, rc, f, w = f1([r.gateways for r in rs])
-            sp, sr, sf, _ = f1([r.seen_through for r in rs])
-            lines.append(
-                f"| {half} | {s} | {len(rs)} | {statistics.mean(r.accuracy for r in rs):.3f} | "
-                f"{min(r.accuracy for r in rs):.3f} | "
-                f"{statistics.mean(r.coverage for r in rs):.3f} | "
-                f"{statistics.mean(r.steps for r in rs):.0f} | "
-                f"{statistics.mean(r.distance_m for r in rs):.1f} | "
-                f"{statistics.mean(r.path_to_95_m for r in rs):.1f} | "
-                f"{statistics.mean(r.sim_time_s for r in rs) / 60:.1f} | "
-                f"{statistics.mean(r.wall_time_s for r in rs):.1f} | "
-                f"{sum(r.stop_reason == 'max_steps' for r in rs)} | "
-                f"{p:.2f} / {rc:.2f} / {f:.2f} | {w:.2f} | {sp:.2f} / {sr:.2f} / {sf:.2f} |"
-            )
+    for half, s, rs in by_half(runs, strategies):
+        p, rc, f, w = f1([r.gateways for r in rs])
+        sp, sr, sf, _ = f1([r.seen_through for r in rs])
+        lines.append(
+            f"| {half} | {s} | {len(rs)} | {statistics.mean(r.accuracy for r in rs):.3f} | "
+            f"{min(r.accuracy for r in rs):.3f} | "
+            f"{statistics.mean(r.coverage for r in rs):.3f} | "
+            f"{statistics.mean(r.steps for r in rs):.0f} | "
+            f"{statistics.mean(r.distance_m for r in rs):.1f} | "
+            f"{statistics.mean(r.path_to_95_m for r in rs):.1f} | "
+            f"{statistics.mean(r.sim_time_s for r in rs) / 60:.1f} | "
+            f"{statistics.mean(r.wall_time_s for r in rs):.1f} | "
+            f"{sum(r.stop_reason == 'max_steps' for r in rs)} | "
+            f"{p:.2f} / {rc:.2f} / {f:.2f} | {w:.2f} | {sp:.2f} / {sr:.2f} / {sf:.2f} |"
+        )
     return lines
 
 
@@ -580,21 +587,16 @@ def door_rows(runs: Sequence[RunResult], strategies: Sequence[str]) -> list[str]
         "| recall on open | recall on all |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for half in ("dev", "held-out"):
-        for s in strategies:
-            rs = [r for r in runs if r.place.half == half and r.strategy == s]
-            if not rs:
-                continue
-            o = sum(r.doors_mapped[0] for r in rs)
-            u = sum(r.doors_mapped[1] for r in rs)
-            c = sum(r.doors_mapped[2] for r in rs)
-            opened = [r.gateways_open for r in rs if r.gateways_open is not None]
-            hit = sum(g.matched for g in opened)
-            _, rc, _, _ = f1([r.gateways for r in rs])
-            lines.append(
-                f"| {half} | {s} | {o + u + c} | {o} | {u} | {c} | "
-                f"{hit / o if o else float('nan'):.2f} | {rc:.2f} |"
-            )
+    for half, s, rs in by_half(runs, strategies):
+        o = sum(r.doors_mapped[0] for r in rs)
+        u = sum(r.doors_mapped[1] for r in rs)
+        c = sum(r.doors_mapped[2] for r in rs)
+        hit = sum(r.gateways_open.matched for r in rs if r.gateways_open is not None)
+        _, rc, _, _ = f1([r.gateways for r in rs])
+        lines.append(
+            f"| {half} | {s} | {o + u + c} | {o} | {u} | {c} | "
+            f"{hit / o if o else float('nan'):.2f} | {rc:.2f} |"
+        )
     return lines
 
 
