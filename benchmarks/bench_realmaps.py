@@ -693,8 +693,20 @@ def render_building(plan: Plan, runs: Sequence[RunResult], path: Path) -> None:
     img.save(path)
 
 
+#: What a run of this benchmark executes: a change there (uncommitted) is said in the report.
+MEASURED = (
+    "aike_agent/explorer.py",
+    "aike_agent/mapping",
+    "aike_agent/strategies",
+    "aike_agent/robot",
+    "shared",
+    "benchmarks/bench_realmaps.py",
+)
+
+
 def _commit() -> str:
-    """The checkout's commit (short), with "+changes" when the tree differs from it."""
+    """The checkout's commit (short), with "+changes" when what the benchmark runs differs
+    from it."""
     import subprocess
 
     try:
@@ -702,16 +714,7 @@ def _commit() -> str:
             ["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True
         ).stdout.strip()
         dirty = subprocess.run(
-            [
-                "git",
-                "status",
-                "--porcelain",
-                "--untracked-files=no",
-                "--",
-                "aike_agent",
-                "shared",
-                "benchmarks/bench_realmaps.py",
-            ],
+            ["git", "status", "--porcelain", "--untracked-files=no", "--", *MEASURED],
             cwd=REPO,
             capture_output=True,
             text=True,
