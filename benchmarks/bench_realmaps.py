@@ -793,6 +793,24 @@ def write_report(
         "",
         *target_rows(runs, strategies),
         "",
+        "## How each rule finds gateways",
+        "",
+        "- `paper`: section 4.3 as published: runs of free cells along a row or column, 0.5 to "
+        "1.1 m, closed by wall cells at both ends, none unknown "
+        "(`aike_agent/mapping/gateways.py`).",
+        "- `aike` (issue 9): on the finished, cleaned place map, the critical points of the "
+        "skeleton of its free space (`aike_agent/mapping/critical_points.py`): skeleton cells "
+        "whose two nearest wall cells lie on opposite sides, with the least clearance of the "
+        "skeleton within 0.5 m and wider free space within 0.5 m; the gap, jamb to jamb, 0.5 to "
+        "3.0 m; a jamb must not be a wall met face on; both sides of the line seen free beyond "
+        "a wall's fringe; no way around shorter than twice the width plus 2 m. The gaps in "
+        "walls along the grid are added under the same tests of both sides. Each gateway has "
+        "its centre, width, the direction across it out of the place and a confidence (the "
+        "share of its line seen free), in `aike explore --json`. While exploring, the rule "
+        "keeps to the place by the gaps along the grid, as before.",
+        "- `frontier`: the same gateways as `aike` (Yamauchi's moves: the nearest frontier by "
+        "path).",
+        "",
         "## Doorways in the maps",
         "",
         "Each true doorway of an explored place, as its final map shows the doorway's line: "
