@@ -222,7 +222,9 @@ def frames(browser: Any, n_frames: int, side: int, n_agents: int) -> list[dict[s
                     "building": got["building"],
                     "draw_p50": statistics.median(got["draws"]),  # 0: nothing drawn
                     "draw_p95": _pct(got["draws"], 0.95), "draw_max": max(got["draws"]),
-                    "cpu_ms": (c1 - c0) * 1000 / n_frames,
+                    "cpu_ms": (sum(c1.values()) - sum(c0.values())) * 1000 / n_frames,
+                    "renderer_ms": (c1["renderer"] - c0["renderer"]) * 1000 / n_frames,
+                    "gpu_ms": (c1["gpu-process"] - c0["gpu-process"]) * 1000 / n_frames,
                     "main_ms": per["TaskDuration"], "script_ms": per["ScriptDuration"],
                     "style_layout_ms": per["RecalcStyleDuration"] + per["LayoutDuration"],
                     "gap_p50": statistics.median(got["gaps"]), "gap_p95": _pct(got["gaps"], 0.95),
@@ -234,17 +236,19 @@ def frames(browser: Any, n_frames: int, side: int, n_agents: int) -> list[dict[s
     return results
 
 
-def _chromium_cpu_s() -> float:
-    """CPU seconds (user + system) used so far by the Chromium processes this one started:
-    unlike wall time, hardly inflated when other work shares the cores."""
+def _chromium_cpu_s() -> dict[str, float]:
+    """CPU seconds (user + system) used so far by the Chromium processes this one started, by
+    process type (``renderer``, ``gpu-process``, ``browser``, ...): unlike wall time, hardly
+    inflated when other work shares the cores."""
     parent: dict[int, int] = {}
-    cpu: dict[int, float] = {}
+    cpu: dict[int, tuple[str, float]] = {}
     tick = os.sysconf("SC_CLK_TCK")
     for d in Path("/proc").iterdir():
         if not d.name.isdigit():
             continue
         try:
             stat = (d / "stat").read_text()
+            argv = (d / "cmdline").read_bytes().decode(errors="replace").replace("\0", " ")
         except OSError:
             continue
         name_end = stat.rindex(")")
@@ -252,7 +256,9 @@ def _chromium_cpu_s() -> float:
         pid = int(d.name)
         parent[pid] = int(fields[1])
         if "chrom" in stat[stat.index("(") + 1:name_end]:
-            cpu[pid] = (int(fields[11]) + int(fields[12])) / tick
+            kind = next((a[len("--type="):] for a in argv.split() if a.startswith("--type=")),
+                        "browser")
+            cpu[pid] = (kind, (int(fields[11]) + int(fields[12])) / tick)
 
     def mine(pid: int) -> bool:
         while pid > 1:
@@ -261,7 +267,11 @@ def _chromium_cpu_s() -> float:
                 return True
         return False
 
-    return sum(t for pid, t in cpu.items() if mine(pid))
+    out: dict[str, float] = {"renderer": 0.0, "gpu-process": 0.0}
+    for pid, (kind, t) in cpu.items():
+        if mine(pid):
+            out[kind] = out.get(kind, 0.0) + t
+    return out
 
 
 def _metrics(cdp: Any) -> dict[str, float]:
@@ -289,20 +299,25 @@ def _report(rows: list[dict[str, Any]], cmd: str, shot: str | None) -> str:
         "from the socket). `draw()`: the page's own drawing per frame (performance.now); "
         "Chromium CPU: user + system CPU time of all of this run's Chromium processes "
         "(renderer, compositor, raster; from /proc) over the run / frames, the figure least "
-        "bent by other work on the machine; main thread: the renderer's main-thread task time "
+        "bent by other work on the machine, with the renderer's and the GPU process's "
+        "(software compositing) shares; main thread: the renderer's main-thread task time "
         "per frame, wall clock (CDP `Performance.getMetrics` TaskDuration), of which script "
-        "and style+layout; interval: between animation frames (16.7 ms at 60 Hz).",
+        "and style+layout; interval: between animation frames (16.7 ms at 60 Hz). "
+        "(building): frames in which the page redrew its building layer (map, places, "
+        "doorways); every frame copies that layer and draws the robots over it, and while the "
+        "view moves the last layer is copied scaled until the view has been still for 150 ms.",
         "",
         "| scenario | frames drawn (building) | draw() p50 | draw() p95 | draw() max "
-        "| Chromium CPU / frame | main thread / frame | script / frame | style+layout / frame "
-        "| interval p50 | interval p95 |",
+        "| Chromium CPU / frame (renderer, GPU process) | main thread / frame | script / frame "
+        "| style+layout / frame | interval p50 | interval p95 |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['scenario']} | {r['drawn']} of {r['frames']} ({r['building']}) "
             f"| {r['draw_p50']:.2f} ms | {r['draw_p95']:.2f} ms | {r['draw_max']:.2f} ms "
-            f"| {r['cpu_ms']:.2f} ms | {r['main_ms']:.2f} ms "
+            f"| {r['cpu_ms']:.2f} ms ({r['renderer_ms']:.2f}, {r['gpu_ms']:.2f}) "
+            f"| {r['main_ms']:.2f} ms "
             f"| {r['script_ms']:.2f} ms | {r['style_layout_ms']:.2f} ms "
             f"| {r['gap_p50']:.1f} ms | {r['gap_p95']:.1f} ms |")
     moving = rows[1]

@@ -479,10 +479,10 @@
   }
 
   // ---- drawing (one frame per animation frame, whatever the event rate) -----------------
-  // The picture is one canvas, redrawn whole in each frame that has a change (no DOM work per
-  // item: smooth with 50 robots and 100 places). Over it, each robot, place and gateway has a
-  // small transparent element carrying the stable hooks (data-agent, data-place,
-  // data-gateway) at the same place on screen; it is only touched when it moves.
+  // The picture is one canvas (no DOM work per item: smooth with 50 robots and 100 places).
+  // Over it, each robot, place and gateway has a small transparent element carrying the
+  // stable hooks (data-agent, data-place, data-gateway) at the same place on screen; they
+  // follow the picture at most every HOOK_MS.
   let drawQueued = false;
   function scheduleDraw() {
     if (drawQueued) return;
@@ -559,51 +559,88 @@
     ctx.drawImage(b.c, Math.round(x - b.w / 2), Math.round(y - b.h + 5), b.w, b.h);
   }
 
-  // Two canvases: the building (map, places, gateways), redrawn only when it or the view
-  // changes, and the robots over it, redrawn in every frame that has a change.
+  // One canvas on the page, opaque, and one off it: the building (map, places, gateways) is
+  // drawn off-page only when it or the view changes; each frame with a change copies it onto
+  // the page's canvas and draws the robots over it. (Two stacked transparent canvases cost
+  // the compositor a blend of both over the whole map in every frame.)
   let staticVersion = 0;
-  let staticDrawn = "";
   const staticChanged = () => { staticVersion += 1; };
+  const buildingLayer = document.createElement("canvas");
+  const MAP_BACKGROUND = colour("map-bg");
 
-  function canvasContext(id) {
-    const canvas = $(id);
+  function canvasContext(canvas, options) {
     const scale = dpr();
     const cw = Math.round(screen.w * scale), ch = Math.round(screen.h * scale);
     if (canvas.width !== cw || canvas.height !== ch) { canvas.width = cw; canvas.height = ch; }
-    const ctx = canvas.getContext("2d");
+    const ctx = canvas.getContext("2d", options);
     ctx.setTransform(scale, 0, 0, scale, 0, 0);
-    ctx.clearRect(0, 0, screen.w, screen.h);
     return ctx;
   }
+
+  // While the view moves (a drag, the wheel, a zoom button) the building layer is not redrawn:
+  // the one drawn last is copied scaled and shifted to the new view, and drawn sharp again
+  // once the view has been still for SETTLE_MS.
+  const SETTLE_MS = 150;
+  const layer = { content: "", k: 0, tx: 0, ty: 0 };
+  const moving = { key: "", at: -Infinity, timer: null };
 
   function draw() {
     const t0 = performance.now();
     if (!view.fitted && !view.touched) fit();
-    const now = `${view.k},${view.tx},${view.ty},${screen.w},${screen.h},${staticVersion}`;
-    if (now !== staticDrawn) {
-      staticDrawn = now;
-      drawBuilding(canvasContext("map-canvas"));
+    const viewKey = `${view.k},${view.tx},${view.ty}`;
+    if (viewKey !== moving.key) { moving.key = viewKey; moving.at = t0; }
+    const content = `${screen.w},${screen.h},${staticVersion}`;
+    const still = t0 - moving.at >= SETTLE_MS;
+    const stale = content !== layer.content || layer.k !== view.k || layer.tx !== view.tx ||
+      layer.ty !== view.ty;
+    if (stale && (still || content !== layer.content || !layer.k)) {
+      Object.assign(layer, { content, k: view.k, tx: view.tx, ty: view.ty });
+      const b = canvasContext(buildingLayer);
+      b.fillStyle = MAP_BACKGROUND;
+      b.fillRect(0, 0, screen.w, screen.h);
+      drawBuilding(b);
       stats.buildingDraws += 1;
+    } else if (stale && moving.timer === null) {
+      moving.timer = setTimeout(() => { moving.timer = null; scheduleDraw(); },
+                                SETTLE_MS - (t0 - moving.at) + 1);
     }
-    drawRobots(canvasContext("robot-canvas"));
+    const ctx = canvasContext($("map-canvas"), { alpha: false });
+    const scale = dpr();
+    if (layer.k === view.k && layer.tx === view.tx && layer.ty === view.ty) {
+      ctx.setTransform(1, 0, 0, 1, 0, 0);
+      ctx.drawImage(buildingLayer, 0, 0);
+    } else {  // the last building layer, moved to this view: screen = layer * f + shift
+      const f = view.k / layer.k;
+      ctx.fillStyle = MAP_BACKGROUND;
+      ctx.fillRect(0, 0, screen.w, screen.h);
+      ctx.setTransform(scale * f, 0, 0, scale * f, scale * (view.tx - layer.tx * f),
+                       scale * (view.ty - layer.ty * f));
+      ctx.drawImage(buildingLayer, 0, 0, screen.w, screen.h);
+    }
+    ctx.setTransform(scale, 0, 0, scale, 0, 0);
+    drawRobots(ctx);
     const ms = performance.now() - t0;
     stats.draws += 1; stats.lastMs = ms; stats.totalMs += ms; stats.maxMs = Math.max(stats.maxMs, ms);
   }
 
+  // The building layer: the map picture, the places' outlines and names, the doorways. What
+  // each item is and where it lies on screen is worked out once (the marks) for both the
+  // drawing and the hooks; the hooks follow at most every HOOK_MS.
   function drawBuilding(ctx) {
     const m = building.meta;
-    const picture = $("map-picture");
     if (m && building.picture) {
-      const x = sx(m.ox), y = sy(m.oy + m.h * m.res);
-      const w = m.w * m.res * view.k, h = m.h * m.res * view.k;
+      const b = pictureBox();
       ctx.imageSmoothingEnabled = false;
-      ctx.drawImage(building.picture, x, y, w, h);
-      placeHook(picture.hook || (picture.hook = { node: picture, box: "" }), x, y, w, h);
-      setData(picture, "version", String(building.version));
-      picture.hidden = false;
+      ctx.drawImage(building.picture, b.x, b.y, b.w, b.h);
     }
-    drawPlaces(ctx);
-    drawGateways(ctx);
+    drawPlaces(ctx, placeMarks());
+    drawGateways(ctx, gatewayMarks());
+  }
+
+  function pictureBox() {
+    const m = building.meta;
+    return { x: sx(m.ox), y: sy(m.oy + m.h * m.res), w: m.w * m.res * view.k,
+             h: m.h * m.res * view.k };
   }
 
   function placeBox(p) {
@@ -620,15 +657,27 @@
     return off ? { x: sx(off.x) - 20, y: sy(off.y) - 26, w: 40, h: 28 } : null;
   }
 
-  function drawPlaces(ctx) {
+  function placeMarks() {
+    const marks = [];
+    for (const p of model.places.values()) {
+      const off = building.offsets.get(p.id);
+      if (!off) continue;
+      const lease = leaseOf("place", p.id, p.lease);
+      const outline = placeBox(p);
+      marks.push({ p, x: sx(off.x), y: sy(off.y), outline, box: outline || fallbackBox(p),
+                   holder: lease ? lease.holder_name || agentName(lease.holder) : null });
+    }
+    return marks;
+  }
+
+  function drawPlaces(ctx, marks) {
     ctx.save();
     ctx.setLineDash([5, 3]);
     ctx.lineWidth = 1.2;
     ctx.strokeStyle = "#3a4a66";
     ctx.beginPath();
     let selected = null;
-    for (const p of model.places.values()) {
-      const b = placeBox(p);
+    for (const { p, outline: b } of marks) {
       if (!b) continue;
       if (selectedPlace === p.id) selected = b;
       ctx.rect(b.x, b.y, b.w, b.h);
@@ -639,24 +688,11 @@
       ctx.strokeRect(selected.x, selected.y, selected.w, selected.h);
     }
     ctx.restore();
-    for (const p of model.places.values()) {
-      const off = building.offsets.get(p.id);
-      if (!off) continue;
-      // the name where the place's frame begins (where its mapper started: inside the place)
-      const x = sx(off.x), y = sy(off.y);
+    // the name where the place's frame begins (where its mapper started: inside the place)
+    for (const { p, x, y, holder } of marks) {
       label(ctx, p.name, x, y - 14, "600 12px system-ui, sans-serif", "#23314d");
-      const lease = leaseOf("place", p.id, p.lease);
-      const holder = lease ? lease.holder_name || agentName(lease.holder) : null;
-      if (holder) {
-        label(ctx, `◆ ${holder}`, x, y - 2, "11px system-ui, sans-serif", "#8a6500");
-      }
-      const h = hook(hooks.places, p.id, "place");
-      const b = placeBox(p) || fallbackBox(p);
-      placeHook(h, b.x, b.y, b.w, b.h);
-      setData(h.node, "place", p.name);
-      setData(h.node, "token", holder);
+      if (holder) label(ctx, `◆ ${holder}`, x, y - 2, "11px system-ui, sans-serif", "#8a6500");
     }
-    sweep(hooks.places);
   }
 
   function gatewayState(g) {
@@ -665,17 +701,59 @@
     return [g.place_b === null ? "unexplored" : "linked", ""];
   }
 
-  function drawGateways(ctx) {
-    const byState = { unexplored: [], reserved: [], linked: [] };
+  function gatewayMarks() {
+    const marks = [];
     for (const g of model.gateways.values()) {
       const off = building.offsets.get(g.place_a);
       if (!off) continue;
       const [st, holder] = gatewayState(g);
       // a mark at the doorway's centre, sized by its width but kept small: a wide opening
       // must not hide the robots that pass it
-      const x = sx(off.x + g.x), y = sy(off.y + g.y);
-      const r = Math.min(Math.max(g.width * view.k / 2, 5), 11);
-      byState[st].push([x, y, r, holder]);
+      marks.push({ g, st, holder, x: sx(off.x + g.x), y: sy(off.y + g.y),
+                   r: Math.min(Math.max(g.width * view.k / 2, 5), 11) });
+    }
+    return marks;
+  }
+
+  function drawGateways(ctx, marks) {
+    ctx.save();
+    ctx.lineWidth = 2.5;
+    for (const st of Object.keys(GATEWAY_COLOURS)) {
+      const list = marks.filter((m) => m.st === st);
+      if (!list.length) continue;
+      ctx.setLineDash(st === "unexplored" ? [3, 2] : []);
+      ctx.strokeStyle = GATEWAY_COLOURS[st];
+      ctx.fillStyle = st === "reserved" ? "#c0152a55" : "#ffffff88";
+      ctx.beginPath();
+      for (const { x, y, r } of list) { ctx.moveTo(x + r, y); ctx.arc(x, y, r, 0, 2 * Math.PI); }
+      ctx.fill();
+      ctx.stroke();
+    }
+    ctx.restore();
+    for (const { x, y, r, holder, st } of marks) {
+      if (st === "reserved") {
+        label(ctx, holder, x, y - r - 3, "10px system-ui, sans-serif", GATEWAY_COLOURS.reserved);
+      }
+    }
+  }
+
+  // the hooks of the building layer, at the current view
+  function buildingHooks() {
+    const picture = $("map-picture");
+    if (building.meta && building.picture) {
+      const b = pictureBox();
+      placeHook(picture.hook || (picture.hook = { node: picture, box: "" }), b.x, b.y, b.w, b.h);
+      setData(picture, "version", String(building.version));
+      picture.hidden = false;
+    }
+    for (const { p, box: b, holder } of placeMarks()) {
+      const h = hook(hooks.places, p.id, "place");
+      placeHook(h, b.x, b.y, b.w, b.h);
+      setData(h.node, "place", p.name);
+      setData(h.node, "token", holder);
+    }
+    sweep(hooks.places);
+    for (const { g, st, holder, x, y, r } of gatewayMarks()) {
       const h = hook(hooks.gateways, g.id, "gateway");
       placeHook(h, x - r, y - r, 2 * r, 2 * r);
       setData(h.node, "gateway", String(g.id));
@@ -683,22 +761,6 @@
       setData(h.node, "holder", holder || null);
     }
     sweep(hooks.gateways);
-    ctx.save();
-    ctx.lineWidth = 2.5;
-    for (const [st, list] of Object.entries(byState)) {
-      if (!list.length) continue;
-      ctx.setLineDash(st === "unexplored" ? [3, 2] : []);
-      ctx.strokeStyle = GATEWAY_COLOURS[st];
-      ctx.fillStyle = st === "reserved" ? "#c0152a55" : "#ffffff88";
-      ctx.beginPath();
-      for (const [x, y, r] of list) { ctx.moveTo(x + r, y); ctx.arc(x, y, r, 0, 2 * Math.PI); }
-      ctx.fill();
-      ctx.stroke();
-    }
-    ctx.restore();
-    for (const [x, y, r, holder] of byState.reserved) {
-      label(ctx, holder, x, y - r - 3, "10px system-ui, sans-serif", GATEWAY_COLOURS.reserved);
-    }
   }
 
   // The robots' layer is the one drawn in every frame that has a change: one path per colour
@@ -767,21 +829,28 @@
       label(ctx, a.name, x, y - r - 4, "600 11px system-ui, sans-serif", "#111");
     }
     drawGoals(ctx, shown);
-    robotHooksSoon();
+    hooksSoon();
   }
 
   const HOOK_MS = 200;
   let hooksAt = -Infinity;
   let hooksTimer = null;
-  function robotHooksSoon() {
+  let hooksBuilt = "";  // the view and building the hooks were last placed for
+  function hooksSoon() {
     if (hooksTimer !== null) return;
     const wait = hooksAt + HOOK_MS - performance.now();
-    if (wait <= 0) { robotHooks(); return; }
-    hooksTimer = setTimeout(() => { hooksTimer = null; robotHooks(); }, wait);
+    if (wait <= 0) { allHooks(); return; }
+    hooksTimer = setTimeout(() => { hooksTimer = null; allHooks(); }, wait);
+  }
+
+  function allHooks() {
+    hooksAt = performance.now();
+    const built = `${view.k},${view.tx},${view.ty},${screen.w},${screen.h},${staticVersion}`;
+    if (hooksBuilt !== built) { hooksBuilt = built; buildingHooks(); }
+    robotHooks();
   }
 
   function robotHooks() {
-    hooksAt = performance.now();
     const r = robotRadius();
     for (const [a, p, x, y] of shownRobots()) {
       const h = hook(hooks.robots, a.id, "robot");
@@ -1151,6 +1220,10 @@
   });
   setInterval(schedulePanels, 1000);  // keep "seen" fresh
   // for tools and benchmarks: counters, and the event path the socket uses
-  window.pikeDashboard = { stats, view, fit, draw, apply, model, extents };
+  // settled(): the building layer is drawn sharp at the current view and no frame is due
+  const settled = () => !drawQueued && moving.timer === null && layer.k === view.k &&
+    layer.tx === view.tx && layer.ty === view.ty &&
+    layer.content === `${screen.w},${screen.h},${staticVersion}`;
+  window.pikeDashboard = { stats, view, fit, draw, apply, model, extents, settled };
   connect();
 })();

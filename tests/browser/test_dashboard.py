@@ -364,3 +364,45 @@ def test_the_difference_between_two_versions_counts_and_shows_each_changed_cell(
     expect(p.locator(".version-view .error")).to_have_text(
         "difference failed: pick two different versions")
     _assert_clean(watch)
+
+
+WALL_RGB = (40, 40, 40)  # a wall cell in the page's map picture
+
+
+def test_robots_moving_redraw_only_the_robots_and_a_zoom_ends_sharp_at_the_new_view(
+        page: tuple[Any, Watch], server: ThreadServer, api: httpx.Client) -> None:
+    p, watch = page
+    alpha = register(api, "alpha")
+    hall = _mapped_place(api, alpha, "hall")
+    _put_state(api, alpha, place_id=hall, x=1.0, y=1.0, theta=0.0)
+    log_in(p, server.url)
+    expect(p.locator("#map-picture")).to_be_visible()
+    settled = "() => window.pikeDashboard.settled()"
+    p.wait_for_function(settled)
+    building_draws = p.evaluate("window.pikeDashboard.stats.buildingDraws")
+    draws = p.evaluate("window.pikeDashboard.stats.draws")
+    robot = p.locator('[data-agent="alpha"]')
+    for x in (1.5, 2.0, 2.5):
+        _put_state(api, alpha, place_id=hall, x=x, y=1.0, theta=0.0)
+        expect(robot).to_have_attribute("data-x", f"{x:.3f}")
+    p.wait_for_function(settled)
+    stats = p.evaluate("window.pikeDashboard.stats")
+    assert stats["draws"] >= draws + 3  # a frame for each move ...
+    assert stats["buildingDraws"] == building_draws  # ... and the building layer untouched
+    # zoom in with the wheel over the hall's south wall (grid row 4: y = -0.55 m), three
+    # turns: the picture ends sharp at the new view, that wall still under the pointer
+    building = api.get("/map", headers=OP).json()
+    before = p.locator("#map-picture").bounding_box()
+    wall = _screen_of(p, 2.0, -0.55, building)
+    p.mouse.move(*wall)
+    for _ in range(3):
+        p.mouse.wheel(0, -200)
+    k0 = before["width"] / (building["width"] * building["resolution"])  # px per metre
+    p.wait_for_function("(k) => window.pikeDashboard.view.k > 2 * k", arg=k0)
+    p.wait_for_function(settled)
+    after = p.locator("#map-picture").bounding_box()
+    assert after["width"] == pytest.approx(before["width"] * math.exp(0.0015 * 600), rel=0.01)
+    assert p.evaluate("window.pikeDashboard.stats.buildingDraws") > building_draws
+    wall = _screen_of(p, 2.0, -0.55, building)
+    assert _pixel(p, *wall) == pytest.approx(WALL_RGB, abs=6)
+    _assert_clean(watch)
