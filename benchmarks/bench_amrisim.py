@@ -75,6 +75,27 @@ def commit() -> str:
     return head + ("+" if dirty else "")
 
 
+def first_moves(room: str, offset_m: float, steps: int = 4) -> list[str]:
+    """The built-in simulator's first moves in the room with its odometry ``offset_m`` east of
+    the truth (no noise otherwise): how much the explorer's path depends on a fraction of a
+    millimetre."""
+    from aike_agent.robot.base import Pose
+    from aike_agent.robot.sim import SimRobot
+    from aike_agent.trial import run_trial
+    from shared.rosmap import load_world
+
+    class Offset(SimRobot):
+        def odometry(self) -> Pose:
+            o = super().odometry()
+            return Pose(o.x + offset_m, o.y, o.theta)
+
+    world = load_world(room, None)
+    start = tuple(float(v) for v in START.split(","))
+    robot = Offset(world, start, noise="none")
+    trial = run_trial(world, start, "paper", 0, "none", steps, robot=robot)
+    return [rec.action for rec in trial.result.trace[1:]]
+
+
 def budget(steps: int) -> list[str]:
     """``--max-steps`` for a fixed count; nothing (the explorer's own budget) for 0."""
     return ["--max-steps", str(steps)] if steps > 0 else []
@@ -126,6 +147,7 @@ def main() -> None:
         base = aike("explore", "--world", room, "--start", START, "--noise", "none",
                     *budget(args.steps), "--json", "--out", tmp, timeout=3600.0)
         base["wall_s"] = time.perf_counter() - t0
+    moves = {off: first_moves(room, off) for off in (0.0, 1e-4)}
     scales = [float(v) for v in args.scales.split(",")]
     with concurrent.futures.ThreadPoolExecutor(max(1, args.jobs)) as pool:
         futures = [
@@ -161,11 +183,11 @@ def main() -> None:
            "sooner. The last column is the wall time at AMRISim's own rate (SIPs times 0.1 s)."),
         "",
         "| run | accuracy | within target | coverage | steps | distance m | simulated s | "
-        "wall s | wall s at 100 ms SIPs |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "wall s | wall s at 100 ms SIPs | per step |",
+        "|---|---|---|---|---|---|---|---|---|---|",
         f"| built-in simulator | {base['accuracy']:.4f} | - | {base['coverage']:.4f} | "
         f"{base['steps']} | {base['distance_m']:.2f} | {base['sim_time_s']:.0f} | "
-        f"{base['wall_s']:.1f} | - |",
+        f"{base['wall_s']:.1f} | - | - |",
     ]
     for s, r in rows:
         diff = abs(r["accuracy"] - base["accuracy"])
@@ -173,23 +195,38 @@ def main() -> None:
         lines.append(
             f"| emulator, AMRISim x{s:g} | {r['accuracy']:.4f} | {ok} | {r['coverage']:.4f} | "
             f"{r['steps']} | {r['distance_m']:.2f} | {r['sim_time_s']:.0f} | "
-            f"{r['wall_s']:.0f} | {real_s(r):.0f} |"
+            f"{r['wall_s']:.0f} | {real_s(r):.0f} | {real_s(r) / max(1, r['steps']):.0f} s |"
         )
+    worst = max(abs(r["accuracy"] - base["accuracy"]) for _, r in rows)
+    verdict = (
+        f"Every run is within {TARGET} of the built-in simulator's accuracy (the largest "
+        f"difference: {worst:.4f})." if worst <= TARGET else
+        f"Not every run is within {TARGET} of the built-in simulator's accuracy (the largest "
+        f"difference: {worst:.4f})."
+    )
     lines += [
+        "",
+        verdict + (f" The {len(rows)} runs went side by side (`--jobs {args.jobs}`): each "
+                   "mostly waits for SIPs." if args.jobs > 1 else ""),
         "",
         "Simulated time is the driver's clock: SIPs times the simulated seconds per SIP it "
         "measured. The driver waits on SIPs (a command shows two or three SIPs later at 1x, "
         "one at 4x and 10x, and every sense waits for a fresh SIP), so a faster simulator "
         "mostly saves the motion time, not the waiting: a step costs about the same number of "
-        "SIPs at any scale.",
+        "SIPs at any scale, and the last column, the wall time of a step at AMRISim's 10 SIPs "
+        "a second, is what a step takes there whatever its time scale.",
         "",
         "Paths differ between the runs: the explorer's direction choices are ties on its "
         "0.1 m lattice, and the robot starts on a cell boundary, so a fraction of a "
-        "millimetre or a degree decides them (the built-in simulator's own first choice "
-        "changes with a 0.1 mm offset of its odometry). The driver ends each turn within 1 "
+        "millimetre or a degree decides them: the built-in simulator's first four moves are "
+        f"{', '.join(moves[0.0])}, and with its odometry 0.1 mm east of the truth "
+        f"{', '.join(moves[1e-4])}. The driver ends each turn within 1 "
         "degree and each move within 5 mm of the reported pose, so its path soon differs "
-        "from the built-in simulator's; maps part way through differ with the path, the "
-        "place's finished map should not.",
+        "from the built-in simulator's, and a map part way through (a fixed step count) "
+        "differs with the path. That is why the place is explored to the end here. How many "
+        "steps it takes also differs with the path and the sonar model (the emulator's one "
+        "ray per sonar against the built-in simulator's cone); this benchmark does not say "
+        "which matters more.",
         "",
     ]
     Path(args.out).write_text("\n".join(lines), encoding="utf-8")
