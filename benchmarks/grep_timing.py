@@ -51,8 +51,8 @@ REVIEWED: dict[tuple[str, str], tuple[str, str]] = {
     ("server/conftest.py", "self.now = time.time()"): (
         "reviewed", "FakeClock's starting epoch; the tests move it by hand"),
     ("server/test_client.py", "timeout=httpx.Timeout(2.0, connect=1.0)"): (
-        "reviewed", "the server at 127.0.0.1:9 refuses at once: the test asserts the "
-        "refusal's error, the timeout only stops a hang if something listens there"),
+        "reviewed", "nothing listens on the free port: refused at once, and a timeout "
+        "would raise the same ServerUnavailable, so the outcome does not depend on the limit"),
     ("test_motion_right.py", "time.sleep(min(timeout or 0.05, 0.05))"): (
         "reviewed", "a fake websocket's recv that has nothing to say: paces its caller's "
         "loop, no assertion on time"),
@@ -386,8 +386,13 @@ def report(hits: list[Hit], stale: list[tuple[str, str]]) -> str:
             out.append(f"| tests/{path} | {hang} | {poll} | {off} |")
     out += ["", "## What this grep cannot see", "",
             "- An assertion that holds only if one thread runs before another, with no clock "
-            "or wait on its line (a race). Such tests are read by hand: they wait for an event "
-            "(`Control.holding`, an Event, a message) before they assert.",
+            "or wait on its line (a race). The grep does not find these. In the files read "
+            "by hand for issue 16 (tests/test_agent.py, tests/server/test_ws.py) each such "
+            "assertion follows a wait for the event itself (`Control.holding`, an Event, a "
+            "message); the rest of the suite was not read for them.",
+            "- A server or agent setting on the wall clock that no assertion names (a lease "
+            "TTL, a heartbeat period) is found only by its keyword (`*_ttl_s=`, "
+            "`*timeout*=`); others, such as `events_resync_s`, are not.",
             "- Tolerances that a wall-clock simulation widens: the Pioneer emulator moves in "
             "wall-clock ticks (`tests/pioneer`, time_scale 5), so its distance and angle "
             "tolerances (0.01 m, 1.5 degrees) may depend on how late a tick comes; no clock "
