@@ -50,6 +50,9 @@ MARKER = "wall-clock:"
 REVIEWED: dict[tuple[str, str], tuple[str, str]] = {
     ("server/conftest.py", "self.now = time.time()"): (
         "reviewed", "FakeClock's starting epoch; the tests move it by hand"),
+    ("server/test_ws.py", 'monkeypatch.setattr(ws_module, "AUTH_TIMEOUT_S", 0.05)'): (
+        "reviewed", "the server's limit for a first message, shortened so a silent socket "
+        "is closed soon; the test asserts the close code (4401), the same whenever it comes"),
     ("server/test_client.py", "timeout=httpx.Timeout(2.0, connect=1.0)"): (
         "reviewed", "nothing listens on the free port: refused at once, and a timeout "
         "would raise the same ServerUnavailable, so the outcome does not depend on the limit"),
@@ -294,11 +297,10 @@ def scan_file(rel: str, text: str, tree: ast.Module,
             elif isinstance(node.func, ast.Attribute) and "timeout" in node.func.attr \
                     and node.args:  # page.set_default_timeout(ms)
                 add(node, f"limit (.{node.func.attr})", *_bound(_seconds(node.args[0], names)))
-            elif isinstance(node.func, ast.Attribute) and node.func.attr == "setdefault" \
-                    and len(node.args) == 2 and isinstance(node.args[0], ast.Constant) \
-                    and "timeout" in str(node.args[0].value):
-                add(node, f"limit ({node.args[0].value})",
-                    *_bound(_number(node.args[1], names)))
+            else:  # kw.setdefault("answer_timeout_s", 1.0), setattr(m, "AUTH_TIMEOUT_S", 0.05)
+                for key, value in zip(node.args, node.args[1:], strict=False):
+                    if isinstance(key, ast.Constant) and "timeout" in str(key.value).lower():
+                        add(node, f"limit ({key.value})", *_bound(_number(value, names)))
             if isinstance(node.func, ast.Attribute) and node.func.attr == "timeout" \
                     and _dotted(node.func.value) == ("pytest", "mark") \
                     or _dotted(node.func) == ("mark", "timeout"):
@@ -390,9 +392,10 @@ def report(hits: list[Hit], stale: list[tuple[str, str]]) -> str:
             "by hand for issue 16 (tests/test_agent.py, tests/server/test_ws.py) each such "
             "assertion follows a wait for the event itself (`Control.holding`, an Event, a "
             "message); the rest of the suite was not read for them.",
-            "- A server or agent setting on the wall clock that no assertion names (a lease "
-            "TTL, a heartbeat period) is found only by its keyword (`*_ttl_s=`, "
-            "`*timeout*=`); others, such as `events_resync_s`, are not.",
+            "- A wall-clock limit in a server or agent setting is found by its name only "
+            "(`*_ttl_s=`, `*timeout*`); one named otherwise is not. Periods (a heartbeat, "
+            "`events_resync_s`) are not limits: a short one makes the awaited event come "
+            "sooner, and the wait for it is bounded as above.",
             "- Tolerances that a wall-clock simulation widens: the Pioneer emulator moves in "
             "wall-clock ticks (`tests/pioneer`, time_scale 5), so its distance and angle "
             "tolerances (0.01 m, 1.5 degrees) may depend on how late a tick comes; no clock "
