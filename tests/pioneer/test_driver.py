@@ -248,3 +248,21 @@ def test_a_turn_to_a_heading_from_the_odometry_reaches_it_after_a_scan_step(
     err = normalize_angle(robot.odometry().theta - target)
     assert abs(math.degrees(err)) <= robot.config.angle_tolerance_deg + 0.36  # and a unit
     assert not emu.motors_running
+
+
+def test_an_idle_driver_keeps_a_fast_simulator_hearing_from_it(make_emulator, connect):
+    # AMRISim at 10x: a SIP every 100 ms covering 1 s, and a watchdog counting simulated
+    # seconds (2 s). Before the driver has measured the step (no motion yet) it pulses as if
+    # each SIP were a second, not the 0.1 s of real time (which let 5 s pass between commands)
+    emu = make_emulator(flavour="amrisim", model="pion1x", time_scale=10.0)
+    assert emu.sip_period_s == pytest.approx(1.0)
+    robot = connect(emu.url)
+    assert robot.step_s is None
+    opened = emu.sim_time_s
+    for _ in range(6):
+        robot.sense()
+    now = emu.sim_time_s
+    assert now - opened >= 5.0
+    times = [opened, *(t for t, _, _ in list(emu.commands) if t >= opened), now]
+    gaps = [b - a for a, b in zip(times, times[1:], strict=False)]
+    assert max(gaps) <= 3.0  # the watchdog's 2 s and a SIP of a loaded machine's lateness
