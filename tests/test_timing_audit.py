@@ -31,6 +31,8 @@ def test_speed(ev: threading.Event, t: threading.Thread) -> None:
     for _ in range(3):
         time.sleep(0.5)  # three sleeps, then a look: a timing
     assert ev.is_set()
+    # wall-clock: a fake device's pace, nothing asserted on it
+    time.sleep(0.3)
 '''
 
 
@@ -53,11 +55,14 @@ def test_the_scan_flags_wall_clock_assertions_and_passes_hang_bounds(tmp_path: P
     assert at('"".join') == "none"  # a string's join is no wait
     assert at("time.sleep(0.01)") == "poll"
     assert at("time.sleep(0.5)") == "unreviewed"  # a for loop that never breaks waits for nothing
+    assert at("time.sleep(0.3)") == "reviewed"  # its reason stands just above it
 
 
 def test_no_wall_clock_use_in_tests_is_left_unreviewed() -> None:
     hits, _ = grep_timing.scan()  # (review entries gone stale are listed in the doc only)
     bad = [f"tests/{h.path}:{h.line}: {h.what}: {h.source} ({h.reason})"
            for h in hits if h.verdict == "unreviewed"]
-    assert not bad, "wall-clock uses with no verdict (see benchmarks/grep_timing.py):\n" + \
-        "\n".join(bad)
+    assert not bad, (
+        "wall-clock uses with no verdict: make each a hang bound (>= HANG_FLOOR_S) or an "
+        "event wait, or say why it is no timing in a '# wall-clock: ...' comment on or just "
+        "above the line (benchmarks/grep_timing.py):\n" + "\n".join(bad))
