@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from shared.grid import FREE, OccupancyGrid
 from tests.bench_module import load_benchmark
 
 RES = 0.05
@@ -80,3 +81,29 @@ def test_plan_and_ground_truth_of_different_sizes_are_refused() -> None:
     grey, gt = _plan()
     with pytest.raises(ValueError, match="differ in size"):
         bench.read_ground_truth(grey, gt[:-1], RES)
+
+
+@pytest.mark.parametrize(
+    ("cells", "state"),
+    [(0.0, "open"), (0.5, "unseen"), (1.0, "closed")],
+)
+def test_a_maps_doorway_is_open_unseen_or_closed_as_its_line_shows(
+    cells: float, state: str
+) -> None:
+    """The benchmark reads how a final map shows a true doorway: its line's cells free, unknown
+    or wall (a doorway the sonar's echoes at its jambs closed)."""
+    bench = _bench()
+    grey, gt = _plan()
+    door = bench.read_ground_truth(grey, gt, RES).doorways[0]
+    # a 0.1 m map around the door, in a frame whose origin lies at world (3, 1)
+    data = np.full((60, 80), FREE, dtype=np.float32)
+    grid = OccupancyGrid(data, 0.1, (0.0, 0.0))
+    offset = (3.0, 1.0)
+    for t in np.linspace(0.0, 1.0, 40):
+        x = door.a[0] + (door.b[0] - door.a[0]) * t - offset[0]
+        y = door.a[1] + (door.b[1] - door.a[1]) * t - offset[1]
+        r, c = grid.world_to_cell(x, y)
+        data[r, c] = cells
+    assert bench.door_state(grid, door, offset) == state
+    if state != "open":  # the same line in a map shifted away from it reads free: open
+        assert bench.door_state(grid, door, (offset[0] + 1.0, offset[1])) == "open"
