@@ -34,6 +34,9 @@ log = logging.getLogger(__name__)
 
 DEFAULT_TIMEOUT = httpx.Timeout(10.0, connect=3.0)
 API = "/api/v1"
+#: the close code with which the server ends a session whose token it refuses (revoked,
+#: expired): the agent must stop, and not dial again
+CLOSE_NOT_AUTHORIZED = 4401
 
 
 @dataclass(frozen=True)
@@ -338,6 +341,13 @@ class AgentSession:
         if self._thread is not None:
             self._thread.join(timeout_s)
 
+    def wait_ended(self, timeout_s: float) -> bool:
+        """Wait until the session's thread ends (stopped, or the token refused); whether it
+        did within ``timeout_s``."""
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+        return self._thread is None or not self._thread.is_alive()
+
     def __enter__(self) -> AgentSession:
         return self.start()
 
@@ -412,20 +422,31 @@ class AgentSession:
             except InvalidStatus as exc:
                 code = exc.response.status_code
                 if code in (401, 403):
-                    self.error = NotAuthorized(f"session refused (HTTP {code})")
-                    log.error("PIKE refused the session: HTTP %s; not retrying", code)
+                    self._refused(f"the server refused the session (HTTP {code})")
                     return
                 log.warning("session handshake failed: HTTP %s", code)
             except Exception as exc:  # refused, reset, timeout: the server may come back
                 log.info("session connect failed: %s", exc)
             else:
                 delay = self._backoff_s[0]
-                self._serve(ws)
+                if self._serve(ws):
+                    return
             if self._stop.wait(delay):
                 return
             delay = min(delay * 2, self._backoff_s[1])
 
-    def _serve(self, ws: Any) -> None:
+    def _refused(self, why: str) -> None:
+        """The server refuses this agent's token: say so (as a ``revoked`` message, which
+        stops the agent for good) and do not try again."""
+        self.error = NotAuthorized(why)
+        log.error("PIKE: %s; not retrying", why)
+        self._handle({"type": "revoked", "detail": why})
+
+    def _serve(self, ws: Any) -> bool:
+        """Serve one connection until it closes; True when the server closed it because it
+        refuses the token (close code 4401: revoked, expired), so it must not be redialled."""
+        from websockets.exceptions import ConnectionClosed
+
         with self._lock:
             self._ws = ws
         self.connects += 1
@@ -445,7 +466,12 @@ class AgentSession:
                     continue
                 if isinstance(msg, dict):
                     self._handle(msg)
-        except Exception as exc:  # closed by the server or the network
+        except ConnectionClosed as exc:  # closed by the server or the network
+            if exc.rcvd is not None and exc.rcvd.code == CLOSE_NOT_AUTHORIZED:
+                self._refused(f"the server closed the session: {exc.rcvd.reason or 'revoked'}")
+                return True
+            log.info("session closed: %s", exc)
+        except Exception as exc:  # the network
             log.info("session closed: %s", exc)
         finally:
             self.connected.clear()
@@ -453,3 +479,4 @@ class AgentSession:
                 self._ws = None
             with contextlib.suppress(Exception):
                 ws.close()
+        return False

@@ -22,6 +22,8 @@ Exceptions raised from a robot call unwind whatever behaviour made it::
 
     Stop                 the mode must end now
     ├── HaltedError      the operator halted the agent
+    ├── Revoked          the server takes the agent's token no more (revoked, expired):
+    │                    nothing it does will be answered again, so it never moves again
     ├── RightLost        a lease or reservation is gone for good
     └── Preempted        a new order waits
 """
@@ -47,6 +49,11 @@ class Stop(Exception):
 
 class HaltedError(Stop):
     """The operator halted the agent: leave the mode."""
+
+
+class Revoked(Stop):
+    """The server refuses the agent's token (the operator revoked it, or it expired): the
+    agent has no right to move any more, nor will it get one; it must end."""
 
 
 class RightLost(Stop):
@@ -110,6 +117,7 @@ class Control:
     _leases: dict[int, float] = field(default_factory=dict)
     _reservations: dict[int, float] = field(default_factory=dict)
     _lost: str | None = None
+    _revoked: str | None = None
     _order: Order | None = None
     #: why a checkpoint holds the agent still right now (None: it is not holding).
     holding: str | None = None
@@ -153,6 +161,19 @@ class Control:
             self._lost = self._lost or f"lost the {what} {resource_id}: {why}"
             self._cv.notify_all()
 
+    def revoke(self, why: str) -> None:
+        """The server refuses the agent's token: no motion from now on, for good (a new
+        mode does not lift it); the mode ends at once."""
+        with self._cv:
+            self._revoked = self._revoked or why
+            self._cv.notify_all()
+
+    @property
+    def revoked(self) -> str | None:
+        """Why the server refuses the agent's token (None: it does not)."""
+        with self._cv:
+            return self._revoked
+
     def order(self, order: Order) -> None:
         """A new order waits: the current mode ends at its next checkpoint."""
         with self._cv:
@@ -170,7 +191,9 @@ class Control:
         halt on the server, which says so first); None after ``timeout_s`` (wall time)."""
         deadline = time.monotonic() + timeout_s
         with self._cv:
-            while self._order is None or self.state == "halted":
+            while self._order is None or self.state == "halted" or self._revoked is not None:
+                if self._revoked is not None:
+                    return None  # an agent whose token is refused takes up no order
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return None
@@ -207,6 +230,8 @@ class Control:
             return self._why_still_locked(self.clock())
 
     def _why_still_locked(self, now: float) -> str | None:
+        if self._revoked is not None:
+            return self._revoked
         if self.state != "running":
             return self.state
         if self._lost is not None:
@@ -229,6 +254,8 @@ class Control:
         return self.why_still() is not None
 
     def _raise_if_over(self) -> None:
+        if self._revoked is not None:
+            raise Revoked(self._revoked)
         if self.state == "halted":
             raise HaltedError()
         if self._lost is not None:
@@ -268,7 +295,7 @@ class Control:
                 self._cv.wait(left)
 
     def over(self) -> bool:
-        """Whether the mode must end (halted, a right lost, a new order)."""
+        """Whether the mode must end (revoked, halted, a right lost, a new order)."""
         with self._cv:
             try:
                 self._raise_if_over()
@@ -337,6 +364,7 @@ __all__ = [
     "HaltedError",
     "Order",
     "Preempted",
+    "Revoked",
     "RightLost",
     "Stop",
 ]

@@ -83,7 +83,7 @@ def run_case(name: str, grids: list[OccupancyGrid], step_m: float) -> dict[str, 
             pike = app.state.pike
             times = []
             for _ in range(REPEATS):  # each a fresh merge (the cache emptied) and renderings
-                pike._building_cache = None
+                pike.map_cache.reset()
                 t0 = time.perf_counter()
                 body = c.get("/api/v1/map", headers=op)
                 merge_s = time.perf_counter() - t0
@@ -91,7 +91,7 @@ def run_case(name: str, grids: list[OccupancyGrid], step_m: float) -> dict[str, 
                     assert c.get(route, headers=op).status_code == 200
                 times.append((merge_s, time.perf_counter() - t0))
             # memory apart from time: tracing slows Python down
-            pike._building_cache = None
+            pike.map_cache.reset()
             tracemalloc.start()
             assert c.get("/api/v1/map", headers=op).status_code == 200
             for route in ("/api/v1/map.png", "/api/v1/map.pgm", "/api/v1/map.yaml"):
@@ -106,16 +106,40 @@ def run_case(name: str, grids: list[OccupancyGrid], step_m: float) -> dict[str, 
             "placed": len(got["places"]), "left_out": len(got["left_out"])}
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", type=Path, default=Path("docs/HOSTILE_MAP.md"))
-    args = ap.parse_args()
+def cases() -> list[dict[str, object]]:
+    """Every case's row (see the module docstring)."""
     tiny = _room(0.01, 0.2)
-    rows = [
+    return [
         run_case("two resolutions", [_room(0.1, 2.0), _room(0.05, 2.0)], 2.0),
         run_case("far apart", [tiny, tiny], 100.0),
         run_case("chain", [tiny] * 10, 100.0),
     ]
+
+
+def within_goals(r: dict[str, object]) -> bool:
+    return r["all_s"] < GOAL_S and r["peak_mb"] < GOAL_MB  # type: ignore[operator]
+
+
+def table(rows: list[dict[str, object]]) -> list[str]:
+    """The rows as a Markdown table."""
+    lines = [
+        "| case | GET /map | merge s | merge + renderings s | peak MB | map cells | places "
+        "in | left out | within goals |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['case']} | {r['status']} | {r['merge_s']:.3f} | {r['all_s']:.3f} | "
+            f"{r['peak_mb']:.1f} | {r['cells']} | {r['placed']} | {r['left_out']} | "
+            f"{'yes' if within_goals(r) else 'no'} |")
+    return lines
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, default=Path("docs/HOSTILE_MAP.md"))
+    args = ap.parse_args()
+    rows = cases()
     lines = [
         "# The building map under hostile uploads",
         "",
@@ -124,16 +148,8 @@ def main() -> None:
         f"and under {GOAL_MB:g} MB for the merge and its three renderings (medians of "
         f"{REPEATS}).",
         "",
-        "| case | GET /map | merge s | merge + renderings s | peak MB | map cells | places "
-        "in | left out | within goals |",
-        "|---|---|---|---|---|---|---|---|---|",
+        *table(rows),
     ]
-    for r in rows:
-        ok = r["all_s"] < GOAL_S and r["peak_mb"] < GOAL_MB  # type: ignore[operator]
-        lines.append(
-            f"| {r['case']} | {r['status']} | {r['merge_s']:.3f} | {r['all_s']:.3f} | "
-            f"{r['peak_mb']:.1f} | {r['cells']} | {r['placed']} | {r['left_out']} | "
-            f"{'yes' if ok else 'no'} |")
     args.out.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -17,6 +17,7 @@ from pike_server.apidocs import install_docs
 from pike_server.deps import OperatorDep, PikeDep
 from pike_server.domain import Clock
 from pike_server.errors import BodyLimitMiddleware, install_error_handlers
+from pike_server.fastpath import StateShortcut, state_route
 from pike_server.hub import Hub
 from pike_server.metrics import Metrics, MetricsMiddleware
 from pike_server.overload import InFlightLimit
@@ -66,7 +67,8 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
     if clock is None:
         offset = settings.clock_offset_s
         clock = (lambda: time.time() + offset) if offset else time.time
-        shared = db.database_clock(engine) if settings.clock_source == "database" else None
+        shared = (db.database_clock(engine, offset) if settings.clock_source == "database"
+                  else None)
         if shared is not None:
             clock, local = shared, time.monotonic
     log.info("PIKE %s on %s; settings: %s", __version__,
@@ -112,6 +114,8 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
     app.add_api_route("/metrics", metrics, methods=["GET"], tags=["meta"],
                       response_class=Response,
                       responses={code: {"model": ErrorPublic} for code in (401, 403, 429)})
+    # innermost: inside the body limit, the in-flight limit and the metrics
+    app.add_middleware(StateShortcut, pike=pike, route=state_route(router.routes))
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
     app.add_middleware(InFlightLimit, limit=settings.max_in_flight)
     app.add_middleware(MetricsMiddleware, metrics=met)

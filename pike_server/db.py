@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -18,9 +18,10 @@ from alembic import command
 from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
-from sqlalchemy import Engine, create_engine, event, text
+from sqlalchemy import Engine, Float, cast, create_engine, event, extract, func, select, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.sql.elements import ColumnElement
 
 log = logging.getLogger(__name__)
 
@@ -75,22 +76,39 @@ def _make_sqlite_immediate(engine: Engine) -> None:
         conn.exec_driver_sql("BEGIN IMMEDIATE")
 
 
-#: The database server's own clock, in epoch seconds (the moment the statement runs).
-_PG_NOW = text("SELECT CAST(EXTRACT(EPOCH FROM clock_timestamp()) AS double precision)")
+#: The database server's own clock in epoch seconds, as an SQL expression: put into the very
+#: statement that decides by it (a grant's ``WHERE expires_at <= now``), it is read by the
+#: database at the moment it decides, under the row lock, whatever the server process's
+#: clock says and however long the process took between statements.
+DATABASE_NOW: ColumnElement[float] = cast(extract("epoch", func.clock_timestamp()), Float)
 
 
-def database_clock(engine: Engine) -> Callable[[], float] | None:
-    """A clock that reads the database server's time (Postgres), so that every server
-    process on one database judges leases by one clock; None for SQLite, where the one
-    process that writes the file has the only clock there is."""
+class DatabaseClock:
+    """The database server's clock (Postgres). Called, it reads the time in a statement of
+    its own (for what is shown, logged or stamped); ``sql`` is the same clock inside a
+    statement (for what is decided). ``offset_s`` moves only the called reading: a fault
+    to inject (a server process whose own idea of the time is off), which no decision made
+    by ``sql`` sees."""
+
+    sql = DATABASE_NOW
+
+    def __init__(self, engine: Engine, offset_s: float = 0.0) -> None:
+        self._engine = engine
+        self._offset_s = offset_s
+        self._read = select(DATABASE_NOW)
+
+    def __call__(self) -> float:
+        with self._engine.connect() as conn:
+            return float(conn.execute(self._read).scalar_one()) + self._offset_s
+
+
+def database_clock(engine: Engine, offset_s: float = 0.0) -> DatabaseClock | None:
+    """The database server's clock (Postgres), so that every server process on one database
+    judges leases by one clock; None for SQLite, where the one process that writes the file
+    has the only clock there is."""
     if engine.dialect.name != "postgresql":
         return None
-
-    def now() -> float:
-        with engine.connect() as conn:
-            return float(conn.execute(_PG_NOW).scalar_one())
-
-    return now
+    return DatabaseClock(engine, offset_s)
 
 
 def session_factory(engine: Engine) -> sessionmaker[Session]:

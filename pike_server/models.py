@@ -142,3 +142,16 @@ class MapWatch(Base):
     place_id: Mapped[int] = mapped_column(ForeignKey("places.id"), primary_key=True)
     #: the newest version this agent fetched.
     seen_version: Mapped[int] = mapped_column(Integer, default=0)
+
+
+class RateBucket(Base):
+    """One rate limit's token bucket (``pike_server.limits.SharedLimiter``): kept here, not in
+    a process, so a limit holds across every server process on the database."""
+
+    __tablename__ = "rate_buckets"
+
+    what: Mapped[str] = mapped_column(String(32), primary_key=True)
+    who: Mapped[str] = mapped_column(String(64), primary_key=True)
+    #: what the bucket held at ``at`` (it refills at the allowance per minute)
+    tokens: Mapped[float] = mapped_column(Float)
+    at: Mapped[float] = mapped_column(Float)

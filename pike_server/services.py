@@ -28,16 +28,18 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
-from sqlalchemy import Engine, and_, case, func, or_, select, text, update
+from sqlalchemy import Engine, Float, and_, case, func, literal, or_, select, text, update
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
+from sqlalchemy.sql.elements import ColumnElement
 
 from pike_server import domain
 from pike_server.db import session_factory
 from pike_server.hub import Hub
-from pike_server.limits import Limiter
+from pike_server.limits import Limiter, SharedLimiter
 from pike_server.live import ROW_FIELDS, STATE_FIELDS, StateStore
+from pike_server.mapcache import BuildingMapCache
 from pike_server.metrics import Metrics
 from pike_server.models import Agent, Gateway, Lease, MapVersion, MapWatch, Place
 from pike_server.schemas import (
@@ -60,7 +62,6 @@ from pike_server.schemas import (
     OrderIn,
     OrderPublic,
     PlaceCreate,
-    PlaceOffset,
     PlacePublic,
     PlaceUpdate,
 )
@@ -84,6 +85,9 @@ from shared.grid import GridError, OccupancyGrid
 log = logging.getLogger(__name__)
 
 LeaseKind = Literal["place", "gateway"]
+#: a revoked agent's token_hash starts so (no token hashes to it: hashes are hex digits)
+REVOKED_PREFIX = "revoked:"
+REVOKED_DETAIL = "the operator revoked this agent's token"
 #: how stale last_seen may get before an agent's request refreshes it (saves a write per
 #: request; well below any sensible agent timeout).
 TOUCH_INTERVAL_S = 5.0
@@ -110,6 +114,8 @@ class SessionPoll:
     command_version: int
     newer_maps: list[tuple[int, int]]
     order_version: int = 0
+    #: why the agent's token is refused now (revoked, expired): the session must end
+    refused: str | None = None
 
 
 class Pike:
@@ -130,19 +136,24 @@ class Pike:
         self.engine = engine
         #: the clock leases and liveness are judged by (the database's, on Postgres)
         self.clock = clock
+        #: that clock inside a statement, where it has one (``db.DatabaseClock.sql``)
+        self._clock_sql: ColumnElement[float] | None = getattr(clock, "sql", None)
         #: this process's own clock, for what only this process cares about (how often it
         #: records an agent's last_seen): no database round trip per request
         self._local = local_clock or clock
-        #: rate limits and quotas per credential (this process's share)
+        #: failed authentications per address: counted in this process (no write per guess)
         self.limits = Limiter(self._local)
+        #: rate limits and quotas per credential, in the database: they hold across processes
+        self.quotas = SharedLimiter(engine, self._now_sql)
         self.hub = hub
         self.metrics = metrics
         self._operator_key = operator_key
         self._fleet_key = fleet_key
         self._sessions = session_factory(engine)
-        self._building_cache: tuple[Any, BuildingMapPublic, OccupancyGrid] | None = None
-        #: how many times this process merged the building map (the cache's misses).
-        self.building_merges = 0
+        #: the building map, merged again only where a new version or link changes it
+        self.map_cache = BuildingMapCache(
+            self._sessions, settings.map_resolution_m, settings.max_building_cells,
+            settings.map_cache_max_bytes, lambda m: _decode(m)[1], self._outside)
         #: token hash -> (agent id, name); agents are never deleted nor given new tokens, so
         #: this saves a database read per request and is safe across processes.
         self._tokens: dict[str, tuple[int, str]] = {}
@@ -152,6 +163,12 @@ class Pike:
         self.live = StateStore(engine, clock, self._local, settings.state_flush_interval_s,
                                on_flushed=hub.states_flushed, on_revoked=self._forget_agent)
         hub.agent_observers.append(self.live.agent_message)
+        metrics.gauge("pike_map_cache_bytes", "bytes of map data the building map's cache holds",
+                      lambda: self.map_cache.bytes_held)
+        metrics.gauge("pike_map_cache_max_bytes", "the building map cache's budget (bytes)",
+                      lambda: settings.map_cache_max_bytes)
+        metrics.gauge("pike_state_store_agents", "agents whose newest state is held in memory",
+                      self.live.held)
         hub.agent_loader = self.agent_events
 
     # --- plumbing -------------------------------------------------------------------------
@@ -161,8 +178,33 @@ class Pike:
         with self._sessions() as session, session.begin():
             yield session
 
-    def _cutoff(self, now: float) -> float:
-        return now - self.settings.agent_timeout_s
+    def _at(self, now: float) -> ColumnElement[float]:
+        """The moment a statement decides by: on Postgres (``clock_source=database``) the
+        database's clock, read inside that statement under its row locks, so that the check
+        and the grant are one atomic step whatever this process's clock says; otherwise
+        ``now``, this process's reading (SQLite: the one clock there is)."""
+        return self._clock_sql if self._clock_sql is not None else literal(now, Float)
+
+    def _now_sql(self) -> ColumnElement[float]:
+        """``_at`` now (reads this process's clock only where the statement has no clock)."""
+        return self._clock_sql if self._clock_sql is not None else literal(self.clock(), Float)
+
+    def _cutoff(self, now: float) -> ColumnElement[float]:
+        """Agents last seen before this moment are lost."""
+        return self._at(now) - self.settings.agent_timeout_s
+
+    def _lapse_if_lost(self, s: Session, agent_id: int, now: float) -> None:
+        """An agent back from being lost finds its leases lapsed for good (one conditional
+        UPDATE: the lost test and the release in one statement)."""
+        silent = select(Agent.id).where(
+            Agent.id == agent_id,
+            or_(Agent.last_seen.is_(None), Agent.last_seen < self._cutoff(now)),
+        )
+        s.execute(
+            update(Lease).where(Lease.holder_id.in_(silent))
+            .values(holder_id=None, expires_at=self._at(now)),
+            execution_options={"synchronize_session": False},
+        )
 
     def _agent_public(self, a: Agent, now: float) -> AgentPublic:
         """The agent as shown: its row, with the newer state this process holds over it."""
@@ -196,14 +238,16 @@ class Pike:
             last_seen=domain.to_datetime(last_seen),
         )
 
-    def _lease_public(self, lease: Lease, holder: Agent | None, now: float) -> LeasePublic | None:
-        """The lease as shown, or None when it is free or lapsed (expired, holder lost)."""
-        if (
-            lease.holder_id is None
-            or holder is None
-            or lease.expires_at <= now
-            or domain.is_lost(holder.last_seen, now, self.settings.agent_timeout_s)
-        ):
+    def _held(self, now: float) -> ColumnElement[bool]:
+        """Whether a lease row (joined with its holder's agent row) is held: it has a holder,
+        has not expired, and the holder is not lost; judged inside the statement (``_at``)."""
+        return and_(Lease.holder_id.is_not(None), Lease.expires_at > self._at(now),
+                    Agent.last_seen.is_not(None), Agent.last_seen >= self._cutoff(now))
+
+    @staticmethod
+    def _lease_public(lease: Lease, holder: Agent | None, held: bool) -> LeasePublic | None:
+        """The lease as shown, or None when it is free or lapsed (``held``: see ``_held``)."""
+        if not held or holder is None:
             return None
         return LeasePublic(
             kind=lease.kind,  # type: ignore[arg-type]
@@ -216,14 +260,14 @@ class Pike:
 
     def _leases(self, s: Session, kind: LeaseKind, ids: list[int] | None, now: float
                 ) -> dict[int, LeasePublic | None]:
-        q = select(Lease, Agent).outerjoin(Agent, Agent.id == Lease.holder_id).where(
-            Lease.kind == kind
-        )
+        q = select(Lease, Agent, self._held(now)).outerjoin(
+            Agent, Agent.id == Lease.holder_id
+        ).where(Lease.kind == kind)
         if ids is not None:
             q = q.where(Lease.resource_id.in_(ids))
         return {
-            lease.resource_id: self._lease_public(lease, holder, now)
-            for lease, holder in s.execute(q).tuples()
+            lease.resource_id: self._lease_public(lease, holder, bool(held))
+            for lease, holder, held in s.execute(q).tuples()
         }
 
     # --- who is asking --------------------------------------------------------------------
@@ -253,13 +297,15 @@ class Pike:
         digest = domain.hash_token(key)
         with self._sessions() as s:
             row = s.execute(
-                select(Agent.id, Agent.name, Agent.token_expires_at)
+                select(Agent.id, Agent.name,
+                       and_(Agent.token_expires_at.is_not(None),
+                            Agent.token_expires_at <= self._now_sql()))
                 .where(Agent.token_hash == digest)
             ).first()
         if row is None:
             self._tokens.pop(digest, None)
             raise NotAuthorized("unknown key or token")
-        if row[2] is not None and row[2] <= self.clock():
+        if row[2]:
             self._tokens.pop(digest, None)
             raise NotAuthorized("this token has expired: rotate tokens before they lapse "
                                 "(POST /agents/{id}/token), or register the agent anew")
@@ -272,18 +318,15 @@ class Pike:
         """Note that the agent was heard from; a lost agent's leases lapse for good first."""
         now = self.clock()
         with self.tx() as s:
-            a = s.get(Agent, agent_id, with_for_update={"key_share": True})
-            if a is None:
-                return
-            if domain.is_lost(a.last_seen, now, self.settings.agent_timeout_s):
-                self._release_all(s, agent_id, now)
-            a.last_seen = now
+            self._lapse_if_lost(s, agent_id, now)
+            s.execute(update(Agent).where(Agent.id == agent_id).values(last_seen=self._at(now)),
+                      execution_options={"synchronize_session": False})
         self._touched[agent_id] = self._local()
 
     # --- agents ---------------------------------------------------------------------------
     def register_agent(self, name: str) -> AgentRegistered:
         """A new agent with a fresh token (only its hash is kept); NameTaken when it exists."""
-        self.limits.take("registrations", "fleet", self.settings.rate_registrations_per_min)
+        self.quotas.take("registrations", "fleet", self.settings.rate_registrations_per_min)
         token = domain.new_token()
         now = self.clock()
         try:
@@ -319,7 +362,7 @@ class Pike:
                 update(Agent)
                 .where(Agent.id == agent_id, Agent.token_hash == domain.hash_token(old))
                 .values(token_hash=domain.hash_token(token),
-                        token_expires_at=now + self.settings.agent_token_ttl_s)
+                        token_expires_at=self._at(now) + self.settings.agent_token_ttl_s)
                 .returning(Agent.name, Agent.token_expires_at),
                 execution_options={"synchronize_session": False},
             ).first()
@@ -421,20 +464,10 @@ class Pike:
             return fast
         now = self.clock()
         local_now = self._local()
-        values: dict[str, Any] = {**_state_values(body), "last_seen": now}
+        values: dict[str, Any] = {**_state_values(body), "last_seen": self._at(now)}
         try:
             with self.tx() as s:
-                # An agent back from being lost finds its leases lapsed (same statement count
-                # as a separate touch would cost, but in the same transaction).
-                silent = select(Agent.id).where(
-                    Agent.id == agent_id,
-                    or_(Agent.last_seen.is_(None), Agent.last_seen < self._cutoff(now)),
-                )
-                s.execute(
-                    update(Lease).where(Lease.holder_id.in_(silent))
-                    .values(holder_id=None, expires_at=now),
-                    execution_options={"synchronize_session": False},
-                )
+                self._lapse_if_lost(s, agent_id, now)
                 row = s.execute(
                     update(Agent).where(Agent.id == agent_id).values(**values)
                     .returning(*Agent.__table__.c),
@@ -465,7 +498,7 @@ class Pike:
         s.execute(
             update(Lease)
             .where(Lease.holder_id == agent_id)
-            .values(holder_id=None, expires_at=now),
+            .values(holder_id=None, expires_at=self._at(now)),
             execution_options={"synchronize_session": False},
         )
 
@@ -613,7 +646,10 @@ class Pike:
         """The agent's commanded state and the watched places with a version it has not seen."""
         with self._sessions() as s:
             row = s.execute(
-                select(Agent.commanded, Agent.command_version, Agent.order_version)
+                select(Agent.commanded, Agent.command_version, Agent.order_version,
+                       Agent.token_hash.startswith(REVOKED_PREFIX),
+                       and_(Agent.token_expires_at.is_not(None),
+                            Agent.token_expires_at <= self._now_sql()))
                 .where(Agent.id == agent_id)
             ).first()
             if row is None:
@@ -631,7 +667,9 @@ class Pike:
                 .where(MapWatch.agent_id == agent_id)
             ).tuples().all()
         newer = [(int(p), int(v)) for p, seen, v in watched if v is not None and v > seen]
-        return SessionPoll(row[0], row[1], newer, int(row[2] or 0))
+        refused = (REVOKED_DETAIL if row[3] else
+                   "this agent's token has expired: register the agent anew" if row[4] else None)
+        return SessionPoll(row[0], row[1], newer, int(row[2] or 0), refused)
 
     # --- places and maps ------------------------------------------------------------------
     def _place_public(self, s: Session, p: Place, now: float) -> PlacePublic:
@@ -650,7 +688,7 @@ class Pike:
 
     def create_place(self, caller: Caller, body: PlaceCreate) -> PlacePublic:
         """A new place (and its free refinement token); NameTaken when the name exists."""
-        self.limits.take("places", f"{caller.role} {caller.agent_id}",
+        self.quotas.take("places", f"{caller.role} {caller.agent_id}",
                          self.settings.rate_places_per_min)
         now = self.clock()
 
@@ -799,25 +837,30 @@ class Pike:
     def post_map(self, place_id: int, agent_id: int, body: GridIn) -> MapCreated:
         """Append a map version, if the writer holds the place's token with this fencing."""
         who, per = f"agent {agent_id}", self.settings
-        if self.limits.wait_s("map versions", who, per.rate_map_versions_per_min) == 0:
-            self.limits.take("map bytes", who, per.rate_map_bytes_per_min, len(body.data))
-        self.limits.take("map versions", who, per.rate_map_versions_per_min)
+        if self.quotas.wait_s("map versions", who, per.rate_map_versions_per_min) == 0:
+            self.quotas.take("map bytes", who, per.rate_map_bytes_per_min, len(body.data))
+        self.quotas.take("map versions", who, per.rate_map_versions_per_min)
         grid = self._check_grid(body)
         cells = zlib.compress(grid.to_int8().tobytes(), 6)
         now = self.clock()
         with self.tx() as s:
-            lease = s.get(Lease, ("place", place_id), with_for_update={"key_share": True})
-            if lease is None:
+            found = s.execute(
+                select(Lease.holder_id, Lease.fencing, Lease.expires_at > self._at(now))
+                .where(Lease.kind == "place", Lease.resource_id == place_id)
+                .with_for_update(key_share=True)
+            ).first()
+            if found is None:
                 raise NotFound(f"no place {place_id}")
-            if lease.holder_id != agent_id or lease.expires_at <= now:
+            holder, fencing, live = found
+            if holder != agent_id or not live:
                 self.metrics.stale_writes.inc()
                 raise StaleFencing(
                     f"fencing {body.fencing} is stale: you do not hold place {place_id}'s token"
                 )
-            if lease.fencing != body.fencing:
+            if fencing != body.fencing:
                 self.metrics.stale_writes.inc()
                 raise StaleFencing(
-                    f"fencing {body.fencing} is stale: the current grant is {lease.fencing}"
+                    f"fencing {body.fencing} is stale: the current grant is {fencing}"
                 )
             last = s.scalar(
                 select(func.max(MapVersion.version)).where(MapVersion.place_id == place_id)
@@ -920,73 +963,19 @@ class Pike:
     def building_map(self) -> tuple[BuildingMapPublic, OccupancyGrid]:
         """Every place's map merged into one (paper 2.4): laid out through linked gateways,
         refined by grid matching; a place mapped by several agents is their maps fused
-        (each author's newest version). Recomputed only when a version or a link lands.
+        (each author's newest version). Merged again only where a new version or a link
+        changes it (``mapcache``).
 
         A place whose stored maps cannot be read, reach too far from its frame's origin, or
         would stretch the building map past ``max_building_cells`` is left out, with a
         warning in the answer: one bad place never spoils the map for everyone."""
-        with self._sessions() as s:
-            rows = s.execute(
-                select(MapVersion).order_by(MapVersion.place_id, MapVersion.version)
-            ).scalars().all()
-            gateways = [
-                {"place_a": g.place_a, "place_b": g.place_b, "x": g.x, "y": g.y,
-                 "x_b": g.x_b, "y_b": g.y_b}
-                for g in s.scalars(select(Gateway).order_by(Gateway.id))
-            ]
-        if not rows:
-            raise NotFound("no place has a map yet")
-        key = (tuple(m.id for m in rows), tuple(tuple(sorted(g.items())) for g in gateways))
-        cached = self._building_cache
-        if cached is not None and cached[0] == key:
-            return cached[1], cached[2]
-        self.building_merges += 1
-        newest: dict[tuple[int, int | None], MapVersion] = {}
-        for m in rows:
-            newest[(m.place_id, m.author_id)] = m  # ordered by version: the last one wins
-        per_place: dict[int, list[OccupancyGrid]] = {}
-        versions: dict[int, int] = {}
-        warnings: dict[int, str] = {}
-        res = self.settings.map_resolution_m
-        for (pid, _author), m in newest.items():
-            if pid in warnings:
-                continue
-            try:
-                grid = merge.resample(_decode(m)[1], res)
-            except (ValueError, zlib.error) as exc:
-                warnings[pid] = f"place {pid} version {m.version} cannot be read: {exc}"
-                continue
-            reason = self._outside(grid)
-            if reason:
-                warnings[pid] = f"place {pid} version {m.version}: {reason}"
-                continue
-            per_place.setdefault(pid, []).append(grid)
-            versions[pid] = max(versions.get(pid, 0), m.version)
-        for pid in warnings:
-            per_place.pop(pid, None)
-        if not per_place:
-            raise NotFound("no place has a usable map: " + "; ".join(warnings.values()))
-        root = min(per_place)
-        merged = merge.merge_building(per_place, gateways, root, merge.refine_by_matching(),
-                                      res, self.settings.max_building_cells)
-        warnings.update(merged.left_out)
-        for why in warnings.values():
-            log.warning("building map: %s", why)
-        grid = merged.grid
-        public = BuildingMapPublic(
-            root_place=root,
-            places=[PlaceOffset(place_id=pid, version=versions[pid], x=ox, y=oy)
-                    for pid, (ox, oy) in sorted(merged.offsets.items())],
-            resolution=grid.resolution_m,
-            origin=[grid.origin[0], grid.origin[1], 0.0],
-            width=grid.cols,
-            height=grid.rows,
-            data=base64.b64encode(grid.to_int8().tobytes()).decode("ascii"),
-            left_out=sorted(warnings),
-            warnings=[warnings[pid] for pid in sorted(warnings)],
-        )
-        self._building_cache = (key, public, grid)
-        return public, grid
+        built = self.map_cache.get()
+        return built.public, built.grid
+
+    @property
+    def building_merges(self) -> int:
+        """How many times this process merged the building map (the cache's misses)."""
+        return self.map_cache.stats.merges
 
     def _watch(self, agent_id: int, place_id: int, version: int) -> None:
         with self.tx() as s:
@@ -1123,6 +1112,7 @@ class Pike:
             lost = select(Agent.id).where(
                 or_(Agent.last_seen.is_(None), Agent.last_seen < self._cutoff(now))
             )
+            at = self._at(now)
             row = s.execute(
                 update(Lease)
                 .where(
@@ -1130,13 +1120,13 @@ class Pike:
                     Lease.resource_id == resource_id,
                     or_(
                         Lease.holder_id.is_(None),
-                        Lease.expires_at <= now,
+                        Lease.expires_at <= at,
                         Lease.holder_id == agent_id,
                         Lease.holder_id.in_(lost),
                     ),
                 )
-                .values(holder_id=agent_id, fencing=Lease.fencing + 1, expires_at=now + ttl,
-                        granted_at=now)
+                .values(holder_id=agent_id, fencing=Lease.fencing + 1, expires_at=at + ttl,
+                        granted_at=at)
                 .returning(Lease.fencing, Lease.expires_at),
                 execution_options={"synchronize_session": False},
             ).first()
@@ -1172,9 +1162,9 @@ class Pike:
                     Lease.kind == kind,
                     Lease.resource_id == resource_id,
                     Lease.holder_id == agent_id,
-                    Lease.expires_at > now,
+                    Lease.expires_at > self._at(now),
                 )
-                .values(expires_at=now + ttl)
+                .values(expires_at=self._at(now) + ttl)
                 .returning(Lease.fencing, Lease.expires_at),
                 execution_options={"synchronize_session": False},
             ).first()
@@ -1204,7 +1194,7 @@ class Pike:
                     Lease.resource_id == resource_id,
                     Lease.holder_id == agent_id,
                 )
-                .values(holder_id=None, expires_at=now)
+                .values(holder_id=None, expires_at=self._at(now))
                 .returning(Lease.fencing),
                 execution_options={"synchronize_session": False},
             ).first()
@@ -1219,12 +1209,12 @@ class Pike:
             q = (
                 select(Lease, Agent)
                 .join(Agent, Agent.id == Lease.holder_id)
-                .where(and_(Lease.holder_id.is_not(None), Lease.expires_at > now))
+                .where(self._held(now))
                 .order_by(Lease.kind, Lease.resource_id)
             )
             if agent_id is not None:
                 q = q.where(Lease.holder_id == agent_id)
-            out = [self._lease_public(lease, a, now) for lease, a in s.execute(q).tuples()]
+            out = [self._lease_public(lease, a, True) for lease, a in s.execute(q).tuples()]
         return [x for x in out if x is not None]
 
     def revoke_lease(self, kind: LeaseKind, resource_id: int) -> LeasePublic | None:
@@ -1233,11 +1223,16 @@ class Pike:
         grant on). The lease as it was, or None when nobody held it."""
         now = self.clock()
         with self.tx() as s:
-            lease = s.get(Lease, (kind, resource_id), with_for_update=True)
-            if lease is None:
+            found = s.execute(
+                select(Lease, Agent, self._held(now))
+                .outerjoin(Agent, Agent.id == Lease.holder_id)
+                .where(Lease.kind == kind, Lease.resource_id == resource_id)
+                .with_for_update(of=Lease)
+            ).tuples().first()
+            if found is None:
                 raise NotFound(f"no {kind} {resource_id}")
-            holder = s.get(Agent, lease.holder_id) if lease.holder_id is not None else None
-            was = self._lease_public(lease, holder, now)
+            lease, holder, held = found
+            was = self._lease_public(lease, holder, bool(held))
             lease.holder_id = None
             lease.expires_at = now
         if was is not None:
@@ -1258,13 +1253,15 @@ class Pike:
             if a is None:
                 raise NotFound(f"no agent {agent_id}")
             # a value no token hashes to (hashes are 64 hex digits), unique per agent
-            a.token_hash = f"revoked:{agent_id}"
+            a.token_hash = f"{REVOKED_PREFIX}{agent_id}"
             self._release_all(s, agent_id, now)
             public = self._agent_public(a, now)
         self._tokens = {k: v for k, v in self._tokens.items() if v[0] != agent_id}
         self._touched.pop(agent_id, None)
         self.live.forget(agent_id)
         log.info("operator revoked the token of agent %s", public.name)
+        # its open sessions, here and on every server, are closed (4401): it must stop
+        self.hub.to_agent(agent_id, {"type": "revoked", "detail": REVOKED_DETAIL})
         self.hub.event({"type": "agent", "agent": public.model_dump(mode="json")})
         return public
 

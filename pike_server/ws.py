@@ -15,6 +15,11 @@ Agent session ``WS /api/v1/agents/{id}/session`` (the agent's own token). Server
      "goal_name": ..., "version": N}      (the latest order; again on every reconnect)
     {"type": "ack", "seq": S}                 (for a state message that carried "seq")
     {"type": "error", "code": ..., "detail": ...}
+    {"type": "revoked", "detail": ...}        (then the server closes the socket with 4401)
+
+A session whose token the server stops taking (the operator revoked it, through this server
+or another; it expired) gets ``revoked`` and is closed by the server with 4401, within the
+poll interval at the latest: an agent with a revoked token has no open line to the server.
 
 The current commanded state is sent first on every (re)connect. Agent → server:
 ``{"type": "state", "mode", "place_id", "x", "y", "theta", ..., "seq"?}`` and ``{"type": "ping"}``.
@@ -173,8 +178,18 @@ async def _agent_reader(websocket: WebSocket, pike: Pike, agent_id: int, send: _
             await send({"type": "error", **exc.to_payload()})
 
 
+async def _refuse(send: _Sender, why: str) -> None:
+    """Tell the agent its token is refused, and close its session (4401)."""
+    with contextlib.suppress(Exception):
+        await send({"type": "revoked", "detail": why})
+    await send.websocket.close(code=CLOSE_NOT_AUTHORIZED, reason=why[:120])
+
+
 async def _agent_writer(pike: Pike, agent_id: int, sub: Subscriber, send: _Sender) -> None:
     poll = await run_in_threadpool(pike.session_poll, agent_id)
+    if poll.refused is not None:
+        await _refuse(send, poll.refused)
+        return
     sent_version = poll.command_version
     await send(_command_msg(poll.commanded, poll.command_version))
     # the latest order, on every (re)connect: the agent takes it up unless it already has
@@ -189,6 +204,9 @@ async def _agent_writer(pike: Pike, agent_id: int, sub: Subscriber, send: _Sende
     interval = pike.settings.poll_interval_s
     while True:
         for msg in pending:
+            if msg["type"] == "revoked":
+                await _refuse(send, str(msg.get("detail") or "revoked"))
+                return
             if msg["type"] == "command":
                 if msg["version"] > sent_version:
                     sent_version = msg["version"]
@@ -208,6 +226,9 @@ async def _agent_writer(pike: Pike, agent_id: int, sub: Subscriber, send: _Sende
             pending = [await asyncio.wait_for(sub.queue.get(), timeout=interval)]
         except TimeoutError:
             poll = await run_in_threadpool(pike.session_poll, agent_id)
+            if poll.refused is not None:
+                pending = [{"type": "revoked", "detail": poll.refused}]
+                continue
             pending = [{"type": "command", "state": poll.commanded,
                         "version": poll.command_version}]
             pending += [{"type": "map_updated", "place_id": p, "version": v}

@@ -9,21 +9,26 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
 import uvicorn
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
+from starlette.websockets import WebSocketDisconnect
 
+from aike_agent.client import AgentSession, PikeClient
 from pike_server.app import create_app
 from pike_server.cli import main
 from pike_server.services import TOUCH_INTERVAL_S
 from pike_server.settings import Settings
+from shared.errors import NotAuthorized
 from shared.grid import OccupancyGrid
 from tests.server.conftest import (
     FLEET,
     FLEET_KEY,
+    HANG_S,
     OP,
     OPERATOR_KEY,
     FakeClock,
@@ -237,3 +242,69 @@ def test_agent_tokens_expire_and_rotate(short_tokens: TestClient, clock: FakeClo
     assert c.get(f"/api/v1/agents/{a.id}", headers=fresh).status_code == 200
     clock.advance(60)  # and the rotated one lapses a term after its rotation
     assert c.get(f"/api/v1/agents/{a.id}", headers=fresh).status_code == 401
+
+
+def _until_closed(ws: Any) -> tuple[list[dict[str, Any]], int]:
+    """Every message the session gets until the server closes it, and the close code (a
+    session the server never closes hangs here, and the suite's timeout fails the test)."""
+    got: list[dict[str, Any]] = []
+    while True:
+        try:
+            got.append(ws.receive_json())
+        except WebSocketDisconnect as exc:
+            return got, exc.code
+
+
+def test_a_revoked_agents_open_sessions_are_closed_on_every_server(
+        client: TestClient, settings: Settings, clock: FakeClock) -> None:
+    a, b = register(client, "alpha"), register(client, "beta")
+    with TestClient(create_app(settings, clock=clock)) as other:
+        url = f"/api/v1/agents/{a.id}/session"
+        with client.websocket_connect(url, headers=a.headers) as here, \
+                other.websocket_connect(url, headers=a.headers) as there, \
+                client.websocket_connect(f"/api/v1/agents/{b.id}/session",
+                                         headers=b.headers) as bystander:
+            for ws in (here, there, bystander):
+                assert ws.receive_json()["type"] == "command"
+            assert client.post(f"/api/v1/agents/{a.id}/revoke", headers=OP).status_code == 200
+            # through the server that revoked it at once; through the other at its next poll
+            for ws in (here, there):
+                got, code = _until_closed(ws)
+                assert code == 4401
+                assert got[-1] == {"type": "revoked",
+                                   "detail": "the operator revoked this agent's token"}
+            # the rest of the fleet keeps its session
+            bystander.send_json({"type": "state", "mode": "idle", "seq": 1})
+            acks = (m for m in iter(bystander.receive_json, None) if m.get("type") == "ack")
+            assert next(acks)["seq"] == 1
+        # and it cannot open a new one
+        with pytest.raises(WebSocketDisconnect) as refused, \
+                client.websocket_connect(url, headers=a.headers):
+            pass
+        assert refused.value.code == 4401
+
+
+def test_a_session_whose_token_expired_is_closed(tmp_path: Path, clock: FakeClock) -> None:
+    settings = make_settings(f"sqlite:///{tmp_path / 'p.db'}", tmp_path,
+                             agent_token_ttl_s=3600.0)
+    with TestClient(create_app(settings, clock=clock)) as c:
+        a = register(c, "alpha")
+        with c.websocket_connect(f"/api/v1/agents/{a.id}/session", headers=a.headers) as ws:
+            assert ws.receive_json()["type"] == "command"
+            clock.advance(3601.0)
+            got, code = _until_closed(ws)
+        assert code == 4401 and got[-1]["type"] == "revoked"
+        assert "expired" in got[-1]["detail"]
+
+
+def test_the_agents_session_tells_it_of_the_revocation_and_does_not_dial_again(
+        live_server: ThreadServer) -> None:
+    with PikeClient(live_server.url) as fleet, PikeClient(live_server.url, OPERATOR_KEY) as op:
+        reg = fleet.register("alpha", FLEET_KEY)
+        with AgentSession(live_server.url, reg.id, reg.token, backoff_s=(0.05, 0.1)) as s:
+            s.wait_for(lambda m: m.get("type") == "command", timeout_s=HANG_S)
+            op.request("POST", f"/agents/{reg.id}/revoke")
+            msg = s.wait_for(lambda m: m.get("type") == "revoked", timeout_s=HANG_S)
+            assert "revoked" in msg["detail"]
+            assert s.wait_ended(HANG_S)  # the session ended: it does not dial again
+            assert s.connects == 1 and isinstance(s.error, NotAuthorized)

@@ -10,9 +10,11 @@ from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
+from sqlalchemy import Float, literal
 
+from pike_server import db
 from pike_server.app import create_app
-from pike_server.limits import Limiter
+from pike_server.limits import Limiter, SharedLimiter
 from shared.errors import TooManyRequests
 from shared.grid import OccupancyGrid
 from tests.server.conftest import FLEET, OP, FakeClock, make_settings, register
@@ -100,9 +102,41 @@ def test_failed_authentication_is_slowed_down(limited: TestClient, clock: FakeCl
     assert limited.get("/healthz").status_code == 200  # no key: nothing to slow down
 
 
-def test_a_bucket_refills_at_its_rate_and_never_past_a_minutes_allowance() -> None:
+def test_limits_hold_across_server_processes_on_one_database(
+        db_url: str, tmp_path: Path, clock: FakeClock) -> None:
+    settings = make_settings(db_url, tmp_path / "data", rate_registrations_per_min=5,
+                             rate_places_per_min=3)
+    with TestClient(create_app(settings, clock=clock)) as one, \
+            TestClient(create_app(settings, clock=clock)) as two:
+        servers = itertools.cycle((one, two))
+        codes = [next(servers).post("/api/v1/agents", json={"name": f"a{i}"},
+                                    headers=FLEET).status_code for i in range(8)]
+        assert codes == [201] * 5 + [429] * 3  # five in all, not five through each
+        clock.advance(60)
+        alpha = register(one, "alpha")
+        made = [next(servers).post("/api/v1/places", json={"name": f"p{i}"},
+                                   headers=alpha.headers).status_code for i in range(5)]
+        assert made == [201] * 3 + [429] * 2
+
+
+@pytest.fixture(params=["process", "database"])
+def limiter(request: pytest.FixtureRequest, db_url: str) -> Iterator[
+        tuple[Limiter | SharedLimiter, list[float]]]:
+    """Each kind of limiter on a clock the test sets (the database's: that of its
+    statements, set from the test)."""
     now = [0.0]
-    lim = Limiter(lambda: now[0])
+    if request.param == "process":
+        yield Limiter(lambda: now[0]), now
+        return
+    engine = db.make_engine(db_url)
+    db.upgrade(engine)
+    yield SharedLimiter(engine, lambda: literal(now[0], Float)), now
+    engine.dispose()
+
+
+def test_a_bucket_refills_at_its_rate_and_never_past_a_minutes_allowance(
+        limiter: tuple[Limiter | SharedLimiter, list[float]]) -> None:
+    lim, now = limiter
     for _ in range(6):
         lim.take("x", "me", 6)
     with pytest.raises(TooManyRequests) as exc:
