@@ -226,14 +226,21 @@ def deadline_mid_drive(seed: int, tmp: Path) -> Result:
 
 # --- a real server process -------------------------------------------------------------------
 @contextmanager
-def pike_serve(data_dir: Path) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
+def pike_serve(data_dir: Path, database_url: str | None = None,
+               env: dict[str, str] | None = None, wrap: tuple[str, ...] = ()
+               ) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
+    """A real ``pike serve`` on 127.0.0.1 (on ``database_url``, default the SQLite file in
+    ``data_dir``; ``env`` added to its environment; its command line after ``wrap``, such
+    as ``faketime +30s``)."""
     port = free_port()
-    env = {**os.environ, "PIKE_DATA_DIR": str(data_dir), "PIKE_OPERATOR_KEY": OP_KEY,
-           "PIKE_FLEET_KEY": FLEET_KEY}
+    full = {**os.environ, "PIKE_DATA_DIR": str(data_dir), "PIKE_OPERATOR_KEY": OP_KEY,
+            "PIKE_FLEET_KEY": FLEET_KEY, **(env or {})}
     script = Path(sys.executable).parent / "pike"
     cmd = [str(script)] if script.exists() else [sys.executable, "-m", "pike_server.cli"]
-    proc = subprocess.Popen([*cmd, "serve", "--port", str(port), "--log-level", "warning"],
-                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    db = ["--database-url", database_url] if database_url else []
+    proc = subprocess.Popen([*wrap, *cmd, "serve", *db, "--port", str(port),
+                             "--log-level", "warning"],
+                            env=full, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
     try:
         ok = _wait(lambda: _healthy(url) or proc.poll() is not None, 300)
@@ -308,6 +315,8 @@ def main() -> None:
                     help="simulated seconds per wall second with a real server")
     ap.add_argument("--out", default="docs/FAULTS.md")
     ap.add_argument("--only", help="run only the faults whose name contains this")
+    ap.add_argument("--skew-rounds", type=int, default=40,
+                    help="rounds of the two-server race with one 30 s ahead (0: skip it)")
     args = ap.parse_args()
     results: list[Result] = []
     started = time.monotonic()
@@ -327,13 +336,67 @@ def main() -> None:
                     r = Result(fault, seed, None, None, 0.0, 0.0, str(exc))
             results.append(r)
             print(r, flush=True)  # noqa: T201 - benchmark progress
-    write(results, args, time.monotonic() - started)
+    skew = []
+    if args.skew_rounds > 0:
+        from bench_faults_skew import run as skew_run
+
+        skew = [skew_run("database", args.skew_rounds),
+                skew_run("process", max(1, args.skew_rounds // 4), lapse_rounds=0)]
+        print(skew, flush=True)  # noqa: T201 - benchmark progress
+    from bench_hostile_map import cases
+
+    hostile = cases()
+    print(hostile, flush=True)  # noqa: T201 - benchmark progress
+    write(results, skew, hostile, args, time.monotonic() - started)
 
 
-def write(results: list[Result], args: argparse.Namespace, wall_s: float) -> None:
-    cmd = f"python benchmarks/bench_faults.py --seeds {args.seeds} --speed {args.speed:g}"
+def must_show(results: list[Result], skew: list[Any], hostile: list[dict[str, Any]]
+              ) -> list[str]:
+    """The issue's three must-show numbers in one table."""
+    from bench_faults_skew import SKEW_S
+    from bench_hostile_map import GOAL_MB, GOAL_S, within_goals
+
+    got = [r for r in results if r.stop_after_s is not None]
+    faults = sorted({r.fault for r in got})
+    lines = ["| must show | measured | goal | met |", "|---|---|---|---|"]
+    if got:
+        worst = max(r.stop_after_s for r in got if r.stop_after_s is not None)
+        ok = worst <= STOP_WITHIN_S
+        lines.append(f"| stop latency per fault (worst of {len(faults)} faults, {len(got)} "
+                     f"runs) | {worst:+.3f} s after its deadline | at most {STOP_WITHIN_S} s "
+                     f"after, each | {'yes' if ok else 'NO'} |")
+    right = [x for x in skew if x.clock_source == "database"]
+    if right:
+        x = right[0]
+        ok = x.double_holders == 0 and all(h >= 0 for h in x.handout_after_s)
+        lines.append(f"| double holders, one of two servers on one Postgres {SKEW_S} s ahead "
+                     f"({x.skew_by}) | {x.double_holders} in {x.claims} claims | 0 | "
+                     f"{'yes' if ok else 'NO'} |")
+    if hostile:
+        slow = max(hostile, key=lambda r: r["all_s"])
+        big = max(hostile, key=lambda r: r["peak_mb"])
+        ok = all(within_goals(r) for r in hostile)
+        lines.append(f"| hostile upload: GET /map (merge and three renderings), worst case | "
+                     f"{slow['all_s']:.3f} s ({slow['case']}), {big['peak_mb']:.1f} MB "
+                     f"({big['case']}) | under {GOAL_S:g} s, under {GOAL_MB:g} MB | "
+                     f"{'yes' if ok else 'NO'} |")
+    return lines
+
+
+def write(results: list[Result], skew: list[Any], hostile: list[dict[str, Any]],
+          args: argparse.Namespace, wall_s: float) -> None:
+    from bench_faults_skew import LEASE_TTL_S, RESERVATION_TTL_S
+    from bench_faults_skew import table as skew_table
+    from bench_hostile_map import table as hostile_table
+
+    cmd = (f"python benchmarks/bench_faults.py --seeds {args.seeds} --speed {args.speed:g} "
+           f"--skew-rounds {args.skew_rounds}")
     lines = [
-        "# Stop latency per fault",
+        "# Faults: stop latency, a skewed clock, hostile uploads",
+        "",
+        *must_show(results, skew, hostile),
+        "",
+        "## Stop latency per fault",
         "",
         "How long after its deadline the simulated robot's true pose last changed, per fault,",
         f"the worst of {args.seeds} seeds (negative: it stood still before the deadline). The",
@@ -380,8 +443,32 @@ def write(results: list[Result], args: argparse.Namespace, wall_s: float) -> Non
         "its next motion. The mid-drive row times the silence so that the deadline falls in",
         "the middle of a drive: there the simulator's per-centimetre check stops it.",
         "",
+    ]
+    if skew:
+        lines += [
+            "## A server whose clock is 30 s ahead",
+            "",
+            "Two real `pike serve` processes on one fresh Postgres database; the second's clock",
+            f"30 s ahead. Token {LEASE_TTL_S:g} s, reservation {RESERVATION_TTL_S:g} s: the "
+            "skew is past both. Each round one agent takes",
+            "a place's token and a doorway's reservation through the server whose clock is",
+            "right, then the other agents claim both at once through the one ahead",
+            "(`benchmarks/bench_faults_skew.py`). The control judges by each process's clock.",
+            "",
+            *skew_table(skew),
+            "",
+        ]
+    lines += [
+        "## Hostile uploads: the building map",
+        "",
+        "From `benchmarks/bench_hostile_map.py` (cases in its docstring; docs/HOSTILE_MAP.md),",
+        "medians of 5 fresh merges; memory the peak traced allocation of one more.",
+        "",
+        *hostile_table(hostile),
+        "",
         f"Measured by `{cmd}` on: {describe()}, "
-        f"{datetime.now(UTC):%Y-%m-%d}; {wall_s / 60:.1f} min in all.",
+        f"{datetime.now(UTC):%Y-%m-%d}; {wall_s / 60:.1f} min in all; load average "
+        f"{os.getloadavg()[0]:.1f} when it ended.",
         "",
     ]
     Path(args.out).write_text("\n".join(lines))
