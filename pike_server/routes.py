@@ -252,10 +252,11 @@ def get_map(place_id: PlaceId, version: Version, pike: PikeDep, caller: ReaderDe
 
 
 # --- the building map -----------------------------------------------------------------------------
-@router.get("/map", tags=["maps"])
-def building_map(pike: PikeDep, _caller: ReaderDep) -> BuildingMapPublic:
+@router.get("/map", tags=["maps"], response_model=BuildingMapPublic)
+def building_map(pike: PikeDep, _caller: ReaderDep) -> Response:
     """The place maps merged into one building map (the root place's frame)."""
-    return pike.building_map()[0]
+    # the cache's JSON, rendered once per change (not once per request)
+    return Response(pike.map_cache.get().body, media_type="application/json")
 
 
 @router.get("/map.png", tags=["maps"], response_class=Response,
