@@ -339,6 +339,69 @@ def _commit() -> str:
     return f"commit {head}" + (" with uncommitted changes to the server" if dirty else "")
 
 
+def _pct(xs: list[float], q: float) -> float:
+    s = sorted(xs)
+    return s[min(len(s) - 1, int(q * len(s)))] if s else float("nan")
+
+
+def target_lines(rows: list[dict[str, Any]], lags: list[float], reads: list[dict[str, Any]]
+                 ) -> list[str]:
+    """The issue's targets, each against this run's figure."""
+    out = ["## The targets, against this run", "",
+           "| target | this run | met |", "|---|---|---|"]
+
+    def add(what: str, got: str, ok: bool) -> None:
+        out.append(f"| {what} | {got} | {'yes' if ok else 'no'} |")
+
+    def one(backend: str, kind: str, load: str) -> dict[str, Any] | None:
+        return next((r for r in rows if r["backend"] == backend and r["processes"] == 1
+                     and r["kind"] == kind and r["load"] == load), None)
+
+    for backend in sorted({r["backend"] for r in rows}):
+        noop = one(backend, "noop", "closed")
+        for kind, name in (("http", "HTTP"), ("ws", "websocket")):
+            paced = one(backend, kind, "paced")
+            if paced is None or noop is None:
+                continue
+            add(f"{backend}, {name}: 1000 updates/s (100 × 10 Hz) at p99 < 50 ms",
+                f"{paced['ok_per_s']:.0f}/s at p99 {paced['p99_ms']:.0f} ms",
+                paced["ok_per_s"] >= 0.99 * TARGET_PER_S and paced["p99_ms"] < 50)
+            closed = one(backend, kind, "closed")
+            if closed is not None:
+                ratio = closed["ok_per_s"] / noop["ok_per_s"]
+                add(f"{backend}, {name}: the state route's maximum rate at least 0.5 of the "
+                    "no-op route's", f"{ratio:.2f}", ratio >= 0.5)
+    two = next((r for r in rows if r["processes"] == 2), None)
+    single = one("postgres", "http", "closed")
+    if two is not None and single is not None:
+        ratio = two["ok_per_s"] / single["ok_per_s"]
+        add("two processes carry at least 1.6× one", f"{ratio:.2f}×", ratio >= 1.6)
+    if lags:
+        p99 = 1000 * _pct(lags, 0.99)
+        add("an update on process A in B's feed within 100 ms (p99)", f"{p99:.0f} ms",
+            p99 < 100)
+    for r in reads:
+        worst = max(r["cached"]["p99_ms"], r["after_new_version"]["p99_ms"],
+                    r["mixed"]["p99_ms"])
+        add(f"{r['backend']}: GET /api/v1/map p99 < 100 ms at {r['places']} places",
+            f"{worst:.0f} ms (worst row; {r['cached']['server_cpu_ms_per_read']:.1f} ms "
+            "of server CPU a cached read)", worst < 100)
+        pages = [(r["pages_agents"], r["agents"], "agents"), (r["pages_places"], r["places"],
+                                                               "places")]
+        add(f"{r['backend']}: lists page completely, without repeats",
+            ", ".join(f"{p['unique']} distinct of {n} {what} in {p['items']} items"
+                      for p, n, what in pages),
+            all(p["items"] == p["unique"] == n for p, n, _ in pages))
+        mem = r["memory"]
+        add(f"{r['backend']}: memory reported and bounded",
+            f"RSS {(mem['process_resident_memory_bytes'] or 0) / 2**20:.0f} MiB; map cache "
+            f"{(mem['pike_map_cache_bytes'] or 0) / 2**20:.1f} of "
+            f"{(mem['pike_map_cache_max_bytes'] or 0) / 2**20:.0f} MiB",
+            mem["pike_map_cache_bytes"] is not None
+            and mem["pike_map_cache_bytes"] <= (mem["pike_map_cache_max_bytes"] or 0))
+    return [*out, ""]
+
+
 def _ratio(x: float | None, y: float | None) -> str:
     return f"{x / y:.2f}" if x and y else "-"
 
@@ -447,6 +510,7 @@ def write_report(path: Path, ceiling: dict[str, Any], rows: list[dict[str, Any]]
             f"max {1000 * xs[-1]:.0f} ms (flush interval 100 ms, the default)."
             if xs else "No cross-process sample came back.",
         ]
+    lines += ["", *target_lines(rows, lags, reads or [])]
     if reads:
         from bench_server_reads import report_lines
 
