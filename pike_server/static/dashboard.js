@@ -767,13 +767,34 @@
   // for the trails, the bodies and the noses (a handful of fills and strokes, whatever the
   // number of robots). Their hooks follow at most every HOOK_MS (and once after the last
   // change): moving fifty elements in each frame cost more than drawing the robots.
-  const robotGlyph = (x, y, r, theta) => {
-    // the heading: counter-clockwise from east in the world, so -theta on a y-down screen
-    const c = Math.cos(-theta), s = Math.sin(-theta);
-    const pt = (u, v) => [x + u * c - v * s, y + u * s + v * c];
-    return [pt(r * 0.95, 0), pt(-r * 0.3, -r * 0.5), pt(-r * 0.3, r * 0.5)];
-  };
-  const robotRadius = () => Math.max(0.2 * view.k, 6);  // a Pioneer is about 0.45 m across
+  // A robot's body and nose, drawn once per colour and size into a small bitmap, then only
+  // copied, turned to its heading: a software canvas rasterises a path over its whole bounds,
+  // so fifty small shapes in one path cost far more than fifty small copies.
+  const sprites = new Map();
+  function robotSprite(colour, r) {
+    const scale = dpr();
+    const k = `${colour}|${r}|${scale}`;
+    let sp = sprites.get(k);
+    if (!sp) {
+      if (sprites.size > 64) sprites.clear();
+      const half = Math.ceil(r + 2);
+      const c = document.createElement("canvas");
+      c.width = c.height = Math.ceil(2 * half * scale);
+      const g = c.getContext("2d");
+      g.setTransform(scale, 0, 0, scale, half * scale, half * scale);
+      g.lineWidth = 1.5; g.strokeStyle = "#fff"; g.fillStyle = colour;
+      g.beginPath(); g.arc(0, 0, r, 0, 2 * Math.PI); g.fill(); g.stroke();
+      // the nose points east in the bitmap: along the heading once turned
+      g.fillStyle = "#fff";
+      g.beginPath(); g.moveTo(r * 0.95, 0); g.lineTo(-r * 0.3, -r * 0.5); g.lineTo(-r * 0.3, r * 0.5);
+      g.fill();
+      sp = { c, half };
+      sprites.set(k, sp);
+    }
+    return sp;
+  }
+  // a Pioneer is about 0.45 m across; in half pixels, so a zoom makes few sprite sizes
+  const robotRadius = () => Math.round(Math.max(0.2 * view.k, 6) * 2) / 2;
 
   function shownRobots() {
     const shown = [];
@@ -809,22 +830,17 @@
       ctx.stroke();
     }
     ctx.restore();
-    ctx.lineWidth = 1.5;
-    ctx.strokeStyle = "#fff";
+    const scale = dpr();
     for (const [c, list] of byColour) {
-      ctx.fillStyle = c;
-      ctx.beginPath();
-      for (const [, , x, y] of list) { ctx.moveTo(x + r, y); ctx.arc(x, y, r, 0, 2 * Math.PI); }
-      ctx.fill();
-      ctx.stroke();
+      const { c: sprite, half } = robotSprite(c, r);
+      for (const [, p, x, y] of list) {
+        // the heading: counter-clockwise from east in the world, so -theta on a y-down screen
+        const cos = Math.cos(-p.theta), sin = Math.sin(-p.theta);
+        ctx.setTransform(scale * cos, scale * sin, -scale * sin, scale * cos, scale * x, scale * y);
+        ctx.drawImage(sprite, -half, -half, 2 * half, 2 * half);
+      }
     }
-    ctx.fillStyle = "#fff";
-    ctx.beginPath();
-    for (const [, p, x, y] of shown) {
-      const [n, b1, b2] = robotGlyph(x, y, r, p.theta);
-      ctx.moveTo(...n); ctx.lineTo(...b1); ctx.lineTo(...b2); ctx.closePath();
-    }
-    ctx.fill();
+    ctx.setTransform(scale, 0, 0, scale, 0, 0);
     for (const [a, , x, y] of shown) {
       label(ctx, a.name, x, y - r - 4, "600 11px system-ui, sans-serif", "#111");
     }

@@ -377,7 +377,10 @@ def test_robots_moving_redraw_only_the_robots_and_a_zoom_ends_sharp_at_the_new_v
     _put_state(api, alpha, place_id=hall, x=1.0, y=1.0, theta=0.0)
     log_in(p, server.url)
     expect(p.locator("#map-picture")).to_be_visible()
+    # the hall's outline is in (its fetch redraws the building layer), nothing is due
     settled = "() => window.pikeDashboard.settled()"
+    p.wait_for_function("""() => [...window.pikeDashboard.extents.values()]
+        .some((e) => e.x0 !== undefined)""")
     p.wait_for_function(settled)
     building_draws = p.evaluate("window.pikeDashboard.stats.buildingDraws")
     draws = p.evaluate("window.pikeDashboard.stats.draws")
