@@ -184,34 +184,41 @@ def in_process(fault: str, seed: int, tmp: Path, at_s: float | None = None) -> R
     return result
 
 
-def first_drive(trace: list[tuple[float, Any]], after_s: float, length_s: float) -> float | None:
-    """The start of the first stretch past ``after_s`` in which the robot drives (its
-    position changes at every sample) for at least ``length_s``."""
+def longest_drive(trace: list[tuple[float, Any]], after_s: float) -> tuple[float, float] | None:
+    """The longest stretch past ``after_s`` in which the robot drives (its position changes
+    at every sample): its start and length (None: it never drives)."""
+    best: tuple[float, float] | None = None
     start = None
     for (_, p), (t, q) in zip(trace, trace[1:], strict=False):
         if t < after_s:
             continue
         if (p.x, p.y) != (q.x, q.y):
             start = t if start is None else start
-            if t - start >= length_s:
-                return start
+            if best is None or t - start > best[1]:
+                best = (start, t - start)
         else:
             start = None
-    return None
+    return best
+
+
+#: the shortest drive the mid-drive row aims at (its deadline falls in the drive's middle)
+MIN_DRIVE_S = 0.6
 
 
 def deadline_mid_drive(seed: int, tmp: Path) -> Result:
     """The same run twice (in-process, on simulated time: the second repeats the first up to
-    the silence, nearly always): once to find a drive of 1.5 s or more, again with the
-    server silent from just before it, so that the deadline falls in the middle of the
-    drive. Whether it did is checked on the second run's trace and noted."""
+    the silence, nearly always): once to find the longest drive, again with the server
+    silent from just before it, so that the deadline falls in the middle of the drive.
+    Whether it did is checked on the second run's trace and noted."""
     name = "network dropped, deadline mid-drive"
     for sub in ("probe", "run"):
         (tmp / sub).mkdir()
     probe = in_process("none", seed, tmp / "probe", at_s=400.0)
-    start = first_drive(probe.trace, 20.0, 1.5)
-    if start is None:
-        return Result(name, seed, None, None, 0.0, 0.0, "no drive of 1.5 s found")
+    drive = longest_drive(probe.trace, 20.0)
+    if drive is None or drive[1] < MIN_DRIVE_S:
+        return Result(name, seed, None, None, 0.0, 0.0,
+                      f"no drive of {MIN_DRIVE_S:g} s found")
+    start = drive[0] + drive[1] / 2 - 0.75  # so that start + 0.75 is the drive's middle
     # the last answer is to the beat at or before the silence, at most BEAT_S earlier
     silent_at = start + 0.75 - DEADLINES.link_s + BEAT_S / 2
     r = in_process("network dropped", seed, tmp / "run", at_s=silent_at)
