@@ -34,9 +34,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 TESTS = ROOT / "tests"
 
-#: The shortest wall-clock limit taken as a bound on a hang without a review: 100 times and
-#: more what each awaited thing (an HTTP answer, a websocket message, a thread's end) takes
-#: on an idle machine, so a loaded one (load 10-23 on 2 cores seen in this project) meets it.
+#: The shortest wall-clock limit taken as a bound on a hang without a review: many times what
+#: each awaited thing (an HTTP answer or a websocket message: milliseconds; a thread's end)
+#: takes on an idle machine, so that a loaded one (load 10-23 on 2 cores seen in this
+#: project) still meets it. Waits for whole processes or runs use far longer limits.
 HANG_FLOOR_S = 10.0
 
 CLOCKS = {("time", "time"), ("time", "monotonic"), ("time", "perf_counter"),
