@@ -220,6 +220,8 @@ STAND_CLEAR_M = 0.45
 STAND_APART_M = 0.6
 #: How long the demo waits for halted agents to release what they hold before it closes them.
 STOP_WAIT_S = 30.0
+#: How often the demo's main thread looks for a stop signal or the fleet's end, in seconds.
+POLL_S = 0.5
 #: The first robot (0.45 m across) needs this much room at the dock.
 DOCK_CLEAR_M = 0.3
 
@@ -303,25 +305,33 @@ def _run_demo(args: argparse.Namespace, speed: float | None, world: Any,
     except CliError:
         server.stop()
         raise
+    # Ctrl-C and SIGTERM only set an event that the main thread polls: a signal that the
+    # kernel hands to another thread (the agents', the server's) still ends the demo within
+    # one poll, and no KeyboardInterrupt lands in the middle of printing or of a shutdown.
+    stopping = threading.Event()
+    previous = {}
+    if threading.current_thread() is threading.main_thread():  # signals reach only it
+        previous = {sig: signal.signal(sig, lambda *_a: stopping.set())
+                    for sig in (signal.SIGINT, signal.SIGTERM)}
     fleet = DemoFleet(server.url, fleet_key_of(settings), args.world, args.agents, speed,
                       dock=starts[0])
-    fleet.start()
-    for line in demo_banner(server.url, settings, args, starts[0], dock is None, scratch):
-        out.print(line, markup=False, highlight=False, soft_wrap=True)
-    stopping = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_a: stopping.set())
     try:
-        while not stopping.is_set() and not fleet.join(0.5):
+        fleet.start()
+        for line in demo_banner(server.url, settings, args, starts[0], dock is None, scratch):
+            out.print(line, markup=False, highlight=False, soft_wrap=True)
+        while not stopping.is_set() and not fleet.join(POLL_S):
             pass
         if not stopping.is_set():
             out.print(f"exploration finished: {outcome_summary(fleet.outcomes)}; Ctrl-C stops "
                       "the server", markup=False, highlight=False, soft_wrap=True)
-            stopping.wait()
-    except KeyboardInterrupt:
+            while not stopping.wait(POLL_S):
+                pass
         err.print("stopping ...")
     finally:
         fleet.stop()
         server.stop()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return 0
 
 

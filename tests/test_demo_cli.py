@@ -22,6 +22,9 @@ from shared.rosmap import load_world
 from shared.world import World
 
 RES = 0.05
+#: A bound on a hang (a demo that never prints or never stops), not a figure under test:
+#: generous, for a loaded 2-core machine.
+HANG_S = 600.0
 
 
 def _plan(tmp_path: Path) -> Path:
@@ -69,7 +72,7 @@ def _run_demo(args: list[str], env: dict[str, str]) -> tuple[subprocess.Popen[st
 
 
 def _wait_for(proc: subprocess.Popen[str], lines: list[str], text: str) -> str:
-    deadline = time.monotonic() + 120.0  # a bound on a hang, not a figure under test
+    deadline = time.monotonic() + HANG_S
     while text not in "".join(lines):
         if proc.poll() is not None or time.monotonic() > deadline:
             break
@@ -92,7 +95,7 @@ def _stop(proc: subprocess.Popen[str]) -> None:
     if proc.poll() is None:
         proc.send_signal(signal.SIGINT)
         try:
-            proc.wait(60.0)
+            proc.wait(HANG_S)
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(10.0)
@@ -120,11 +123,11 @@ def test_demo_on_a_map_file_picks_a_dock_and_its_printed_commands_work(tmp_path:
         for command in pasted:
             # pasted into a fresh shell that knows nothing but what the demo printed
             done = subprocess.run(["bash", "-c", f"{export}\n{command}"], env=env,
-                                  capture_output=True, text=True, timeout=60)
+                                  capture_output=True, text=True, timeout=HANG_S)
             assert done.returncode == 0, (command, done.stdout, done.stderr)
         assert "2 agents" in subprocess.run(
             ["bash", "-c", f"{export}\n{pasted[0]}"], env=env, capture_output=True,
-            text=True, timeout=60).stdout
+            text=True, timeout=HANG_S).stdout
         scratch = re.search(r"the map library lives in (\S+) and is deleted", text)
         assert scratch, text
         assert Path(scratch[1]).is_dir()
@@ -145,6 +148,9 @@ def test_demo_with_start_docks_there(tmp_path: Path) -> None:
     try:
         text = _wait_for(proc, lines, "Ctrl-C")
         assert "docked at 3,2.5 (--start)" in text, text
+        # Ctrl-C once the fleet is done, while the demo only waits for it: that wait once
+        # blocked untimed, and a signal the kernel gave another thread never ended it
+        _wait_for(proc, lines, "exploration finished")
     finally:
         _stop(proc)
     assert proc.returncode == 0, "".join(lines)
@@ -158,7 +164,7 @@ def test_demo_with_a_bad_start_says_why_in_one_line(tmp_path: Path, start: str,
     done = subprocess.run(
         [str(Path(sys.executable).parent / "pike"), "demo", "--world", str(_plan(tmp_path)),
          "--start", start, "--port", str(free_port())],
-        env=_clean_env(tmp_path), capture_output=True, text=True, timeout=120,
+        env=_clean_env(tmp_path), capture_output=True, text=True, timeout=HANG_S,
     )
     assert done.returncode == 2, (done.stdout, done.stderr)
     assert why in done.stderr and "Traceback" not in done.stderr + done.stdout, done.stderr
