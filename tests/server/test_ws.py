@@ -201,7 +201,7 @@ def test_client_session_reconnects_and_sees_commands_across_restarts(app: FastAP
                 deadline = time.monotonic() + HANG_S
                 while session.connected.is_set() and time.monotonic() < deadline:
                     time.sleep(0.02)
-                assert not session.connected.is_set()
+                assert not session.connected.is_set(), f"still connected after {HANG_S:g} s"
                 server = ThreadServer(app, port).start()  # ... and comes back
                 op.command(reg.id, "halt")
                 msg = session.wait_for(lambda m: m.get("state") == "halted", timeout_s=HANG_S)
