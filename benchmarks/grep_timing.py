@@ -353,6 +353,10 @@ def scan(root: Path = TESTS) -> tuple[list[Hit], list[tuple[str, str]]]:
 def report(hits: list[Hit], stale: list[tuple[str, str]]) -> str:
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
                             capture_output=True, text=True).stdout.strip()
+    dirty = subprocess.run(["git", "status", "--porcelain", "--", "tests"], cwd=ROOT,
+                           capture_output=True, text=True).stdout.strip()
+    if dirty:
+        commit += f" with {len(dirty.splitlines())} uncommitted file(s) under tests/"
     order = ["unreviewed", "open", "reviewed", "hang bound", "poll", "off"]
     count = {v: sum(h.verdict == v for h in hits) for v in order}
     out = [
