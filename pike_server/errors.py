@@ -145,17 +145,21 @@ class BodyLimitMiddleware:
                 return
             chunks.append(chunk)
             more = message.get("more_body", False)
-        body = b"".join(chunks)
-        sent = False
+        await self.app(scope, replay(b"".join(chunks), receive), send)
 
-        async def _receive() -> Message:
-            nonlocal sent
-            if not sent:
-                sent = True
-                return {"type": "http.request", "body": body, "more_body": False}
-            return await receive()
 
-        await self.app(scope, _receive, send)
+def replay(body: bytes, receive: Receive) -> Receive:
+    """``receive`` with a body already read given again first (to the app inside)."""
+    sent = False
+
+    async def again() -> Message:
+        nonlocal sent
+        if not sent:
+            sent = True
+            return {"type": "http.request", "body": body, "more_body": False}
+        return await receive()
+
+    return again
 
 
 def payload_of(exc: PikeError) -> dict[str, Any]:

@@ -21,8 +21,9 @@ import re
 from collections.abc import Sequence
 
 from pydantic import ValidationError
-from starlette.types import ASGIApp, Message, Receive, Scope, Send
+from starlette.types import ASGIApp, Receive, Scope, Send
 
+from pike_server.errors import replay
 from pike_server.schemas import MAX_ID, AgentStateIn
 from pike_server.services import Pike
 from shared.errors import PikeError
@@ -56,7 +57,7 @@ class StateShortcut:
         answer = self._answer(int(m.group(1)), scope, body)
         if answer is None:
             self.passed += 1
-            await self.app(scope, _replay(body, receive), send)
+            await self.app(scope, replay(body, receive), send)
             return
         self.taken += 1
         if self.route is not None:
@@ -106,20 +107,6 @@ async def _read(receive: Receive) -> bytes | None:
         chunks.append(message.get("body", b""))
         if not message.get("more_body", False):
             return b"".join(chunks)
-
-
-def _replay(body: bytes, receive: Receive) -> Receive:
-    """``receive`` with the body read already given again first."""
-    sent = False
-
-    async def again() -> Message:
-        nonlocal sent
-        if not sent:
-            sent = True
-            return {"type": "http.request", "body": body, "more_body": False}
-        return await receive()
-
-    return again
 
 
 def state_route(routes: Sequence[object]) -> object | None:
