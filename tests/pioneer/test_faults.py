@@ -4,6 +4,7 @@ and reports the fault as a clear RobotError."""
 from __future__ import annotations
 
 import _thread
+import collections
 import math
 import threading
 
@@ -12,6 +13,7 @@ import pytest
 from aike_agent.robot.base import RobotError
 from aike_agent.robot.pioneer import PioneerConfig, PioneerRobot
 from aike_agent.robot.pioneer.emulator import Faults
+from aike_agent.robot.pioneer.protocol import Command
 
 from .conftest import wait_until
 
@@ -108,10 +110,23 @@ def test_unopenable_port_fails_with_a_clear_error(tmp_path):
         PioneerRobot.connect("socket://127.0.0.1:1")
 
 
+class _CtrlCOnFirstVel(collections.deque):
+    """The emulator's command log, pressing Ctrl-C (in the main thread) when the first
+    forward velocity arrives: by event order, so the move is surely under way (a timer
+    fired late on a loaded machine, after the move had ended)."""
+
+    def append(self, item: tuple[float, int, int | bytes | None]) -> None:
+        super().append(item)
+        _, cmd, arg = item
+        if cmd == Command.VEL and arg and not getattr(self, "pressed", False):
+            self.pressed = True
+            _thread.interrupt_main()
+
+
 def test_ctrl_c_during_a_move_stops_the_motors(make_emulator, connect):
     emu = make_emulator()
     robot = connect(emu.url)
-    _later(0.15, _thread.interrupt_main)
+    emu.commands = _CtrlCOnFirstVel(emu.commands, maxlen=emu.commands.maxlen)
     with pytest.raises(KeyboardInterrupt):
         robot.move(3.0)
     assert wait_until(lambda: emu.stops >= 1) and not emu.motors_running
