@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -109,6 +110,35 @@ def test_explore_gateway_without_noise_is_accurate(
     assert s["accuracy"] >= 0.9
     # the doorway (world (2.9, 3.6), start (1, 1)) is found, in the robot frame
     assert any(abs(g["x"] - 1.9) <= 0.3 and abs(g["y"] - 2.6) <= 0.3 for g in s["gateways"])
+
+
+def test_explore_aike_reports_each_gateway_with_width_direction_and_confidence(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    """Issue 9: under the aike rule the JSON summary gives each gateway its centre, width, the
+    heading across it out of the place (radians) and a confidence; the gateway world's one
+    doorway lies north of the start room, so its way out is northwards."""
+    rc, stdout, stderr = explore(
+        capsys,
+        "--world",
+        "gateway",
+        "--strategy",
+        "aike",
+        "--noise",
+        "none",
+        "--json",
+        "--out",
+        str(tmp_path),
+    )
+    assert rc == 0, stderr
+    s = one_json_object(stdout)
+    doors = [g for g in s["gateways"] if abs(g["x"] - 1.9) <= 0.3 and abs(g["y"] - 2.6) <= 0.3]
+    assert len(doors) == 1, s["gateways"]
+    for g in s["gateways"]:
+        assert {"x", "y", "width", "direction", "confidence"} == g.keys()
+        assert 0.5 <= g["width"] <= 3.0
+        assert 0.0 <= g["confidence"] <= 1.0
+    assert math.sin(doors[0]["direction"]) > 0.9
 
 
 def test_explore_is_reproducible_with_a_seed(
