@@ -4,6 +4,7 @@ holders of a refinement token, because the database, not a process, holds the in
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import threading
@@ -33,10 +34,10 @@ def _pike_command() -> list[str]:
 
 
 @contextmanager
-def _serve_two(tmp_path: Path, second_env: dict[str, str] | None = None
-               ) -> Iterator[list[str]]:
+def _serve_two(tmp_path: Path, second_env: dict[str, str] | None = None,
+               second_wrap: tuple[str, ...] = ()) -> Iterator[list[str]]:
     """Two ``pike serve`` processes on one fresh Postgres; the second with ``second_env``
-    added to its environment."""
+    added to its environment and its command line after ``second_wrap``."""
     with fresh_postgres() as url:
         env = {**os.environ, "PIKE_DATA_DIR": str(tmp_path), "PIKE_OPERATOR_KEY": OPERATOR_KEY,
                "PIKE_FLEET_KEY": FLEET_KEY, "PIKE_POLL_INTERVAL_S": "0.2"}
@@ -46,7 +47,8 @@ def _serve_two(tmp_path: Path, second_env: dict[str, str] | None = None
                 port = free_port()
                 log = (tmp_path / f"server{i}.log").open("w")
                 procs.append(subprocess.Popen(
-                    [*_pike_command(), "serve", "--database-url", url, "--host", "127.0.0.1",
+                    [*(second_wrap if i == 1 else ()), *_pike_command(), "serve",
+                     "--database-url", url, "--host", "127.0.0.1",
                      "--port", str(port), "--log-level", "warning"],
                     env={**env, **(second_env or {})} if i == 1 else env,
                     stdout=log, stderr=subprocess.STDOUT))
@@ -88,8 +90,19 @@ def two_servers(tmp_path: Path) -> Iterator[list[str]]:
 SKEW_S = 31
 
 
+def _ahead() -> tuple[dict[str, str], tuple[str, ...]]:
+    """How the second server's clock is put ahead: under faketime where it is installed
+    (every clock the process reads), else by the offset setting (every reading the process
+    takes outside a deciding statement)."""
+    faketime = shutil.which("faketime")
+    if faketime:
+        return {}, (faketime, "-f", f"+{SKEW_S}s")
+    return {"PIKE_CLOCK_OFFSET_S": str(SKEW_S)}, ()
+
+
 def test_a_server_31_s_ahead_hands_out_nothing_held(tmp_path: Path) -> None:
-    with _serve_two(tmp_path, {"PIKE_CLOCK_OFFSET_S": str(SKEW_S)}) as urls:
+    env, wrap = _ahead()
+    with _serve_two(tmp_path, env, wrap) as urls:
         right, ahead = (httpx.Client(base_url=u, timeout=15) for u in urls)
         try:
             tokens = [right.post("/api/v1/agents", json={"name": f"agent{i}"},
