@@ -118,18 +118,8 @@ def test_explore_aike_reports_each_gateway_with_width_direction_and_confidence(
     """Issue 9: under the aike rule the JSON summary gives each gateway its centre, width, the
     heading across it out of the place (radians) and a confidence; the gateway world's one
     doorway lies north of the start room, so its way out is northwards."""
-    rc, stdout, stderr = explore(
-        capsys,
-        "--world",
-        "gateway",
-        "--strategy",
-        "aike",
-        "--noise",
-        "none",
-        "--json",
-        "--out",
-        str(tmp_path),
-    )
+    args = "--world gateway --strategy aike --noise none --json --out".split()
+    rc, stdout, stderr = explore(capsys, *args, str(tmp_path))
     assert rc == 0, stderr
     s = one_json_object(stdout)
     doors = [g for g in s["gateways"] if abs(g["x"] - 1.9) <= 0.3 and abs(g["y"] - 2.6) <= 0.3]
