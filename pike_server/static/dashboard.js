@@ -191,6 +191,7 @@
         model.agents = new Map(msg.agents.map((a) => [a.id, a]));
         model.places = new Map(msg.places.map((p) => [p.id, p]));
         model.gateways = new Map(msg.gateways.map((g) => [g.id, g]));
+        derived.clear();
         model.leases = new Map(msg.leases.map((l) => [`${l.kind}:${l.resource_id}`, l]));
         model.connected = new Set(msg.connected || []);
         // a snapshot lists only live leases: forget the fallbacks of places and gateways
@@ -226,6 +227,7 @@
       case "gateway": {
         const before = model.gateways.get(msg.gateway.id);
         model.gateways.set(msg.gateway.id, msg.gateway);
+        derived.clear();
         if (!before) log(`gateway ${msg.gateway.id} found in ${placeName(msg.gateway.place_a)}`);
         else if (before.place_b === null && msg.gateway.place_b !== null) {
           log(`gateway ${msg.gateway.id} links ${placeName(msg.gateway.place_a)} – ` +
@@ -313,6 +315,7 @@
     building.meta = { ox: m.origin[0], oy: m.origin[1], res: m.resolution,
                       w: m.width, h: m.height };
     building.offsets = new Map(m.places.map((p) => [p.place_id, { x: p.x, y: p.y }]));
+    derived.clear();
     building.picture = gridCanvas(m.data, m.width, m.height);
     building.version += 1;
     staticChanged();
@@ -373,9 +376,30 @@
     }
   }
 
+  // Where a place's frame lies in the building's: from the building map, or (a place being
+  // mapped, with no map version yet) through a linked doorway from a place on it, as the
+  // server will merge it (a point in place_a's frame = the point in place_b's + (x - x_b,
+  // y - y_b)). Worked out once per building map and set of doorways.
+  const derived = new Map();
+  function offsetOf(pid) {
+    const off = building.offsets.get(pid);
+    if (off) return off;
+    if (derived.has(pid)) return derived.get(pid);
+    let found = null;
+    for (const g of model.gateways.values()) {
+      if (g.place_b === null || g.x_b === null || g.y_b === null) continue;
+      const dx = g.x - g.x_b, dy = g.y - g.y_b;
+      const a = building.offsets.get(g.place_a), b = building.offsets.get(g.place_b);
+      if (g.place_b === pid && a) { found = { x: a.x + dx, y: a.y + dy }; break; }
+      if (g.place_a === pid && b) { found = { x: b.x - dx, y: b.y - dy }; break; }
+    }
+    derived.set(pid, found);
+    return found;
+  }
+
   function agentPose(a) {
     if (a.x === null || a.y === null) return null;
-    const off = a.place_id === null ? { x: 0, y: 0 } : building.offsets.get(a.place_id);
+    const off = a.place_id === null ? { x: 0, y: 0 } : offsetOf(a.place_id);
     if (!off) return null;  // its place is not on the building map (yet)
     return { x: off.x + a.x, y: off.y + a.y, theta: a.theta || 0 };
   }
@@ -644,7 +668,7 @@
   }
 
   function placeBox(p) {
-    const off = building.offsets.get(p.id);
+    const off = offsetOf(p.id);
     const e = extents.get(p.id);
     if (!off || !e || e.x0 === undefined) return null;
     return { x: sx(off.x + e.x0), y: sy(off.y + e.y1),
@@ -653,14 +677,14 @@
 
   // a place with no outline yet: the box around its name
   function fallbackBox(p) {
-    const off = building.offsets.get(p.id);
+    const off = offsetOf(p.id);
     return off ? { x: sx(off.x) - 20, y: sy(off.y) - 26, w: 40, h: 28 } : null;
   }
 
   function placeMarks() {
     const marks = [];
     for (const p of model.places.values()) {
-      const off = building.offsets.get(p.id);
+      const off = offsetOf(p.id);
       if (!off) continue;
       const lease = leaseOf("place", p.id, p.lease);
       const outline = placeBox(p);
@@ -704,7 +728,7 @@
   function gatewayMarks() {
     const marks = [];
     for (const g of model.gateways.values()) {
-      const off = building.offsets.get(g.place_a);
+      const off = offsetOf(g.place_a);
       if (!off) continue;
       const [st, holder] = gatewayState(g);
       // a mark at the doorway's centre, sized by its width but kept small: a wide opening
@@ -890,7 +914,7 @@
     ctx.strokeStyle = "#1f5fd6";
     ctx.fillStyle = "#1f5fd6";
     for (const [a, , x, y] of shown) {
-      const off = building.offsets.get(goals.get(a.id));
+      const off = offsetOf(goals.get(a.id));
       if (!off) continue;
       const gx = sx(off.x), gy = sy(off.y);
       ctx.beginPath(); ctx.moveTo(x, y); ctx.lineTo(gx, gy); ctx.stroke();

@@ -409,3 +409,32 @@ def test_robots_moving_redraw_only_the_robots_and_a_zoom_ends_sharp_at_the_new_v
     wall = _screen_of(p, 2.0, -0.55, building)
     assert _pixel(p, *wall) == pytest.approx(WALL_RGB, abs=6)
     _assert_clean(watch)
+
+
+def test_a_robot_in_a_place_with_no_map_yet_shows_through_the_doorway_it_came_by(
+        page: tuple[Any, Watch], server: ThreadServer, api: httpx.Client) -> None:
+    p, watch = page
+    alpha = register(api, "alpha")
+    hall = _mapped_place(api, alpha, "hall")
+    fresh = int(api.post("/places", json={"name": "fresh"}, headers=alpha.headers).json()["id"])
+    assert api.post(f"/places/{fresh}/lease", headers=alpha.headers).status_code == 201
+    gid = api.post("/gateways", json={"place_a": hall, "x": 5.0, "y": 1.0, "width": 0.8},
+                   headers=alpha.headers).json()["id"]
+    api.post(f"/gateways/{gid}/reservation", headers=alpha.headers)
+    r = api.put(f"/gateways/{gid}", json={"place_b": fresh, "x_b": -1.0, "y_b": 1.0},
+                headers=alpha.headers)
+    assert r.status_code == 200, r.text
+    # the building map does not hold the fresh place: it has no map version yet
+    building = api.get("/map", headers=OP).json()
+    assert [q["place_id"] for q in building["places"]] == [hall]
+    _put_state(api, alpha, place_id=fresh, x=0.5, y=0.2, theta=0.0)
+    log_in(p, server.url)
+    robot = p.locator('[data-agent="alpha"]')
+    # hall's frame + the doorway (5, 1) in hall's frame - the doorway (-1, 1) in fresh's
+    expect(robot).to_have_attribute("data-x", "6.500")
+    expect(robot).to_have_attribute("data-y", "0.200")
+    expect(p.locator('[data-place="fresh"]')).to_have_attribute("data-token", "alpha")
+    got = _centre(p, '[data-agent="alpha"]')
+    want = _screen_of(p, 6.5, 0.2, building)
+    assert abs(got[0] - want[0]) < 1.5 and abs(got[1] - want[1]) < 1.5, (got, want)
+    _assert_clean(watch)
