@@ -11,6 +11,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 from aike_agent.client import PikeClient
 from pike_server.app import create_app
 from pike_server.demo import ServerThread
@@ -32,6 +34,7 @@ def _bench() -> Any:
     return module
 
 
+@pytest.mark.timeout(3600)  # a hang bound for a long simulation, not a speed goal
 def test_nine_of_ten_seeded_trials_reach_the_named_place(tmp_path: Path) -> None:
     bench = _bench()
     settings = Settings(data_dir=tmp_path, operator_key=OP_KEY, fleet_key=FLEET_KEY, dev=True)

@@ -1,0 +1,348 @@
+"""Crossing doorways: a reserved gateway approached from the side the robot can reach, the
+opening felt along its wall (``aike_agent.doorway``), driven through with a careful driver's
+sideways tries at a jamb, and backed out of before the reservation is given back; routes of
+linked gateways crossed one by one; driving planned paths through a known place around the
+other robots.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Any
+
+import numpy as np
+
+from aike_agent.doorway import FEEL_MAX_SLIP_M, feel_along_wall, feel_run, side_sonar
+from aike_agent.mapping.planning import CLEARANCE_M, astar, free_space, reachable, simplify
+from aike_agent.pose import RELOCALISE_WINDOW_M, Localising
+from aike_agent.robot.base import normalize_angle
+from aike_agent.session import Here
+from aike_agent.strategies.base import anchor_cell
+from shared.errors import (
+    GatewayBusy,
+    PikeError,
+)
+from shared.grid import FREE, OCCUPIED, OccupancyGrid
+
+log = logging.getLogger(__name__)
+
+#: How far before and beyond a doorway's centre the crossing starts and ends.
+APPROACH_M = 0.6
+BEYOND_M = 0.7
+#: Before a leg longer than this the pose is corrected first.
+RELOCALISE_EVERY_M = 1.5
+#: Sideways offsets tried, in turn, when a doorway's jamb is in the way.
+CROSSING_OFFSETS_M = (0.0, 0.12, -0.12, 0.24, -0.24, 0.36, -0.36)
+DRIVE_ATTEMPTS = 20
+#: Stalls on one leg before planning around the other robots, and how often to do that.
+STALLS_BEFORE_DETOUR = 4
+DETOURS = 2
+#: How far around another robot's reported position a path keeps off (the robot's centre:
+#: both bodies' radii, a little more).
+OTHER_ROBOT_M = 0.55
+
+
+class Blocked(ValueError):
+    """The way stays blocked (another robot, most likely)."""
+
+
+class Crossing(Localising):
+    """Getting from place to place through their doorways."""
+
+    def traverse(
+        self,
+        route: list[tuple[dict[str, Any], int]],
+        places: dict[int, dict[str, Any]] | None = None,
+    ) -> None:
+        """Cross linked gateways one by one: reserve (waiting while another agent holds it),
+        cross, re-anchor in the place entered, release. A flagged place's handler runs before
+        the agent leaves it."""
+        for g, into in route:
+            self.control.checkpoint()
+            assert self.here is not None
+            flags = (places or {}).get(self.here.place_id, {}).get("flags") or []
+            for flag in flags:
+                if flag in self.handlers:
+                    self.handlers[flag](self, self.here.place_id)
+            at_a = int(g["place_a"]) == self.here.place_id
+            gx, gy = (float(g["x"]), float(g["y"])) if at_a else (float(g["x_b"]), float(g["y_b"]))
+            ex, ey = (float(g["x_b"]), float(g["y_b"])) if at_a else (float(g["x"]), float(g["y"]))
+            gid = int(g["id"])
+            while True:
+                self.control.checkpoint()
+                try:
+                    self._reserve(gid)
+                    break
+                except GatewayBusy:
+                    self.control.sleep(0.3)
+            try:
+                stored = self.client.map(self.here.place_id)
+                self._cross(stored.grid, (gx, gy), gid, known=True)
+                # re-anchor: where the robot stands relative to the doorway carries over
+                x_old, y_old, _ = self.pose_in_place()
+                px, py = ex + (x_old - gx), ey + (y_old - gy)
+                o = self.robot.odometry()
+                self.here = Here(into, (o.x - px, o.y - py))
+            finally:
+                self._release_gateway(gid)
+            # the re-anchoring carries the errors of both places' maps: look around and
+            # correct the pose against the map of the place entered
+            try:
+                self.relocalise(self.client.map(into).grid)
+            except PikeError as exc:
+                log.info("%s: no map to check the pose against: %s", self.name, exc)
+
+    def _cross(
+        self, grid: OccupancyGrid, gateway_xy: tuple[float, float], gid: int, known: bool = False
+    ) -> tuple[float, float]:
+        """Drive to the near side of a reserved gateway, then through it. The side is the one
+        the robot can reach; the direction is across the doorway, and is returned."""
+        assert self.here is not None
+        assert gid in self.held_reservations, "never cross without a reservation"
+        x, y, _ = self.pose_in_place()
+        gx, gy = gateway_xy
+        grid = self._standing_room(grid)
+        space = free_space(grid)
+        start = anchor_cell(space, grid.world_to_cell(x, y), grid) or grid.world_to_cell(x, y)
+        # the crossing runs across the doorway's wall, from the side the robot can reach
+        best: tuple[float, tuple[float, float], tuple[float, float]] | None = None
+        reach = reachable(space, start) if grid.in_bounds(*start) else np.zeros_like(space)
+        for ux, uy in (crossing_axis(grid, gx, gy),):
+            for sgn in (-1.0, 1.0):
+                ax, ay = gx - sgn * ux * APPROACH_M, gy - sgn * uy * APPROACH_M
+                bx, by = gx + sgn * ux * BEYOND_M, gy + sgn * uy * BEYOND_M
+                cell = anchor_cell(reach, grid.world_to_cell(ax, ay), grid)
+                if cell is None:
+                    continue
+                d = math.hypot(ax - x, ay - y)
+                if best is None or d < best[0]:
+                    best = (d, (ax, ay), (bx, by))
+        if best is None:
+            raise ValueError(f"cannot reach gateway {gid}")
+        _, (ax, ay), (bx, by) = best
+        ux, uy = (bx - ax), (by - ay)
+        norm = math.hypot(ux, uy)
+        ux, uy = ux / norm, uy / norm
+        # feel along the doorway's wall for the opening: it puts the robot square before the
+        # doorway whatever dead reckoning says; failing that, match a scan against the map
+        found = self._feel_for_door(grid, reach, (gx, gy), (ux, uy), known=known)
+        if not found:
+            self._go_to(grid, reach, (ax, ay))
+        windows = (None,) if found else (RELOCALISE_WINDOW_M,)
+        for window in (*windows, 2 * RELOCALISE_WINDOW_M):
+            self._drive_place(ax, ay, give_up_on_stall=True)
+            if window is not None:
+                self.relocalise(grid, window)
+            # then go through: a bump on a jamb (a stall) backs off and tries a little to the
+            # side, as a careful driver does
+            for lateral in CROSSING_OFFSETS_M:
+                lx, ly = -uy * lateral, ux * lateral
+                if not self._drive_place(ax + lx, ay + ly, give_up_on_stall=True):
+                    continue
+                if self._drive_place(bx + lx, by + ly, give_up_on_stall=True):
+                    return ux, uy
+                self._drive_place(ax + lx, ay + ly, give_up_on_stall=True)  # back out
+        raise ValueError(f"gateway {gid}: blocked at every offset")
+
+    def _standing_room(self, grid: OccupancyGrid) -> OccupancyGrid:
+        """The map with the robot's own footprint free: where it stands is free, whatever
+        the map says (another robot may have mapped it standing there, as an obstacle)."""
+        x, y, _ = self.pose_in_place()
+        out = grid.copy()
+        out.data[disc(out, x, y, self.robot.radius_m + CLEARANCE_M)] = FREE
+        return out
+
+    def _go_to(
+        self,
+        grid: OccupancyGrid,
+        reach: np.ndarray,
+        target: tuple[float, float],
+    ) -> None:
+        """Drive a planned path through the known place (``reach``: where the body fits) to
+        ``target``; long legs go in pieces, the pose corrected against the map before each."""
+        space = reach
+        for detour in range(DETOURS + 1):
+            cells = self._plan(grid, space, target)
+            if cells is None and space is not reach:
+                self.control.sleep(1.0)  # no way round them now: give them time to move on
+                space = reach
+                cells = self._plan(grid, space, target)
+            if cells is None:
+                raise ValueError(f"no path to ({target[0]:.2f}, {target[1]:.2f})")
+            try:
+                for r, c in simplify(cells, space)[1:]:
+                    self._drive_leg(grid, grid.cell_to_world(r, c), last=detour == DETOURS)
+                return
+            except Blocked:
+                if detour == DETOURS:
+                    tx, ty = target
+                    raise ValueError(f"could not reach ({tx:.2f}, {ty:.2f})") from None
+                # a wall where the belief says there is none (the pose is off), or another
+                # robot in the way (robots are not on the map): correct the pose against the
+                # map, and plan around where the others say they are
+                log.info("%s: blocked on the way; looking around, planning again", self.name)
+                self.relocalise(grid)
+                space = reach & ~self._others_mask(grid)
+
+    def _plan(
+        self, grid: OccupancyGrid, space: np.ndarray, target: tuple[float, float]
+    ) -> list[tuple[int, int]] | None:
+        """Cells from the robot to ``target`` through ``space``; a target a little off the
+        body's free space (by the map) counts as its nearest cell there."""
+        x, y, _ = self.pose_in_place()
+        start = anchor_cell(space, grid.world_to_cell(x, y), grid) or grid.world_to_cell(x, y)
+        goal = anchor_cell(space, grid.world_to_cell(*target), grid)
+        return astar(space, start, goal) if goal is not None else None
+
+    def _drive_leg(self, grid: OccupancyGrid, to: tuple[float, float], last: bool) -> None:
+        """One straight leg, in pieces with the pose corrected before each; Blocked when it
+        keeps stalling (unless ``last``: then it keeps trying as long as ``_drive_place``)."""
+        wx, wy = to
+        attempts = DRIVE_ATTEMPTS if last else STALLS_BEFORE_DETOUR
+        while True:
+            px, py, _ = self.pose_in_place()
+            d = math.hypot(wx - px, wy - py)
+            if d <= RELOCALISE_EVERY_M:
+                break
+            f = RELOCALISE_EVERY_M / d
+            if not self._drive_place(px + (wx - px) * f, py + (wy - py) * f, attempts=attempts):
+                raise Blocked()
+            self.relocalise(grid)
+        if not self._drive_place(wx, wy, attempts=attempts):
+            raise Blocked()
+
+    def _others_mask(self, grid: OccupancyGrid, radius_m: float = OTHER_ROBOT_M) -> np.ndarray:
+        """Cells within ``radius_m`` of where the other agents in this place report they
+        are."""
+        assert self.here is not None
+        mask = np.zeros(grid.data.shape, dtype=bool)
+        try:
+            agents = self.client.agents()
+        except PikeError:
+            return mask
+        for a in agents:
+            if a["id"] == self.agent_id or a.get("place_id") != self.here.place_id:
+                continue
+            if a.get("x") is None or a.get("y") is None:
+                continue
+            mask |= disc(grid, float(a["x"]), float(a["y"]), radius_m)
+        return mask
+
+    def _feel_for_door(
+        self,
+        grid: OccupancyGrid,
+        reach: np.ndarray,
+        door: tuple[float, float],
+        axis: tuple[float, float],
+        known: bool = False,
+    ) -> bool:
+        """Drive along the doorway's wall, ``APPROACH_M`` off it, reading the side sonar
+        (``aike_agent.doorway``), and correct the belief along the wall by where the opening
+        is. False when there is no room for the run; when no opening showed, ValueError
+        (or False for a ``known`` doorway, one crossed before)."""
+        gx, gy = door
+        ux, uy = axis
+        ax, ay = gx - ux * APPROACH_M, gy - uy * APPROACH_M
+        for sgn in (1.0, -1.0):  # the wall on the robot's left, then on its right
+            vx, vy = sgn * uy, -sgn * ux
+
+            def fits(t: float, vx: float = vx, vy: float = vy) -> bool:
+                r, c = grid.world_to_cell(ax + vx * t, ay + vy * t)
+                return grid.in_bounds(r, c) and bool(reach[r, c])
+
+            # as long a run as the wall leaves room for (``aike_agent.doorway.feel_run``)
+            forward = self.robot.sonars[side_sonar(self.robot, sgn > 0)].x_m
+            extents = feel_run(fits, forward, grid.resolution_m)
+            if extents is None:
+                continue
+            before, beyond = extents
+            sx, sy = ax - vx * before, ay - vy * before
+            try:
+                self._go_to(grid, reach, (sx, sy))
+            except ValueError:
+                return False  # the map and the belief disagree here: leave it to the fallback
+            if not self._drive_place(sx, sy, give_up_on_stall=True):
+                continue
+            _, _, th = self.pose_in_place()
+            self.robot.rotate(normalize_angle(math.atan2(vy, vx) - th))
+            px, py, _ = self.pose_in_place()
+            expected = (gx - px) * vx + (gy - py) * vy
+            found, whole = feel_along_wall(
+                self.robot,
+                before + beyond,
+                expected,
+                left=sgn > 0,
+                keep_going=lambda: not self.control.interrupt(),
+            )
+            self.control.checkpoint()
+            if not whole and found is None:
+                return False  # cut short (a robot in the way?): no evidence either way
+            if found is None or abs(found - expected) > FEEL_MAX_SLIP_M:
+                if known:
+                    return False  # crossed before: the belief is off, not the doorway
+                # the wall runs on where the map has an opening: a gap in the sonar map, not a
+                # doorway (a real doorway felt along its whole wall shows)
+                raise ValueError(f"no doorway felt at ({gx:.2f}, {gy:.2f})")
+            slip = expected - found
+            self.robot.correct(vx * slip, vy * slip)
+            self.events.append({"felt_door": door, "slip": slip})
+            return True
+        return False
+
+    def _drive_place(
+        self,
+        tx: float,
+        ty: float,
+        give_up_on_stall: bool = False,
+        attempts: int | None = None,
+    ) -> bool:
+        """Drive to (tx, ty) in the current place's frame, holding on pause. A stall (a wall,
+        or another robot in the way) waits and retries, or with ``give_up_on_stall`` returns
+        False at once. After ``attempts`` stalls it returns False (without: raises)."""
+        for _ in range(attempts or DRIVE_ATTEMPTS):
+            self.control.checkpoint()
+            x, y, th = self.pose_in_place()
+            dist = math.hypot(tx - x, ty - y)
+            if dist < 0.05:
+                return True
+            turn = normalize_angle(math.atan2(ty - y, tx - x) - th)
+            if abs(turn) > 1e-3:
+                self.robot.rotate(turn)
+                if self.control.interrupt():
+                    continue
+            res = self.robot.move(dist)
+            if res.stalled:
+                self.robot.move(-0.1)
+                if give_up_on_stall:
+                    return False
+                self.control.sleep(0.2)  # someone in the way: wait and try again
+        if give_up_on_stall or attempts is not None:
+            return False
+        raise ValueError(f"could not reach ({tx:.2f}, {ty:.2f})")
+
+
+def disc(grid: OccupancyGrid, x: float, y: float, radius_m: float) -> np.ndarray:
+    """The cells of ``grid`` whose centres lie within ``radius_m`` of (x, y)."""
+    rows, cols = np.indices(grid.data.shape)
+    r, c = grid.world_to_cell(x, y)
+    return np.asarray(np.hypot(rows - r, cols - c) * grid.resolution_m <= radius_m)
+
+
+def crossing_axis(grid: OccupancyGrid, gx: float, gy: float) -> tuple[float, float]:
+    """The unit direction across the doorway at (gx, gy): perpendicular to the wall that
+    holds it, i.e. to the line through the doorway where the map has more wall."""
+    res = grid.resolution_m
+    ts = np.arange(0.45, 1.2, res)
+    best, axis = -1, (0.0, 1.0)
+    for ux, uy in ((0.0, 1.0), (1.0, 0.0)):
+        px, py = -uy, ux  # along the wall
+        walls = 0
+        for t in np.concatenate([ts, -ts]):
+            r, c = grid.world_to_cell(gx + px * t, gy + py * t)
+            if grid.in_bounds(r, c) and grid.data[r, c] == OCCUPIED:
+                walls += 1
+        if walls > best:
+            best, axis = walls, (ux, uy)
+    return axis
+

@@ -1,0 +1,2 @@
+"""The agent's modes, one module each: explore, navigate, refine (``aike_agent.agent`` runs
+them)."""

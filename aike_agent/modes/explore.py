@@ -1,0 +1,227 @@
+"""Exploration across places (paper Figure 3): the start place mapped (or found in the library),
+then unexplored gateways claimed one by one, each crossed and the place beyond mapped, until
+none is left. The rules of who maps what are here: the start place by whoever gets its token
+(the others wait, then look around the dock), a gateway by whoever reserves it, a failed one
+left to the others.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Any
+
+from aike_agent.crossing import Crossing, disc
+from aike_agent.mapping.cleanup import crop_known
+from aike_agent.place_graph import plan_route
+from aike_agent.robot.base import scan_full_turn
+from aike_agent.session import Here
+from shared.errors import (
+    GatewayBusy,
+    PlaceLeased,
+)
+from shared.grid import FREE, UNKNOWN
+from shared.merge import fill_unknown
+
+log = logging.getLogger(__name__)
+
+#: The doorway a place was entered by is shut this far past its jambs while it is mapped.
+CLOSED_DOOR_MARGIN_M = 0.3
+#: A new place mapped without a single step (the way in was blocked) is mapped again after
+#: a pause, this many times.
+EMPTY_MAP_RETRIES = 2
+EMPTY_MAP_WAIT_S = 1.0
+#: Exploration steps mapped around the robot before matching it against a place's map: a
+#: corridor's end looks like much else until enough of it is seen.
+LOCALISE_STEPS = 20
+
+
+class Exploring(Crossing):
+    """The explore mode."""
+
+    def explore_building(self) -> None:
+        """Map the start place (or find it in the library), then follow unexplored gateways
+        one by one, going through known places to reach them, until none is left (paper
+        Figure 3). A gateway another agent holds is its work; one that cannot be crossed is
+        skipped."""
+        self.here = self.enter_start_place()
+        while True:
+            self.control.checkpoint()
+            plan = self.next_unexplored()
+            if plan is None:
+                if self._others_still_mapping():
+                    self.control.sleep(0.5)  # what they find may leave work for us
+                    continue
+                log.info("%s: no unexplored gateway left", self.name)
+                return
+            route, g = plan
+            try:
+                self.traverse(route)
+            except ValueError as exc:
+                log.warning("%s: cannot get to gateway %s: %s", self.name, g["id"], exc)
+                self.skipped.add(int(g["id"]))
+                continue
+            fresh = self.claim(g)
+            if fresh is None:
+                continue
+            try:
+                self.cross_into_new_place(fresh)
+            except ValueError as exc:
+                log.warning("%s: gateway %s is not passable: %s", self.name, g["id"], exc)
+                self.skipped.add(int(g["id"]))
+                self._release_gateway(int(g["id"]))
+
+    def next_unexplored(self) -> tuple[list[tuple[dict[str, Any], int]], dict[str, Any]] | None:
+        """The nearest unexplored gateway (fewest places to cross) that nobody else holds."""
+        assert self.here is not None
+        gateways = self.client.gateways()
+        best: tuple[int, float, list[tuple[dict[str, Any], int]], dict[str, Any]] | None = None
+        x, y, _ = self.pose_in_place()
+        for g in gateways:
+            gid = int(g["id"])
+            if g.get("place_b") is not None or gid in self.skipped:
+                continue
+            held = g.get("reservation")
+            if held and held.get("holder") not in (None, self.agent_id):
+                continue
+            route = plan_route(self.here.place_id, int(g["place_a"]), gateways)
+            if route is None:
+                continue
+            d = math.hypot(float(g["x"]) - x, float(g["y"]) - y) if not route else 0.0
+            key = (len(route), d)
+            if best is None or key < (best[0], best[1]):
+                best = (len(route), d, route, g)
+        return None if best is None else (best[2], best[3])
+
+    def _others_still_mapping(self) -> bool:
+        """Whether another agent holds a place's token or a doorway now (what it maps may
+        leave work for us). Places and gateways show their holders to every agent."""
+        held = [p.get("lease") for p in self.client.places()]
+        held += [g.get("reservation") for g in self.client.gateways()]
+        return any(h and h.get("holder") not in (None, self.agent_id) for h in held)
+
+    def claim(self, g: dict[str, Any]) -> dict[str, Any] | None:
+        """Reserve an unexplored gateway: PIKE's reservation is the claim, whoever holds it
+        maps what lies beyond. None when another agent got there first."""
+        gid = int(g["id"])
+        try:
+            self._reserve(gid)
+        except GatewayBusy:
+            return None
+        fresh = next((x for x in self.client.gateways() if int(x["id"]) == gid), None)
+        if fresh is None or fresh.get("place_b") is not None:
+            self._release_gateway(gid)  # crossed by someone between our look and our claim
+            return None
+        return fresh
+
+    def enter_start_place(self) -> Here:
+        """Whoever gets the start place's lease maps it; the others wait for its map and
+        localise in it by matching what they see (or, given ``start_pose``, know where they
+        are in it)."""
+        place_id = self._place_id_by_name("start") or self._create_place("start")
+        home = self._odom_xy()
+        if self.start_pose is not None:
+            home = (home[0] - self.start_pose[0], home[1] - self.start_pose[1])
+        try:
+            self._lease(place_id)
+            mapped = bool(self.client.maps(place_id))
+            if mapped:
+                self._release_lease(place_id)
+        except PlaceLeased:
+            mapped = True  # another agent maps it now
+        if mapped:
+            if self.start_pose is None:
+                return self._localise_in(place_id)
+            self.here = Here(place_id, home)
+            self._survey_dock(place_id)
+            return self.here
+        here = Here(place_id, home)
+        self.here = here
+        result = self._map_place(here)
+        self._upload(here, result, keep_lease=False)
+        return here
+
+    def _await_turn(self, place_id: int) -> None:
+        """Wait for the place's first map, then for its token: robots that start together
+        look around one at a time (one moving among the others sees them as walls)."""
+        while not self.client.maps(place_id):
+            self.control.checkpoint()
+            self.control.sleep(0.2)
+        while True:
+            self.control.checkpoint()
+            try:
+                self._lease(place_id)
+                return
+            except PlaceLeased:
+                self.control.sleep(0.3)
+
+    def _survey_dock(self, place_id: int) -> None:
+        """A docked robot's look around before it leaves. The start place was mapped with the
+        other robots standing behind its mapper: they hid the floor they stand on and what
+        lies behind them. One full-turn scan from the known dock pose fills in what the map
+        does not know (it changes no known cell; what lies near another robot is left out,
+        a robot is not a wall), uploaded as this agent's version of the place."""
+        self._await_turn(place_id)
+        try:
+            stored = self.client.map(place_id).grid
+            seen = self._scan_on(stored, scan_full_turn(self.robot))
+            x, y, _ = self.pose_in_place()
+            seen.data[self._others_mask(seen, self.robot.radius_m + seen.resolution_m)] = UNKNOWN
+            seen.data[disc(seen, x, y, self.robot.radius_m)] = FREE  # where it stands
+            survey = fill_unknown(stored, seen)
+            gained = int((survey.data != UNKNOWN).sum() - (stored.data != UNKNOWN).sum())
+            if gained > 0:
+                self.client.post_map(place_id, crop_known(survey), self._fencing[place_id])
+            self.events.append({"surveyed": place_id, "cells": gained})
+        finally:
+            self._release_lease(place_id)
+
+    def _localise_in(self, place_id: int) -> Here:
+        """Wait for the place's first map, then map around and match against it."""
+        self._await_turn(place_id)
+        stored = self.client.map(place_id)
+        try:
+            # a fleet is set down together: whoever waits for the start place's first map
+            # stands near where its mapper began, the place frame's origin
+            m, probe = self._match_here(stored.grid, steps=LOCALISE_STEPS, near=(0.0, 0.0))
+        finally:
+            self._release_lease(place_id)
+        home = (probe[0] - m.dx, probe[1] - m.dy)
+        log.info("%s: localised in place %d (score %.2f)", self.name, place_id, m.score)
+        self.events.append({"localised": place_id, "score": m.score})
+        return Here(place_id, home)
+
+    def cross_into_new_place(self, g: dict[str, Any]) -> None:
+        """Drive through a reserved gateway, map the place beyond, link the two places."""
+        assert self.here is not None
+        gid = int(g["id"])
+        stored = self.client.map(self.here.place_id)
+        door = (float(g["x"]), float(g["y"]))
+        ux, uy = self._cross(stored.grid, door, gid)
+        # the new place's frame starts where the robot stands; the doorway lies where it was
+        # relative to the robot in the old frame (the frames share their axes)
+        x_old, y_old, _ = self.pose_in_place()
+        new_id = self._create_place(f"{self.name}-{gid}")
+        here = Here(new_id, self._odom_xy())
+        gx, gy = door[0] - x_old, door[1] - y_old
+        self.client.link_gateway(gid, new_id, gx, gy)
+        self._release_gateway(gid)
+        self.here = here
+        self._lease(new_id)
+        # the doorway behind leads to a mapped place: shut it while mapping this one
+        hx, hy = here.home_odom
+        half = float(g.get("width") or 1.0) / 2 + CLOSED_DOOR_MARGIN_M
+        dx, dy = gx + hx, gy + hy
+        behind = (dx + uy * half, dy - ux * half, dx - uy * half, dy + ux * half)
+        result = self._map_place(here, closed=[behind])
+        for _ in range(EMPTY_MAP_RETRIES):
+            if result.result.steps > 0:
+                break
+            # not one step from the doorway: something stood in the way (a robot in the
+            # doorway or just beyond it); give it a moment and map again
+            log.info("%s: no way into place %d yet; mapping it again", self.name, new_id)
+            self.control.sleep(EMPTY_MAP_WAIT_S)
+            result = self._map_place(here, closed=[behind])
+        self._name_place(new_id, result.result.grid)
+        self._upload(here, result, keep_lease=False, entry=(gx, gy))
+

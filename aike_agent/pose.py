@@ -1,0 +1,161 @@
+"""Knowing where the robot is (localisation): the pose kept against the place's map (a scan
+matched near the belief, walls square to the axes), a belief gone wrong recovered by Monte
+Carlo localisation (``aike_agent.localise``), a piece of a place matched against a map, and a
+robot woken somewhere unknown found in the library.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from aike_agent.mapping.local_grid import LOCAL_SIZE_M
+from aike_agent.mapping.wall_odometry import (
+    map_walls,
+    shift_walls,
+    slip_between,
+    wall_coordinates,
+)
+from aike_agent.place_map import PlaceMapping, scan_cells, scan_map
+from aike_agent.robot.base import (
+    Robot,
+    ScanRay,
+    scan_full_turn,
+    turn_rays,
+)
+from aike_agent.session import Here
+from shared.errors import PikeError
+from shared.grid import OccupancyGrid
+from shared.matching import Match, match
+
+log = logging.getLogger(__name__)
+
+#: How far a pose correction may reach, and how good a match it needs.
+RELOCALISE_WINDOW_M = 0.6
+RELOCALISE_MIN_SCORE = 0.5
+RELOCALISE_HEADINGS_RAD = tuple(math.radians(d) for d in (-4, -3, -2, -1, 0, 1, 2, 3, 4))
+HEADING_PRIOR_PER_RAD = 1.0
+RELOCALISE_MIN_GAIN = 0.08
+#: A wall seen this near to where the map has it is that wall (the belief is that far off).
+MAP_WALL_M = 0.5
+#: Robots set down together stand within this of the first one.
+START_NEAR_M = 2.0
+
+
+class Localising(PlaceMapping):
+    """Where the robot is, in a place's frame."""
+
+    def relocalise(self, grid: OccupancyGrid, window_m: float = RELOCALISE_WINDOW_M) -> float:
+        """A full-turn scan here, matched against the place map near the believed pose and
+        over small heading errors; a good match corrects the robot's dead reckoning (position
+        and heading). Returns the match score."""
+        assert self.here is not None
+        rays = scan_full_turn(self.robot)
+        # the walls square to the axes first: where the scan sees them against where the map
+        # has them (no ambiguity along a room; along a corridor only near its ends)
+        x, y, _ = self.pose_in_place()
+        hx, hy = self.here.home_odom
+        seen = shift_walls(wall_coordinates(rays), hx, hy)
+        slip = slip_between(map_walls(grid, x, y), seen, (0.0, 0.0), same_wall_m=MAP_WALL_M)
+        if slip is not None:
+            self.robot.correct(-slip.dx, -slip.dy)
+            rays = turn_rays(rays, 0.0, 0.0, 0.0, -slip.dx, -slip.dy)
+        fix = scan_correction(self.robot, rays, grid, self.here.home_odom, window_m)
+        if fix.accepted:
+            self.robot.correct(fix.dx, fix.dy, fix.dtheta)
+        return fix.score
+
+    def _match_here(
+        self, place: OccupancyGrid, steps: int, near: tuple[float, float] | None = None
+    ) -> tuple[Match, tuple[float, float]]:
+        """Map a little around the robot and match it against ``place``. Returns the match
+        and the odometry point that is the partial map's origin (place point = partial
+        point + (dx, dy), so that point lies at (dx, dy) in the place's frame). With ``near``:
+        the robot is known to have started within ``START_NEAR_M`` of that place point."""
+        probe = Here(-1, self._odom_xy())
+        partial = self._map_place(probe, max_steps=steps)
+        # the robot stands in the place's free space (not in a wall, nor where nobody saw)
+        o = self.robot.odometry()
+        here = (o.x - probe.home_odom[0], o.y - probe.home_odom[1])
+        prior: dict[str, Any] = (
+            {} if near is None else {"near": near, "window_m": START_NEAR_M, "prior_per_m": 0.02}
+        )
+        return match(partial.raw_place_frame, place, free_at=here, **prior), probe.home_odom
+
+    def localise(self, places: dict[int, dict[str, Any]]) -> Here:
+        """Map part of the place around and match it against every place in the library."""
+        probe = Here(-1, self._odom_xy())
+        # the whole place: a corner of a room, or a stretch of a corridor, is too alike to
+        # others to tell where one is
+        partial = self._map_place(probe).raw_place_frame
+        best: tuple[float, int, float, float] | None = None
+        for pid in places:
+            try:
+                stored = self.client.map(pid)
+            except PikeError:
+                continue
+            m = match(partial, stored.grid, rotations=False)
+            if best is None or m.score > best[0]:
+                best = (m.score, pid, m.dx, m.dy)
+        if best is None:
+            raise ValueError("the library holds no maps to localise in")
+        score, pid, dx, dy = best
+        self.events.append({"localised": pid, "score": score})
+        return Here(pid, (probe.home_odom[0] - dx, probe.home_odom[1] - dy))
+
+
+@dataclass(frozen=True)
+class Correction:
+    """How far a scan says the belief is off, and whether that is worth acting on."""
+
+    score: float
+    dx: float
+    dy: float
+    dtheta: float
+    accepted: bool
+
+
+def scan_correction(
+    robot: Robot,
+    rays: list[ScanRay],
+    grid: OccupancyGrid,
+    frame_origin: tuple[float, float],
+    window_m: float,
+) -> Correction:
+    """Match one full-turn scan (odometry frame) against ``grid`` (whose frame lies at
+    ``frame_origin`` in odometry) over small heading errors and translations within
+    ``window_m``. Accepted only for a clearly better fit than staying put: in a corridor or
+    near a doorway that shows the next place, a shifted fit can look as good as the true one."""
+    o = robot.odometry()
+    res = grid.resolution_m
+    half = scan_cells(res) * res / 2
+    cx, cy = round(o.x / res) * res, round(o.y / res) * res
+    hx, hy = frame_origin
+    # the part of the map that can overlap: keeps each correlation small
+    reach = LOCAL_SIZE_M / 2 + window_m + 0.5
+    r0, c0 = grid.world_to_cell(o.x - hx - reach, o.y - hy - reach)
+    r1, c1 = grid.world_to_cell(o.x - hx + reach, o.y - hy + reach)
+    r0, c0 = max(r0, 0), max(c0, 0)
+    r1, c1 = min(r1 + 1, grid.rows), min(c1 + 1, grid.cols)
+    if r1 <= r0 or c1 <= c0:
+        return Correction(-math.inf, 0.0, 0.0, 0.0, False)
+    area = OccupancyGrid(
+        grid.data[r0:r1, c0:c1], res, (grid.origin[0] + c0 * res, grid.origin[1] + r0 * res)
+    )
+    best = Correction(-math.inf, 0.0, 0.0, 0.0, False)
+    stay_score = -math.inf
+    for dth in RELOCALISE_HEADINGS_RAD:
+        turned = turn_rays(rays, o.x, o.y, dth)
+        partial = scan_map(turned, (o.x, o.y), (cx - half, cy - half), res, frame_origin)
+        m = match(partial, area, rotations=False, near=(0.0, 0.0), window_m=window_m)
+        score = m.score - HEADING_PRIOR_PER_RAD * abs(dth)
+        if score > best.score:
+            best = Correction(score, m.dx, m.dy, dth, False)
+        if dth == 0.0:
+            stay = match(partial, area, rotations=False, near=(0.0, 0.0), window_m=res / 2)
+            stay_score = stay.score
+    accepted = best.score >= RELOCALISE_MIN_SCORE and best.score - stay_score >= RELOCALISE_MIN_GAIN
+    return Correction(best.score, best.dx, best.dy, best.dtheta, accepted)
+
