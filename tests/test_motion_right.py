@@ -25,7 +25,15 @@ import pytest
 
 from aike_agent.agent import FleetAgent
 from aike_agent.client import AgentSession, PikeClient
-from aike_agent.guard import Control, Deadlines, GuardedRobot, HaltedError, RightLost
+from aike_agent.guard import (
+    Control,
+    Deadlines,
+    GuardedRobot,
+    HaltedError,
+    Order,
+    Revoked,
+    RightLost,
+)
 from aike_agent.robot.base import scan_full_turn
 from pike_server.settings import Settings
 from shared.errors import LeaseExpired, StaleFencing
@@ -245,6 +253,42 @@ def test_an_order_is_taken_up_without_a_restart(http: Freezable) -> None:
         ("explore", "preempted"), ("refine", "done")]
     versions = PikeClient("http://testserver", OP_KEY, http=http).maps(hall)
     assert [(v["version"], v["author"]) for v in versions] == [(1, "mapper"), (2, "worker")]
+
+
+def test_a_revoked_agent_stops_and_its_serve_ends(http: Freezable) -> None:
+    world = load_world("gateway")
+    robot = TickingSim(world, world.default_start, seed=6)
+    agent = _agent(http, robot, name="revokee")
+    op = PikeClient("http://testserver", OP_KEY, http=http)
+    revoked: dict[str, float] = {}
+
+    def fault(now: float) -> None:
+        if now >= 20.0 and not revoked:
+            op.request("POST", f"/agents/{agent.agent_id}/revoke")
+            revoked["at"] = now
+
+    _beat_on_sim_time(agent, robot, fault)
+    # it waits for orders after its mode (stay), yet ends: no order can reach it any more
+    outcome = agent.serve("explore", stay=True)
+    assert outcome.startswith("revoked: "), outcome
+    assert agent.control.revoked is not None and agent.control.interrupt()
+    # the next heartbeat's answer (401) took the right away: still from there on, for good
+    assert_still_within_bound(robot.trace, revoked["at"] + BEAT_S)
+    assert op.leases() == []
+
+
+def test_a_revoked_right_to_move_is_not_given_back_by_a_new_mode() -> None:
+    c = Control(clock=lambda: 0.0)
+    c.heard(0.0)
+    assert not c.interrupt()
+    c.revoke("the operator revoked this agent's token")
+    c.new_mode()
+    c.set("running")
+    assert c.why_still() == "the operator revoked this agent's token"
+    with pytest.raises(Revoked):
+        c.checkpoint()
+    c.order(Order("explore", None, None, 9))
+    assert c.wait_for_order(60.0) is None  # at once: nothing will come
 
 
 def test_an_order_already_seen_is_not_taken_up_again() -> None:
