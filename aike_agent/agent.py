@@ -57,6 +57,7 @@ from aike_agent.modes.explore import (  # noqa: F401 - importable from here as b
     EMPTY_MAP_RETRIES,
     EMPTY_MAP_WAIT_S,
     LOCALISE_STEPS,
+    ROUTE_ATTEMPTS,
     Exploring,
 )
 from aike_agent.modes.navigate import (  # noqa: F401 - importable from here as before
@@ -83,6 +84,10 @@ from aike_agent.place_map import (  # noqa: F401 - importable from here as befor
 from aike_agent.pose import (  # noqa: F401 - importable from here as before
     HEADING_PRIOR_PER_RAD,
     MAP_WALL_M,
+    RECOVER_MAX_STD_M,
+    RECOVER_PARTICLES,
+    RECOVER_SIGMA_M,
+    RECOVER_SIGMA_RAD,
     RELOCALISE_HEADINGS_RAD,
     RELOCALISE_MIN_GAIN,
     RELOCALISE_MIN_SCORE,
@@ -94,6 +99,7 @@ from aike_agent.pose import (  # noqa: F401 - importable from here as before
 )
 from aike_agent.robot.base import RobotError
 from aike_agent.session import (  # noqa: F401 - importable from here as before
+    ENTRY_SAME_M,
     RENEW_EVERY_S,
     SAME_GATEWAY_M,
     AgentBase,
@@ -196,6 +202,7 @@ __all__ = [
     "DRIVE_ATTEMPTS",
     "EMPTY_MAP_RETRIES",
     "EMPTY_MAP_WAIT_S",
+    "ENTRY_SAME_M",
     "Exploring",
     "FLEET_STRATEGY",
     "FleetAgent",
@@ -212,12 +219,17 @@ __all__ = [
     "PLACE_CHECK_SCORE",
     "PlaceMapping",
     "PlaceResult",
+    "RECOVER_MAX_STD_M",
+    "RECOVER_PARTICLES",
+    "RECOVER_SIGMA_M",
+    "RECOVER_SIGMA_RAD",
     "RELOCALISE_EVERY_M",
     "RELOCALISE_HEADINGS_RAD",
     "RELOCALISE_MIN_GAIN",
     "RELOCALISE_MIN_SCORE",
     "RELOCALISE_WINDOW_M",
     "RENEW_EVERY_S",
+    "ROUTE_ATTEMPTS",
     "Refining",
     "SAME_GATEWAY_M",
     "STALLS_BEFORE_DETOUR",

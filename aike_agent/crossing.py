@@ -130,6 +130,7 @@ class Crossing(Localising):
         if not found:
             self._go_to(grid, reach, (ax, ay))
         windows = (None,) if found else (RELOCALISE_WINDOW_M,)
+        out, back = True, (ax, ay)  # whether the robot stands on the approach side, and where
         for window in (*windows, 2 * RELOCALISE_WINDOW_M):
             self._drive_place(ax, ay, give_up_on_stall=True)
             if window is not None:
@@ -142,7 +143,12 @@ class Crossing(Localising):
                     continue
                 if self._drive_place(bx + lx, by + ly, give_up_on_stall=True):
                     return ux, uy
-                self._drive_place(ax + lx, ay + ly, give_up_on_stall=True)  # back out
+                back = (ax + lx, ay + ly)
+                out = self._drive_place(*back, give_up_on_stall=True)  # back out
+        # out of the doorway before the reservation is given back: another robot may take
+        # it the moment it is free
+        if not out and not self._drive_place(*back, attempts=DRIVE_ATTEMPTS):
+            log.warning("%s: could not back out of gateway %d's doorway", self.name, gid)
         raise ValueError(f"gateway {gid}: blocked at every offset")
 
     def _standing_room(self, grid: OccupancyGrid) -> OccupancyGrid:

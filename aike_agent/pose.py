@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+from aike_agent.localise import Localiser
 from aike_agent.mapping.local_grid import LOCAL_SIZE_M
 from aike_agent.mapping.wall_odometry import (
     map_walls,
@@ -22,6 +23,7 @@ from aike_agent.place_map import PlaceMapping, scan_cells, scan_map
 from aike_agent.robot.base import (
     Robot,
     ScanRay,
+    normalize_angle,
     scan_full_turn,
     turn_rays,
 )
@@ -42,6 +44,12 @@ RELOCALISE_MIN_GAIN = 0.08
 MAP_WALL_M = 0.5
 #: Robots set down together stand within this of the first one.
 START_NEAR_M = 2.0
+#: Recovering a belief gone wrong in a known place (Monte Carlo localisation against its map):
+#: the prior's spread about the belief, the particles, and the spread an answer may have.
+RECOVER_SIGMA_M = 0.8
+RECOVER_SIGMA_RAD = math.radians(10.0)
+RECOVER_PARTICLES = 1500
+RECOVER_MAX_STD_M = 0.15
 
 
 class Localising(PlaceMapping):
@@ -66,6 +74,34 @@ class Localising(PlaceMapping):
         if fix.accepted:
             self.robot.correct(fix.dx, fix.dy, fix.dtheta)
         return fix.score
+
+    def recover(self) -> bool:
+        """The belief in the current place has gone wrong (a way through known places failed):
+        Monte Carlo localisation (``aike_agent.localise``) against the place's map, from a wide
+        prior about the belief, with a full-turn scan. Acts only on a confident, compact
+        answer; True when the pose was corrected."""
+        assert self.here is not None
+        pid = self.here.place_id
+        try:
+            grid = self.client.map(pid).grid
+        except PikeError as exc:
+            log.info("%s: no map of place %d to recover in: %s", self.name, pid, exc)
+            return False
+        loc = Localiser({pid: grid}, seed=self.seed, n_track=RECOVER_PARTICLES)
+        x, y, th = self.pose_in_place()
+        loc.start_at(pid, x, y, th, RECOVER_SIGMA_M, RECOVER_SIGMA_RAD, odom=self.robot.odometry())
+        est = loc.update(scan_full_turn(self.robot), self.robot.odometry())
+        if est.ambiguous or est.std_xy_m > RECOVER_MAX_STD_M:
+            log.info("%s: recovery in place %d not sure (confidence %.2f, spread %.2f m)",
+                     self.name, pid, est.confidence, est.std_xy_m)
+            return False
+        x, y, th = self.pose_in_place()
+        dx, dy, dth = est.x - x, est.y - y, normalize_angle(est.theta - th)
+        self.robot.correct(dx, dy, dth)
+        log.info("%s: pose recovered in place %d: moved %.2f m, turned %.1f deg", self.name,
+                 pid, math.hypot(dx, dy), math.degrees(dth))
+        self.events.append({"recovered": pid, "shift_m": math.hypot(dx, dy)})
+        return True
 
     def _match_here(
         self, place: OccupancyGrid, steps: int, near: tuple[float, float] | None = None

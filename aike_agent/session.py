@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from aike_agent.client import AgentSession, Lease, PikeClient
+from aike_agent.doorway import DOOR_MAX_M
 from aike_agent.guard import (
     Clock,
     Control,
@@ -43,6 +44,10 @@ log = logging.getLogger(__name__)
 
 #: Gateways closer than this (m) in one place's frame are one doorway.
 SAME_GATEWAY_M = 0.8
+#: A gateway this near the doorway a place was entered by is that doorway seen again from
+#: inside (its opening, or a gap in the sonar map beside a jamb): one doorway's reach
+#: (``SAME_GATEWAY_M``) and half the widest doorway (``doorway.DOOR_MAX_M``) along its wall.
+ENTRY_SAME_M = SAME_GATEWAY_M + DOOR_MAX_M / 2
 #: Held leases and reservations are renewed at least this often (the server's TTLs are
 #: longer), and thrice within each deadline of the right to move.
 RENEW_EVERY_S = 3.0
@@ -98,6 +103,8 @@ class AgentBase:
         self.held_reservations: set[int] = set()
         self._fencing: dict[int, int] = {}
         self.skipped: set[int] = set()
+        #: gateways whose way there failed, and how often (see ``ROUTE_ATTEMPTS``).
+        self.route_failures: dict[int, int] = {}
         self.fault: str | None = None
         self._shortest_ttl = math.inf  # of the leases granted: renewals come thrice per TTL
         self.events: list[dict[str, Any]] = []
@@ -110,6 +117,7 @@ class AgentBase:
         self._seq = 0
         self._last_acked_at: float | None = None
         self._renewed_at = -math.inf
+        #: held while reporting and renewing, and while giving a lease or reservation back
         self._beat = threading.Lock()
         self._ack_lock = threading.Lock()  # acks come on the session's thread mid-heartbeat
 
@@ -301,11 +309,11 @@ class AgentBase:
             else (float(g.get("x_b") or 0.0), float(g.get("y_b") or 0.0))
             for g in self.client.gateways(pid)
         ]
-        if entry is not None:
-            known.append(entry)
         for gw in result.gateways_place_frame:
             if any(math.hypot(gw.x - kx, gw.y - ky) < SAME_GATEWAY_M for kx, ky in known):
                 continue
+            if entry is not None and math.hypot(gw.x - entry[0], gw.y - entry[1]) < ENTRY_SAME_M:
+                continue  # the doorway it came in by, seen again a little along its wall
             self.client.create_gateway(pid, gw.x, gw.y, gw.width)
             known.append((gw.x, gw.y))
         if not keep_lease:
@@ -329,14 +337,18 @@ class AgentBase:
         return grant
 
     def _release_lease(self, place_id: int) -> None:
-        self.held_leases.discard(place_id)
-        self.control.released("place", place_id)
-        self._quiet(lambda: self.client.release_lease(place_id))
+        # after any renewal in flight: a renewal answered "lapsed" because this release got
+        # there first would be taken for a lease lost, and end the mode
+        with self._beat:
+            self.held_leases.discard(place_id)
+            self.control.released("place", place_id)
+            self._quiet(lambda: self.client.release_lease(place_id))
 
     def _release_gateway(self, gid: int) -> None:
-        self.held_reservations.discard(gid)
-        self.control.released("gateway", gid)
-        self._quiet(lambda: self.client.release_gateway(gid))
+        with self._beat:  # after any renewal in flight (see ``_release_lease``)
+            self.held_reservations.discard(gid)
+            self.control.released("gateway", gid)
+            self._quiet(lambda: self.client.release_gateway(gid))
 
     def _place_id_by_name(self, name: str) -> int | None:
         for p in self.client.places():

@@ -9,10 +9,11 @@ then each run's wall time includes sharing the CPU with the others.)
 
 Tuning apart from judging (issue 16): ``DEV_SEEDS`` are the development set, the runs the
 agent's constants were chosen on (the doorway feel in ``aike_agent/doorway.py``, the
-exploration and crossing constants in ``aike_agent/agent.py``); ``HELD_OUT_SEEDS`` were never
-looked at while tuning. A run's seed is the first robot's (robot k has seed + k). Change a
-constant on the development seeds only; judge it on the held-out ones.
-``tests/test_building.py`` runs three agents on ``HELD_OUT_SEEDS[0]``.
+exploration and crossing constants in ``aike_agent/modes/explore.py``, ``aike_agent/crossing.py``
+and ``aike_agent/pose.py``); ``HELD_OUT_SEEDS`` were never looked at while tuning. A run's seed
+is the first robot's (robot k has seed + k). Change a constant on the development seeds only;
+judge it on the held-out ones. ``tests/test_building.py`` runs three agents on development
+seeds 0 and 1.
 
 Reports simulated robot time (the longest-running agent's clock: what the fleet's exploration
 would take on real Pioneers), wall time, places and linked gateways, and the merged map's

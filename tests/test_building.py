@@ -22,6 +22,8 @@ from shared.accuracy import accuracy
 from shared.grid import OccupancyGrid
 from shared.rosmap import load_world, room_labels, world_doors
 
+#: Server TTLs for these runs (see the ``server`` fixture): liveness bounds, not speed goals.
+LIVENESS_TTL_S = 300.0
 OP_KEY = "op-key-for-building-tests-0123456789ab"
 FLEET_KEY = "fleet-key-for-building-tests-012345678"
 
@@ -34,7 +36,8 @@ class DoorwayWatch:
         self.fleet = fleet
         self.doors = doors
         self.checks = 0
-        self.conflicts: list[tuple[int, list[str]]] = []
+        #: (door, robots in it, what each agent then held: its gateway reservations)
+        self.conflicts: list[tuple[int, list[str], dict[str, list[int]]]] = []
         self._lock = threading.Lock()
 
     def _inside(self, x: float, y: float, door: tuple[float, float, float, bool]) -> bool:
@@ -51,8 +54,9 @@ class DoorwayWatch:
             self.checks += 1
             for k, door in enumerate(self.doors):
                 inside = [n for n, p in poses.items() if self._inside(p.x, p.y, door)]
-                if len(inside) > 1:
-                    self.conflicts.append((k, inside))
+                if len(inside) > 1 and len(self.conflicts) < 20:
+                    held = {a.name: sorted(a.held_reservations) for a in self.fleet.agents}
+                    self.conflicts.append((k, inside, held))
 
     def install(self, monkeypatch: pytest.MonkeyPatch) -> DoorwayWatch:
         """Check after every advance of any simulated robot's clock (a robot's pose moves
@@ -74,30 +78,34 @@ def _sides(door: tuple[float, float, float, bool]) -> list[tuple[float, float]]:
 
 @pytest.fixture
 def server(tmp_path: Path) -> Iterator[ServerThread]:
-    settings = Settings(data_dir=tmp_path, operator_key=OP_KEY, fleet_key=FLEET_KEY, dev=True)
+    # the TTLs bound how long a dead agent's work waits for another; no agent dies here, and
+    # on a loaded machine the threads that renew (three agents, the server and the simulator
+    # in one process) can be starved past the defaults: a lease lapsed at load 15 on 2 cores
+    settings = Settings(data_dir=tmp_path, operator_key=OP_KEY, fleet_key=FLEET_KEY, dev=True,
+                        lease_ttl_s=LIVENESS_TTL_S, reservation_ttl_s=LIVENESS_TTL_S,
+                        agent_timeout_s=LIVENESS_TTL_S)
     srv = ServerThread(create_app(settings)).start()
     yield srv
     srv.stop()
 
 
 #: The merged map's accuracy over the whole building, at least (measured 0.876-0.894 over the
-#: development seeds 0-3 of benchmarks/bench_building.py; this test still runs seed 0 of them:
+#: development seeds 0-3 of benchmarks/bench_building.py; this test runs seeds 0 and 1 of them:
 #: on held-out seeds the fleet does not yet reach this, see issue 16).
 MIN_BUILDING_ACCURACY = 0.85
+#: The robots' noise seeds this test runs (development seeds of bench_building.py). The run
+#: also varies with the threads' timing (who gets a token first, where the others stand).
+SEEDS = (0, 1)
 
 
-@pytest.mark.xfail(
-    reason="known regression, open in issues 10 and 16: at this commit the three-agent office "
-    "run fails, once with a room never made a place (door 6 unexplored) and once with the "
-    "doorway watch reporting two robots at door 4 (whether the docked robots or a real "
-    "crossing is to be found out first)", strict=False)
 @pytest.mark.timeout(3600)  # a hang bound for a long simulation, not a speed goal
+@pytest.mark.parametrize("seed", SEEDS)
 def test_three_agents_explore_office_into_places_joined_at_its_doors(
-    server: ServerThread, monkeypatch: pytest.MonkeyPatch
+    server: ServerThread, monkeypatch: pytest.MonkeyPatch, seed: int
 ) -> None:
     world = load_world("office")
     doors = [(d.x, d.y, d.width, d.horizontal) for d in world_doors("office")]
-    fleet = DemoFleet(server.url, FLEET_KEY, "office", 3)
+    fleet = DemoFleet(server.url, FLEET_KEY, "office", 3, seed=seed)
     watch = DoorwayWatch(fleet, doors).install(monkeypatch)
     fleet.start()
     op = PikeClient(server.url, OP_KEY)

@@ -31,6 +31,9 @@ CLOSED_DOOR_MARGIN_M = 0.3
 #: a pause, this many times.
 EMPTY_MAP_RETRIES = 2
 EMPTY_MAP_WAIT_S = 1.0
+#: A gateway whose way there (through known places) failed this often is left to the others:
+#: one failure says more about the agent's belief than about the gateway.
+ROUTE_ATTEMPTS = 3
 #: Exploration steps mapped around the robot before matching it against a place's map: a
 #: corridor's end looks like much else until enough of it is seen.
 LOCALISE_STEPS = 20
@@ -58,8 +61,16 @@ class Exploring(Crossing):
             try:
                 self.traverse(route)
             except ValueError as exc:
-                log.warning("%s: cannot get to gateway %s: %s", self.name, g["id"], exc)
-                self.skipped.add(int(g["id"]))
+                # the way failed, not the gateway: most often the belief is off in the place
+                # the agent is in (a known doorway not where it looked). Correct the pose and
+                # try again; only a gateway whose way keeps failing is left to the others
+                gid = int(g["id"])
+                self.route_failures[gid] = self.route_failures.get(gid, 0) + 1
+                log.warning("%s: cannot get to gateway %s (%d of %d): %s", self.name, gid,
+                            self.route_failures[gid], ROUTE_ATTEMPTS, exc)
+                if self.route_failures[gid] >= ROUTE_ATTEMPTS:
+                    self.skipped.add(gid)
+                self.recover()
                 continue
             fresh = self.claim(g)
             if fresh is None:

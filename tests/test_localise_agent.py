@@ -1,0 +1,106 @@
+"""The localiser and the fleet's hand-out as the agent uses them: a belief gone wrong in a known
+place recovered by Monte Carlo localisation against the place's map (from the simulator's
+truth), and a gateway whose way there fails tried again before it is left to the others.
+Simulated time only: the heartbeat runs on the robot's clock; no wall-clock bound is asserted.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import pytest
+
+from aike_agent.agent import ROUTE_ATTEMPTS, FleetAgent, Here
+from aike_agent.client import PikeClient
+from aike_agent.localise import map_of_world
+from aike_agent.robot.base import Pose
+from pike_server.demo import ServerThread
+from shared.rosmap import load_world
+from tests.simtime import TickingSim
+from tests.test_agent import FLEET_KEY, server  # noqa: F401, F811 - the server fixture
+
+BEAT_S = 0.5  # simulated seconds between heartbeats
+
+
+def _agent(srv: ServerThread, robot: TickingSim) -> FleetAgent:
+    client = PikeClient(srv.url)
+    reg = client.register("recoverer", FLEET_KEY)
+    agent = FleetAgent(client, reg.id, "recoverer", robot, clock=lambda: robot.clock_s)
+    last = [-math.inf]
+
+    def tick(now: float) -> None:  # the heartbeat on simulated time
+        if now - last[0] >= BEAT_S:
+            last[0] = now
+            agent.heartbeat()
+
+    robot.on_tick = tick
+    agent.heartbeat()
+    return agent
+
+
+def _error(agent: FleetAgent, truth: Pose) -> float:
+    x, y, _ = agent.pose_in_place()
+    return math.hypot(x - truth.x, y - truth.y)
+
+
+@pytest.mark.parametrize(("world_name", "seed"), [("l-place", 1), ("complex", 2)])
+def test_a_belief_half_a_metre_off_is_recovered_against_the_place_map(
+    server: ServerThread, world_name: str, seed: int  # noqa: F811 - the fixture
+) -> None:
+    world = load_world(world_name)
+    robot = TickingSim(world, seed=seed)
+    agent = _agent(server, robot)
+    try:
+        # the place's map is the world's truth, in the world's frame: the robot's odometry
+        # starts at (0, 0) where it stands, so that frame lies at -start in odometry
+        pid = agent._create_place("truth")  # noqa: SLF001
+        agent._lease(pid)  # noqa: SLF001
+        agent.client.post_map(pid, map_of_world(world), agent._fencing[pid])  # noqa: SLF001
+        agent._release_lease(pid)  # noqa: SLF001
+        start = robot.true_pose
+        agent.here = Here(pid, (-start.x, -start.y))
+        assert _error(agent, robot.true_pose) < 0.05
+        robot_belief_off = (0.45, -0.3)
+        agent.robot.correct(*robot_belief_off)
+        assert _error(agent, robot.true_pose) > 0.5
+        assert agent.recover()
+        assert _error(agent, robot.true_pose) < 0.1, agent.pose_in_place()
+        assert any("recovered" in e for e in agent.events)
+    finally:
+        agent.client.close()
+
+
+def test_a_gateway_whose_way_fails_is_tried_again_then_left_to_the_others(
+    server: ServerThread, monkeypatch: pytest.MonkeyPatch  # noqa: F811 - the fixture
+) -> None:
+    # the way to a gateway fails (the belief off in the place the agent is in): the agent
+    # recovers its pose and tries again; only after ROUTE_ATTEMPTS failures does it leave the
+    # gateway to the others (before, the first failure dropped it: three agents each failing
+    # once left a room unexplored)
+    robot = TickingSim(load_world("gateway"), seed=3)
+    agent = _agent(server, robot)
+    gateway: dict[str, Any] = {"id": 7, "place_a": 1, "place_b": None, "x": 1.0, "y": 0.0}
+    tries: list[int] = []
+    recoveries: list[int] = []
+
+    def next_unexplored() -> tuple[list[Any], dict[str, Any]] | None:
+        return None if 7 in agent.skipped else ([({"id": 3}, 2)], gateway)
+
+    def traverse(route: list[Any], places: Any = None) -> None:
+        tries.append(len(route))
+        raise ValueError("gateway 3: blocked at every offset")
+
+    monkeypatch.setattr(agent, "enter_start_place", lambda: Here(1, (0.0, 0.0)))
+    monkeypatch.setattr(agent, "next_unexplored", next_unexplored)
+    monkeypatch.setattr(agent, "_others_still_mapping", lambda: False)
+    monkeypatch.setattr(agent, "traverse", traverse)
+    monkeypatch.setattr(agent, "recover", lambda: recoveries.append(1) or True)
+    try:
+        agent.explore_building()
+        assert len(tries) == ROUTE_ATTEMPTS
+        assert len(recoveries) == ROUTE_ATTEMPTS
+        assert agent.skipped == {7}
+        assert agent.route_failures == {7: ROUTE_ATTEMPTS}
+    finally:
+        agent.client.close()
