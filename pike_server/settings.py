@@ -77,13 +77,16 @@ class Settings(BaseSettings):
     #: how long an agent's token works from its registration or its last rotation
     agent_token_ttl_s: float = Field(default=30 * 86400.0, gt=0, le=10 * 365 * 86400.0)
     #: rate limits and quotas, per credential (the fleet key, the operator key, each agent's
-    #: token) and per minute; over one a request is answered 429 with Retry-After.
+    #: token) and per minute; over one a request is answered 429 with Retry-After. Counted in
+    #: the database: they hold across every server process on it (``limits.SharedLimiter``).
     rate_registrations_per_min: int = Field(default=60, ge=1, le=1_000_000)
     rate_places_per_min: int = Field(default=120, ge=1, le=1_000_000)
     rate_map_versions_per_min: int = Field(default=600, ge=1, le=1_000_000)
     rate_map_bytes_per_min: int = Field(default=256 * 1024 * 1024, ge=1024, le=1 << 40)
     #: failed authentications per client address and minute; past it every request from
     #: that address that carries a key is refused (429) unchecked until the bucket refills.
+    #: Counted in each server process (no database write per guess): with N processes an
+    #: address is slowed down after at most N times this.
     rate_auth_failures_per_min: int = Field(default=30, ge=1, le=1_000_000)
     #: whose clock decides when leases and reservations lapse and agents are lost:
     #: ``database`` (Postgres: the database server's, one clock for every server process;
