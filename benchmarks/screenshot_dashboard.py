@@ -72,7 +72,9 @@ def screenshot(browser: Any, out: Path, places: int, timeout_s: float, speed: fl
             page = _open(browser, server.url, 1600, 900)
             try:
                 page.wait_for_function(
-                    """(n) => document.querySelectorAll('[data-place]').length >= n
+                    # mapped places (a place being mapped is on the page before its map)
+                    """(n) => [...window.pikeDashboard.model.places.values()]
+                         .filter((p) => p.latest_version).length >= n
                        && document.querySelectorAll('[data-agent]').length >= 3""",
                     arg=places, timeout=timeout_s * 1000)
             except PlaywrightTimeout:  # a slow machine: show how far the demo got
@@ -82,6 +84,8 @@ def screenshot(browser: Any, out: Path, places: int, timeout_s: float, speed: fl
             page.wait_for_function("() => window.pikeDashboard.stats.draws > 0")
             shown = page.evaluate("""() => ({
                 places: document.querySelectorAll('[data-place]').length,
+                mapped: [...window.pikeDashboard.model.places.values()]
+                    .filter((p) => p.latest_version).length,
                 robots: [...document.querySelectorAll('[data-agent]')].map(
                     (r) => r.dataset.agent + ' ' + r.dataset.state),
                 gateways: document.querySelectorAll('[data-gateway]').length})""")
@@ -91,7 +95,8 @@ def screenshot(browser: Any, out: Path, places: int, timeout_s: float, speed: fl
         finally:
             fleet.stop()
             server.stop()
-    return (f"{shown['places']} places, {shown['gateways']} gateways, robots "
+    return (f"{shown['places']} places ({shown['mapped']} mapped), {shown['gateways']} "
+            f"gateways, robots "
             f"{', '.join(shown['robots'])}")
 
 
