@@ -11,6 +11,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import ndimage
 
 from aike_agent.mapping.cleanup import clean_map, crop_known
 from aike_agent.mapping.critical_points import building_gateways
@@ -20,6 +21,7 @@ from aike_agent.mapping.gateways import (
     find_gateways,
     gateway_mask,
     narrow_mask,
+    pinches,
     place_gateways,
     separating,
 )
@@ -119,6 +121,10 @@ AUTO_BASE_STEPS = 100
 AUTO_STEPS_PER_M2 = 2.0
 AUTO_MAX_STEPS = 600
 
+#: A gateway or narrow passage this near the start holds the robot's own place (it started
+#: in a corridor narrower than a door, or in a doorway): it does not bound the place.
+HOME_CLEAR_M = 0.3
+
 #: How much of a heading error one move shows is corrected at once (one move's estimate is
 #: noisy; the error it tracks builds up slowly).
 HEADING_GAIN = 0.5
@@ -128,6 +134,18 @@ def _place_cells(view: OccupancyGrid, blocked: np.ndarray, home: tuple[float, fl
     """Free cells connected to ``home`` without crossing ``blocked``: the place's mapped area
     (space seen through a doorway does not grow the budget)."""
     return int(home_region((view.data == FREE) & ~blocked, view, home).sum())
+
+
+def _holding(mask: np.ndarray, view: OccupancyGrid, home: tuple[float, float]) -> np.ndarray:
+    """The 8-connected components of ``mask`` within HOME_CLEAR_M of ``home``."""
+    labels, n = ndimage.label(mask, structure=np.ones((3, 3), dtype=bool))
+    if n == 0:
+        return np.zeros_like(mask)
+    r, c = view.world_to_cell(*home)
+    k = int(math.ceil(HOME_CLEAR_M / view.resolution_m))
+    near = labels[max(r - k, 0) : r + k + 1, max(c - k, 0) : c + k + 1]
+    ids = np.unique(near[near > 0])
+    return np.isin(labels, ids)
 
 
 class Explorer:
@@ -213,7 +231,7 @@ class Explorer:
             # decide on the known part of the place map (plus a margin): the work per step
             # then grows with the place, not with the map's allocation
             view = crop_known(self.grid, margin=VIEW_MARGIN_CELLS)
-            blocked, gates = self._blocked(view)
+            blocked, gates = self._blocked(view, home)
             if steps >= self.budget(_place_cells(view, blocked, home)):
                 reason = "max_steps"
                 break
@@ -307,7 +325,8 @@ class Explorer:
                 cleaned, max_width_m=self.strategy.gateway_max_m, max_unknown_share=0.0
             )
         found = find_gateways(cleaned, max_width_m=self.strategy.gateway_max_m)
-        return separating(cleaned, found)
+        # only where the free space narrows: a corridor's cross-section bounds no place
+        return pinches(cleaned, separating(cleaned, found))
 
     def _final_gateways(self, cleaned: OccupancyGrid) -> list[Gateway]:
         """The openings of the finished place map: the paper's gaps under its rule; else
@@ -316,12 +335,17 @@ class Explorer:
             return self._gateways(cleaned)
         return building_gateways(cleaned, self.strategy.gateway_max_m)
 
-    def _blocked(self, view: OccupancyGrid) -> tuple[np.ndarray, np.ndarray | None]:
+    def _blocked(
+        self, view: OccupancyGrid, home: tuple[float, float]
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         """The gateways and narrow passages found so far, and the doorways closed from the
         start: the robot stays inside its place. Also the gateway cells it may look through
-        (None under the paper's rule)."""
+        (None under the paper's rule). A passage the robot started in is its place, not a way
+        out of it: it is not blocked."""
         cleaned = clean_map(view)
-        gates = gateway_mask(view, self._gateways(cleaned)) | narrow_mask(cleaned)
+        pinch = not self.strategy.paper_gateways
+        gates = gateway_mask(view, self._gateways(cleaned)) | narrow_mask(cleaned, pinch=pinch)
+        gates &= ~_holding(gates, view, home)
         mask = gates.copy()
         res = view.resolution_m
         for x0, y0, x1, y1 in self.closed:

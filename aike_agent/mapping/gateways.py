@@ -34,6 +34,10 @@ UNSEEN_CONFIDENCE = 0.5
 JAMB_CELLS = 3
 #: An occupied component smaller than this is speckle, not a wall that can bound a doorway.
 MIN_WALL_CELLS = 4
+#: A pinch (issue 9): within this distance across a gap, on both sides, the free space is
+#: wider by at least WIDER_M (a door's depth in a wall, and the wall's fringe in a sonar map).
+PROBE_M = 0.6
+WIDER_M = 0.4
 
 
 @dataclass(frozen=True)
@@ -178,21 +182,53 @@ def gateway_mask(grid: OccupancyGrid, gateways: list[Gateway]) -> np.ndarray:
     return mask
 
 
-def _narrow_rows(data: np.ndarray, occ: np.ndarray, res: float, min_cells: int) -> np.ndarray:
-    """Free cells lying in a row run between two ``occ`` cells narrower than NARROW_MAX_M."""
+def _run_widths(occ: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per cell: the width in cells of its row run between the nearest ``occ`` cells either
+    side (a large number where a side has none), and that run's first and last ``occ``
+    column."""
     rows, cols = occ.shape
     idx = np.broadcast_to(np.arange(cols), occ.shape)
     prev = np.maximum.accumulate(np.where(occ, idx, -1), axis=1)
     nxt = np.minimum.accumulate(np.where(occ, idx, cols)[:, ::-1], axis=1)[:, ::-1]
-    run = nxt - prev - 1
-    bounded = (prev >= 0) & (nxt < cols)
-    return (data == FREE) & bounded & (run >= min_cells) & (run * res < NARROW_MAX_M)
+    run = np.where((prev >= 0) & (nxt < cols), nxt - prev - 1, 10 * cols)
+    return np.where(occ, 0, run), prev, nxt
 
 
-def narrow_mask(grid: OccupancyGrid, smoothing_cells: int = SMOOTHING_CELLS) -> np.ndarray:
+def _pinched_rows(run: np.ndarray, res: float) -> np.ndarray:
+    """Cells whose row run is a pinch: within PROBE_M across it, on both sides, a row run
+    through the same column is at least WIDER_M wider (or has no wall on a side). A doorway
+    is one; a corridor of one width is none along its length."""
+    k = max(1, int(round(PROBE_M / res)))
+    margin = int(round(WIDER_M / res))
+    wider = {-1: np.zeros(run.shape, dtype=bool), 1: np.zeros(run.shape, dtype=bool)}
+    for d in range(1, k + 1):
+        wider[1][:-d] |= run[d:] >= run[:-d] + margin
+        wider[-1][d:] |= run[:-d] >= run[d:] + margin
+    return wider[-1] & wider[1]
+
+
+def _narrow_rows(
+    data: np.ndarray, occ: np.ndarray, res: float, min_cells: int, pinch: bool
+) -> np.ndarray:
+    """Free cells lying in a row run between two ``occ`` cells narrower than NARROW_MAX_M
+    (``pinch``: only runs that are a pinch at their middle, ``_pinched_rows``)."""
+    run, prev, nxt = _run_widths(occ)
+    narrow = (data == FREE) & (run >= min_cells) & (run * res < NARROW_MAX_M)
+    if not pinch:
+        return narrow
+    mid = np.clip((prev + nxt) // 2, 0, occ.shape[1] - 1)
+    pinched = _pinched_rows(run, res)
+    return narrow & np.take_along_axis(pinched, mid, axis=1)
+
+
+def narrow_mask(
+    grid: OccupancyGrid, smoothing_cells: int = SMOOTHING_CELLS, pinch: bool = False
+) -> np.ndarray:
     """Free cells of passages narrower than a gateway's maximum width, along a row or a column,
     between walls: where a doorway may be. The explorer does not cross them, so it stays in its
-    place even before the doorway's walls are mapped well enough to find the gateway itself."""
+    place even before the doorway's walls are mapped well enough to find the gateway itself.
+    ``pinch`` (issue 9): only where the passage is narrower than on both sides of it, so a
+    corridor narrower than a door is not cut along its length."""
     res = grid.resolution_m
     m = smoothing_cells + 1
     # only walls bound a passage: lone occupied cells (sensor speckle, a bump) do not
@@ -201,9 +237,29 @@ def narrow_mask(grid: OccupancyGrid, smoothing_cells: int = SMOOTHING_CELLS) -> 
     if n:
         sizes = np.bincount(labels.ravel())
         occ = occ & (sizes[labels] >= MIN_WALL_CELLS)
-    rows = _narrow_rows(grid.data, occ, res, m)
-    cols = _narrow_rows(grid.data.T, occ.T, res, m).T
+    rows = _narrow_rows(grid.data, occ, res, m, pinch)
+    cols = _narrow_rows(grid.data.T, occ.T, res, m, pinch).T
     return rows | cols
+
+
+def pinches(grid: OccupancyGrid, gateways: list[Gateway]) -> list[Gateway]:
+    """The gateways where the free space narrows (``_pinched_rows`` at the gap's middle): a
+    cross-section of a corridor, between its two walls, is a gap of the same shape as a door
+    but bounds no place (issue 9: corridors were cut into pieces while being explored)."""
+    if not gateways:
+        return []
+    occ = grid.data == OCCUPIED
+    res = grid.resolution_m
+    pinched = {
+        "x": _pinched_rows(_run_widths(occ)[0], res),
+        "y": _pinched_rows(_run_widths(occ.T)[0], res).T,
+    }
+    out = []
+    for g in gateways:
+        r, c = grid.world_to_cell(g.x, g.y)
+        if grid.in_bounds(r, c) and pinched[g.axis][r, c]:
+            out.append(g)
+    return out
 
 
 def separating(grid: OccupancyGrid, gateways: list[Gateway], probe_m: float = 0.4) -> list[Gateway]:
