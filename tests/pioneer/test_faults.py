@@ -6,6 +6,7 @@ from __future__ import annotations
 import _thread
 import collections
 import math
+import signal
 import threading
 
 import pytest
@@ -124,11 +125,17 @@ class _CtrlCOnFirstVel(collections.deque):
 
 
 def test_ctrl_c_during_a_move_stops_the_motors(make_emulator, connect):
+    # Ctrl-C as a command line gets it: Python's own handler, whatever a test before this
+    # one left installed (interrupt_main does nothing under SIG_IGN or SIG_DFL)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     emu = make_emulator()
     robot = connect(emu.url)
     emu.commands = _CtrlCOnFirstVel(emu.commands, maxlen=emu.commands.maxlen)
-    with pytest.raises(KeyboardInterrupt):
-        robot.move(3.0)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            robot.move(3.0)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert wait_until(lambda: emu.stops >= 1) and not emu.motors_running
     robot.close()
     cmds = [c for _, c, _ in emu.commands]
