@@ -115,11 +115,13 @@ ScoreFn = Callable[[np.ndarray], tuple[float, float]]
 
 
 #: The automatic step budget (``max_steps=None``): a base, plus steps per m² of free space
-#: mapped, up to a cap. Exploring ends long before it on every place measured (docs/REALMAPS.md):
-#: it only stops a run that would not end.
+#: mapped, up to a cap; it only stops a run that would not end. At 2 steps a m² it stopped
+#: halls and L shapes of the development set with much of them unknown: lab_f_scan#39
+#: (114 m²) needed 589 steps to end, lab_f_scan#37 (34 m²) 210 (bench_realmaps.py
+#: --max-steps 600, 2026-12-16).
 AUTO_BASE_STEPS = 100
-AUTO_STEPS_PER_M2 = 2.0
-AUTO_MAX_STEPS = 600
+AUTO_STEPS_PER_M2 = 5.0
+AUTO_MAX_STEPS = 1500
 
 #: A gateway or narrow passage this near the start holds the robot's own place (it started
 #: in a corridor narrower than a door, or in a doorway): it does not bound the place.
@@ -193,7 +195,7 @@ class Explorer:
     def budget(self, place_cells: int | None = None) -> int:
         """The step budget: ``max_steps`` when given, else a safety net that grows with the
         place's free area mapped so far (``place_cells`` cells; a 10 x 10 m room: about
-        300 steps)."""
+        600 steps)."""
         if self.max_steps is not None:
             return self.max_steps
         if place_cells is None:
