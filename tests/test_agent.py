@@ -50,7 +50,9 @@ def server(tmp_path: Path) -> Iterator[ServerThread]:
 
 
 def _agent(server: ServerThread, name: str, robot: SimRobot, session: bool = True) -> FleetAgent:
-    client = PikeClient(server.url)
+    # the answer timeout a hang bound too: a first registration timed out at 10 s on a
+    # loaded 2-core machine (the server runs in this process, beside the test's threads)
+    client = PikeClient(server.url, timeout=HANG_S)
     reg = client.register(name, FLEET_KEY)
     agent = FleetAgent(client, reg.id, name, robot, state_period_s=0.1)
     if session:
