@@ -15,6 +15,7 @@ import numpy as np
 
 from aike_agent.doorway import FEEL_MAX_SLIP_M, feel_along_wall, feel_run, side_sonar
 from aike_agent.mapping.planning import CLEARANCE_M, astar, free_space, reachable, simplify
+from aike_agent.place_graph import sides
 from aike_agent.pose import RELOCALISE_WINDOW_M, Localising
 from aike_agent.robot.base import normalize_angle
 from aike_agent.session import Here
@@ -65,9 +66,9 @@ class Crossing(Localising):
             for flag in flags:
                 if flag in self.handlers:
                     self.handlers[flag](self, self.here.place_id)
-            at_a = int(g["place_a"]) == self.here.place_id
-            gx, gy = (float(g["x"]), float(g["y"])) if at_a else (float(g["x_b"]), float(g["y_b"]))
-            ex, ey = (float(g["x_b"]), float(g["y_b"])) if at_a else (float(g["x"]), float(g["y"]))
+            (gx, gy), beyond, _ = sides(g, self.here.place_id)
+            assert beyond is not None, "a route runs through linked gateways"
+            ex, ey = beyond
             gid = int(g["id"])
             while True:
                 self.control.checkpoint()
@@ -333,6 +334,30 @@ def disc(grid: OccupancyGrid, x: float, y: float, radius_m: float) -> np.ndarray
     rows, cols = np.indices(grid.data.shape)
     r, c = grid.world_to_cell(x, y)
     return np.asarray(np.hypot(rows - r, cols - c) * grid.resolution_m <= radius_m)
+
+
+#: A point this far past a doorway's wall, within this of the doorway along the wall, lies
+#: in the place beyond it.
+PAST_WALL_M = 0.25
+PAST_ALONG_M = 2.0
+
+
+def passed_doorway(
+    grid: OccupancyGrid, x: float, y: float, doors: list[tuple[int, float, float]]
+) -> int | None:
+    """Which of a place's doorways ((gateway id, x, y) in its frame) the point (x, y) lies
+    past: across the doorway's wall from the place's own origin (where it was entered),
+    the nearest such doorway along its wall; None when the point lies inside the place."""
+    best: tuple[float, int] | None = None
+    for gid, gx, gy in doors:
+        ux, uy = crossing_axis(grid, gx, gy)
+        inward = -(gx * ux + gy * uy)  # the origin's side of the wall
+        across = (x - gx) * ux + (y - gy) * uy
+        along = abs((x - gx) * -uy + (y - gy) * ux)
+        if across * inward < 0 and abs(across) >= PAST_WALL_M and along <= PAST_ALONG_M:
+            if best is None or along < best[0]:
+                best = (along, gid)
+    return None if best is None else best[1]
 
 
 def crossing_axis(grid: OccupancyGrid, gx: float, gy: float) -> tuple[float, float]:

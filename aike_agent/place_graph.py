@@ -29,6 +29,51 @@ def describe(goal: int | str) -> str:
     return f"with id {ref}" if isinstance(ref, int) else f"named {ref!r}"
 
 
+def links(gateways: list[dict[str, Any]]) -> list[tuple[dict[str, Any], int, int]]:
+    """The linked gateways (both sides known): (gateway, place a, place b)."""
+    return [
+        (g, int(g["place_a"]), int(g["place_b"]))
+        for g in gateways
+        if g.get("place_a") is not None and g.get("place_b") is not None
+        and g.get("x_b") is not None
+    ]
+
+
+def sides(
+    g: dict[str, Any], place_id: int
+) -> tuple[tuple[float, float], tuple[float, float] | None, int | None]:
+    """A gateway seen from ``place_id``: where it lies in that place's frame, where it lies
+    in the frame of the place beyond and which place that is (None, None: not linked)."""
+    a_side = (float(g["x"]), float(g["y"]))
+    b_side = None if g.get("x_b") is None else (float(g["x_b"]), float(g["y_b"]))
+    b = None if g.get("place_b") is None else int(g["place_b"])
+    if int(g["place_a"]) == place_id:
+        return a_side, (b_side if b is not None else None), b
+    assert b_side is not None, "a gateway seen from its far side is linked"
+    return b_side, a_side, int(g["place_a"])
+
+
+def neighbours(places: set[int], gateways: list[dict[str, Any]]) -> set[int]:
+    """The places one linked gateway away from any of ``places``."""
+    return {b for _, a, b in links(gateways) if a in places} | {
+        a for _, a, b in links(gateways) if b in places
+    }
+
+
+def first_step(
+    start: int, goal: int, gateways: list[dict[str, Any]]
+) -> list[tuple[dict[str, Any], int]] | None:
+    """The first gateway of the route from ``start`` to ``goal`` (any linked gateway of
+    ``start`` when it is the goal), as a one-step route; None when ``start`` has none."""
+    route = plan_route(start, goal, gateways)
+    if route:
+        return route[:1]
+    for g, a, b in links(gateways):
+        if start in (a, b):
+            return [(g, b if a == start else a)]
+    return None
+
+
 def plan_route(
     start: int, goal: int, gateways: list[dict[str, Any]]
 ) -> list[tuple[dict[str, Any], int]] | None:
@@ -36,12 +81,9 @@ def plan_route(
     if start == goal:
         return []
     edges: dict[int, list[tuple[dict[str, Any], int]]] = {}
-    for g in gateways:
-        a, b = g.get("place_a"), g.get("place_b")
-        if a is None or b is None or g.get("x_b") is None:
-            continue
-        edges.setdefault(int(a), []).append((g, int(b)))
-        edges.setdefault(int(b), []).append((g, int(a)))
+    for g, a, b in links(gateways):
+        edges.setdefault(a, []).append((g, b))
+        edges.setdefault(b, []).append((g, a))
     prev: dict[int, tuple[int, dict[str, Any]]] = {}
     q = deque([start])
     seen = {start}

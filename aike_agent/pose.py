@@ -50,6 +50,9 @@ RECOVER_SIGMA_M = 0.8
 RECOVER_SIGMA_RAD = math.radians(10.0)
 RECOVER_PARTICLES = 1500
 RECOVER_MAX_STD_M = 0.15
+#: A library match within this of the best one, in another place, makes that place a
+#: look-alike: the match alone does not say which of them the robot is in.
+LOCALISE_MARGIN = 0.08
 
 
 class Localising(PlaceMapping):
@@ -120,26 +123,61 @@ class Localising(PlaceMapping):
         )
         return match(partial.raw_place_frame, place, free_at=here, **prior), probe.home_odom
 
-    def localise(self, places: dict[int, dict[str, Any]]) -> Here:
-        """Map part of the place around and match it against every place in the library."""
+    def localise(
+        self, places: dict[int, dict[str, Any]], among: set[int] | None = None
+    ) -> Whereabouts:
+        """Map the place around and match it against every place in the library (or only
+        those ``among``). Places that fit about as well as the best (within
+        ``LOCALISE_MARGIN``) are look-alikes: all are kept as candidates, and the answer is
+        sure only when there is one."""
         probe = Here(-1, self._odom_xy())
         # the whole place: a corner of a room, or a stretch of a corridor, is too alike to
         # others to tell where one is
         partial = self._map_place(probe).raw_place_frame
-        best: tuple[float, int, float, float] | None = None
+        # where the robot started mapping (the partial map's origin) lies in the place's
+        # free space; where it ends may lie past a doorway, in another place
+        stands = (0.0, 0.0)
+        fits: list[tuple[float, int, float, float]] = []
         for pid in places:
+            if among is not None and pid not in among:
+                continue
             try:
                 stored = self.client.map(pid)
             except PikeError:
                 continue
-            m = match(partial, stored.grid, rotations=False)
-            if best is None or m.score > best[0]:
-                best = (m.score, pid, m.dx, m.dy)
-        if best is None:
+            m = match(partial, stored.grid, rotations=False, free_at=stands)
+            if math.isfinite(m.score):
+                fits.append((m.score, pid, m.dx, m.dy))
+        if not fits:
             raise ValueError("the library holds no maps to localise in")
-        score, pid, dx, dy = best
-        self.events.append({"localised": pid, "score": score})
-        return Here(pid, (probe.home_odom[0] - dx, probe.home_odom[1] - dy))
+        fits.sort(reverse=True)
+        score, pid = fits[0][:2]
+        hx, hy = probe.home_odom
+        candidates = tuple(
+            Here(p, (hx - mx, hy - my)) for s, p, mx, my in fits if s >= score - LOCALISE_MARGIN
+        )
+        log.info("%s: library match %s", self.name,
+                 ", ".join(f"{p}:{s:.3f}" for s, p, _, _ in fits))
+        self.events.append(
+            {"localised": pid, "score": score, "candidates": [c.place_id for c in candidates]}
+        )
+        return Whereabouts(candidates)
+
+
+@dataclass(frozen=True)
+class Whereabouts:
+    """A library match: the best fit's place and frame, then every other place that fits
+    about as well (with where its frame would lie)."""
+
+    candidates: tuple[Here, ...]
+
+    @property
+    def here(self) -> Here:
+        return self.candidates[0]
+
+    @property
+    def sure(self) -> bool:
+        return len(self.candidates) == 1
 
 
 @dataclass(frozen=True)

@@ -14,9 +14,12 @@ from typing import Any
 import pytest
 
 from aike_agent.client import PikeClient
+from aike_agent.crossing import passed_doorway
+from aike_agent.place_graph import first_step, neighbours, plan_route
 from pike_server.app import create_app
 from pike_server.demo import ServerThread
 from pike_server.settings import Settings
+from shared.grid import FREE, OCCUPIED, OccupancyGrid
 
 ROOT = Path(__file__).resolve().parent.parent
 OP_KEY = "op-key-for-navigation-tests-0123456789"
@@ -58,3 +61,40 @@ def test_nine_of_ten_seeded_trials_reach_the_named_place(tmp_path: Path) -> None
     assert left_start, rows
     assert {name for name, _ in called} >= left_start
     assert {pid for _, pid in called} == {start_id}
+
+
+def test_a_point_past_a_doorway_lies_in_the_place_beyond_it() -> None:
+    # a room entered at its origin, a wall 0.7 m north of it with a doorway at x = 0: a
+    # point north of the wall and near the doorway is past it; one inside is not, nor one
+    # north of the wall but far along it (another doorway's business)
+    res = 0.05
+    grid = OccupancyGrid.unknown(80, 120, res, (-3.0, -2.0))
+    grid.data[:, :] = FREE
+    r, _ = grid.world_to_cell(0.0, 0.7)
+    grid.data[r, :] = OCCUPIED
+    c0, c1 = grid.world_to_cell(-0.45, 0.7)[1], grid.world_to_cell(0.45, 0.7)[1]
+    grid.data[r, c0 : c1 + 1] = FREE
+    doors = [(7, 0.0, 0.7)]
+    assert passed_doorway(grid, 0.3, 1.4, doors) == 7
+    assert passed_doorway(grid, 0.3, 0.2, doors) is None
+    assert passed_doorway(grid, 0.0, 0.8, doors) is None  # in the doorway itself
+    assert passed_doorway(grid, 2.9, 1.4, doors) is None
+
+
+def test_look_alikes_are_told_apart_by_the_places_their_doorways_lead_to() -> None:
+    def gw(i: int, a: int, b: int | None) -> dict[str, Any]:
+        linked = b is not None
+        return {"id": i, "place_a": a, "place_b": b, "x": 1.0, "y": 0.0,
+                "x_b": 0.0 if linked else None, "y_b": 0.7 if linked else None}
+
+    # a corridor (1) with rooms 2 and 3; room 3 has a doorway to a room never mapped
+    gateways = [gw(1, 1, 2), gw(2, 1, 3), gw(3, 3, None)]
+    assert neighbours({2, 3}, gateways) == {1}
+    assert neighbours({1}, gateways) == {2, 3}
+    step = first_step(2, 3, gateways)
+    assert step is not None and [(g["id"], into) for g, into in step] == [(1, 1)]
+    assert plan_route(2, 3, gateways) is not None
+    # at the goal already: any linked doorway of it
+    step = first_step(3, 3, gateways)
+    assert step is not None and [(g["id"], into) for g, into in step] == [(2, 1)]
+    assert first_step(4, 3, gateways) is None
