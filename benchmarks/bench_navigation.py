@@ -8,11 +8,14 @@ gateway. A trial succeeds when the robot's true pose ends inside the goal's room
 
 Tuning apart from judging (issue 16). ``DEV`` is the development set: the trials on which
 the agent's constants were chosen (the doorway feel's run lengths and slip in
-``aike_agent/doorway.py``, one try per gateway in ``aike_agent/modes/explore.py``): a library
-one agent mapped with seed 0, trials drawn with seed 0. ``HELD_OUT`` sets were never looked at while
-tuning: libraries mapped by three agents (robot seeds 10-12 and 20-22), trials drawn with
-other seeds (robots and agents seeded apart from the development set's). Change a constant
-on ``DEV`` only; judge it on ``HELD_OUT``. ``tests/test_navigation.py`` runs ``HELD_OUT[0]``.
+``aike_agent/doorway.py``, the tries per gateway in ``aike_agent/modes/explore.py``, the
+margin within which another place is a look-alike, ``LOCALISE_MARGIN`` in
+``aike_agent/pose.py``): a library one agent mapped with seed 0, trials drawn with seed 0.
+``HELD_OUT`` sets were never looked at while tuning: libraries mapped by three agents (robot
+seeds 10-12 and 20-22), trials drawn with other seeds (robots and agents seeded apart from
+the development set's). Change a constant on ``DEV`` only; judge it on ``HELD_OUT``.
+``tests/test_navigation.py`` runs ``DEV`` (``build_library`` and ``run_trials`` with their
+default seeds).
 
 Usage: python benchmarks/bench_navigation.py [--trials 10] [--sets dev,held-out-a,...]
                                              [--jobs 1] [--out docs/NAVIGATION.md]
