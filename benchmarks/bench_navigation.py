@@ -31,6 +31,7 @@ import sys
 import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
+from datetime import date
 from pathlib import Path
 
 import numpy as np
@@ -187,7 +188,7 @@ def main() -> None:
         "# Navigation to a named place",
         "",
         f"Measured by `python benchmarks/bench_navigation.py --trials {args.trials} "
-        f"--sets {args.sets} --jobs {args.jobs}` on: {describe()}.",
+        f"--sets {args.sets} --jobs {args.jobs}` on: {describe()}, {date.today()}.",
         "The office explored first (the library); then each trial starts a new robot at a "
         "random pose in a mapped place and navigates to another. Success: the true pose ends "
         "in the goal's room. `dev` is the development set the agent's constants were tuned on "
@@ -206,7 +207,11 @@ def main() -> None:
             f"{places} of 7 | **{wins} of {len(rows)}** | {false_arrivals} |"
         )
     lines += ["", "A trial that ends `done` in another room: the agent took a look-alike room "
-              "for the one it believed it was in."]
+              "for the one it believed it was in. The agent answers where it is only when one "
+              "place fits (every place within `LOCALISE_MARGIN` of the best match is a "
+              "look-alike); otherwise it crosses a look-alike's doorway and matches the place "
+              "entered against those the look-alikes lead to by the place graph "
+              "(`aike_agent/modes/navigate.py`)."]
     for ts, (rows, _) in results:
         lines += [
             "",
