@@ -160,7 +160,8 @@ def cmd_explore(args: argparse.Namespace) -> int:
         "world": args.world,
         "strategy": args.strategy,
         "seed": args.seed,
-        "noise": args.noise,
+        # the simulator's noise model; a Pioneer (or its emulator) brings its own
+        "noise": args.noise if args.robot == "sim" else None,
         "start": list(start) if start else None,
         "steps": res.steps,
         "distance_m": round(res.distance_m, 3),

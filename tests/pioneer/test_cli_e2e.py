@@ -109,6 +109,7 @@ def test_explore_through_the_emulator_matches_the_in_process_simulator(
     assert target is not None
     summary = _through(sim, target, tmp_path, "--world", "gateway")
     assert summary["steps"] == EXPLORE_STEPS
+    assert summary["noise"] is None  # the simulator's noise model is not the Pioneer's
     assert summary["accuracy"] == pytest.approx(in_process_accuracy, abs=ACCURACY_TOLERANCE)
     assert (tmp_path / "map.pgm").exists() and (tmp_path / "trace.json").exists()
 
