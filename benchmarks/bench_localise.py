@@ -37,6 +37,14 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
 from aike_agent.localise import Localiser, SonarMap, map_of_world  # noqa: E402
+from aike_agent.pose import (  # noqa: E402  (what the agent's calls use, for the report)
+    LOCALISE_MARGIN,
+    RECOVER_MAX_STD_M,
+    RECOVER_PARTICLES,
+    RECOVER_SIGMA_M,
+    RECOVER_SIGMA_RAD,
+    RELOCALISE_WINDOW_M,
+)
 from aike_agent.robot.base import Pose, scan_full_turn  # noqa: E402
 from aike_agent.robot.sim import SimRobot  # noqa: E402
 from shared.machine import describe as machine  # noqa: E402
@@ -243,31 +251,43 @@ def write(out: Path, tracks: list[Track], wakes: list[Wake], seeds: int, wall_s:
         )
     lines += [
         "",
-        "## How the agent calls it",
+        "## How the agent uses it",
         "",
-        "One `Localiser` per agent, its maps the places the agent has fetched",
-        "(`{place_id: SonarMap(grid)}`; `set_map` when a `map_updated` message brings a newer",
-        "version). Poses are in the place map's frame; feed it `robot.odometry()` and the rays of",
-        "`scan_full_turn`; after acting on an estimate with `robot.correct(...)`, call",
-        "`rebase(robot.odometry())` so the jump is not taken for motion.",
+        "The agent calls this localiser (Monte Carlo localisation) in one place:",
+        "`recover` in `aike_agent/pose.py`, when a way through known places fails while",
+        "exploring (`aike_agent/modes/explore.py`: most often the belief is off in the room,",
+        "a known doorway not where the robot looked). It builds a `Localiser` over that one",
+        "place's stored map, starts it at the believed pose with a wide prior",
+        f"({RECOVER_SIGMA_M:g} m, {math.degrees(RECOVER_SIGMA_RAD):g} degrees, "
+        f"{RECOVER_PARTICLES} particles), updates it",
+        "with one full-turn scan, and corrects the robot's pose only when the answer is not",
+        f"ambiguous and its spread is at most {RECOVER_MAX_STD_M:g} m; then it tries the way",
+        "again.",
         "",
-        "- **At the dock / a known start**: `start_at(place, x, y, theta, odom=...)`.",
-        "- **After each scan while exploring**: `update(rays, odom)` against the place's map so",
-        "  far (before the scan is integrated); when not `ambiguous` and `std_xy_m` is small,",
-        "  correct the pose.",
-        "- **While crossing**: an `update` before the doorway (the pose the crossing aims",
-        "  from); on the far side `start_at(into, gateway pose in its frame, sigma 0.3 m)` and",
-        "  an `update` with the first scan there.",
-        "- **At navigation start (woken somewhere unknown)**: `start_global()`, `update`, and",
-        "  while `ambiguous`: `propose_move()`, move (under the guard), scan, `update`; act only",
-        "  on a confident estimate, else report the hypotheses and stay.",
+        "The rest of the agent's pose keeping is not this localiser:",
+        "",
+        "- **`relocalise`** (`aike_agent/pose.py`): a full-turn scan matched against the place",
+        f"  map within {RELOCALISE_WINDOW_M:g} m of the belief (walls square to the axes first, "
+        "then a",
+        "  scan match over small heading errors); a good match corrects the dead reckoning.",
+        "  Called around doorways by `aike_agent/crossing.py` and by navigation to check that",
+        "  the robot is in the place it believes.",
+        "- **Navigation woken somewhere unknown** (`aike_agent/modes/navigate.py`, with",
+        "  `localise` in `aike_agent/pose.py`): the place around the robot is mapped and",
+        "  matched against every map of the library (`shared/matching.py`, not this",
+        f"  localiser's `start_global`); places within {LOCALISE_MARGIN:g} of the best fit are",
+        "  look-alikes, told apart by crossing a doorway towards the goal; it never acts on",
+        "  a guess.",
         "",
         "## What this does not measure",
         "",
         "- Maps made by the explorer (their walls a few cm off, unknown cells): here the map is",
         "  the truth. The beam model's noise (6 cm + 2 %) leaves room for a mapped wall's error.",
-        "- Whole building runs with the agent: the agent does not call the localiser yet (see",
-        "  the integration notes in the localiser's report / issue 10).",
+        "- Whole building runs with the agent: the pose error over an agent's exploration (where",
+        "  the localiser runs only on recovery, and the scan match above does the rest) is not",
+        "  measured here.",
+        "- The global answer the agent acts on: the wake-up table above is this localiser's",
+        "  `start_global`, which the agent does not call (it uses the library match above).",
         "- Other robots in view (the model has a short-reading term for them, untested here).",
         "",
     ]
