@@ -1,47 +1,77 @@
-"""Building exploration with 1, 2 and 3 agents: the built-in office, a PIKE server on SQLite in
-a thread, simulated agents sharing one world at full speed.
+"""Building exploration by 1 to 3 agents: the built-in office and real floor plans (issue 10), a
+PIKE server on SQLite in a thread, simulated agents sharing one world at full speed, as
+``pike demo --world NAME|FILE --agents N --speed max`` runs them.
 
 Usage: python benchmarks/bench_building.py [--dev-seeds 0,1,2,3] [--held-out-seeds 10,20,30,40]
-                                           [--agents 1,2,3] [--jobs 1]
+                                           [--plans Freiburg101_scan,office_c,lab_b_scan,office_d]
+                                           [--plan-seeds 0] [--dock NAME=X,Y ...]
+                                           [--agents 1,2,3] [--wall-limit-s 720] [--jobs 1]
                                            [--out docs/BUILDING_BENCH.md]
 (``--jobs N`` runs up to N explorations at once, each in its own process with its own server:
-then each run's wall time includes sharing the CPU with the others.)
+then each run's wall time includes sharing the CPU with the others. An empty list skips that
+part: ``--dev-seeds '' --held-out-seeds ''`` runs no office, ``--plans ''`` no real plan.)
 
-Tuning apart from judging (issue 16): ``DEV_SEEDS`` are the development set, the runs the
-agent's constants were chosen on (the doorway feel in ``aike_agent/doorway.py``, the
-exploration and crossing constants in ``aike_agent/modes/explore.py``, ``aike_agent/crossing.py``
-and ``aike_agent/pose.py``); ``HELD_OUT_SEEDS`` were never looked at while tuning. A run's seed
-is the first robot's (robot k has seed + k). Change a constant on the development seeds only;
-judge it on the held-out ones. ``tests/test_building.py`` runs three agents on development
-seeds 0 and 1.
+**The office** (seven places): tuning apart from judging (issue 16). ``DEV_SEEDS`` are the
+development set, the runs the agent's constants were chosen on (the doorway feel in
+``aike_agent/doorway.py``, the exploration and crossing constants in
+``aike_agent/modes/explore.py``, ``aike_agent/crossing.py`` and ``aike_agent/pose.py``);
+``HELD_OUT_SEEDS`` were never looked at while tuning. A run's seed is the first robot's (robot k
+has seed + k). ``tests/test_building.py`` runs three agents on development seeds 0 and 1.
+Reported: places and linked gateways, and the merged map's accuracy over the whole building
+(the paper's metric, every place connected to the start).
 
-Reports simulated robot time (the longest-running agent's clock: what the fleet's exploration
-would take on real Pioneers), wall time, places and linked gateways, and the merged map's
-accuracy over the whole building (the paper's metric, every place connected to the start).
-Runs with several agents differ with the threads' timing even on one seed, so each row gives
-the mean and the range over the runs.
+**Real plans**: the IPA room-segmentation maps (``../shared/maps/ipa`` or ``$AIKE_IPA_DIR``), read
+with their ground truth by ``benchmarks/bench_realmaps.py`` (a room: a region white in both the
+map and the ground truth, at least 1 m²). Which plan is development and which held out is
+``bench_realmaps.DEV_BUILDINGS`` / ``HELD_OUT_BUILDINGS``; each row names its half. The dock is
+``--dock NAME=X,Y`` or, without it, what ``pike demo`` picks (``pike_server.demo.demo_starts``:
+the world's start, else ``World.open_spot``, the clearest spot of the largest open region), the
+other robots behind it. Scored on the merged building map (``GET /map``, in the first robot's
+start frame) at its best translation within 2 cells (``shared.accuracy.Scorer``):
+
+- **rooms reached**: true rooms at least ``REACHED_FRACTION`` of whose free cells the map shows
+  free;
+- **accuracy, all rooms**: the paper's metric with every true room (and the ring of wall cells
+  around them) as the baseline: a room never mapped counts fully against it;
+- **accuracy, rooms reached**: the same over the reached rooms only (its own best translation).
+
+Every run is bounded: the fleet gets ``--wall-limit-s`` seconds of wall time, then it is halted
+and scored as it stands; the row says how each agent's exploration ended. Runs with several
+agents differ with the threads' timing even on one seed.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
+import datetime as dt
 import logging
+import math
 import multiprocessing
+import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import numpy as np
 
-from aike_agent.bench import machine  # noqa: E402
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+from bench_realmaps import DEV_BUILDINGS, HELD_OUT_BUILDINGS, Plan, data_dir, load_plan  # noqa: E402
+
 from aike_agent.client import PikeClient  # noqa: E402
 from pike_server.app import create_app  # noqa: E402
 from pike_server.demo import DemoFleet, ServerThread  # noqa: E402
 from pike_server.settings import Settings  # noqa: E402
-from shared.accuracy import accuracy  # noqa: E402
-from shared.grid import OccupancyGrid  # noqa: E402
+from shared.accuracy import Scorer, accuracy  # noqa: E402
+from shared.grid import FREE, OccupancyGrid  # noqa: E402
+from shared.machine import describe as machine  # noqa: E402
 from shared.rosmap import load_world  # noqa: E402
 
 OP = "op-key-for-the-building-benchmark-000001"
@@ -51,103 +81,352 @@ FLEET = "fleet-key-for-the-building-benchmark-001"
 DEV_SEEDS = (0, 1, 2, 3)
 #: Held out: never used for tuning (no robot seed shared with the development set's runs).
 HELD_OUT_SEEDS = (10, 20, 30, 40)
+#: Real plans run by default: two development buildings and two held out (Freiburg101_scan, the
+#: development half's smallest, 10 rooms; office_c, 34; lab_b_scan and office_d, the held-out
+#: half's two smallest unfurnished, 24 and 25).
+PLANS = ("Freiburg101_scan", "office_c", "lab_b_scan", "office_d")
+#: A true room is reached when the merged map shows at least this share of its cells free.
+REACHED_FRACTION = 0.5
+#: What the agents log as warnings is counted per message; the row lists the most frequent.
+TOP_WARNINGS = 3
 
 
-def one_run(agents: int, seed: int) -> dict[str, float]:
-    """One exploration of the office by ``agents`` agents."""
+class _Counter(logging.Handler):
+    """Counts warnings by their message template (what went wrong, not where)."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.counts: collections.Counter[str] = collections.Counter()
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.counts[str(record.msg)] += 1
+
+
+def _labels_on(plan: Plan, res: float, origin: tuple[float, float],
+               shape: tuple[int, int]) -> np.ndarray:
+    """The true room label (0 none) at the centre of each cell of a lattice."""
+    gt = plan.truth
+    ys = origin[1] + (np.arange(shape[0]) + 0.5) * res
+    xs = origin[0] + (np.arange(shape[1]) + 0.5) * res
+    r = np.floor((ys - gt.origin[1]) / gt.resolution_m).astype(int)
+    c = np.floor((xs - gt.origin[0]) / gt.resolution_m).astype(int)
+    rows, cols = gt.rooms.shape
+    out = np.zeros(shape, dtype=gt.rooms.dtype)
+    ok_r, ok_c = (r >= 0) & (r < rows), (c >= 0) & (c < cols)
+    sub = gt.rooms[np.clip(r, 0, rows - 1)][:, np.clip(c, 0, cols - 1)]
+    out[np.ix_(ok_r, ok_c)] = sub[np.ix_(ok_r, ok_c)]
+    return out
+
+
+def plan_scores(grid: OccupancyGrid, plan: Plan, start_world: tuple[float, float],
+                search: int = 2) -> dict[str, Any]:
+    """Rooms reached, and the paper's accuracy over all true rooms and over those reached, of a
+    building map ``grid`` (origin at the first robot's start, ``start_world``)."""
+    res = grid.resolution_m
+    margin = int(np.ceil(max(plan.world.width_m, plan.world.height_m) / res))
+    origin = (grid.origin[0] - margin * res, grid.origin[1] - margin * res)
+    shape = (grid.rows + 2 * margin, grid.cols + 2 * margin)
+    data = np.full(shape, 0.5, dtype=np.float32)
+    data[margin:margin + grid.rows, margin:margin + grid.cols] = grid.data
+    seen: dict[str, Any] = {}
+
+    def rooms_interior(keep: np.ndarray | None) -> Any:
+        def interior(occ: np.ndarray, world_origin: tuple[float, float], big: tuple[int, int],
+                     start_rc: tuple[int, int]) -> np.ndarray:
+            del start_rc
+            if "labels" not in seen:
+                seen["labels"] = _labels_on(plan, res, world_origin, big)
+                seen["occ"] = occ
+            labels = seen["labels"]
+            rooms = labels > 0 if keep is None else np.isin(labels, keep)
+            return rooms & ~occ
+        return interior
+
+    everything = Scorer(plan.world, res, origin, shape, start_world, search,
+                        interior=rooms_interior(None))
+    shift = everything.best_shift(data)
+    acc_all, cov_all = everything.score(data, shift)
+    # the map on the scorer's padded lattice at that shift: lattice cell (R, C) shows map cell
+    # (R - search - dr, C - search - dc)
+    labels, occ = seen["labels"], seen["occ"]
+    shown = np.full(labels.shape, 0.5, dtype=np.float32)
+    r0, c0 = search + shift[0], search + shift[1]
+    shown[r0:r0 + shape[0], c0:c0 + shape[1]] = data[: labels.shape[0] - r0,
+                                                     : labels.shape[1] - c0]
+    inside = (labels > 0) & ~occ
+    total = np.bincount(labels[inside], minlength=int(labels.max()) + 1)
+    free = np.bincount(labels[inside & (shown == FREE)], minlength=len(total))
+    reached = [k for k in plan.truth.room_ids
+               if total[k] and free[k] / total[k] >= REACHED_FRACTION]
+    if reached:
+        part = Scorer(plan.world, res, origin, shape, start_world, search,
+                      interior=rooms_interior(np.asarray(reached)))
+        acc_reached, _ = part.score(data, part.best_shift(data))
+    else:
+        acc_reached = math.nan
+    return {"rooms": len(plan.truth.room_ids), "reached": len(reached),
+            "accuracy_all": acc_all, "coverage_all": cov_all, "accuracy_reached": acc_reached}
+
+
+def one_run(world_name: str, agents: int, seed: int, dock: tuple[float, float] | None = None,
+            wall_limit_s: float = 720.0) -> dict[str, Any]:
+    """One exploration of ``world_name`` (the office, or a real plan by name) by ``agents``
+    agents, halted after ``wall_limit_s`` seconds of wall time."""
+    root = logging.getLogger()
+    root.setLevel(logging.WARNING)
+    counter = _Counter()
+    root.addHandler(counter)
+    plan = None if world_name == "office" else load_plan(world_name)
+    where = "office" if plan is None else str(data_dir() / f"{world_name}.yaml")
     with tempfile.TemporaryDirectory() as d:
         settings = Settings(data_dir=Path(d), operator_key=OP, fleet_key=FLEET, dev=True)
         srv = ServerThread(create_app(settings)).start()
-        fleet = DemoFleet(srv.url, FLEET, "office", agents, seed=seed)
+        fleet = DemoFleet(srv.url, FLEET, where, agents, seed=seed, dock=dock)
         t0 = time.perf_counter()
         fleet.start()
-        fleet.join(600.0)
+        finished = fleet.join(wall_limit_s)
         wall = time.perf_counter() - t0
+        ended = {a.name: fleet.outcomes.get(a.name, "still exploring at the wall limit")
+                 for a in fleet.agents}
+        skipped = set().union(*(getattr(a, "skipped", set()) for a in fleet.agents))
         op = PikeClient(srv.url, OP)
         try:
+            # halt first when the limit ran out, so the map is read as it stands
+            if not finished:
+                for a in fleet.agents:
+                    a.control.set("halted")
+                fleet.join(60.0)
             places = op.places()
-            linked = sum(1 for g in op.gateways() if g["place_b"] is not None)
+            gateways = op.gateways()
+            linked = sum(1 for g in gateways if g["place_b"] is not None)
+            dropped = sum(1 for g in gateways if g["place_b"] is None and int(g["id"]) in skipped)
             building = op._json("GET", "/map")  # noqa: SLF001
             grid = OccupancyGrid.from_wire(building)
-            world = load_world("office")
-            acc, cov = accuracy(grid, world, fleet.frame_origin, building=True)
-            place_acc, _ = accuracy(grid, world, fleet.frame_origin)
+            start = fleet.frame_origin
+            if plan is None:
+                world = load_world("office")
+                acc, cov = accuracy(grid, world, start, building=True)
+                place_acc, _ = accuracy(grid, world, start)
+                scores: dict[str, Any] = {"accuracy": acc, "coverage": cov,
+                                          "place_accuracy": place_acc}
+            else:
+                scores = plan_scores(grid, plan, start)
         finally:
             op.close()
             sim = max(r.clock_s for r in fleet.shared.robots.values())
             fleet.stop()
             srv.stop()
-    return {"sim_min": sim / 60, "wall_s": wall, "places": len(places), "linked": linked,
-            "accuracy": acc, "coverage": cov, "place_accuracy": place_acc}
+    root.removeHandler(counter)
+    return {"world": world_name, "agents": agents, "seed": seed, "dock": start,
+            "dock_given": dock is not None, "finished": finished, "ended": ended,
+            "sim_min": sim / 60, "wall_s": wall, "places": len(places),
+            "gateways": len(gateways), "linked": linked, "dropped": dropped,
+            "warnings": counter.counts.most_common(TOP_WARNINGS), **scores}
+
+
+def _run(job: tuple[Any, ...]) -> dict[str, Any]:
+    r = one_run(*job)
+    print(f"{r['world']} agents {r['agents']} seed {r['seed']}: "
+          + ", ".join(f"{k} {v}" for k, v in r.items() if k not in ("world", "warnings")),
+          flush=True)
+    return r
 
 
 def _seeds(text: str) -> tuple[int, ...]:
     return tuple(int(x) for x in text.split(",") if x.strip())
 
 
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(x.strip() for x in text.split(",") if x.strip())
+
+
+def _dock(text: str) -> tuple[str, tuple[float, float]]:
+    name, _, xy = text.partition("=")
+    x, _, y = xy.partition(",")
+    try:
+        return name.strip(), (float(x), float(y))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--dock wants NAME=X,Y, got {text!r}") from None
+
+
+def _commit() -> str:
+    """HEAD (short), with "+changes" when the tracked tree differs from it; outside a git
+    checkout (a ``git archive`` snapshot, run so that others' uncommitted edits stay out),
+    ``$AIKE_BENCH_COMMIT``, the commit the snapshot was made from."""
+    if os.environ.get("AIKE_BENCH_COMMIT"):
+        return os.environ["AIKE_BENCH_COMMIT"] + " (a git archive snapshot of it)"
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO,
+                              capture_output=True, text=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--",
+                                "aike_agent", "pike_server", "shared", "benchmarks"],
+                               cwd=REPO, capture_output=True, text=True).stdout.strip()
+    except OSError:
+        return "unknown"
+    return (head or "unknown") + (" +changes" if dirty else "")
+
+
+def _half(name: str) -> str:
+    if name in DEV_BUILDINGS:
+        return "dev"
+    if name in HELD_OUT_BUILDINGS:
+        return "held-out"
+    return "unlisted"
+
+
+def _ended(r: dict[str, Any]) -> str:
+    """How the run ended: each distinct outcome and how many agents had it."""
+    counts = collections.Counter(r["ended"].values())
+    text = "; ".join(f"{n}x {what}" for what, n in counts.most_common())
+    return text if r["finished"] else f"halted at the wall limit ({text})"
+
+
+def _cell(text: str) -> str:
+    return text.replace("|", "/").replace("\n", " ")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--dev-seeds", type=_seeds, default=DEV_SEEDS)
     ap.add_argument("--held-out-seeds", type=_seeds, default=HELD_OUT_SEEDS)
+    ap.add_argument("--plans", type=_names, default=PLANS, help="real plans (IPA names)")
+    ap.add_argument("--plan-seeds", type=_seeds, default=(0,))
+    ap.add_argument("--dock", type=_dock, action="append", default=[],
+                    help="NAME=X,Y: the dock in that plan (default: picked as pike demo does)")
     ap.add_argument("--agents", type=_seeds, default=(1, 2, 3))
+    ap.add_argument("--wall-limit-s", type=float, default=720.0,
+                    help="each fleet is halted after this much wall time")
     ap.add_argument("--jobs", type=int, default=1, help="explorations run at once (processes)")
     ap.add_argument("--out", default="docs/BUILDING_BENCH.md")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
+    docks = dict(args.dock)
+    load0 = os.getloadavg()
+    started = dt.datetime.now(dt.UTC)
+    commit = _commit()
     configs = [(label, seeds, n)
                for label, seeds in (("dev", args.dev_seeds), ("held-out", args.held_out_seeds))
                for n in args.agents if seeds]
-    jobs = [(n, s) for _, seeds, n in configs for s in seeds]
+    jobs = [("office", n, s, None, args.wall_limit_s) for _, seeds, n in configs for s in seeds]
+    # the real plans first: the longest runs start first
+    plan_jobs = [(p, n, s, docks.get(p), args.wall_limit_s)
+                 for n in sorted(args.agents, reverse=True) for p in args.plans
+                 for s in args.plan_seeds]
+    jobs = plan_jobs + jobs
+    t0 = time.perf_counter()
     if args.jobs > 1:
         with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
-            done = dict(zip(jobs, pool.starmap(one_run, jobs), strict=True))
+            results = pool.map(_run, jobs, chunksize=1)
     else:
-        done = {job: one_run(*job) for job in jobs}
-    rows = []
-    for label, seeds, n in configs:
-        runs = [done[(n, s)] for s in seeds]
-        mean = {k: statistics.mean(r[k] for r in runs) for k in runs[0]}
-        spread = {k: (min(r[k] for r in runs), max(r[k] for r in runs)) for k in runs[0]}
-        rows.append((label, seeds, n, mean, spread))
-        print(label, n, mean, spread, flush=True)
+        results = [_run(job) for job in jobs]
+    total_wall = time.perf_counter() - t0
+    load1 = os.getloadavg()
+    done = {job[:3]: r for job, r in zip(jobs, results, strict=True)}
 
-    def listed(seeds: tuple[int, ...]) -> str:
-        return ",".join(str(s) for s in seeds)
+    def listed(items: tuple[Any, ...]) -> str:
+        return ",".join(str(s) for s in items)
 
+    command = (f"python benchmarks/bench_building.py --dev-seeds '{listed(args.dev_seeds)}' "
+               f"--held-out-seeds '{listed(args.held_out_seeds)}' --plans "
+               f"'{listed(args.plans)}' --plan-seeds {listed(args.plan_seeds)} "
+               + "".join(f"--dock {k}={x:g},{y:g} " for k, (x, y) in args.dock)
+               + f"--agents {listed(args.agents)} --wall-limit-s {args.wall_limit_s:g} "
+               f"--jobs {args.jobs}")
     lines = [
-        "# Building exploration: 1, 2 and 3 agents",
+        "# Building exploration: the office and real floor plans",
         "",
-        f"Measured by `python benchmarks/bench_building.py --dev-seeds {listed(args.dev_seeds)} "
-        f"--held-out-seeds {listed(args.held_out_seeds)} --agents {listed(args.agents)} "
-        f"--jobs {args.jobs}` on: {machine()}.",
-        "The built-in `office` (a corridor and six rooms, seven places), realistic noise, agents "
-        "sharing one simulated world at full speed against a PIKE server on SQLite. Simulated "
-        "time is the longest agent clock (real Pioneer time); means over the runs, the range "
-        "(lowest to highest) in brackets. `dev`: the seeds the agent's constants were tuned on; "
-        "`held-out`: seeds never used for tuning (both named in `benchmarks/bench_building.py`; "
-        "a run's seed is the first robot's, robot k has seed + k).",
+        f"Measured by `{command}` at commit {commit}, {started:%Y-%m-%d %H:%M} UTC, on: "
+        f"{machine()} (a shared sandbox; load average {load0[0]:.1f} at the start, "
+        f"{load1[0]:.1f} at the end; {total_wall / 60:.0f} min in all). Written by "
+        "`benchmarks/bench_building.py` (its docstring says how each figure is made).",
         "",
-        "| set (seeds) | agents | simulated time (min) | wall time (s) | places mapped (of 7) "
-        "| gateways linked (of 6) | building accuracy | building coverage | accuracy over "
-        "the mapped places |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "Agents sharing one simulated world at full speed against a PIKE server on SQLite, "
+        "as `pike demo --world NAME --agents N --speed max` runs them (realistic noise, the "
+        "demo's defaults). Simulated time is the longest agent clock (real Pioneer time). "
+        f"Each fleet is halted after {args.wall_limit_s:g} s of wall time if it has not ended "
+        f"by itself; {args.jobs} run(s) at once, so wall times include sharing the CPU.",
+        "",
     ]
-    for label, seeds, n, m, sp in rows:
-        lines.append(
-            f"| {label} ({listed(seeds)}) | {n} | {m['sim_min']:.1f} | {m['wall_s']:.1f} | "
-            f"{m['places']:.1f} ({sp['places'][0]:.0f}-{sp['places'][1]:.0f}) | "
-            f"{m['linked']:.1f} | "
-            f"{m['accuracy']:.3f} ({sp['accuracy'][0]:.3f}-{sp['accuracy'][1]:.3f}) | "
-            f"{m['coverage']:.3f} | {m['place_accuracy']:.3f} "
-            f"({sp['place_accuracy'][0]:.3f}-{sp['place_accuracy'][1]:.3f}) |"
-        )
-    lines += ["", "Places are missed when an agent cannot get back out of a room (it keeps "
-              "failing to find the doorway from inside) or skips a doorway it could not feel; "
-              "alone, that ends the exploration early, while with more agents another one "
-              "takes the work on. The agents are set down together at one end of the "
-              "corridor and know the dock's layout (`--start-pose`). With several agents "
-              "the numbers vary from run to run with the threads' timing."]
-    Path(args.out).write_text("\n".join(lines) + "\n")
+    if args.plans:
+        lines += [
+            "## Real floor plans (IPA room-segmentation maps)",
+            "",
+            "Ground truth as `benchmarks/bench_realmaps.py` reads it; the half (dev / held-out) "
+            "is `bench_realmaps.DEV_BUILDINGS` / `HELD_OUT_BUILDINGS`. A room is reached when "
+            f"the merged map shows at least {REACHED_FRACTION:.0%} of its cells free. Accuracy: "
+            "the paper's metric over every true room (with the ring of wall cells around it), "
+            "and over the reached rooms only. Gateways: registered on the server / linked "
+            "(crossed, the place beyond known) / left unlinked after some agent dropped them.",
+            "",
+            "| building (half) | agents | seed | dock | rooms reached (of true) | accuracy, all "
+            "rooms | accuracy, rooms reached | coverage, all rooms | places | gateways "
+            "registered / linked / dropped | how it ended | simulated time (min) | wall time "
+            "(s) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for n in sorted(args.agents, reverse=True):
+            for p in args.plans:
+                for s in args.plan_seeds:
+                    r = done[(p, n, s)]
+                    dock = f"{r['dock'][0]:g},{r['dock'][1]:g} " + (
+                        "(given)" if r["dock_given"] else "(picked)")
+                    lines.append(
+                        f"| {p} ({_half(p)}) | {n} | {s} | {dock} | {r['reached']} of "
+                        f"{r['rooms']} | {r['accuracy_all']:.3f} | {r['accuracy_reached']:.3f} | "
+                        f"{r['coverage_all']:.3f} | {r['places']} | {r['gateways']} / "
+                        f"{r['linked']} / {r['dropped']} | {_cell(_ended(r))} | "
+                        f"{r['sim_min']:.1f} | {r['wall_s']:.0f} |")
+        lines += ["", "The agents' most frequent warnings per run (count, message template):",
+                  ""]
+        for n in sorted(args.agents, reverse=True):
+            for p in args.plans:
+                for s in args.plan_seeds:
+                    r = done[(p, n, s)]
+                    said = "; ".join(f"{c}x \"{_cell(m)}\"" for m, c in r["warnings"]) or "none"
+                    lines.append(f"- {p}, {n} agent(s), seed {s}: {said}")
+        lines.append("")
+    if configs:
+        lines += [
+            "## The built-in office (a corridor and six rooms, seven places)",
+            "",
+            "Means over the runs, the range (lowest to highest) in brackets. `dev`: the seeds "
+            "the agent's constants were tuned on; `held-out`: seeds never used for tuning "
+            "(both named in `benchmarks/bench_building.py`; a run's seed is the first robot's, "
+            "robot k has seed + k). The agents are set down together at one end of the "
+            "corridor and know the dock's layout.",
+            "",
+            "| set (seeds) | agents | simulated time (min) | wall time (s) | places mapped "
+            "(of 7) | gateways linked (of 6) | building accuracy | building coverage | "
+            "accuracy over the mapped places | how it ended |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for label, seeds, n in configs:
+            runs = [done[("office", n, s)] for s in seeds]
+            keys = ("sim_min", "wall_s", "places", "linked", "accuracy", "coverage",
+                    "place_accuracy")
+            m = {k: statistics.mean(r[k] for r in runs) for k in keys}
+            sp = {k: (min(r[k] for r in runs), max(r[k] for r in runs)) for k in keys}
+            ends = "; ".join(f"seed {r['seed']}: {_cell(_ended(r))}" for r in runs)
+            lines.append(
+                f"| {label} ({listed(seeds)}) | {n} | {m['sim_min']:.1f} | {m['wall_s']:.1f} | "
+                f"{m['places']:.1f} ({sp['places'][0]:.0f}-{sp['places'][1]:.0f}) | "
+                f"{m['linked']:.1f} | "
+                f"{m['accuracy']:.3f} ({sp['accuracy'][0]:.3f}-{sp['accuracy'][1]:.3f}) | "
+                f"{m['coverage']:.3f} | {m['place_accuracy']:.3f} "
+                f"({sp['place_accuracy'][0]:.3f}-{sp['place_accuracy'][1]:.3f}) | {ends} |"
+            )
+        lines.append("")
+    lines += [
+        "## Not measured here",
+        "",
+        "- The pose error against the simulator's truth over a building run, and how far each "
+        "place lies off in the merged map (issue 10 asks for both).",
+        "- Gateways shown impassable with a reason: the server stores none (a gateway is linked "
+        "or not); `dropped` counts the unlinked ones some agent gave up on in this run.",
+        "",
+    ]
+    Path(args.out).write_text("\n".join(lines))
+    print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":
