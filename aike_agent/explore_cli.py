@@ -6,8 +6,10 @@ import argparse
 import json
 import math
 import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 from aike_agent.errors import UsageError
 from aike_agent.strategies import STRATEGIES
@@ -38,6 +40,21 @@ def register(sub: Any) -> None:
     p.add_argument("--out", default="out", help="output directory (default ./out)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--robot", default="sim", help="sim, or pioneer:DEVICE_OR_URL")
+    p.add_argument(
+        "--progress",
+        default="auto",
+        choices=["auto", "bar", "lines", "none"],
+        help="progress on stderr: step, elapsed and expected time (auto: a bar on a terminal, "
+        f"a line every {PROGRESS_EVERY_S:g} s otherwise, none with --json)",
+    )
+    p.add_argument(
+        "--progress-every",
+        type=float,
+        default=PROGRESS_EVERY_S,
+        metavar="S",
+        help=f"plain progress: at most one line every S seconds ({PROGRESS_EVERY_S:g}; 0: every "
+        "step)",
+    )
     p.set_defaults(func=cmd_explore)
 
     b = sub.add_parser("bench", help="reproduce the paper's experiments")
@@ -77,6 +94,8 @@ def cmd_explore(args: argparse.Namespace) -> int:
         raise UsageError(f"unknown strategy {args.strategy!r}; choose from {', '.join(STRATEGIES)}")
     if args.max_steps is not None and args.max_steps < 0:
         raise UsageError("--max-steps must be at least 0")
+    if not args.progress_every >= 0:  # also refuses nan
+        raise UsageError(f"--progress-every must be 0 or more seconds, got {args.progress_every}")
     if args.resolution is not None and not (args.resolution > 0 and math.isfinite(args.resolution)):
         raise UsageError(f"--resolution must be a positive number of metres, got {args.resolution}")
     start = parse_start(args.start)
@@ -114,6 +133,7 @@ def cmd_explore(args: argparse.Namespace) -> int:
         raise UsageError(f"--robot must be sim or pioneer:DEVICE_OR_URL, got {args.robot!r}")
 
     progress = _progress(args)
+    ended = False
     try:
         trial = run_trial(
             world,
@@ -125,6 +145,7 @@ def cmd_explore(args: argparse.Namespace) -> int:
             robot=robot,
             on_step=progress.step if progress else None,
         )
+        ended = True
     except WorldError as exc:
         raise UsageError(str(exc)) from None
     except RobotError as exc:
@@ -132,7 +153,7 @@ def cmd_explore(args: argparse.Namespace) -> int:
         return 1
     finally:
         if progress:
-            progress.close()
+            progress.close(ended)
         if robot is not None:
             robot.close()
     res = trial.result
@@ -194,36 +215,177 @@ def cmd_explore(args: argparse.Namespace) -> int:
     return 0
 
 
+#: The plain progress (stderr not a terminal, e.g. a log file): one line at the first step,
+#: then at most one every PROGRESS_EVERY_S seconds of wall time (a Pioneer's step takes longer,
+#: so it gets a line a step), and a line when the run ends (or the last step's, on a fault).
+PROGRESS_EVERY_S = 10.0
+
+#: The wall clock the progress reads (seconds; a test puts its own clock here).
+_clock: Callable[[], float] = time.monotonic
+
+
+def _hms(seconds: float) -> str:
+    """``H:MM:SS`` of a duration."""
+    s = max(0, int(round(seconds)))
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
+
+
+def _secs(seconds: float) -> str:
+    """A step's mean wall time in seconds, to about two figures."""
+    if seconds >= 10:
+        return f"{seconds:.0f}"
+    return f"{seconds:.1f}" if seconds >= 1 else f"{seconds:.2f}"
+
+
 class _Progress:
-    """A progress line on a terminal only: step of the budget, accuracy when the world is
-    known, simulated time, the last move."""
+    """How far an exploration is and how long it has left, for every robot (the built-in
+    simulator, a Pioneer, its emulator): the step of the budget, the wall time elapsed and the
+    time expected to the end of the budget, from the mean wall time of a step so far.
 
-    def __init__(self, total: int | None) -> None:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+    The budget is an upper bound on the run: the explorer stops earlier when the place is done.
+    With ``--max-steps`` it is that number; without it the explorer's automatic budget is a
+    safety net (AUTO_BASE_STEPS plus AUTO_STEPS_PER_M2 per m^2 of the place mapped, at most
+    AUTO_MAX_STEPS, ``Explorer.budget``) that the progress cannot see grow, so the time to
+    AUTO_MAX_STEPS is what it gives, and says it is an upper bound.
 
-        self._p = Progress(
-            TextColumn("exploring"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("{task.fields[info]}"),
-            transient=True,
+    ``mode`` "bar": a rich progress line on a terminal; "lines": plain lines on ``stream``."""
+
+    def __init__(
+        self,
+        max_steps: int | None,
+        mode: str = "lines",
+        stream: TextIO | None = None,
+        clock: Callable[[], float] | None = None,
+        every_s: float = PROGRESS_EVERY_S,
+    ) -> None:
+        from aike_agent.explorer import AUTO_MAX_STEPS
+
+        self.max_steps = max_steps
+        self.budget = max_steps if max_steps is not None else AUTO_MAX_STEPS
+        self.mode = mode
+        self.stream = stream if stream is not None else sys.stderr
+        self.clock = clock if clock is not None else _clock
+        self.every_s = every_s
+        self.t0 = self.clock()
+        self._t_first: float | None = None  # when step 0 (the first scan) was recorded
+        self._last: tuple[int, float, str] | None = None  # step, time, action
+        self._said: int | None = None  # the last step a line was written for
+        self._said_at = -math.inf
+        self._bar: Any = None
+        if mode == "bar":
+            from rich.console import Console
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+            from rich.table import Column
+
+            self._bar = Progress(
+                BarColumn(bar_width=12, table_column=Column(no_wrap=True, width=12)),
+                MofNCompleteColumn(table_column=Column(no_wrap=True, min_width=9)),
+                TextColumn(
+                    "{task.fields[info]}",
+                    table_column=Column(no_wrap=True, overflow="ellipsis", ratio=1),
+                ),
+                console=Console(file=self.stream),
+                transient=True,
+            )
+            self._task = self._bar.add_task("explore", total=max_steps, info="")
+            self._bar.start()
+
+    # --- the numbers -----------------------------------------------------------------------
+    def estimate(self, step: int, now: float) -> tuple[float, float | None, float | None]:
+        """(elapsed, mean wall seconds a step, expected seconds to the end of the budget) at
+        ``step`` (None before the first step)."""
+        elapsed = now - self.t0
+        if step <= 0 or self._t_first is None:
+            return elapsed, None, None
+        per_step = (now - self._t_first) / step
+        return elapsed, per_step, per_step * max(0, self.budget - step)
+
+    def _of(self) -> str:
+        return f"of at most {self.budget}" + ("" if self.max_steps is not None else " (safety net)")
+
+    def text(self, step: int, now: float, action: str = "") -> str:
+        """One progress line (without the command's name)."""
+        elapsed, per_step, left = self.estimate(step, now)
+        out = f"step {step} {self._of()}, elapsed {_hms(elapsed)}"
+        if per_step is None or left is None:
+            return out + (" (the first scan)" if step == 0 else "")
+        out += (
+            f", {_secs(per_step)} s a step, expected at most {_hms(left)} more "
+            f"({_hms(elapsed + left)} in all)"
         )
-        self._task = self._p.add_task("explore", total=total, info="")
-        self._p.start()
+        return out + (f", last {action}" if action else "")
 
+    def preamble(self) -> str:
+        """What the budget means, said once."""
+        if self.max_steps is not None:
+            return (
+                f"budget {self.max_steps} steps (--max-steps); the run ends sooner when the "
+                "place is done, so expected times are upper bounds"
+            )
+        from aike_agent.explorer import AUTO_BASE_STEPS, AUTO_STEPS_PER_M2
+
+        return (
+            f"the step budget is a safety net ({AUTO_BASE_STEPS} steps plus "
+            f"{AUTO_STEPS_PER_M2:g} a m^2 of the place mapped, at most {self.budget}); the run "
+            f"ends when the place is done, usually long before, so expected times (to "
+            f"{self.budget} steps) are upper bounds"
+        )
+
+    # --- the explorer's callback -------------------------------------------------------------
     def step(self, rec: Any) -> None:
-        acc = "" if rec.accuracy is None else f"accuracy {rec.accuracy:.3f}  "
-        info = f"{acc}simulated {rec.sim_time_s / 60:.1f} min  {rec.action}"
-        self._p.update(self._task, completed=rec.step, info=info)
+        now = self.clock()
+        if rec.step == 0 or self._t_first is None:
+            self._t_first = now
+        self._last = (rec.step, now, rec.action)
+        if self._bar is not None:
+            # most needed first: a narrow terminal cuts the end
+            _, per_step, left = self.estimate(rec.step, now)
+            info = f"elapsed {_hms(now - self.t0)}"
+            if per_step is not None and left is not None:
+                info += f"  at most {_hms(left)} left  {_secs(per_step)} s/step"
+            if rec.accuracy is not None:
+                info += f"  accuracy {rec.accuracy:.3f}"
+            info += f"  simulated {rec.sim_time_s / 60:.1f} min  {rec.action}"
+            self._bar.update(self._task, completed=rec.step, info=info)
+            return
+        if self._said is None:
+            self._write(self.preamble())
+        if self._said is None or now - self._said_at >= self.every_s:
+            self._say(rec.step, now, rec.action)
 
-    def close(self) -> None:
-        self._p.stop()
+    def _say(self, step: int, now: float, action: str) -> None:
+        self._write(self.text(step, now, action))
+        self._said, self._said_at = step, now
+
+    def _write(self, line: str) -> None:
+        self.stream.write(f"aike explore: {line}\n")
+        self.stream.flush()
+
+    def close(self, ended: bool = False) -> None:
+        """Stop the bar, or end the lines: with ``ended`` (the run finished) on how long it
+        took, else (a fault) on the last step reached."""
+        if self._bar is not None:
+            self._bar.stop()
+        elif self._last is not None and ended:
+            step, now, _ = self._last
+            _, per_step, _ = self.estimate(step, now)
+            each = "" if per_step is None else f" ({_secs(per_step)} s a step)"
+            self._write(f"ended at step {step}, elapsed {_hms(now - self.t0)}{each}")
+        elif self._last is not None and self._said != self._last[0]:
+            self._say(*self._last)
 
 
 def _progress(args: argparse.Namespace) -> _Progress | None:
-    if args.json or not sys.stderr.isatty():
+    """``--progress auto``: a bar when stderr is a terminal and not --json, plain lines when
+    it is not a terminal and not --json (a log shows the run is alive), nothing with --json
+    (``--progress lines`` or ``bar`` asks for one anyway: it goes to stderr, stdout stays
+    the JSON object)."""
+    mode = args.progress
+    if mode == "auto":
+        mode = "none" if args.json else ("bar" if sys.stderr.isatty() else "lines")
+    if mode == "none":
         return None
-    return _Progress(args.max_steps)
+    return _Progress(args.max_steps, mode, every_s=args.progress_every)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
