@@ -5,7 +5,8 @@ PIKE server on SQLite in a thread, simulated agents sharing one world at full sp
 Usage: python benchmarks/bench_building.py [--dev-seeds 0,1,2,3] [--held-out-seeds 10,20,30,40]
                                            [--plans Freiburg101_scan,office_c,lab_b_scan,office_d]
                                            [--plan-seeds 0] [--dock NAME=X,Y ...]
-                                           [--agents 1,2,3] [--wall-limit-s 720] [--jobs 1]
+                                           [--agents 1,2,3] [--budget-agents 3]
+                                           [--wall-limit-s 720] [--jobs 1]
                                            [--out docs/BUILDING_BENCH.md]
 (``--jobs N`` runs up to N explorations at once, each in its own process with its own server:
 then each run's wall time includes sharing the CPU with the others. An empty list skips that
@@ -23,11 +24,15 @@ Reported: places and linked gateways, and the merged map's accuracy over the who
 **Real plans**: the IPA room-segmentation maps (``../shared/maps/ipa`` or ``$AIKE_IPA_DIR``), read
 with their ground truth by ``benchmarks/bench_realmaps.py`` (a room: a region white in both the
 map and the ground truth, at least 1 m²). Which plan is development and which held out is
-``bench_realmaps.DEV_BUILDINGS`` / ``HELD_OUT_BUILDINGS``; each row names its half. The dock is
-``--dock NAME=X,Y`` or, without it, what ``pike demo`` picks (``pike_server.demo.demo_starts``:
-the world's start, else ``World.open_spot``, the clearest spot of the largest open region), the
-other robots behind it. Scored on the merged building map (``GET /map``, in the first robot's
-start frame) at its best translation within 2 cells (``shared.accuracy.Scorer``):
+``bench_realmaps.DEV_BUILDINGS`` / ``HELD_OUT_BUILDINGS``; each row names its half. Each plan
+runs from the dock ``pike demo`` picks without ``--start`` (``pike_server.demo.demo_starts``: the
+world's start, else ``World.open_spot``, the most central clear spot of the largest open region),
+the other robots behind it; ``--dock NAME=X,Y`` adds runs of that plan from a given dock,
+``--dock NAME=hub`` from the clearest point of the true room with the most doorways. Each
+place's exploration has ``pike demo``'s fixed step budget (``DemoFleet.max_steps``); the
+``--budget-agents`` counts also run with the explorer's automatic budget (``max_steps=None``,
+growing with the place's free space). Scored on the merged building map (``GET /map``, in the
+first robot's start frame) at its best translation within 2 cells (``shared.accuracy.Scorer``):
 
 - **rooms reached**: true rooms at least ``REACHED_FRACTION`` of whose free cells the map shows
   free;
@@ -49,6 +54,7 @@ import logging
 import math
 import multiprocessing
 import os
+import re
 import statistics
 import subprocess
 import sys
@@ -70,7 +76,8 @@ from pike_server.app import create_app  # noqa: E402
 from pike_server.demo import DemoFleet, ServerThread  # noqa: E402
 from pike_server.settings import Settings  # noqa: E402
 from shared.accuracy import Scorer, accuracy  # noqa: E402
-from shared.grid import FREE, OccupancyGrid  # noqa: E402
+from shared.errors import NotFound  # noqa: E402
+from shared.grid import FREE, UNKNOWN, OccupancyGrid  # noqa: E402
 from shared.machine import describe as machine  # noqa: E402
 from shared.rosmap import load_world  # noqa: E402
 
@@ -85,6 +92,8 @@ HELD_OUT_SEEDS = (10, 20, 30, 40)
 #: development half's smallest, 10 rooms; office_c, 34; lab_b_scan and office_d, the held-out
 #: half's two smallest unfurnished, 24 and 25).
 PLANS = ("Freiburg101_scan", "office_c", "lab_b_scan", "office_d")
+#: The step budget of each place's exploration in ``pike demo`` (``DemoFleet.max_steps``).
+DEMO_STEPS = DemoFleet.max_steps
 #: A true room is reached when the merged map shows at least this share of its cells free.
 REACHED_FRACTION = 0.5
 #: What the agents log as warnings is counted per message; the row lists the most frequent.
@@ -99,7 +108,30 @@ class _Counter(logging.Handler):
         self.counts: collections.Counter[str] = collections.Counter()
 
     def emit(self, record: logging.LogRecord) -> None:
-        self.counts[str(record.msg)] += 1
+        # numbers (agents, gateways, coordinates) stripped: the same trouble counts as one
+        self.counts[re.sub(r"(?<![A-Za-z])-?\d+(\.\d+)?", "#", record.getMessage())] += 1
+
+
+#: How each place's exploration ended in this process's run: (explorer's stop reason, steps).
+_PLACE_ENDS: list[tuple[str, int]] = []
+
+
+def _watch_places() -> None:
+    """Record how each exploration of a place ends (the explorer's stop reason): the agent's
+    ``PlaceMapping._map_place`` wrapped, its result passed on unchanged (observation only)."""
+    from aike_agent.place_map import PlaceMapping
+
+    inner = PlaceMapping._map_place  # noqa: SLF001
+    if getattr(inner, "bench_watch", False):
+        return
+
+    def watched(self: Any, *args: Any, **kwargs: Any) -> Any:
+        out = inner(self, *args, **kwargs)
+        _PLACE_ENDS.append((out.result.stop_reason, out.result.steps))
+        return out
+
+    watched.bench_watch = True  # type: ignore[attr-defined]
+    PlaceMapping._map_place = watched  # type: ignore[method-assign]  # noqa: SLF001
 
 
 def _labels_on(plan: Plan, res: float, origin: tuple[float, float],
@@ -168,20 +200,29 @@ def plan_scores(grid: OccupancyGrid, plan: Plan, start_world: tuple[float, float
             "accuracy_all": acc_all, "coverage_all": cov_all, "accuracy_reached": acc_reached}
 
 
-def one_run(world_name: str, agents: int, seed: int, dock: tuple[float, float] | None = None,
-            wall_limit_s: float = 720.0) -> dict[str, Any]:
+def one_run(world_name: str, agents: int, seed: int,
+            dock: tuple[float, float] | str | None = None,
+            wall_limit_s: float = 720.0, max_steps: int | None = DEMO_STEPS) -> dict[str, Any]:
     """One exploration of ``world_name`` (the office, or a real plan by name) by ``agents``
-    agents, halted after ``wall_limit_s`` seconds of wall time."""
+    agents, halted after ``wall_limit_s`` seconds of wall time; ``max_steps`` is each place's
+    step budget (None: the explorer's automatic one, growing with the free space)."""
     root = logging.getLogger()
     root.setLevel(logging.WARNING)
     counter = _Counter()
     root.addHandler(counter)
+    _watch_places()
+    _PLACE_ENDS.clear()
     plan = None if world_name == "office" else load_plan(world_name)
+    given = dock
+    if dock == "hub":
+        assert plan is not None, "a hub dock needs a real plan's ground truth"
+        dock = hub_dock(plan)
     where = "office" if plan is None else str(data_dir() / f"{world_name}.yaml")
     with tempfile.TemporaryDirectory() as d:
         settings = Settings(data_dir=Path(d), operator_key=OP, fleet_key=FLEET, dev=True)
         srv = ServerThread(create_app(settings)).start()
-        fleet = DemoFleet(srv.url, FLEET, where, agents, seed=seed, dock=dock)
+        fleet = DemoFleet(srv.url, FLEET, where, agents, seed=seed, dock=dock,
+                          max_steps=max_steps)
         t0 = time.perf_counter()
         fleet.start()
         finished = fleet.join(wall_limit_s)
@@ -200,9 +241,13 @@ def one_run(world_name: str, agents: int, seed: int, dock: tuple[float, float] |
             gateways = op.gateways()
             linked = sum(1 for g in gateways if g["place_b"] is not None)
             dropped = sum(1 for g in gateways if g["place_b"] is None and int(g["id"]) in skipped)
-            building = op._json("GET", "/map")  # noqa: SLF001
-            grid = OccupancyGrid.from_wire(building)
             start = fleet.frame_origin
+            try:
+                building = op._json("GET", "/map")  # noqa: SLF001
+            except NotFound:  # halted before any place was uploaded: an empty map
+                building = None
+            grid = (OccupancyGrid(np.full((1, 1), UNKNOWN, dtype=np.float32), 0.1, (0.0, 0.0))
+                    if building is None else OccupancyGrid.from_wire(building))
             if plan is None:
                 world = load_world("office")
                 acc, cov = accuracy(grid, world, start, building=True)
@@ -218,10 +263,13 @@ def one_run(world_name: str, agents: int, seed: int, dock: tuple[float, float] |
             srv.stop()
     root.removeHandler(counter)
     return {"world": world_name, "agents": agents, "seed": seed, "dock": start,
-            "dock_given": dock is not None, "finished": finished, "ended": ended,
+            "max_steps": max_steps,
+            "dock_given": given, "finished": finished, "ended": ended,
             "sim_min": sim / 60, "wall_s": wall, "places": len(places),
             "gateways": len(gateways), "linked": linked, "dropped": dropped,
-            "warnings": counter.counts.most_common(TOP_WARNINGS), **scores}
+            "warnings": counter.counts.most_common(TOP_WARNINGS),
+            "place_ends": collections.Counter(r for r, _ in _PLACE_ENDS).most_common(),
+            **scores}
 
 
 def _run(job: tuple[Any, ...]) -> dict[str, Any]:
@@ -240,13 +288,30 @@ def _names(text: str) -> tuple[str, ...]:
     return tuple(x.strip() for x in text.split(",") if x.strip())
 
 
-def _dock(text: str) -> tuple[str, tuple[float, float]]:
+def _dock(text: str) -> tuple[str, tuple[float, float] | str]:
     name, _, xy = text.partition("=")
+    if xy.strip() == "hub":
+        return name.strip(), "hub"
     x, _, y = xy.partition(",")
     try:
         return name.strip(), (float(x), float(y))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--dock wants NAME=X,Y, got {text!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"--dock wants NAME=X,Y or NAME=hub, got {text!r}") from None
+
+
+def hub_dock(plan: Plan) -> tuple[float, float]:
+    """The clearest point (farthest from the room's edge) of the true room with the most
+    doorways: a building's corridor or hall, where a fleet would be set down."""
+    from scipy import ndimage
+
+    gt = plan.truth
+    doors = collections.Counter(k for d in gt.doorways for k in d.rooms)
+    hub = doors.most_common(1)[0][0]
+    clear = ndimage.distance_transform_edt(gt.rooms == hub)
+    r, c = np.unravel_index(int(np.argmax(clear)), clear.shape)
+    return (round(float(gt.origin[0] + (c + 0.5) * gt.resolution_m), 2),
+            round(float(gt.origin[1] + (r + 0.5) * gt.resolution_m), 2))
 
 
 def _commit() -> str:
@@ -281,8 +346,22 @@ def _ended(r: dict[str, Any]) -> str:
     return text if r["finished"] else f"halted at the wall limit ({text})"
 
 
+def _place_ends(r: dict[str, Any]) -> str:
+    """How the explorations of places ended: ``2 max_steps, 1 done``."""
+    return ", ".join(f"{n} {why}" for why, n in r["place_ends"]) or "none"
+
+
 def _cell(text: str) -> str:
     return text.replace("|", "/").replace("\n", " ")
+
+
+def plan_settings(args: argparse.Namespace) -> list[tuple[int, int | None]]:
+    """(agents, step budget) of the plan runs: every agent count with the demo's budget, then
+    the ``--budget-agents`` counts with the automatic one; the most agents first."""
+    out: list[tuple[int, int | None]] = [(n, DEMO_STEPS) for n in sorted(args.agents,
+                                                                            reverse=True)]
+    out += [(n, None) for n in sorted(args.budget_agents, reverse=True)]
+    return out
 
 
 def main() -> None:
@@ -292,7 +371,11 @@ def main() -> None:
     ap.add_argument("--plans", type=_names, default=PLANS, help="real plans (IPA names)")
     ap.add_argument("--plan-seeds", type=_seeds, default=(0,))
     ap.add_argument("--dock", type=_dock, action="append", default=[],
-                    help="NAME=X,Y: the dock in that plan (default: picked as pike demo does)")
+                    help="NAME=X,Y: also run that plan from this dock (besides the one picked "
+                    "as pike demo does)")
+    ap.add_argument("--budget-agents", type=_seeds, default=(3,),
+                    help="agent counts that also run the plans with the explorer's automatic "
+                    "step budget per place (instead of the demo's fixed one)")
     ap.add_argument("--agents", type=_seeds, default=(1, 2, 3))
     ap.add_argument("--wall-limit-s", type=float, default=720.0,
                     help="each fleet is halted after this much wall time")
@@ -307,10 +390,12 @@ def main() -> None:
     configs = [(label, seeds, n)
                for label, seeds in (("dev", args.dev_seeds), ("held-out", args.held_out_seeds))
                for n in args.agents if seeds]
-    jobs = [("office", n, s, None, args.wall_limit_s) for _, seeds, n in configs for s in seeds]
+    jobs = [("office", n, s, None, args.wall_limit_s, DEMO_STEPS)
+            for _, seeds, n in configs for s in seeds]
     # the real plans first: the longest runs start first
-    plan_jobs = [(p, n, s, docks.get(p), args.wall_limit_s)
-                 for n in sorted(args.agents, reverse=True) for p in args.plans
+    plan_jobs = [(p, n, s, dock, args.wall_limit_s, steps)
+                 for n, steps in plan_settings(args)
+                 for p in args.plans for dock in [None, *([docks[p]] if p in docks else [])]
                  for s in args.plan_seeds]
     jobs = plan_jobs + jobs
     t0 = time.perf_counter()
@@ -321,7 +406,8 @@ def main() -> None:
         results = [_run(job) for job in jobs]
     total_wall = time.perf_counter() - t0
     load1 = os.getloadavg()
-    done = {job[:3]: r for job, r in zip(jobs, results, strict=True)}
+    done = {(job[0], job[1], job[2], job[3], job[5]): r
+            for job, r in zip(jobs, results, strict=True)}
 
     def listed(items: tuple[Any, ...]) -> str:
         return ",".join(str(s) for s in items)
@@ -329,8 +415,10 @@ def main() -> None:
     command = (f"python benchmarks/bench_building.py --dev-seeds '{listed(args.dev_seeds)}' "
                f"--held-out-seeds '{listed(args.held_out_seeds)}' --plans "
                f"'{listed(args.plans)}' --plan-seeds {listed(args.plan_seeds)} "
-               + "".join(f"--dock {k}={x:g},{y:g} " for k, (x, y) in args.dock)
-               + f"--agents {listed(args.agents)} --wall-limit-s {args.wall_limit_s:g} "
+               + "".join(f"--dock {k}={v if isinstance(v, str) else f'{v[0]:g},{v[1]:g}'} "
+                         for k, v in args.dock)
+               + f"--agents {listed(args.agents)} --budget-agents '{listed(args.budget_agents)}' "
+               f"--wall-limit-s {args.wall_limit_s:g} "
                f"--jobs {args.jobs}")
     lines = [
         "# Building exploration: the office and real floor plans",
@@ -358,32 +446,47 @@ def main() -> None:
             "and over the reached rooms only. Gateways: registered on the server / linked "
             "(crossed, the place beyond known) / left unlinked after some agent dropped them.",
             "",
-            "| building (half) | agents | seed | dock | rooms reached (of true) | accuracy, all "
-            "rooms | accuracy, rooms reached | coverage, all rooms | places | gateways "
-            "registered / linked / dropped | how it ended | simulated time (min) | wall time "
-            "(s) |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+            f"Step budget: `{DEMO_STEPS}` is `pike demo`'s (each place's exploration stops "
+            "after that many steps, `DemoFleet.max_steps`); `auto` is the explorer's own "
+            "(`max_steps=None`: it grows with the free space), run to see what the fixed "
+            "budget costs. Dock: `picked` as `pike demo` picks it without `--start`; `given` "
+            "by `--dock NAME=X,Y`; `hub` by `--dock NAME=hub`, the clearest point of the true "
+            "room with the most doorways (the corridor or hall a fleet would be set down in; "
+            "from the ground truth, no tuning). Place explorations ended by: the explorer's "
+            "stop reason for each "
+            "place an agent mapped (`done`: nothing left to explore in it; `max_steps`: the "
+            "step budget ran out; `stopped`: halted), recorded by wrapping the agent's "
+            "`PlaceMapping._map_place` in the benchmark (observation only).",
+            "",
+            "| building (half) | agents | step budget | seed | dock | rooms reached (of true) "
+            "| accuracy, all rooms | accuracy, rooms reached | coverage, all rooms | places "
+            "| gateways registered / linked / dropped | place explorations ended by "
+            "| how the run ended | simulated time (min) | wall time (s) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
-        for n in sorted(args.agents, reverse=True):
-            for p in args.plans:
-                for s in args.plan_seeds:
-                    r = done[(p, n, s)]
-                    dock = f"{r['dock'][0]:g},{r['dock'][1]:g} " + (
-                        "(given)" if r["dock_given"] else "(picked)")
-                    lines.append(
-                        f"| {p} ({_half(p)}) | {n} | {s} | {dock} | {r['reached']} of "
-                        f"{r['rooms']} | {r['accuracy_all']:.3f} | {r['accuracy_reached']:.3f} | "
-                        f"{r['coverage_all']:.3f} | {r['places']} | {r['gateways']} / "
-                        f"{r['linked']} / {r['dropped']} | {_cell(_ended(r))} | "
-                        f"{r['sim_min']:.1f} | {r['wall_s']:.0f} |")
+        for job in plan_jobs:
+            r = done[job[:4] + job[5:]]
+            p, n, s = job[:3]
+            dock = f"{r['dock'][0]:g},{r['dock'][1]:g} " + (
+                "(picked)" if r["dock_given"] is None
+                else "(hub)" if r["dock_given"] == "hub" else "(given)")
+            steps = "auto" if r["max_steps"] is None else str(r["max_steps"])
+            lines.append(
+                f"| {p} ({_half(p)}) | {n} | {steps} | {s} | {dock} | {r['reached']} of "
+                f"{r['rooms']} | {r['accuracy_all']:.3f} | {r['accuracy_reached']:.3f} | "
+                f"{r['coverage_all']:.3f} | {r['places']} | {r['gateways']} / "
+                f"{r['linked']} / {r['dropped']} | {_place_ends(r)} | {_cell(_ended(r))} | "
+                f"{r['sim_min']:.1f} | {r['wall_s']:.0f} |")
         lines += ["", "The agents' most frequent warnings per run (count, message template):",
                   ""]
-        for n in sorted(args.agents, reverse=True):
-            for p in args.plans:
-                for s in args.plan_seeds:
-                    r = done[(p, n, s)]
-                    said = "; ".join(f"{c}x \"{_cell(m)}\"" for m, c in r["warnings"]) or "none"
-                    lines.append(f"- {p}, {n} agent(s), seed {s}: {said}")
+        for job in plan_jobs:
+            r = done[job[:4] + job[5:]]
+            steps = "auto" if r["max_steps"] is None else str(r["max_steps"])
+            dock = ("picked dock" if r["dock_given"] is None
+                    else "hub dock" if r["dock_given"] == "hub" else "given dock")
+            said = "; ".join(f"{c}x \"{_cell(m)}\"" for m, c in r["warnings"]) or "none"
+            lines.append(f"- {r['world']}, {r['agents']} agent(s), step budget {steps}, "
+                         f"{dock}, seed {r['seed']}: {said}")
         lines.append("")
     if configs:
         lines += [
@@ -401,7 +504,7 @@ def main() -> None:
             "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for label, seeds, n in configs:
-            runs = [done[("office", n, s)] for s in seeds]
+            runs = [done[("office", n, s, None, DEMO_STEPS)] for s in seeds]
             keys = ("sim_min", "wall_s", "places", "linked", "accuracy", "coverage",
                     "place_accuracy")
             m = {k: statistics.mean(r[k] for r in runs) for k in keys}
