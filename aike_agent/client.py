@@ -37,6 +37,9 @@ API = "/api/v1"
 #: the close code with which the server ends a session whose token it refuses (revoked,
 #: expired): the agent must stop, and not dial again
 CLOSE_NOT_AUTHORIZED = 4401
+#: the longest reason the server keeps for a failed gateway crossing (characters; the
+#: server's ``schemas.REASON_MAX_CHARS``): longer ones are cut here, not refused there
+REASON_MAX_CHARS = 200
 
 
 @dataclass(frozen=True)
@@ -236,9 +239,27 @@ class PikeClient:
                 body[k] = v
         return dict(self._json("POST", "/gateways", body))
 
-    def gateways(self, place_id: int | None = None) -> list[dict[str, Any]]:
-        params = {"place_id": place_id} if place_id is not None else None
-        return list(self._json("GET", "/gateways", params=params))
+    def gateways(self, place_id: int | None = None, *, impassable: bool | None = None
+                 ) -> list[dict[str, Any]]:
+        """Every gateway (or one place's), each with its reservation and failed crossings
+        (``impassable``, ``impassable_reason``, ``failures``); ``impassable`` filters."""
+        params: dict[str, Any] = {}
+        if place_id is not None:
+            params["place_id"] = place_id
+        if impassable is not None:
+            params["impassable"] = "true" if impassable else "false"
+        return list(self._json("GET", "/gateways", params=params or None))
+
+    def report_gateway_failure(self, gateway_id: int, reason: str) -> dict[str, Any]:
+        """Tell the server this agent could not cross the doorway, and why; any text will do
+        (an exception's message): it is made one line and cut to ``REASON_MAX_CHARS``.
+        Answers the gateway as the server now has it."""
+        body = {"reason": one_line_reason(reason)}
+        return dict(self._json("POST", f"/gateways/{gateway_id}/failures", body))
+
+    def clear_gateway_failures(self, gateway_id: int) -> dict[str, Any]:
+        """Operator: forget the doorway's failed crossings, so the fleet tries it again."""
+        return dict(self._json("DELETE", f"/gateways/{gateway_id}/failures"))
 
     def link_gateway(self, gateway_id: int, place_b: int, x_b: float, y_b: float
                      ) -> dict[str, Any]:
@@ -272,6 +293,17 @@ def _state_body(mode: str, place_id: int | None, x: float | None, y: float | Non
     if status is not None:
         body["status"] = status
     return body
+
+
+def one_line_reason(text: str) -> str:
+    """``text`` as the server takes a reason: whitespace and control characters run
+    together into single spaces, at most ``REASON_MAX_CHARS`` (cut with an ellipsis), never
+    empty."""
+    clean = "".join(" " if c.isspace() or not c.isprintable() else c for c in text)
+    clean = " ".join(clean.split()) or "no reason given"
+    if len(clean) > REASON_MAX_CHARS:
+        clean = clean[:REASON_MAX_CHARS - 1].rstrip() + "…"
+    return clean
 
 
 def ws_url(base_url: str, path: str) -> str:

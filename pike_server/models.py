@@ -32,6 +32,8 @@ NAMING_CONVENTION = {
 
 NAME_LEN = 100
 MODE_LEN = 16
+#: the longest reason an agent gives for a failed gateway crossing (characters)
+REASON_LEN = 200
 
 
 class Base(DeclarativeBase):
@@ -117,6 +119,24 @@ class Gateway(Base):
     y_b: Mapped[float | None] = mapped_column(Float, nullable=True)
     created_by: Mapped[int | None] = mapped_column(Integer, nullable=True)
     created_at: Mapped[float] = mapped_column(Float)
+
+
+class GatewayFailure(Base):
+    """An agent's failed crossing of a gateway, with its latest reason. One row per gateway
+    and agent (a repeated report updates it), so what is kept stays bounded by agents x
+    gateways whatever an agent sends; the operator clears a gateway's rows to have the fleet
+    try it again."""
+
+    __tablename__ = "gateway_failures"
+
+    gateway_id: Mapped[int] = mapped_column(ForeignKey("gateways.id"), primary_key=True)
+    agent_id: Mapped[int] = mapped_column(ForeignKey("agents.id"), primary_key=True)
+    reason: Mapped[str] = mapped_column(String(REASON_LEN))
+    #: how many failures this agent reported here since the last clear
+    count: Mapped[int] = mapped_column(Integer, default=1)
+    first_at: Mapped[float] = mapped_column(Float)
+    #: the latest report (epoch seconds)
+    at: Mapped[float] = mapped_column(Float)
 
 
 class Lease(Base):

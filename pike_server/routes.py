@@ -35,6 +35,7 @@ from pike_server.schemas import (
     CommandsPublic,
     ErrorPublic,
     GatewayCreate,
+    GatewayFailureIn,
     GatewayLink,
     GatewayPublic,
     GridIn,
@@ -308,12 +309,15 @@ def list_gateways(
     pike: PikeDep,
     _caller: ReaderDep,
     place_id: Annotated[int | None, Query(ge=1, le=MAX_ID)] = None,
+    impassable: Annotated[bool | None, Query(
+        description="true: only gateways agents failed to cross and nobody linked; "
+                    "false: only the others")] = None,
     limit: Limit = None,
     after: After = None,
 ) -> list[GatewayPublic]:
-    """Every gateway (or those of one place) with its reservation, by id; ``limit`` /
-    ``after`` page (Link header)."""
-    items = pike.list_gateways(place_id, after, fetch_size(limit))
+    """Every gateway (or those of one place) with its reservation and failed crossings, by
+    id; ``impassable`` filters; ``limit`` / ``after`` page (Link header)."""
+    items = pike.list_gateways(place_id, after, fetch_size(limit), impassable)
     return paged(request, response, items, limit, lambda g: g.id)
 
 
@@ -347,6 +351,25 @@ def release_reservation(gateway_id: GatewayId, pike: PikeDep, caller: AgentDep) 
     assert caller.agent_id is not None
     pike.release("gateway", gateway_id, caller.agent_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.post("/gateways/{gateway_id}/failures", status_code=status.HTTP_201_CREATED,
+             tags=["gateways"])
+def report_gateway_failure(gateway_id: GatewayId, body: GatewayFailureIn, pike: PikeDep,
+                           caller: AgentDep) -> GatewayPublic:
+    """The calling agent could not cross this doorway, and why (one line, at most 200
+    characters). Each agent's latest reason is kept until the operator clears them; while
+    nobody has linked the gateway it shows ``impassable`` with the newest reason."""
+    assert caller.agent_id is not None
+    return pike.report_gateway_failure(caller.agent_id, gateway_id, body)
+
+
+@router.delete("/gateways/{gateway_id}/failures", tags=["gateways"])
+def clear_gateway_failures(gateway_id: GatewayId, pike: PikeDep, _op: OperatorDep
+                           ) -> GatewayPublic:
+    """Forget the doorway's failed crossings (operator): it is no longer impassable and the
+    fleet may try it again. Answers the gateway as it is now."""
+    return pike.clear_gateway_failures(gateway_id)
 
 
 # --- leases (operator view) --------------------------------------------------------------------

@@ -6,6 +6,7 @@ Every input model forbids unknown fields (a client never sets ``fencing``, ``hol
 
 from __future__ import annotations
 
+import unicodedata
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
@@ -294,6 +295,44 @@ class GatewayLink(In):
     y_b: Coord
 
 
+#: the longest reason for a failed crossing (``models.REASON_LEN``; the agent's client cuts
+#: its reasons to it), and how many agents' failures a gateway shows (the newest first)
+REASON_MAX_CHARS = 200
+FAILURES_SHOWN = 5
+
+
+def _one_line(text: str) -> str:
+    if any(unicodedata.category(c) == "Cc" for c in text):
+        raise ValueError("a reason is one line of text: no control characters (newline, tab)")
+    return text
+
+
+Reason = Annotated[
+    str,
+    StringConstraints(strip_whitespace=True, min_length=1, max_length=REASON_MAX_CHARS),
+    AfterValidator(_one_line),
+]
+
+
+class GatewayFailureIn(In):
+    """Why the calling agent could not cross a doorway (a short line: "blocked 0.3 m past
+    the jambs", "no free space beyond")."""
+
+    reason: Reason
+
+
+class GatewayFailurePublic(Out):
+    """One agent's failed crossings of a gateway since the last clear: the latest reason."""
+
+    agent_id: int
+    agent: str
+    reason: str
+    #: how many times this agent failed here since the operator last cleared the gateway
+    count: int
+    first_at: datetime
+    at: datetime
+
+
 class GatewayPublic(Out):
     id: int
     place_a: int
@@ -304,6 +343,14 @@ class GatewayPublic(Out):
     x_b: float | None
     y_b: float | None
     reservation: LeasePublic | None
+    #: failed by at least one agent and not linked (nobody has got through)
+    impassable: bool = False
+    #: the newest failure's reason while impassable, else None
+    impassable_reason: str | None = None
+    #: how many agents failed to cross it since the last clear
+    failed_agents: int = 0
+    #: those agents' latest failures, newest first, at most ``FAILURES_SHOWN``
+    failures: list[GatewayFailurePublic] = []
 
 
 class LeaseGrant(Out):

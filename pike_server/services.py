@@ -25,10 +25,24 @@ import zlib
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from datetime import datetime
 from typing import Any, Literal
 
 import numpy as np
-from sqlalchemy import Engine, Float, and_, case, func, literal, or_, select, text, update
+from sqlalchemy import (
+    Engine,
+    Float,
+    and_,
+    case,
+    delete,
+    exists,
+    func,
+    literal,
+    or_,
+    select,
+    text,
+    update,
+)
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -41,8 +55,17 @@ from pike_server.limits import Limiter, SharedLimiter
 from pike_server.live import ROW_FIELDS, STATE_FIELDS, StateStore
 from pike_server.mapcache import BuildingMapCache
 from pike_server.metrics import Metrics
-from pike_server.models import Agent, Gateway, Lease, MapVersion, MapWatch, Place
+from pike_server.models import (
+    Agent,
+    Gateway,
+    GatewayFailure,
+    Lease,
+    MapVersion,
+    MapWatch,
+    Place,
+)
 from pike_server.schemas import (
+    FAILURES_SHOWN,
     AgentPublic,
     AgentRegistered,
     AgentStateIn,
@@ -50,6 +73,8 @@ from pike_server.schemas import (
     CommandPublic,
     CommandsPublic,
     GatewayCreate,
+    GatewayFailureIn,
+    GatewayFailurePublic,
     GatewayLink,
     GatewayPublic,
     GpsPublic,
@@ -1049,12 +1074,93 @@ class Pike:
             if done is None:
                 raise Conflict(f"gateway {gateway_id} already leads to a known place")
             s.refresh(g)
-            public = self._gateway_public(g, held)
+            public = self._gateway_public(g, held, self._failures(s, [gateway_id]).get(
+                gateway_id, []))
         self.hub.event({"type": "gateway", "gateway": public.model_dump(mode="json")})
         return public
 
+    def report_gateway_failure(self, agent_id: int, gateway_id: int, body: GatewayFailureIn
+                               ) -> GatewayPublic:
+        """An agent could not cross a doorway: its latest reason is kept (one row per agent
+        and gateway, a repeat updates it and counts), and the gateway shows as impassable
+        while nobody has linked it, until the operator clears it."""
+        now = self.clock()
+        with self.tx() as s:
+            g = s.get(Gateway, gateway_id)
+            if g is None:
+                raise NotFound(f"no gateway {gateway_id}")
+            dialect = s.get_bind().dialect.name
+            ins: Any = (postgresql.insert if dialect == "postgresql" else sqlite.insert)(
+                GatewayFailure)
+            stmt = ins.values(gateway_id=gateway_id, agent_id=agent_id, reason=body.reason,
+                              count=1, first_at=now, at=now)
+            s.execute(stmt.on_conflict_do_update(
+                index_elements=[GatewayFailure.gateway_id, GatewayFailure.agent_id],
+                set_={"reason": stmt.excluded.reason, "at": stmt.excluded.at,
+                      "count": GatewayFailure.count + 1},
+            ))
+            public = self._gateway_public_in(s, g, now)
+        log.warning("agent %d could not cross gateway %d: %s", agent_id, gateway_id,
+                    body.reason)
+        self.hub.event({"type": "gateway", "event": "failed", "agent_id": agent_id,
+                        "reason": body.reason, "gateway": public.model_dump(mode="json")})
+        return public
+
+    def clear_gateway_failures(self, gateway_id: int) -> GatewayPublic:
+        """The operator forgets a doorway's failed crossings (the door was opened, the
+        obstacle moved): it is no longer impassable and the fleet may try it again."""
+        now = self.clock()
+        with self.tx() as s:
+            g = s.get(Gateway, gateway_id)
+            if g is None:
+                raise NotFound(f"no gateway {gateway_id}")
+            cleared = len(s.execute(
+                delete(GatewayFailure).where(GatewayFailure.gateway_id == gateway_id)
+                .returning(GatewayFailure.agent_id),
+                execution_options={"synchronize_session": False},
+            ).all())
+            public = self._gateway_public_in(s, g, now)
+        if cleared:
+            log.info("operator cleared %d failed crossings of gateway %d", cleared, gateway_id)
+            self.hub.event({"type": "gateway", "event": "cleared",
+                            "gateway": public.model_dump(mode="json")})
+        return public
+
+    def _failures(self, s: Session, ids: list[int]
+                  ) -> dict[int, list[tuple[GatewayFailure, str]]]:
+        """The failed crossings of these gateways with their agents' names, newest first."""
+        if not ids:
+            return {}
+        rows = s.execute(
+            select(GatewayFailure, Agent.name)
+            .join(Agent, Agent.id == GatewayFailure.agent_id)
+            .where(GatewayFailure.gateway_id.in_(ids))
+            .order_by(GatewayFailure.gateway_id, GatewayFailure.at.desc(),
+                      GatewayFailure.agent_id)
+        ).tuples()
+        out: dict[int, list[tuple[GatewayFailure, str]]] = {}
+        for f, name in rows:
+            out.setdefault(f.gateway_id, []).append((f, name))
+        return out
+
+    def _gateway_public_in(self, s: Session, g: Gateway, now: float) -> GatewayPublic:
+        """One gateway as it stands in this transaction."""
+        s.refresh(g)
+        held = self._leases(s, "gateway", [g.id], now).get(g.id)
+        return self._gateway_public(g, held, self._failures(s, [g.id]).get(g.id, []))
+
     @staticmethod
-    def _gateway_public(g: Gateway, reservation: LeasePublic | None) -> GatewayPublic:
+    def _gateway_public(g: Gateway, reservation: LeasePublic | None,
+                        failures: list[tuple[GatewayFailure, str]] | None = None
+                        ) -> GatewayPublic:
+        failures = failures or []
+        shown = [
+            GatewayFailurePublic(
+                agent_id=f.agent_id, agent=name, reason=f.reason, count=f.count,
+                first_at=_when(f.first_at), at=_when(f.at))
+            for f, name in failures[:FAILURES_SHOWN]
+        ]
+        impassable = bool(failures) and g.place_b is None
         return GatewayPublic(
             id=g.id,
             place_a=g.place_a,
@@ -1065,22 +1171,36 @@ class Pike:
             x_b=g.x_b,
             y_b=g.y_b,
             reservation=reservation,
+            impassable=impassable,
+            impassable_reason=failures[0][0].reason if impassable else None,
+            failed_agents=len(failures),
+            failures=shown,
         )
 
     def list_gateways(self, place_id: int | None = None, after: int | None = None,
-                      limit: int | None = None) -> list[GatewayPublic]:
+                      limit: int | None = None, impassable: bool | None = None
+                      ) -> list[GatewayPublic]:
+        """Gateways by id (of one place; ``impassable``: only those that are, or are not),
+        each with its reservation and failed crossings."""
         now = self.clock()
         with self._sessions() as s:
             q = select(Gateway).order_by(Gateway.id)
             if place_id is not None:
                 q = q.where(or_(Gateway.place_a == place_id, Gateway.place_b == place_id))
+            if impassable is not None:
+                failed = and_(Gateway.place_b.is_(None),
+                              exists().where(GatewayFailure.gateway_id == Gateway.id))
+                q = q.where(failed if impassable else ~failed)
             if after is not None:
                 q = q.where(Gateway.id > after)
             if limit is not None:
                 q = q.limit(limit)
             gateways = s.scalars(q).all()
-            leases = self._leases(s, "gateway", [g.id for g in gateways], now)
-            return [self._gateway_public(g, leases.get(g.id)) for g in gateways]
+            ids = [g.id for g in gateways]
+            leases = self._leases(s, "gateway", ids, now)
+            failures = self._failures(s, ids)
+            return [self._gateway_public(g, leases.get(g.id), failures.get(g.id))
+                    for g in gateways]
 
     # --- leases ----------------------------------------------------------------------------
     def _conflict(self, kind: LeaseKind, holder: LeasePublic | None, resource_id: int
@@ -1299,6 +1419,13 @@ def _decode(m: MapVersion) -> tuple[bytes, OccupancyGrid]:
     raw = zlib.decompress(m.cells)
     cells = np.frombuffer(raw, dtype=np.int8).reshape(m.height, m.width)
     return raw, OccupancyGrid.from_int8(cells, m.resolution, (m.origin_x, m.origin_y), m.yaw)
+
+
+def _when(t: float) -> datetime:
+    """Epoch seconds as the API's UTC datetime."""
+    when = domain.to_datetime(t)
+    assert when is not None
+    return when
 
 
 def _unheld(kind: LeaseKind, resource_id: int) -> Lease:
