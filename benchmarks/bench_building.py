@@ -50,6 +50,7 @@ from __future__ import annotations
 import argparse
 import collections
 import datetime as dt
+import json
 import logging
 import math
 import multiprocessing
@@ -96,6 +97,8 @@ PLANS = ("Freiburg101_scan", "office_c", "lab_b_scan", "office_d")
 DEMO_STEPS = DemoFleet.max_steps
 #: A true room is reached when the merged map shows at least this share of its cells free.
 REACHED_FRACTION = 0.5
+#: A picked dock in a true room smaller than this is called out (the robots crowd it).
+SMALL_ROOM_M2 = 10.0
 #: What the agents log as warnings is counted per message; the row lists the most frequent.
 TOP_WARNINGS = 3
 
@@ -200,6 +203,19 @@ def plan_scores(grid: OccupancyGrid, plan: Plan, start_world: tuple[float, float
             "accuracy_all": acc_all, "coverage_all": cov_all, "accuracy_reached": acc_reached}
 
 
+def room_at(plan: Plan, xy: tuple[float, float]) -> dict[str, Any] | None:
+    """The true room a point lies in: its area and how many doorways it has (None: in no
+    room, e.g. on a doorway's line)."""
+    gt = plan.truth
+    r = int(np.floor((xy[1] - gt.origin[1]) / gt.resolution_m))
+    c = int(np.floor((xy[0] - gt.origin[0]) / gt.resolution_m))
+    if not (0 <= r < gt.rooms.shape[0] and 0 <= c < gt.rooms.shape[1]) or not gt.rooms[r, c]:
+        return None
+    k = int(gt.rooms[r, c])
+    return {"room": k, "area_m2": float((gt.rooms == k).sum()) * gt.resolution_m ** 2,
+            "doorways": sum(1 for d in gt.doorways if k in d.rooms)}
+
+
 def one_run(world_name: str, agents: int, seed: int,
             dock: tuple[float, float] | str | None = None,
             wall_limit_s: float = 720.0, max_steps: int | None = DEMO_STEPS) -> dict[str, Any]:
@@ -262,8 +278,9 @@ def one_run(world_name: str, agents: int, seed: int,
             fleet.stop()
             srv.stop()
     root.removeHandler(counter)
+    dock_room = None if plan is None else room_at(plan, start)
     return {"world": world_name, "agents": agents, "seed": seed, "dock": start,
-            "max_steps": max_steps,
+            "dock_room": dock_room, "max_steps": max_steps,
             "dock_given": given, "finished": finished, "ended": ended,
             "sim_min": sim / 60, "wall_s": wall, "places": len(places),
             "gateways": len(gateways), "linked": linked, "dropped": dropped,
@@ -364,15 +381,15 @@ def plan_settings(args: argparse.Namespace) -> list[tuple[int, int | None]]:
     return out
 
 
-def main() -> None:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser()
     ap.add_argument("--dev-seeds", type=_seeds, default=DEV_SEEDS)
     ap.add_argument("--held-out-seeds", type=_seeds, default=HELD_OUT_SEEDS)
     ap.add_argument("--plans", type=_names, default=PLANS, help="real plans (IPA names)")
     ap.add_argument("--plan-seeds", type=_seeds, default=(0,))
     ap.add_argument("--dock", type=_dock, action="append", default=[],
-                    help="NAME=X,Y: also run that plan from this dock (besides the one picked "
-                    "as pike demo does)")
+                    help="NAME=X,Y or NAME=hub: also run that plan from this dock (besides "
+                    "the one picked as pike demo does)")
     ap.add_argument("--budget-agents", type=_seeds, default=(3,),
                     help="agent counts that also run the plans with the explorer's automatic "
                     "step budget per place (instead of the demo's fixed one)")
@@ -381,23 +398,33 @@ def main() -> None:
                     help="each fleet is halted after this much wall time")
     ap.add_argument("--jobs", type=int, default=1, help="explorations run at once (processes)")
     ap.add_argument("--out", default="docs/BUILDING_BENCH.md")
-    args = ap.parse_args()
+    ap.add_argument("--raw", help="where the runs' raw results go as JSON (default: --out with "
+                    ".json)")
+    ap.add_argument("--from-json", help="write the report from a saved JSON, running nothing")
+    return ap
+
+
+def main() -> None:
+    args = _parser().parse_args()
     logging.basicConfig(level=logging.ERROR)
+    if args.from_json:
+        saved = json.loads(Path(args.from_json).read_text())
+        Path(args.out).write_text(report(saved))
+        print(f"wrote {args.out} from {args.from_json}")
+        return
     docks = dict(args.dock)
     load0 = os.getloadavg()
     started = dt.datetime.now(dt.UTC)
     commit = _commit()
-    configs = [(label, seeds, n)
-               for label, seeds in (("dev", args.dev_seeds), ("held-out", args.held_out_seeds))
-               for n in args.agents if seeds]
-    jobs = [("office", n, s, None, args.wall_limit_s, DEMO_STEPS)
-            for _, seeds, n in configs for s in seeds]
+    office = [("office", n, s, None, args.wall_limit_s, DEMO_STEPS)
+              for seeds in (args.dev_seeds, args.held_out_seeds) for n in args.agents
+              for s in seeds]
     # the real plans first: the longest runs start first
     plan_jobs = [(p, n, s, dock, args.wall_limit_s, steps)
                  for n, steps in plan_settings(args)
                  for p in args.plans for dock in [None, *([docks[p]] if p in docks else [])]
                  for s in args.plan_seeds]
-    jobs = plan_jobs + jobs
+    jobs = plan_jobs + office
     t0 = time.perf_counter()
     if args.jobs > 1:
         with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
@@ -406,8 +433,6 @@ def main() -> None:
         results = [_run(job) for job in jobs]
     total_wall = time.perf_counter() - t0
     load1 = os.getloadavg()
-    done = {(job[0], job[1], job[2], job[3], job[5]): r
-            for job, r in zip(jobs, results, strict=True)}
 
     def listed(items: tuple[Any, ...]) -> str:
         return ",".join(str(s) for s in items)
@@ -420,105 +445,67 @@ def main() -> None:
                + f"--agents {listed(args.agents)} --budget-agents '{listed(args.budget_agents)}' "
                f"--wall-limit-s {args.wall_limit_s:g} "
                f"--jobs {args.jobs}")
+    saved = {
+        "command": command, "commit": commit, "started": f"{started:%Y-%m-%d %H:%M}",
+        "machine": machine(), "load": [load0[0], load1[0]], "total_wall_s": total_wall,
+        "wall_limit_s": args.wall_limit_s, "jobs": args.jobs,
+        "dev_seeds": list(args.dev_seeds), "held_out_seeds": list(args.held_out_seeds),
+        "agents": list(args.agents), "demo_steps": DEMO_STEPS,
+        "runs": [dict(r, job=list(j)) for j, r in zip(jobs, results, strict=True)],
+    }
+    raw = Path(args.raw) if args.raw else Path(args.out).with_suffix(".json")
+    raw.write_text(json.dumps(saved, indent=1, default=_jsonable) + "\n")
+    Path(args.out).write_text(report(json.loads(raw.read_text())))
+    print(f"wrote {args.out} and {raw}")
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON: {type(value).__name__}")
+
+
+def _fmt(value: float | None, spec: str = ".3f") -> str:
+    return "-" if value is None or (isinstance(value, float) and math.isnan(value)) \
+        else format(value, spec)
+
+
+def _dock_text(r: dict[str, Any]) -> str:
+    kind = ("picked" if r["dock_given"] is None
+            else "hub" if r["dock_given"] == "hub" else "given")
+    room = r.get("dock_room")
+    where = "" if not room else (f"; in a true room of {room['area_m2']:.0f} m² with "
+                                 f"{room['doorways']} doorways")
+    return f"{r['dock'][0]:g},{r['dock'][1]:g} ({kind}{where})"
+
+
+def report(saved: dict[str, Any]) -> str:
+    """The markdown report of saved runs (``main``'s JSON)."""
+    runs = saved["runs"]
+    plan_runs = [r for r in runs if r["world"] != "office"]
+    office_runs = [r for r in runs if r["world"] == "office"]
+    load0, load1 = saved["load"]
     lines = [
         "# Building exploration: the office and real floor plans",
         "",
-        f"Measured by `{command}` at commit {commit}, {started:%Y-%m-%d %H:%M} UTC, on: "
-        f"{machine()} (a shared sandbox; load average {load0[0]:.1f} at the start, "
-        f"{load1[0]:.1f} at the end; {total_wall / 60:.0f} min in all). Written by "
-        "`benchmarks/bench_building.py` (its docstring says how each figure is made).",
+        f"Measured by `{saved['command']}` at commit {saved['commit']}, {saved['started']} UTC, "
+        f"on: {saved['machine']} (a shared 2-core sandbox; load average {load0:.1f} at the "
+        f"start, {load1:.1f} at the end; {saved['total_wall_s'] / 60:.0f} min in all). Written "
+        "by `benchmarks/bench_building.py` (its docstring says how each figure is made), with "
+        "the raw results beside this file (`BUILDING_BENCH.json`).",
         "",
         "Agents sharing one simulated world at full speed against a PIKE server on SQLite, "
         "as `pike demo --world NAME --agents N --speed max` runs them (realistic noise, the "
         "demo's defaults). Simulated time is the longest agent clock (real Pioneer time). "
-        f"Each fleet is halted after {args.wall_limit_s:g} s of wall time if it has not ended "
-        f"by itself; {args.jobs} run(s) at once, so wall times include sharing the CPU.",
+        f"Each fleet is halted after {saved['wall_limit_s']:g} s of wall time if it has not "
+        f"ended by itself; {saved['jobs']} run(s) at once, so wall times include sharing the "
+        "CPU.",
         "",
     ]
-    if args.plans:
-        lines += [
-            "## Real floor plans (IPA room-segmentation maps)",
-            "",
-            "Ground truth as `benchmarks/bench_realmaps.py` reads it; the half (dev / held-out) "
-            "is `bench_realmaps.DEV_BUILDINGS` / `HELD_OUT_BUILDINGS`. A room is reached when "
-            f"the merged map shows at least {REACHED_FRACTION:.0%} of its cells free. Accuracy: "
-            "the paper's metric over every true room (with the ring of wall cells around it), "
-            "and over the reached rooms only. Gateways: registered on the server / linked "
-            "(crossed, the place beyond known) / left unlinked after some agent dropped them.",
-            "",
-            f"Step budget: `{DEMO_STEPS}` is `pike demo`'s (each place's exploration stops "
-            "after that many steps, `DemoFleet.max_steps`); `auto` is the explorer's own "
-            "(`max_steps=None`: it grows with the free space), run to see what the fixed "
-            "budget costs. Dock: `picked` as `pike demo` picks it without `--start`; `given` "
-            "by `--dock NAME=X,Y`; `hub` by `--dock NAME=hub`, the clearest point of the true "
-            "room with the most doorways (the corridor or hall a fleet would be set down in; "
-            "from the ground truth, no tuning). Place explorations ended by: the explorer's "
-            "stop reason for each "
-            "place an agent mapped (`done`: nothing left to explore in it; `max_steps`: the "
-            "step budget ran out; `stopped`: halted), recorded by wrapping the agent's "
-            "`PlaceMapping._map_place` in the benchmark (observation only).",
-            "",
-            "| building (half) | agents | step budget | seed | dock | rooms reached (of true) "
-            "| accuracy, all rooms | accuracy, rooms reached | coverage, all rooms | places "
-            "| gateways registered / linked / dropped | place explorations ended by "
-            "| how the run ended | simulated time (min) | wall time (s) |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
-        ]
-        for job in plan_jobs:
-            r = done[job[:4] + job[5:]]
-            p, n, s = job[:3]
-            dock = f"{r['dock'][0]:g},{r['dock'][1]:g} " + (
-                "(picked)" if r["dock_given"] is None
-                else "(hub)" if r["dock_given"] == "hub" else "(given)")
-            steps = "auto" if r["max_steps"] is None else str(r["max_steps"])
-            lines.append(
-                f"| {p} ({_half(p)}) | {n} | {steps} | {s} | {dock} | {r['reached']} of "
-                f"{r['rooms']} | {r['accuracy_all']:.3f} | {r['accuracy_reached']:.3f} | "
-                f"{r['coverage_all']:.3f} | {r['places']} | {r['gateways']} / "
-                f"{r['linked']} / {r['dropped']} | {_place_ends(r)} | {_cell(_ended(r))} | "
-                f"{r['sim_min']:.1f} | {r['wall_s']:.0f} |")
-        lines += ["", "The agents' most frequent warnings per run (count, message template):",
-                  ""]
-        for job in plan_jobs:
-            r = done[job[:4] + job[5:]]
-            steps = "auto" if r["max_steps"] is None else str(r["max_steps"])
-            dock = ("picked dock" if r["dock_given"] is None
-                    else "hub dock" if r["dock_given"] == "hub" else "given dock")
-            said = "; ".join(f"{c}x \"{_cell(m)}\"" for m, c in r["warnings"]) or "none"
-            lines.append(f"- {r['world']}, {r['agents']} agent(s), step budget {steps}, "
-                         f"{dock}, seed {r['seed']}: {said}")
-        lines.append("")
-    if configs:
-        lines += [
-            "## The built-in office (a corridor and six rooms, seven places)",
-            "",
-            "Means over the runs, the range (lowest to highest) in brackets. `dev`: the seeds "
-            "the agent's constants were tuned on; `held-out`: seeds never used for tuning "
-            "(both named in `benchmarks/bench_building.py`; a run's seed is the first robot's, "
-            "robot k has seed + k). The agents are set down together at one end of the "
-            "corridor and know the dock's layout.",
-            "",
-            "| set (seeds) | agents | simulated time (min) | wall time (s) | places mapped "
-            "(of 7) | gateways linked (of 6) | building accuracy | building coverage | "
-            "accuracy over the mapped places | how it ended |",
-            "|---|---|---|---|---|---|---|---|---|---|",
-        ]
-        for label, seeds, n in configs:
-            runs = [done[("office", n, s, None, DEMO_STEPS)] for s in seeds]
-            keys = ("sim_min", "wall_s", "places", "linked", "accuracy", "coverage",
-                    "place_accuracy")
-            m = {k: statistics.mean(r[k] for r in runs) for k in keys}
-            sp = {k: (min(r[k] for r in runs), max(r[k] for r in runs)) for k in keys}
-            ends = "; ".join(f"seed {r['seed']}: {_cell(_ended(r))}" for r in runs)
-            lines.append(
-                f"| {label} ({listed(seeds)}) | {n} | {m['sim_min']:.1f} | {m['wall_s']:.1f} | "
-                f"{m['places']:.1f} ({sp['places'][0]:.0f}-{sp['places'][1]:.0f}) | "
-                f"{m['linked']:.1f} | "
-                f"{m['accuracy']:.3f} ({sp['accuracy'][0]:.3f}-{sp['accuracy'][1]:.3f}) | "
-                f"{m['coverage']:.3f} | {m['place_accuracy']:.3f} "
-                f"({sp['place_accuracy'][0]:.3f}-{sp['place_accuracy'][1]:.3f}) | {ends} |"
-            )
-        lines.append("")
+    if plan_runs:
+        lines += _plan_section(saved, plan_runs)
+    if office_runs:
+        lines += _office_section(saved, office_runs)
     lines += [
         "## Not measured here",
         "",
@@ -528,8 +515,155 @@ def main() -> None:
         "or not); `dropped` counts the unlinked ones some agent gave up on in this run.",
         "",
     ]
-    Path(args.out).write_text("\n".join(lines))
-    print(f"wrote {args.out}")
+    return "\n".join(lines)
+
+
+def _plan_section(saved: dict[str, Any], plan_runs: list[dict[str, Any]]) -> list[str]:
+    steps_of = {None: "auto"}
+    lines = [
+        "## Real floor plans (IPA room-segmentation maps)",
+        "",
+        "Ground truth as `benchmarks/bench_realmaps.py` reads it; the half (dev / held-out) "
+        "is `bench_realmaps.DEV_BUILDINGS` / `HELD_OUT_BUILDINGS`. A room is reached when "
+        f"the merged map shows at least {REACHED_FRACTION:.0%} of its cells free. Accuracy: "
+        "the paper's metric over every true room (with the ring of wall cells around it), "
+        "and over the reached rooms only (`-`: none reached). Gateways: registered on the "
+        "server / linked (crossed, the place beyond known) / left unlinked after some agent "
+        "dropped them.",
+        "",
+        f"Step budget: `{saved['demo_steps']}` is `pike demo`'s (each place's exploration "
+        "stops after that many steps, `DemoFleet.max_steps`); `auto` is the explorer's own "
+        "(`max_steps=None`: it grows with the free space), run to see what the fixed budget "
+        "costs. Dock: `picked` as `pike demo` picks it without `--start`; `given` by `--dock "
+        "NAME=X,Y`; `hub` by `--dock NAME=hub`, the clearest point of the true room with the "
+        "most doorways (the corridor or hall a fleet would be set down in; from the ground "
+        "truth, no tuning); the true room the dock lies in, its area and doorways. Place "
+        "explorations ended by: the explorer's stop reason for each place an agent mapped "
+        "(`done`: nothing left to explore in it; `max_steps`: the step budget ran out; "
+        "`stopped`: halted), recorded by wrapping the agent's `PlaceMapping._map_place` in "
+        "the benchmark (observation only).",
+        "",
+        "| building (half) | agents | step budget | seed | dock | rooms reached (of true) "
+        "| accuracy, all rooms | accuracy, rooms reached | coverage, all rooms | places "
+        "| gateways registered / linked / dropped | place explorations ended by "
+        "| how the run ended | simulated time (min) | wall time (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in plan_runs:
+        steps = steps_of.get(r["max_steps"], str(r["max_steps"]))
+        lines.append(
+            f"| {r['world']} ({_half(r['world'])}) | {r['agents']} | {steps} | {r['seed']} | "
+            f"{_dock_text(r)} | {r['reached']} of {r['rooms']} | {_fmt(r['accuracy_all'])} | "
+            f"{_fmt(r['accuracy_reached'])} | {_fmt(r['coverage_all'])} | {r['places']} | "
+            f"{r['gateways']} / {r['linked']} / {r['dropped']} | {_place_ends(r)} | "
+            f"{_cell(_ended(r))} | {r['sim_min']:.1f} | {r['wall_s']:.0f} |")
+    lines += ["", "The agents' most frequent warnings per run (count, message with its numbers "
+              "as #):", ""]
+    for r in plan_runs:
+        steps = steps_of.get(r["max_steps"], str(r["max_steps"]))
+        said = "; ".join(f"{c}x \"{_cell(m)}\"" for m, c in r["warnings"]) or "none"
+        lines.append(f"- {r['world']}, {r['agents']} agent(s), step budget {steps}, "
+                     f"{_dock_text(r).split(' (')[1].split(';')[0].rstrip(')')} dock, "
+                     f"seed {r['seed']}: {said}")
+    lines += ["", *_failures(plan_runs), ""]
+    return lines
+
+
+def _failures(plan_runs: list[dict[str, Any]]) -> list[str]:
+    """Where it fails, counted from the runs."""
+    n = len(plan_runs)
+    share = [r["reached"] / r["rooms"] for r in plan_runs]
+    best = max(range(n), key=lambda k: share[k])
+    by_itself = [r for r in plan_runs if r["finished"]]
+    one_place = [r for r in by_itself if r["places"] <= 1]
+    no_gateway = [r for r in plan_runs if r["gateways"] == 0]
+    cut = collections.Counter()
+    total = collections.Counter()
+    for r in plan_runs:
+        key = "auto" if r["max_steps"] is None else str(r["max_steps"])
+        for why, k in r["place_ends"]:
+            total[key] += k
+            if why == "max_steps":
+                cut[key] += k
+    registered = sum(r["gateways"] for r in plan_runs)
+    linked = sum(r["linked"] for r in plan_runs)
+    dropped = sum(r["dropped"] for r in plan_runs)
+    three = [r for r in plan_runs if r["agents"] == 3]
+    met = [r for r in three if r["reached"] >= 0.95 * r["rooms"]
+           and r["accuracy_all"] >= 0.90]
+    lines = [
+        "## Where it fails",
+        "",
+        f"- **{'No real building is explored' if not met and share[best] < 0.5 else 'Rooms'}"
+        f".** Issue 10's target for 3 agents (95 % of the "
+        f"rooms, building accuracy 0.90) is met in {len(met)} of {len(three)} three-agent "
+        f"runs. The most any run reached: {plan_runs[best]['reached']} of "
+        f"{plan_runs[best]['rooms']} rooms ({plan_runs[best]['world']}, "
+        f"{plan_runs[best]['agents']} agent(s)); the median share of rooms reached over the "
+        f"{n} runs is {statistics.median(share):.0%}.",
+        f"- **How runs ended.** {len(by_itself)} of {n} runs ended by themselves before the "
+        f"wall limit (each agent's outcome in the table), {len(one_place)} of them with at most "
+        f"one place mapped; {len(no_gateway)} runs registered no gateway at all. An agent ends "
+        "`done` when no unexplored gateway is left that nobody holds "
+        "(`aike_agent/modes/explore.py`): a place whose exploration saw no doorway, and "
+        "gateways dropped as not passable, leave it nothing to do, and nobody tries a dropped "
+        "gateway again.",
+        "- **The step budget cuts places short.** Place explorations that ended at the step "
+        "budget: " + "; ".join(f"{cut[k]} of {total[k]} with budget {k}" for k in sorted(total))
+        + ". In a long corridor or hall the explorer then stops with the far side unseen, "
+        "and the doorways there are never found.",
+        f"- **Doorways are dropped.** Over all runs {registered} gateways were registered, "
+        f"{linked} linked and {dropped} dropped (see the warnings above for why).",
+    ]
+    small = sorted({(r["world"], round(r["dock_room"]["area_m2"])) for r in plan_runs
+                    if r["dock_given"] is None and r["dock_room"]
+                    and r["dock_room"]["area_m2"] < SMALL_ROOM_M2})
+    if small:
+        lines.append(
+            "- **The picked dock.** `pike demo` without `--start` takes the most central clear "
+            "spot of the whole building (`World.open_spot`), which here lies in a room under "
+            f"{SMALL_ROOM_M2:g} m² in " + ", ".join(f"{w} ({a} m²)" for w, a in small)
+            + ": all the robots are set down in it.")
+    return lines
+    return lines
+
+
+def _office_section(saved: dict[str, Any], office_runs: list[dict[str, Any]]) -> list[str]:
+    lines = [
+        "## The built-in office (a corridor and six rooms, seven places)",
+        "",
+        "Means over the runs, the range (lowest to highest) in brackets. `dev`: the seeds "
+        "the agent's constants were tuned on; `held-out`: seeds never used for tuning "
+        "(both named in `benchmarks/bench_building.py`; a run's seed is the first robot's, "
+        "robot k has seed + k). The agents are set down together at one end of the "
+        "corridor and know the dock's layout.",
+        "",
+        "| set (seeds) | agents | simulated time (min) | wall time (s) | places mapped "
+        "(of 7) | gateways linked (of 6) | building accuracy | building coverage | "
+        "accuracy over the mapped places | how it ended |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for label, seeds in (("dev", saved["dev_seeds"]), ("held-out", saved["held_out_seeds"])):
+        for n in saved["agents"]:
+            runs = [r for r in office_runs if r["agents"] == n and r["seed"] in seeds]
+            if not runs:
+                continue
+            keys = ("sim_min", "wall_s", "places", "linked", "accuracy", "coverage",
+                    "place_accuracy")
+            m = {k: statistics.mean(r[k] for r in runs) for k in keys}
+            sp = {k: (min(r[k] for r in runs), max(r[k] for r in runs)) for k in keys}
+            ends = "; ".join(f"seed {r['seed']}: {_cell(_ended(r))}" for r in runs)
+            lines.append(
+                f"| {label} ({','.join(str(s) for s in seeds)}) | {n} | {m['sim_min']:.1f} | "
+                f"{m['wall_s']:.1f} | "
+                f"{m['places']:.1f} ({sp['places'][0]:.0f}-{sp['places'][1]:.0f}) | "
+                f"{m['linked']:.1f} | "
+                f"{m['accuracy']:.3f} ({sp['accuracy'][0]:.3f}-{sp['accuracy'][1]:.3f}) | "
+                f"{m['coverage']:.3f} | {m['place_accuracy']:.3f} "
+                f"({sp['place_accuracy'][0]:.3f}-{sp['place_accuracy'][1]:.3f}) | {ends} |"
+            )
+    lines.append("")
+    return lines
 
 
 if __name__ == "__main__":
