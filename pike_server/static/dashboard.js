@@ -228,6 +228,12 @@
         const before = model.gateways.get(msg.gateway.id);
         model.gateways.set(msg.gateway.id, msg.gateway);
         derived.clear();
+        if (msg.event === "failed") {
+          log(`gateway ${msg.gateway.id}: ${agentName(msg.agent_id)} could not cross: ` +
+              msg.reason, true);
+        } else if (msg.event === "cleared") {
+          log(`gateway ${msg.gateway.id}: failed crossings cleared`);
+        }
         if (!before) log(`gateway ${msg.gateway.id} found in ${placeName(msg.gateway.place_a)}`);
         else if (before.place_b === null && msg.gateway.place_b !== null) {
           log(`gateway ${msg.gateway.id} links ${placeName(msg.gateway.place_a)} – ` +
@@ -467,7 +473,13 @@
       map.classList.add("dragging");
     });
     map.addEventListener("pointermove", (e) => {
-      if (!drag) return;
+      if (!drag) {  // hovering: a gateway's state and why, as the map's tooltip
+        const box = map.getBoundingClientRect();
+        const g = gatewayAt(e.clientX - box.left, e.clientY - box.top);
+        const title = g ? gatewayTitle(g) : "";
+        if (map.title !== title) map.title = title;
+        return;
+      }
       const dx = e.clientX - drag.x, dy = e.clientY - drag.y;
       if (Math.abs(dx) + Math.abs(dy) > 3) drag.moved = true;
       view.tx = drag.tx + dx; view.ty = drag.ty + dy;
@@ -478,7 +490,9 @@
       if (drag && !drag.moved) {  // a click: the place under it, if any
         const box = map.getBoundingClientRect();
         const pid = placeAt(e.clientX - box.left, e.clientY - box.top);
+        const g = picking ? null : gatewayAt(e.clientX - box.left, e.clientY - box.top);
         if (picking) pickGoal(pid);
+        else if (g) selectGateway(g.id);
         else if (pid !== null) showPlace(pid);
       }
       end();
@@ -519,7 +533,7 @@
   const STATE_COLOURS = Object.fromEntries(
     ["running", "paused", "halted", "lost"].map((s) => [s, colour(s)]));
   const GATEWAY_COLOURS = Object.fromEntries(
-    ["unexplored", "reserved", "linked"].map((s) => [s, colour(s)]));
+    ["unexplored", "reserved", "linked", "impassable"].map((s) => [s, colour(s)]));
   const screen = { w: 0, h: 0 };
 
   const hooks = { places: new Map(), gateways: new Map(), robots: new Map() };
@@ -719,10 +733,31 @@
     }
   }
 
+  // a reservation shows first (an agent is in the doorway now, trying it again perhaps);
+  // then impassable: agents failed to cross it and nobody has linked it
   function gatewayState(g) {
     const res = leaseOf("gateway", g.id, g.reservation);
     if (res) return ["reserved", res.holder_name || agentName(res.holder)];
+    if (g.impassable) return ["impassable", ""];
     return [g.place_b === null ? "unexplored" : "linked", ""];
+  }
+
+  // what a person reads of a gateway's failed crossings: the newest reason, who and when
+  function failureText(g) {
+    const f = g.failures || [];
+    if (!f.length) return "";
+    const who = f.map((x) => `${x.agent}${x.count > 1 ? ` ×${x.count}` : ""}`).join(", ");
+    const more = g.failed_agents > f.length ? ` and ${g.failed_agents - f.length} more` : "";
+    return `${f[0].reason} (${who}${more}; ${ago(f[0].at)})`;
+  }
+
+  function gatewayTitle(g) {
+    const [st, holder] = gatewayState(g);
+    const where = `${placeName(g.place_a)} – ${g.place_b === null ? "?" : placeName(g.place_b)}`;
+    let text = `gateway ${g.id} (${where}): ${st}${holder ? " by " + holder : ""}`;
+    const failed = failureText(g);
+    if (failed) text += `\n${g.impassable ? "why" : "failed crossings"}: ${failed}`;
+    return text;
   }
 
   function gatewayMarks() {
@@ -747,11 +782,21 @@
       if (!list.length) continue;
       ctx.setLineDash(st === "unexplored" ? [3, 2] : []);
       ctx.strokeStyle = GATEWAY_COLOURS[st];
-      ctx.fillStyle = st === "reserved" ? "#c0152a55" : "#ffffff88";
+      ctx.fillStyle = st === "reserved" ? "#c0152a55" : st === "impassable" ? "#ffffffdd"
+        : "#ffffff88";
       ctx.beginPath();
       for (const { x, y, r } of list) { ctx.moveTo(x + r, y); ctx.arc(x, y, r, 0, 2 * Math.PI); }
       ctx.fill();
       ctx.stroke();
+      if (st === "impassable") {  // a cross: no way through here
+        ctx.beginPath();
+        for (const { x, y, r } of list) {
+          const d = r * 0.6;
+          ctx.moveTo(x - d, y - d); ctx.lineTo(x + d, y + d);
+          ctx.moveTo(x + d, y - d); ctx.lineTo(x - d, y + d);
+        }
+        ctx.stroke();
+      }
     }
     ctx.restore();
     for (const { x, y, r, holder, st } of marks) {
@@ -783,6 +828,7 @@
       setData(h.node, "gateway", String(g.id));
       setData(h.node, "state", st);
       setData(h.node, "holder", holder || null);
+      setData(h.node, "reason", g.impassable ? g.impassable_reason : null);
     }
     sweep(hooks.gateways);
   }
@@ -924,6 +970,15 @@
     ctx.restore();
   }
 
+  function gatewayAt(px, py) {
+    let best = null;
+    for (const { g, x, y, r } of gatewayMarks()) {
+      const d = Math.hypot(px - x, py - y);
+      if (d <= r + 3 && (!best || d < best.d)) best = { g, d };
+    }
+    return best && best.g;
+  }
+
   function placeAt(px, py) {
     let best = null;
     for (const p of model.places.values()) {
@@ -947,7 +1002,7 @@
     const s = Math.max(0, Math.round((Date.now() - Date.parse(t)) / 1000));
     return s < 120 ? `${s} s ago` : `${Math.round(s / 60)} min ago`;
   };
-  const rows = { agents: new Map(), places: new Map() };
+  const rows = { agents: new Map(), places: new Map(), gateways: new Map() };
   const setText = (node, text) => { if (node.textContent !== text) node.textContent = text; };
   const setClass = (node, cls) => { if (node.className !== cls) node.className = cls; };
 
@@ -1035,6 +1090,80 @@
       setText(r.cells.token, lease ? lease.holder_name || agentName(lease.holder) : "-");
       setText(r.cells.flags, (p.flags || []).join(", "));
       r.tr.classList.toggle("selected", selectedPlace === p.id);
+    }
+    renderGateways();
+  }
+
+  // one row per gateway, the impassable ones first; a "clear" button where agents failed
+  let gatewaysOrder = "";
+  let selectedGateway = null;
+  function gatewayRow(g) {
+    let r = rows.gateways.get(g.id);
+    if (r) return r;
+    const tr = el("tr", { "data-gateway-row": String(g.id) });
+    const cells = {};
+    for (const k of ["id", "between", "state", "detail", "control"]) {
+      cells[k] = el("td", { "data-field": k }); tr.appendChild(cells[k]);
+    }
+    const clear = el("button", { type: "button", "data-clear-failures": String(g.id),
+                                 title: "forget the failed crossings: the fleet tries again" },
+                     "clear");
+    const result = el("span", { class: "result", role: "status" });
+    clear.onclick = () => clearFailures(g.id, result);
+    cells.control.append(clear, result);
+    tr.onclick = (e) => { if (e.target !== clear) selectGateway(g.id); };
+    r = { tr, cells, clear };
+    rows.gateways.set(g.id, r);
+    return r;
+  }
+
+  function renderGateways() {
+    const list = [...model.gateways.values()].sort((p, q) =>
+      (q.impassable ? 1 : 0) - (p.impassable ? 1 : 0) || p.id - q.id);
+    for (const g of list) {
+      const r = gatewayRow(g);
+      const [st, holder] = gatewayState(g);
+      setText(r.cells.id, String(g.id));
+      setText(r.cells.between, `${placeName(g.place_a)} – ` +
+        (g.place_b === null ? "?" : placeName(g.place_b)));
+      setText(r.cells.state, st);
+      setClass(r.cells.state, `gw-state ${st}`);
+      const failed = failureText(g);
+      setText(r.cells.detail, holder ? `reserved by ${holder}` + (failed ? `; failed: ${failed}` : "")
+        : failed || "");
+      setClass(r.cells.detail, g.impassable ? "fault" : "");
+      r.clear.hidden = !(g.failures && g.failures.length);
+      r.tr.classList.toggle("selected", selectedGateway === g.id);
+      setData(r.tr, "state", st);
+    }
+    const order = list.map((g) => g.id).join(",");
+    if (order !== gatewaysOrder) {
+      gatewaysOrder = order;
+      $("gateways").replaceChildren(...list.map((g) => rows.gateways.get(g.id).tr));
+    }
+    for (const [id, r] of rows.gateways) {
+      if (!model.gateways.has(id)) { r.tr.remove(); rows.gateways.delete(id); }
+    }
+    $("gateways-count").textContent = model.gateways.size
+      ? `${list.filter((g) => g.impassable).length} impassable of ${model.gateways.size}` : "";
+  }
+
+  function selectGateway(gid) {
+    selectedGateway = gid;
+    renderGateways();
+    const r = rows.gateways.get(gid);
+    if (r) r.tr.scrollIntoView({ block: "nearest" });
+  }
+
+  async function clearFailures(gid, resultNode) {
+    showResult(resultNode, true, "clear …");
+    try {
+      const g = await api("DELETE", `/gateways/${gid}/failures`);
+      model.gateways.set(g.id, g);  // the event follows; show the answer at once
+      showResult(resultNode, true, "cleared");
+      staticChanged(); scheduleDraw(); schedulePanels();
+    } catch (err) {
+      showResult(resultNode, false, `clear failed: ${err.message}`);
     }
   }
 

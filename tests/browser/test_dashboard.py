@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import math
+import re
 from typing import Any
 
 import httpx
@@ -437,4 +438,53 @@ def test_a_robot_in_a_place_with_no_map_yet_shows_through_the_doorway_it_came_by
     got = _centre(p, '[data-agent="alpha"]')
     want = _screen_of(p, 6.5, 0.2, building)
     assert abs(got[0] - want[0]) < 1.5 and abs(got[1] - want[1]) < 1.5, (got, want)
+    _assert_clean(watch)
+
+
+IMPASSABLE_RGB = (0x3B, 0x3B, 0x3B)  # --impassable in dashboard.css
+
+
+def test_an_impassable_gateway_is_drawn_with_its_reason_and_the_operator_clears_it(
+        page: tuple[Any, Watch], server: ThreadServer, api: httpx.Client) -> None:
+    p, watch = page
+    alpha = register(api, "alpha")
+    pid = _mapped_place(api, alpha, "hall")
+    _put_state(api, alpha, place_id=pid, x=1.0, y=2.0, theta=0.0)
+    r = api.post("/gateways", json={"place_a": pid, "x": 4.0, "y": 1.0, "width": 0.8},
+                 headers=alpha.headers)
+    gid = r.json()["id"]
+    log_in(p, server.url)
+    gateway = p.locator(f'[data-gateway="{gid}"]')
+    expect(gateway).to_have_attribute("data-state", "unexplored")
+    reason = "blocked 0.3 m past the jambs"
+    r = api.post(f"/gateways/{gid}/failures", json={"reason": reason}, headers=alpha.headers)
+    assert r.status_code == 201, r.text
+    # on the map: its own state, the reason on the hook, a cross through the mark
+    expect(gateway).to_have_attribute("data-state", "impassable")
+    expect(gateway).to_have_attribute("data-reason", reason)
+    building = api.get("/map", headers=OP).json()
+    off = {q["place_id"]: (q["x"], q["y"]) for q in building["places"]}[pid]
+    centre = _screen_of(p, off[0] + 4.0, off[1] + 1.0, building)
+    got = _centre(p, f'[data-gateway="{gid}"]')
+    assert abs(got[0] - centre[0]) < 1.5 and abs(got[1] - centre[1]) < 1.5, (got, centre)
+    p.wait_for_function("window.pikeDashboard.settled()")
+    assert _pixel(p, *centre) == pytest.approx(IMPASSABLE_RGB, abs=30)
+    # hovering it names the state, the reason and who failed
+    p.mouse.move(*centre)
+    expect(p.locator("#map")).to_have_attribute(
+        "title", re.compile(rf"gateway {gid} \(hall – \?\): impassable\nwhy: "
+                            rf"{re.escape(reason)} \(alpha; \d+ s ago\)"))
+    # in the panel, first in the list, with the reason and a control to clear it
+    row = p.locator(f'[data-gateway-row="{gid}"]')
+    expect(row).to_have_attribute("data-state", "impassable")
+    expect(row.locator('[data-field="detail"]')).to_contain_text(reason)
+    expect(row.locator('[data-field="detail"]')).to_contain_text("alpha")
+    expect(p.locator("#log")).to_contain_text(f"alpha could not cross: {reason}")
+    row.locator("[data-clear-failures]").click()
+    expect(row.locator(".result")).to_have_text("cleared")
+    after = next(g for g in api.get("/gateways", headers=OP).json() if g["id"] == gid)
+    assert after["impassable"] is False and after["failures"] == []
+    expect(gateway).to_have_attribute("data-state", "unexplored")
+    expect(row.locator("[data-clear-failures]")).to_be_hidden()
+    expect(p.locator("#log")).to_contain_text(f"gateway {gid}: failed crossings cleared")
     _assert_clean(watch)
