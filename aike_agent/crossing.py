@@ -42,6 +42,13 @@ DETOURS = 2
 #: How far around another robot's reported position a path keeps off (the robot's centre:
 #: both bodies' radii, a little more).
 OTHER_ROBOT_M = 0.55
+#: A planned path keeps the robot's centre this far off the wall line of every doorway of
+#: the place but the one it crosses holding its reservation, and this far past each jamb: a
+#: robot that stands in a doorway it does not hold may meet one crossing it (a detour round
+#: another robot drew paths through a doorway's recess). The doorway's half wall (0.1 m), a
+#: robot's radius (0.25 m) and the belief's error across a wall after a relocalisation.
+DOORWAY_KEEP_OFF_M = 0.45
+DOORWAY_KEEP_ALONG_M = 0.15
 
 
 class Blocked(ValueError):
@@ -104,24 +111,18 @@ class Crossing(Localising):
         x, y, _ = self.pose_in_place()
         gx, gy = gateway_xy
         grid = self._standing_room(grid)
-        space = free_space(grid)
-        start = anchor_cell(space, grid.world_to_cell(x, y), grid) or grid.world_to_cell(x, y)
-        # the crossing runs across the doorway's wall, from the side the robot can reach
-        best: tuple[float, tuple[float, float], tuple[float, float]] | None = None
-        reach = reachable(space, start) if grid.in_bounds(*start) else np.zeros_like(space)
-        for ux, uy in (crossing_axis(grid, gx, gy),):
-            for sgn in (-1.0, 1.0):
-                ax, ay = gx - sgn * ux * APPROACH_M, gy - sgn * uy * APPROACH_M
-                bx, by = gx + sgn * ux * BEYOND_M, gy + sgn * uy * BEYOND_M
-                cell = anchor_cell(reach, grid.world_to_cell(ax, ay), grid)
-                if cell is None:
-                    continue
-                d = math.hypot(ax - x, ay - y)
-                if best is None or d < best[0]:
-                    best = (d, (ax, ay), (bx, by))
-        if best is None:
+        # the way there keeps out of the place's other doorways; failing that (a doorway
+        # misplaced across the only way), through them
+        keep_out = self._doorways_mask(grid, but=gid)
+        found_way = None
+        for space in (free_space(grid) & ~keep_out, free_space(grid)):
+            found_way = self._approach(grid, space, (x, y), (gx, gy))
+            if found_way is not None:
+                break
+            log.info("%s: gateway %d: no way there clear of the other doorways", self.name, gid)
+        if found_way is None:
             raise ValueError(f"cannot reach gateway {gid}")
-        _, (ax, ay), (bx, by) = best
+        reach, (ax, ay), (bx, by) = found_way
         ux, uy = (bx - ax), (by - ay)
         norm = math.hypot(ux, uy)
         ux, uy = ux / norm, uy / norm
@@ -151,6 +152,54 @@ class Crossing(Localising):
         if not out and not self._drive_place(*back, attempts=DRIVE_ATTEMPTS):
             log.warning("%s: could not back out of gateway %d's doorway", self.name, gid)
         raise ValueError(f"gateway {gid}: blocked at every offset")
+
+    @staticmethod
+    def _approach(
+        grid: OccupancyGrid, space: np.ndarray, at: tuple[float, float], door: tuple[float, float]
+    ) -> tuple[np.ndarray, tuple[float, float], tuple[float, float]] | None:
+        """Where the robot at ``at`` can reach in ``space``, and the nearer crossing of the
+        doorway at ``door`` from there: (reach, approach point, point beyond); None when
+        neither side's approach point is reachable."""
+        (x, y), (gx, gy) = at, door
+        start = anchor_cell(space, grid.world_to_cell(x, y), grid) or grid.world_to_cell(x, y)
+        reach = reachable(space, start) if grid.in_bounds(*start) else np.zeros_like(space)
+        # the crossing runs across the doorway's wall, from the side the robot can reach
+        best: tuple[float, tuple[float, float], tuple[float, float]] | None = None
+        ux, uy = crossing_axis(grid, gx, gy)
+        for sgn in (-1.0, 1.0):
+            ax, ay = gx - sgn * ux * APPROACH_M, gy - sgn * uy * APPROACH_M
+            bx, by = gx + sgn * ux * BEYOND_M, gy + sgn * uy * BEYOND_M
+            if anchor_cell(reach, grid.world_to_cell(ax, ay), grid) is None:
+                continue
+            d = math.hypot(ax - x, ay - y)
+            if best is None or d < best[0]:
+                best = (d, (ax, ay), (bx, by))
+        return None if best is None else (reach, best[1], best[2])
+
+    def _doorways_mask(self, grid: OccupancyGrid, but: int) -> np.ndarray:
+        """The cells a robot's centre keeps out of: every doorway of the current place
+        (``DOORWAY_KEEP_OFF_M`` either side of its wall, ``DOORWAY_KEEP_ALONG_M`` past its
+        jambs) except gateway ``but``'s, the one it holds."""
+        assert self.here is not None
+        mask = np.zeros(grid.data.shape, dtype=bool)
+        try:
+            gateways = self.client.gateways(self.here.place_id)
+        except PikeError:
+            return mask
+        rows, cols = np.indices(grid.data.shape)
+        for g in gateways:
+            if int(g["id"]) == but:
+                continue
+            (gx, gy), _, _ = sides(g, self.here.place_id)
+            ux, uy = crossing_axis(grid, gx, gy)
+            r0, c0 = grid.world_to_cell(gx, gy)
+            # cells to metres off the doorway's centre: rows run along y, columns along x
+            dx, dy = (cols - c0) * grid.resolution_m, (rows - r0) * grid.resolution_m
+            across = np.abs(dx * ux + dy * uy)
+            along = np.abs(-dx * uy + dy * ux)
+            half = float(g.get("width") or 1.0) / 2 + DOORWAY_KEEP_ALONG_M
+            mask |= (across < DOORWAY_KEEP_OFF_M) & (along < half)
+        return mask
 
     def _standing_room(self, grid: OccupancyGrid) -> OccupancyGrid:
         """The map with the robot's own footprint free: where it stands is free, whatever

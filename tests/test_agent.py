@@ -15,10 +15,12 @@ import pytest
 
 from aike_agent.agent import Control, FleetAgent, HaltedError, plan_route
 from aike_agent.client import AgentSession, PikeClient
+from aike_agent.mapping.planning import free_space
 from aike_agent.robot.base import MoveResult, Pose, RobotError
 from aike_agent.robot.corrected import CorrectedRobot
 from aike_agent.robot.shared_world import SharedWorld
 from aike_agent.robot.sim import SimRobot
+from aike_agent.session import Here
 from pike_server.app import create_app
 from pike_server.demo import ServerThread
 from pike_server.settings import Settings
@@ -651,3 +653,44 @@ def test_an_order_over_the_session_is_taken_up_without_a_restart(server: ServerT
         t.join(HANG_S)
         _close(agent)
         op.close()
+
+
+def test_a_way_to_a_doorway_keeps_out_of_the_places_other_doorways(server: ServerThread) -> None:
+    """The way planned to a reserved doorway never runs through another doorway of the
+    place (a robot standing in a doorway it does not hold can meet one crossing it: issue
+    14's rule, found by the building test's doorway watch). A 6 × 3 m room whose south wall
+    holds two doorways 3 m apart; the robot stands inside, beside the first."""
+    res = 0.1
+    data = np.full((32, 62), FREE, dtype=np.float32)  # x -0.1..6.1, y -0.1..3.1
+    data[:2, :] = data[-1:, :] = data[:, :1] = data[:, -1:] = 1.0  # walls; the south one 0.2 m
+    for cx in (1.5, 4.5):  # two 0.9 m doorways in the south wall, and 1 m of the hall beyond
+        c0, c1 = int((cx - 0.45 + 0.1) / res), int((cx + 0.45 + 0.1) / res)
+        data[:2, c0:c1] = FREE
+    grid = OccupancyGrid(np.vstack([np.full((10, 62), FREE, dtype=np.float32), data]), res,
+                         (-0.1, -1.1))
+    agent = _agent(server, "aike-1", SimRobot(load_world("office"), seed=1), session=False)
+    try:
+        pid = agent._create_place("two-doors")  # noqa: SLF001 - the agent's own steps, driven
+        agent.here = Here(pid, (0.0, 0.0))
+        agent.client.create_gateway(pid, 1.5, 0.0, 0.9)
+        second = agent.client.create_gateway(pid, 4.5, 0.0, 0.9)
+        keep_out = agent._doorways_mask(grid, but=int(second["id"]))  # noqa: SLF001
+        rows, cols = np.indices(grid.data.shape)
+        xs, ys = grid.origin[0] + (cols + 0.5) * res, grid.origin[1] + (rows + 0.5) * res
+        # the first doorway, its wall line ± DOORWAY_KEEP_OFF_M, its width + a margin
+        first_zone = (np.abs(ys) < 0.4) & (np.abs(xs - 1.5) < 0.5)
+        second_zone = (np.abs(ys) < 0.4) & (np.abs(xs - 4.5) < 0.5)
+        assert keep_out[first_zone].all()
+        assert not keep_out[second_zone].any()  # the one held is crossed
+        found = agent._approach(  # noqa: SLF001
+            grid, free_space(grid) & ~keep_out, (1.5, 0.8), (4.5, 0.0)
+        )
+        assert found is not None
+        reach, approach, beyond = found
+        assert not reach[first_zone].any()
+        assert approach == pytest.approx((4.5, 0.6)) and beyond == pytest.approx((4.5, -0.7))
+        # without the rule the robot's reach runs through the first doorway, into the hall
+        unruled = agent._approach(grid, free_space(grid), (1.5, 0.8), (4.5, 0.0))  # noqa: SLF001
+        assert unruled is not None and unruled[0][first_zone].any()
+    finally:
+        _close(agent)

@@ -28,6 +28,10 @@ OP_KEY = "op-key-for-building-tests-0123456789ab"
 FLEET_KEY = "fleet-key-for-building-tests-012345678"
 
 
+#: (door, {robot: its true position}, {agent: (its reservations, the place it believes it is in)})
+Conflict = tuple[int, dict[str, tuple[float, float]], dict[str, tuple[list[int], int | None]]]
+
+
 class DoorwayWatch:
     """Checks, at every motion increment of every robot (each advance of a simulated robot's
     clock), whether two robots stand in one doorway: an event hook, not a sampling thread."""
@@ -36,8 +40,9 @@ class DoorwayWatch:
         self.fleet = fleet
         self.doors = doors
         self.checks = 0
-        #: (door, robots in it, what each agent then held: its gateway reservations)
-        self.conflicts: list[tuple[int, list[str], dict[str, list[int]]]] = []
+        #: (door, robots in it with their true positions, what each agent then held: its
+        #: gateway reservations, and the place it believed it was in)
+        self.conflicts: list[Conflict] = []
         self._lock = threading.Lock()
 
     def _inside(self, x: float, y: float, door: tuple[float, float, float, bool]) -> bool:
@@ -53,9 +58,16 @@ class DoorwayWatch:
         with self._lock:
             self.checks += 1
             for k, door in enumerate(self.doors):
-                inside = [n for n, p in poses.items() if self._inside(p.x, p.y, door)]
+                inside = {
+                    n: (round(p.x, 2), round(p.y, 2))
+                    for n, p in poses.items()
+                    if self._inside(p.x, p.y, door)
+                }
                 if len(inside) > 1 and len(self.conflicts) < 20:
-                    held = {a.name: sorted(a.held_reservations) for a in self.fleet.agents}
+                    held = {
+                        a.name: (sorted(a.held_reservations), a.here and a.here.place_id)
+                        for a in self.fleet.agents
+                    }
                     self.conflicts.append((k, inside, held))
 
     def install(self, monkeypatch: pytest.MonkeyPatch) -> DoorwayWatch:
