@@ -1117,7 +1117,15 @@
     return r;
   }
 
-  function renderGateways() {
+  // redone when the building changes (a gateway, a lease, a place), and once a second for
+  // the "… s ago": not for every robot's move (the page shows hundreds of gateways)
+  let gatewaysDrawn = -1;
+  let gatewaysAt = -Infinity;
+  function renderGateways(force = false) {
+    const now = performance.now();
+    if (!force && gatewaysDrawn === staticVersion && now - gatewaysAt < 1000) return;
+    gatewaysDrawn = staticVersion;
+    gatewaysAt = now;
     const list = [...model.gateways.values()].sort((p, q) =>
       (q.impassable ? 1 : 0) - (p.impassable ? 1 : 0) || p.id - q.id);
     for (const g of list) {
@@ -1150,7 +1158,7 @@
 
   function selectGateway(gid) {
     selectedGateway = gid;
-    renderGateways();
+    renderGateways(true);
     const r = rows.gateways.get(gid);
     if (r) r.tr.scrollIntoView({ block: "nearest" });
   }
