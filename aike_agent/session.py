@@ -30,12 +30,14 @@ from aike_agent.naming import place_name
 from aike_agent.robot.base import Robot
 from shared.errors import (
     Conflict,
+    GatewayBusy,
     NotAuthorized,
     NotFound,
     PikeError,
     ServerUnavailable,
 )
 from shared.grid import OccupancyGrid
+from shared.merge import place_offsets
 
 if TYPE_CHECKING:  # the place mapping builds on this module
     from aike_agent.place_map import PlaceResult
@@ -309,15 +311,54 @@ class AgentBase:
             else (float(g.get("x_b") or 0.0), float(g.get("y_b") or 0.0))
             for g in self.client.gateways(pid)
         ]
+        everywhere = self.client.gateways() if result.gateways_place_frame else []
         for gw in result.gateways_place_frame:
             if any(math.hypot(gw.x - kx, gw.y - ky) < SAME_GATEWAY_M for kx, ky in known):
                 continue
             if entry is not None and math.hypot(gw.x - entry[0], gw.y - entry[1]) < ENTRY_SAME_M:
                 continue  # the doorway it came in by, seen again a little along its wall
-            self.client.create_gateway(pid, gw.x, gw.y, gw.width)
+            if not self._link_twin(pid, (gw.x, gw.y), everywhere):
+                self.client.create_gateway(pid, gw.x, gw.y, gw.width)
             known.append((gw.x, gw.y))
         if not keep_lease:
             self._release_lease(pid)
+
+    def _link_twin(
+        self, pid: int, at: tuple[float, float], gateways: list[dict[str, Any]]
+    ) -> bool:
+        """A doorway of place ``pid`` at ``at`` (its frame) that another place already has as
+        an unexplored gateway (within ``SAME_GATEWAY_M``, the places laid out by their links)
+        is that gateway seen from its far side: it is linked to ``pid`` rather than
+        registered again. Two gateways for one doorway would be two reservations, and two
+        robots could cross it at once from its two sides. True when it is the other's
+        (linked, or being crossed now: not registered again either)."""
+        offsets = place_offsets(
+            sorted({int(g[k]) for g in gateways for k in ("place_a", "place_b")
+                    if g.get(k) is not None} | {pid}), gateways, root=pid)
+        for g in gateways:
+            a = int(g["place_a"])
+            if g.get("place_b") is not None or a == pid or a not in offsets:
+                continue
+            ox, oy = offsets[a]
+            if math.hypot(float(g["x"]) + ox - at[0], float(g["y"]) + oy - at[1]) >= SAME_GATEWAY_M:
+                continue
+            gid = int(g["id"])
+            try:
+                self._reserve(gid)
+            except GatewayBusy:
+                return True  # being crossed now: not registered again either
+            except PikeError:
+                continue
+            try:
+                self.client.link_gateway(gid, pid, at[0], at[1])
+                log.info("%s: gateway %d of place %d is a doorway of place %d: linked",
+                         self.name, gid, a, pid)
+                return True
+            except PikeError as exc:
+                log.info("%s: gateway %d not linked: %s", self.name, gid, exc)
+            finally:
+                self._release_gateway(gid)
+        return False
 
     def _lease(self, place_id: int) -> Lease:
         sent_at = self.clock()
