@@ -33,6 +33,7 @@ from collections.abc import Callable
 from aike_agent.crossing import (  # noqa: F401 - importable from here as before
     APPROACH_M,
     BEYOND_M,
+    CLOSED_DOOR_MARGIN_M,
     CROSSING_OFFSETS_M,
     DETOURS,
     DRIVE_ATTEMPTS,
@@ -53,7 +54,6 @@ from aike_agent.guard import (
     Stop,
 )
 from aike_agent.modes.explore import (  # noqa: F401 - importable from here as before
-    CLOSED_DOOR_MARGIN_M,
     EMPTY_MAP_RETRIES,
     EMPTY_MAP_WAIT_S,
     LOCALISE_STEPS,

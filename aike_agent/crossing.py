@@ -28,6 +28,8 @@ from shared.grid import FREE, OCCUPIED, OccupancyGrid
 
 log = logging.getLogger(__name__)
 
+#: A doorway shut while a place is mapped is shut this far past its jambs.
+CLOSED_DOOR_MARGIN_M = 0.3
 #: How far before and beyond a doorway's centre the crossing starts and ends.
 APPROACH_M = 0.6
 BEYOND_M = 0.7
@@ -376,6 +378,22 @@ class Crossing(Localising):
         if give_up_on_stall or attempts is not None:
             return False
         raise ValueError(f"could not reach ({tx:.2f}, {ty:.2f})")
+
+
+def shut_doorway(
+    door: tuple[float, float],
+    axis: tuple[float, float],
+    width_m: float,
+    home_odom: tuple[float, float],
+) -> tuple[float, float, float, float]:
+    """The stretch of a doorway's wall (its place-frame centre ``door``, ``axis`` across it)
+    that the explorer treats as wall while the place is mapped: the doorway and
+    ``CLOSED_DOOR_MARGIN_M`` past each jamb, in the odometry frame (``home_odom``: where the
+    place's frame lies in it)."""
+    ux, uy = axis
+    half = width_m / 2 + CLOSED_DOOR_MARGIN_M
+    dx, dy = door[0] + home_odom[0], door[1] + home_odom[1]
+    return (dx + uy * half, dy - ux * half, dx - uy * half, dy + ux * half)
 
 
 def disc(grid: OccupancyGrid, x: float, y: float, radius_m: float) -> np.ndarray:

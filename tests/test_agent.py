@@ -26,7 +26,7 @@ from pike_server.demo import ServerThread
 from pike_server.settings import Settings
 from shared.grid import FREE, UNKNOWN, OccupancyGrid
 from shared.matching import match, transform_point
-from shared.rosmap import load_world
+from shared.rosmap import load_world, world_doors
 from tests.server.conftest import DEPENDENCY_WARNINGS
 from tests.simtime import TickingSim, assert_still_within_bound, travel_after
 
@@ -135,7 +135,28 @@ def test_exploration_uploads_the_place_and_refinement_adds_a_version(server: Ser
         versions = op.maps(here.place_id)
         assert [v["version"] for v in versions] == [1]
         first = op.map(here.place_id, 1)
-        assert agent.run("refine", "start") == "done"
+        assert op.gateways(here.place_id), "the room's doorway was found"
+        # while it maps the room again the robot keeps out of its doorway (another robot
+        # may be crossing it, holding its reservation): its centre never comes within the
+        # doorway's wall and a robot's radius of the doorway's line
+        (door,) = world_doors("gateway")
+        into_doorway: list[tuple[float, float]] = []
+        advance = SimRobot._advance  # noqa: SLF001 - our simulator's own step, watched
+
+        def watched(sim: SimRobot, dt_s: float) -> None:
+            advance(sim, dt_s)
+            p = sim.true_pose
+            along, across = (p.x - door.x, p.y - door.y) if door.horizontal else (
+                p.y - door.y, p.x - door.x)
+            if abs(along) < door.width / 2 and abs(across) < 0.1 + robot.radius_m - 0.05:
+                into_doorway.append((p.x, p.y))
+
+        SimRobot._advance = watched  # type: ignore[method-assign]  # noqa: SLF001
+        try:
+            assert agent.run("refine", "start") == "done"
+        finally:
+            SimRobot._advance = advance  # type: ignore[method-assign]  # noqa: SLF001
+        assert into_doorway == []
         versions = op.maps(here.place_id)
         assert [v["version"] for v in versions] == [1, 2]
         # the old version is kept exactly as it was

@@ -18,7 +18,7 @@ from aike_agent.robot.base import Pose
 from pike_server.demo import ServerThread
 from shared.rosmap import load_world
 from tests.simtime import TickingSim
-from tests.test_agent import FLEET_KEY, server  # noqa: F401, F811 - the server fixture
+from tests.test_agent import FLEET_KEY, OP_KEY, server  # noqa: F401, F811 - the server fixture
 
 BEAT_S = 0.5  # simulated seconds between heartbeats
 
@@ -103,4 +103,47 @@ def test_a_gateway_whose_way_fails_is_tried_again_then_left_to_the_others(
         assert agent.skipped == {7}
         assert agent.route_failures == {7: ROUTE_ATTEMPTS}
     finally:
+        agent.client.close()
+
+
+def test_a_gateway_that_cannot_be_crossed_is_reported_to_pike_and_left_until_cleared(
+    server: ServerThread, monkeypatch: pytest.MonkeyPatch  # noqa: F811 - the fixture
+) -> None:
+    # the crossing itself fails (no doorway felt where the map has one): the agent tells PIKE
+    # why while it still holds the reservation, gives the doorway back and leaves it; the
+    # dashboard and the other agents see it as impassable, and when the operator clears it
+    # (the door was opened) the agent takes it up again
+    robot = TickingSim(load_world("gateway"), seed=3)
+    agent = _agent(server, robot)
+    op = PikeClient(server.url, OP_KEY)
+    held_when_reported: list[set[int]] = []
+    try:
+        pid = agent._create_place("room")  # noqa: SLF001
+        gid = int(agent.client.create_gateway(pid, 1.0, 0.0, 0.9)["id"])
+        report = agent.client.report_gateway_failure
+
+        def reported(g: int, why: str) -> dict[str, Any]:
+            held_when_reported.append(set(agent.held_reservations))
+            return report(g, why)
+
+        def cross(g: dict[str, Any]) -> None:
+            raise ValueError("no doorway felt at (1.00, 0.00)")
+
+        monkeypatch.setattr(agent, "enter_start_place", lambda: Here(pid, (0.0, 0.0)))
+        monkeypatch.setattr(agent, "_others_still_mapping", lambda: False)
+        monkeypatch.setattr(agent, "traverse", lambda route, places=None: None)
+        monkeypatch.setattr(agent, "cross_into_new_place", cross)
+        monkeypatch.setattr(agent.client, "report_gateway_failure", reported)
+        agent.explore_building()  # ends: the one gateway is left
+        assert held_when_reported == [{gid}]
+        (g,) = op.gateways(pid)
+        assert g["impassable"] and g["impassable_reason"] == "no doorway felt at (1.00, 0.00)"
+        assert [f["agent_id"] for f in g["failures"]] == [agent.agent_id]
+        assert g["reservation"] is None and agent.held_reservations == set()
+        assert agent.skipped == set()  # PIKE holds it, not the agent's memory
+        op.clear_gateway_failures(gid)
+        plan = agent.next_unexplored()
+        assert plan is not None and int(plan[1]["id"]) == gid
+    finally:
+        op.close()
         agent.client.close()

@@ -11,13 +11,14 @@ import logging
 import math
 from typing import Any
 
-from aike_agent.crossing import Crossing, disc
+from aike_agent.crossing import Crossing, disc, shut_doorway
 from aike_agent.mapping.cleanup import crop_known
 from aike_agent.place_graph import plan_route
 from aike_agent.robot.base import scan_full_turn
 from aike_agent.session import Here
 from shared.errors import (
     GatewayBusy,
+    PikeError,
     PlaceLeased,
 )
 from shared.grid import FREE, UNKNOWN
@@ -25,8 +26,6 @@ from shared.merge import fill_unknown
 
 log = logging.getLogger(__name__)
 
-#: The doorway a place was entered by is shut this far past its jambs while it is mapped.
-CLOSED_DOOR_MARGIN_M = 0.3
 #: A new place mapped without a single step (the way in was blocked) is mapped again after
 #: a pause, this many times.
 EMPTY_MAP_RETRIES = 2
@@ -79,8 +78,19 @@ class Exploring(Crossing):
                 self.cross_into_new_place(fresh)
             except ValueError as exc:
                 log.warning("%s: gateway %s is not passable: %s", self.name, g["id"], exc)
-                self.skipped.add(int(g["id"]))
+                self._report_impassable(int(g["id"]), str(exc))
                 self._release_gateway(int(g["id"]))
+
+    def _report_impassable(self, gid: int, why: str) -> None:
+        """Tell PIKE that this agent could not cross the gateway, and why, while it still
+        holds the doorway: the dashboard shows it, and this agent leaves it (until the
+        operator clears it: the door was opened). Unreported (the server out of reach), the
+        agent remembers it itself."""
+        try:
+            self.client.report_gateway_failure(gid, why)
+        except PikeError as exc:
+            log.info("%s: gateway %d's failure not reported: %s", self.name, gid, exc)
+            self.skipped.add(gid)
 
     def next_unexplored(self) -> tuple[list[tuple[dict[str, Any], int]], dict[str, Any]] | None:
         """The nearest unexplored gateway (fewest places to cross) that nobody else holds."""
@@ -92,6 +102,8 @@ class Exploring(Crossing):
             gid = int(g["id"])
             if g.get("place_b") is not None or gid in self.skipped:
                 continue
+            if any(f.get("agent_id") == self.agent_id for f in g.get("failures") or []):
+                continue  # this agent could not cross it (the operator may clear that)
             held = g.get("reservation")
             if held and held.get("holder") not in (None, self.agent_id):
                 continue
@@ -220,10 +232,7 @@ class Exploring(Crossing):
         self.here = here
         self._lease(new_id)
         # the doorway behind leads to a mapped place: shut it while mapping this one
-        hx, hy = here.home_odom
-        half = float(g.get("width") or 1.0) / 2 + CLOSED_DOOR_MARGIN_M
-        dx, dy = gx + hx, gy + hy
-        behind = (dx + uy * half, dy - ux * half, dx - uy * half, dy + ux * half)
+        behind = shut_doorway((gx, gy), (ux, uy), float(g.get("width") or 1.0), here.home_odom)
         result = self._map_place(here, closed=[behind])
         for _ in range(EMPTY_MAP_RETRIES):
             if result.result.steps > 0:

@@ -88,6 +88,10 @@ def _rows(client: TestClient, pid: int, gid: int, a_id: int) -> list[Row]:
          {"op": 403, "other": 409, "self": 200}),
         ("DELETE", f"/api/v1/gateways/{gid}/reservation", None,
          {"op": 403, "other": 204, "self": 204}),
+        # any agent reports a failed crossing; only the operator clears them
+        ("POST", f"/api/v1/gateways/{gid}/failures", lambda: {"reason": "blocked"},
+         {"op": 403, "other": 201, "self": 201}),
+        ("DELETE", f"/api/v1/gateways/{gid}/failures", None, operator),
         ("DELETE", f"{place}/lease", None, {"op": 403, "other": 204, "self": 204}),
         ("GET", "/api/v1/leases", None, read),
         ("DELETE", f"/api/v1/leases/place/{spare_place}", None, operator),
