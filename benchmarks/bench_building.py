@@ -540,8 +540,9 @@ def _plan_section(saved: dict[str, Any], plan_runs: list[dict[str, Any]]) -> lis
         "truth, no tuning); the true room the dock lies in, its area and doorways. Place "
         "explorations ended by: the explorer's stop reason for each place an agent mapped "
         "(`done`: nothing left to explore in it; `max_steps`: the step budget ran out; "
-        "`stopped`: halted), recorded by wrapping the agent's `PlaceMapping._map_place` in "
-        "the benchmark (observation only).",
+        "`stopped`: told to stop), recorded by wrapping the agent's `PlaceMapping._map_place` "
+        "in the benchmark (observation only); an exploration still going when the wall "
+        "limit's halt comes is not counted (nor uploaded: such a run may end with no map).",
         "",
         "| building (half) | agents | step budget | seed | dock | rooms reached (of true) "
         "| accuracy, all rooms | accuracy, rooms reached | coverage, all rooms | places "
