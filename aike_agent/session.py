@@ -30,7 +30,6 @@ from aike_agent.naming import place_name
 from aike_agent.robot.base import Robot
 from shared.errors import (
     Conflict,
-    GatewayBusy,
     NotAuthorized,
     NotFound,
     PikeError,
@@ -317,21 +316,25 @@ class AgentBase:
                 continue
             if entry is not None and math.hypot(gw.x - entry[0], gw.y - entry[1]) < ENTRY_SAME_M:
                 continue  # the doorway it came in by, seen again a little along its wall
-            if not self._link_twin(pid, (gw.x, gw.y), everywhere):
+            twin = self._twin_elsewhere(pid, (gw.x, gw.y), everywhere)
+            if twin is None:
                 self.client.create_gateway(pid, gw.x, gw.y, gw.width)
+            else:
+                log.info("%s: a doorway of place %d at (%.2f, %.2f) is gateway %d, from its far "
+                         "side: not registered again", self.name, pid, gw.x, gw.y, twin)
             known.append((gw.x, gw.y))
         if not keep_lease:
             self._release_lease(pid)
 
-    def _link_twin(
+    def _twin_elsewhere(
         self, pid: int, at: tuple[float, float], gateways: list[dict[str, Any]]
-    ) -> bool:
-        """A doorway of place ``pid`` at ``at`` (its frame) that another place already has as
-        an unexplored gateway (within ``SAME_GATEWAY_M``, the places laid out by their links)
-        is that gateway seen from its far side: it is linked to ``pid`` rather than
-        registered again. Two gateways for one doorway would be two reservations, and two
-        robots could cross it at once from its two sides. True when it is the other's
-        (linked, or being crossed now: not registered again either)."""
+    ) -> int | None:
+        """An unexplored gateway of another place that lies where a doorway of place ``pid``
+        at ``at`` (its frame) does (within ``SAME_GATEWAY_M``, the places laid out by their
+        links): the same doorway seen from its far side, or None. It is not registered again:
+        two gateways for one doorway are two reservations, and two robots could cross it at
+        once from its two sides. Nor are the two linked: only a crossing proves a doorway
+        joins two places (two gaps in the sonar map either side of one wall would not)."""
         offsets = place_offsets(
             sorted({int(g[k]) for g in gateways for k in ("place_a", "place_b")
                     if g.get(k) is not None} | {pid}), gateways, root=pid)
@@ -340,25 +343,9 @@ class AgentBase:
             if g.get("place_b") is not None or a == pid or a not in offsets:
                 continue
             ox, oy = offsets[a]
-            if math.hypot(float(g["x"]) + ox - at[0], float(g["y"]) + oy - at[1]) >= SAME_GATEWAY_M:
-                continue
-            gid = int(g["id"])
-            try:
-                self._reserve(gid)
-            except GatewayBusy:
-                return True  # being crossed now: not registered again either
-            except PikeError:
-                continue
-            try:
-                self.client.link_gateway(gid, pid, at[0], at[1])
-                log.info("%s: gateway %d of place %d is a doorway of place %d: linked",
-                         self.name, gid, a, pid)
-                return True
-            except PikeError as exc:
-                log.info("%s: gateway %d not linked: %s", self.name, gid, exc)
-            finally:
-                self._release_gateway(gid)
-        return False
+            if math.hypot(float(g["x"]) + ox - at[0], float(g["y"]) + oy - at[1]) < SAME_GATEWAY_M:
+                return int(g["id"])
+        return None
 
     def _lease(self, place_id: int) -> Lease:
         sent_at = self.clock()

@@ -717,41 +717,31 @@ def test_a_way_to_a_doorway_keeps_out_of_the_places_other_doorways(server: Serve
         _close(agent)
 
 
-def test_a_doorway_another_place_has_unexplored_is_linked_not_registered_again(
+def test_a_doorway_another_place_has_unexplored_is_not_registered_again(
     server: ServerThread,
 ) -> None:
     """A place mapped finds a doorway that a neighbour already has as an unexplored gateway
     (a room's second door onto the corridor): the places laid out by their links put the two
-    within ``SAME_GATEWAY_M``, so the gateway is linked to the new place instead of a second
-    gateway for one doorway (two reservations: two robots could cross it from its two sides).
-    Farther off, it is a doorway of its own; one being crossed now is left to its crosser."""
+    within ``SAME_GATEWAY_M``, so it is that gateway seen from its far side, not a second
+    gateway for one doorway (two reservations: two robots could cross it from its two
+    sides). Farther off, it is a doorway of its own."""
     agent = _agent(server, "aike-1", SimRobot(load_world("office"), seed=1), session=False)
-    other = _agent(server, "aike-2", SimRobot(load_world("office"), seed=2), session=False)
     try:
         a = agent._create_place("corridor")  # noqa: SLF001 - the agent's own steps, driven
         b = agent._create_place("room")  # noqa: SLF001
         # the room's frame lies 2 m east of the corridor's (a link: (2, 0) in A is (0, 0) in B)
         agent.client.create_gateway(a, 2.0, 0.0, 0.9, place_b=b, x_b=0.0, y_b=0.0)
         second = int(agent.client.create_gateway(a, 4.0, 1.0, 0.9)["id"])  # (2, 1) in B
-        third = int(agent.client.create_gateway(a, 8.0, 1.0, 0.9)["id"])  # (6, 1) in B
-
-        def gateway(gid: int) -> dict[str, object]:
-            return next(g for g in agent.client.gateways() if int(g["id"]) == gid)
-
-        far = (2.0 + SAME_GATEWAY_M + 0.05, 1.0)
-        assert not agent._link_twin(b, far, agent.client.gateways())  # noqa: SLF001
-        assert gateway(second)["place_b"] is None
-        near = (2.3, 0.9)
-        assert agent._link_twin(b, near, agent.client.gateways())  # noqa: SLF001
-        linked = gateway(second)
-        assert (linked["place_b"], linked["x_b"], linked["y_b"]) == (b, 2.3, 0.9)
-        assert linked["reservation"] is None and not agent.held_reservations
-        # one being crossed from the corridor now: not registered again, not taken
-        other._reserve(third)  # noqa: SLF001
-        assert agent._link_twin(b, (6.1, 1.1), agent.client.gateways())  # noqa: SLF001
-        busy = gateway(third)
-        assert busy["place_b"] is None and busy["reservation"]["holder"] == other.agent_id  # type: ignore[index]
-        assert [int(g["place_a"]) for g in agent.client.gateways()].count(b) == 0
+        gateways = agent.client.gateways()
+        twin = agent._twin_elsewhere  # noqa: SLF001
+        assert twin(b, (2.3, 0.9), gateways) == second
+        assert twin(b, (2.0 + SAME_GATEWAY_M + 0.05, 1.0), gateways) is None
+        assert twin(b, (2.0, 1.0 - SAME_GATEWAY_M - 0.05), gateways) is None
+        assert twin(a, (4.0, 1.0), gateways) is None  # its own place's gateway: not a twin
+        # once the doorway is crossed and linked it is no longer a twin to keep out
+        agent._reserve(second)  # noqa: SLF001
+        agent.client.link_gateway(second, b, 2.0, 1.0)
+        agent._release_gateway(second)  # noqa: SLF001
+        assert twin(b, (2.3, 0.9), agent.client.gateways()) is None
     finally:
-        _close(other)
         _close(agent)
