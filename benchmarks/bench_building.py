@@ -62,7 +62,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -230,15 +230,17 @@ def one_run(world_name: str, agents: int, seed: int,
     _PLACE_ENDS.clear()
     plan = None if world_name == "office" else load_plan(world_name)
     given = dock
-    if dock == "hub":
+    if isinstance(dock, str):  # "hub"
         assert plan is not None, "a hub dock needs a real plan's ground truth"
         dock = hub_dock(plan)
     where = "office" if plan is None else str(data_dir() / f"{world_name}.yaml")
     with tempfile.TemporaryDirectory() as d:
         settings = Settings(data_dir=Path(d), operator_key=OP, fleet_key=FLEET, dev=True)
         srv = ServerThread(create_app(settings)).start()
+        # max_steps None reaches the explorer as its automatic budget (FleetAgent passes it
+        # on), though DemoFleet's field is typed int
         fleet = DemoFleet(srv.url, FLEET, where, agents, seed=seed, dock=dock,
-                          max_steps=max_steps)
+                          max_steps=cast(int, max_steps))
         t0 = time.perf_counter()
         fleet.start()
         finished = fleet.join(wall_limit_s)
@@ -578,8 +580,8 @@ def _failures(plan_runs: list[dict[str, Any]]) -> list[str]:
     by_itself = [r for r in plan_runs if r["finished"]]
     one_place = [r for r in by_itself if r["places"] <= 1]
     no_gateway = [r for r in plan_runs if r["gateways"] == 0]
-    cut = collections.Counter()
-    total = collections.Counter()
+    cut: collections.Counter[str] = collections.Counter()
+    total: collections.Counter[str] = collections.Counter()
     for r in plan_runs:
         key = "auto" if r["max_steps"] is None else str(r["max_steps"])
         for why, k in r["place_ends"]:
