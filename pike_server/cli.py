@@ -297,6 +297,52 @@ def _places(args: argparse.Namespace) -> int:
     return 0
 
 
+def _configure_gateways(p: argparse.ArgumentParser) -> None:
+    p.add_argument("action", nargs="?", choices=["list", "clear"], default="list",
+                   help="list (default), or clear one gateway's failed crossings so the "
+                        "fleet tries it again")
+    p.add_argument("gateway", nargs="?", help="for clear: the gateway's #ID")
+    p.add_argument("--impassable", action="store_true",
+                   help="list only the gateways agents could not cross")
+
+
+def _gateway_state(g: dict[str, Any]) -> str:
+    """What the dashboard shows for a gateway: linked, reserved by whom, impassable and
+    why, or unexplored."""
+    held = g.get("reservation") or {}
+    if held.get("holder") is not None:
+        return f"reserved by {held.get('holder_name') or '#' + str(held['holder'])}"
+    if g.get("impassable"):
+        return f"impassable: {g.get('impassable_reason') or '-'}"
+    return "linked" if g.get("place_b") is not None else "unexplored"
+
+
+def _gateways(args: argparse.Namespace) -> int:
+    if args.action == "clear":
+        if not args.gateway:
+            raise CliError("pike gateways clear: name the gateway (#ID)", 2)
+        gid = _ref(args.gateway if args.gateway.startswith("#") else f"#{args.gateway}")
+        with _client(args) as c:
+            g = c.clear_gateway_failures(int(gid))
+        out.print(f"gateway #{g['id']}: failed crossings cleared; it is {_gateway_state(g)}",
+                  markup=False, highlight=False)
+        return 0
+    with _client(args) as c:
+        gateways = c.gateways(impassable=True if args.impassable else None)
+        places = {p["id"]: p["name"] for p in c.places()}
+    table = Table(title=f"{len(gateways)} gateways")
+    for col in ("id", "between", "width", "state", "failed by"):
+        table.add_column(col, justify="right" if col in ("id", "width") else "left")
+    for g in gateways:
+        between = (f"{_place_label(g['place_a'], places)} - "
+                   f"{_place_label(g['place_b'], places) if g['place_b'] else '?'}")
+        failed = ", ".join(f"{f['agent']} ({_ago(f['at'])})" for f in g.get("failures") or [])
+        table.add_row(str(g["id"]), between, _num(g["width"]), _gateway_state(g),
+                      failed or "-")
+    out.print(table)
+    return 0
+
+
 def _leases(args: argparse.Namespace) -> int:
     with _client(args) as c:
         leases = c.leases()
@@ -426,6 +472,8 @@ def _builtin_commands() -> None:
     register_subcommand("places", "list places and their maps", _no_arguments, _places)
     register_subcommand("leases", "list live refinement tokens and gateway reservations",
                         _no_arguments, _leases)
+    register_subcommand("gateways", "list gateways by state (impassable and why), or clear "
+                        "one's failed crossings", _configure_gateways, _gateways)
     for verb in ("pause", "resume", "halt"):
         register_subcommand(verb, f"{verb} one agent or --all", _configure_command,
                             _command(verb))
