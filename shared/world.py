@@ -13,6 +13,10 @@ import numpy as np
 
 #: Free space narrower than twice this (a Pioneer 1 is 0.45 m across) does not join regions.
 ROBOT_FITS_M = 0.25
+#: Free space this far from any wall or wider: a room's or hall's floor. A doorway up to twice
+#: this wide (the paper's 1 m doorways) separates the rooms either side of it; wider openings
+#: join them into one open region.
+ROOM_FLOOR_M = 0.5
 
 
 class WorldError(ValueError):
@@ -60,10 +64,12 @@ class World:
         return 0 <= r < rows and 0 <= c < cols and not bool(self.occupied[r, c])
 
     def open_spot(self, clear_m: float = 0.6) -> tuple[float, float]:
-        """A start for a robot when the world names none: in the largest open region (free
-        space 4-connected through gaps a robot fits, so a closet or the outside of a building
-        does not win by a corridor's width), the most central of its cells at least
-        ``clear_m`` from any wall (or the clearest cell, where none is that clear).
+        """A start for a robot when the world names none: in the largest open region (the
+        floor ``ROOM_FLOOR_M`` from any wall, 4-connected: a doorway separates the rooms
+        either side of it, so the building's largest room, hall or corridor wins, not
+        whichever closet lies at the building's centre), the most central of its cells at
+        least ``clear_m`` from any wall (or the clearest cell, where none is that clear).
+        Where no floor is that open, the region is free space a robot fits through.
 
         "Most central" is the cell nearest the region's centroid, so a corridor start lies
         in the corridor, not in the middle of a hall it happens to open into."""
@@ -74,7 +80,9 @@ class World:
         # the border counts as wall: a map cropped through a room does not leak out of it
         clearance[[0, -1], :] = 0.0
         clearance[:, [0, -1]] = 0.0
-        roomy = clearance >= ROBOT_FITS_M
+        roomy = clearance >= ROOM_FLOOR_M
+        if not roomy.any():
+            roomy = clearance >= ROBOT_FITS_M
         labels, n = ndimage.label(roomy)
         if n == 0:
             raise WorldError(f"world {self.name} has no spot a robot fits in")

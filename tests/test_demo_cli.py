@@ -47,6 +47,28 @@ def test_open_spot_lies_in_the_largest_room_clear_of_walls(tmp_path: Path) -> No
     assert world.clearance_ok(x, y, 0.6)
 
 
+def test_open_spot_lies_in_the_largest_room_not_the_closet_at_the_centre() -> None:
+    """Two 10 x 2 m corridors joined only through a 1.6 x 1.6 m closet between them, by a
+    0.9 m door each: the centre of all the free space lies in the closet, but a fleet set
+    down there (three robots in 2.6 m²) maps the closet and little else; the dock is in a
+    corridor (a room either side of a doorway is a room of its own)."""
+    occupied = np.ones((int(6.4 / RES), int(10.4 / RES)), bool)  # x -0.2..10.2, y -0.2..6.2
+
+    def free(x0: float, x1: float, y0: float, y1: float) -> None:
+        occupied[round((y0 + 0.2) / RES):round((y1 + 0.2) / RES),
+                 round((x0 + 0.2) / RES):round((x1 + 0.2) / RES)] = False
+
+    free(0.0, 10.0, 0.0, 2.0)  # the south corridor
+    free(0.0, 10.0, 4.2, 6.2 - 0.2)  # the north corridor
+    free(4.2, 5.8, 2.3, 3.9)  # the closet
+    free(4.55, 5.45, 2.0, 2.3)  # its door to the south corridor
+    free(4.55, 5.45, 3.9, 4.2)  # and to the north one
+    world = World(occupied, RES, origin=(-0.2, -0.2))
+    x, y = world.open_spot()
+    assert y < 2.0 - 0.6 or y > 4.2 + 0.6, (x, y)
+    assert world.clearance_ok(x, y, 0.6)
+
+
 def test_open_spot_in_a_world_too_narrow_for_a_robot_is_a_clear_error() -> None:
     occupied = np.ones((40, 40), bool)
     occupied[20, 5:35] = False  # a slit one cell wide
