@@ -186,7 +186,9 @@ def check_form(stderr: str, budget: int) -> None:
     lines = step_lines(stderr)
     assert [ln["step"] for ln in lines] == list(range(budget + 1)), stderr
     assert all(ln["budget"] == budget for ln in lines)
+    # wall-clock: the printed elapsed times only in order (the line's form), no bound on them
     elapsed = [ln["elapsed"] for ln in lines]
+    # wall-clock: an order of the printed times, not a duration asserted
     assert elapsed == sorted(elapsed)
     assert all(ln["left"] is not None and ln["in_all"] is not None for ln in lines[1:])
     assert ENDED_LINE.match(stderr.strip().splitlines()[-1]), stderr
