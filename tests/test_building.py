@@ -102,12 +102,14 @@ def server(tmp_path: Path) -> Iterator[ServerThread]:
 
 
 #: The merged map's accuracy over the whole building, at least (measured 0.876-0.894 over the
-#: development seeds 0-3 of benchmarks/bench_building.py; this test runs seeds 0 and 1 of them:
-#: on held-out seeds the fleet does not yet reach this, see issue 16).
+#: development seeds 0-3 of benchmarks/bench_building.py, when it was set; docs/BUILDING_BENCH.md
+#: has 0.890 for development seed 0 and 0.885 for held-out seed 10).
 MIN_BUILDING_ACCURACY = 0.85
-#: The robots' noise seeds this test runs (development seeds of bench_building.py). The run
-#: also varies with the threads' timing (who gets a token first, where the others stand).
-SEEDS = (0, 1)
+#: The robots' noise seeds this test runs: development seeds 0 and 1 of bench_building.py
+#: (DEV_SEEDS, what the agent's constants were tuned on) and its held-out seeds 10 and 20
+#: (HELD_OUT_SEEDS, never tuned on). The run also varies with the threads' timing (who gets a
+#: token first, where the others stand).
+SEEDS = (0, 1, 10, 20)
 
 
 @pytest.mark.timeout(3600)  # a hang bound for a long simulation, not a speed goal
