@@ -232,9 +232,13 @@ class PikeClient:
     # --- gateways ------------------------------------------------------------------------
     def create_gateway(self, place_a: int, x: float, y: float, width: float, *,
                        place_b: int | None = None, x_b: float | None = None,
-                       y_b: float | None = None) -> dict[str, Any]:
+                       y_b: float | None = None, direction: float | None = None,
+                       confidence: float | None = None) -> dict[str, Any]:
+        """Register a doorway of ``place_a`` at (x, y) in its frame; ``direction``: the
+        heading across it (radians, CCW from east), ``confidence``: the detector's (0..1)."""
         body: dict[str, Any] = {"place_a": place_a, "x": x, "y": y, "width": width}
-        for k, v in (("place_b", place_b), ("x_b", x_b), ("y_b", y_b)):
+        for k, v in (("place_b", place_b), ("x_b", x_b), ("y_b", y_b),
+                     ("direction", direction), ("confidence", confidence)):
             if v is not None:
                 body[k] = v
         return dict(self._json("POST", "/gateways", body))

@@ -27,7 +27,7 @@ from aike_agent.guard import (
     Order,
 )
 from aike_agent.naming import place_name
-from aike_agent.robot.base import Robot
+from aike_agent.robot.base import Robot, normalize_angle
 from shared.errors import (
     Conflict,
     NotAuthorized,
@@ -318,7 +318,9 @@ class AgentBase:
                 continue  # the doorway it came in by, seen again a little along its wall
             twin = self._twin_elsewhere(pid, (gw.x, gw.y), everywhere)
             if twin is None:
-                self.client.create_gateway(pid, gw.x, gw.y, gw.width)
+                self.client.create_gateway(pid, gw.x, gw.y, gw.width,
+                                           direction=normalize_angle(gw.direction),
+                                           confidence=min(max(gw.confidence, 0.0), 1.0))
             else:
                 log.info("%s: a doorway of place %d at (%.2f, %.2f) is gateway %d, from its far "
                          "side: not registered again", self.name, pid, gw.x, gw.y, twin)

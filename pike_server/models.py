@@ -117,6 +117,10 @@ class Gateway(Base):
     width: Mapped[float] = mapped_column(Float)
     x_b: Mapped[float | None] = mapped_column(Float, nullable=True)
     y_b: Mapped[float | None] = mapped_column(Float, nullable=True)
+    #: the heading across the doorway in place_a's frame (radians, CCW from east, out of
+    #: place_a when its detector knew), and the detector's confidence (0..1); None: not said
+    direction: Mapped[float | None] = mapped_column(Float, nullable=True)
+    confidence: Mapped[float | None] = mapped_column(Float, nullable=True)
     created_by: Mapped[int | None] = mapped_column(Integer, nullable=True)
     created_at: Mapped[float] = mapped_column(Float)
 

@@ -6,6 +6,7 @@ Every input model forbids unknown fields (a client never sets ``fencing``, ``hol
 
 from __future__ import annotations
 
+import math
 import unicodedata
 from datetime import datetime
 from typing import Annotated, Any, Literal
@@ -284,6 +285,10 @@ class GatewayCreate(In):
     width: Annotated[float, Field(ge=0.1, le=5.0)]
     x_b: Coord | None = None
     y_b: Coord | None = None
+    #: the heading across the doorway in place_a's frame (radians, CCW from east)
+    direction: Annotated[float, Field(ge=-math.pi, le=math.pi)] | None = None
+    #: how sure the detector is that this is a doorway (0..1)
+    confidence: Annotated[float, Field(ge=0.0, le=1.0)] | None = None
 
 
 class GatewayLink(In):
@@ -342,6 +347,10 @@ class GatewayPublic(Out):
     width: float
     x_b: float | None
     y_b: float | None
+    #: the heading across the doorway in place_a's frame (radians, CCW from east), and the
+    #: detector's confidence (0..1); None when the agent that found it did not say
+    direction: float | None = None
+    confidence: float | None = None
     reservation: LeasePublic | None
     #: failed by at least one agent and not linked (nobody has got through)
     impassable: bool = False

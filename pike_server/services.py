@@ -1038,6 +1038,8 @@ class Pike:
                 width=body.width,
                 x_b=body.x_b,
                 y_b=body.y_b,
+                direction=body.direction,
+                confidence=body.confidence,
                 created_by=caller.agent_id,
                 created_at=now,
             )
@@ -1170,6 +1172,8 @@ class Pike:
             width=g.width,
             x_b=g.x_b,
             y_b=g.y_b,
+            direction=g.direction,
+            confidence=g.confidence,
             reservation=reservation,
             impassable=impassable,
             impassable_reason=failures[0][0].reason if impassable else None,

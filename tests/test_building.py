@@ -133,6 +133,9 @@ def test_three_agents_explore_office_into_places_joined_at_its_doors(
         places = op.places()
         gateways = op.gateways()
         linked = [g for g in gateways if g["place_b"] is not None]
+        # each gateway carries the direction across it and its detector's confidence (issue 9)
+        assert all(g["direction"] is not None and 0.0 <= g["confidence"] <= 1.0
+                   for g in gateways), gateways
         for p in places:
             assert op.maps(p["id"]), f"place {p['name']} has no map"
 

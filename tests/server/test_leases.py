@@ -168,6 +168,33 @@ def test_gateway_needs_existing_distinct_places_and_sane_width(client: TestClien
         assert client.post("/api/v1/gateways", json=body, headers=OP).status_code == 422, body
 
 
+def test_a_gateway_keeps_its_direction_and_confidence_and_refuses_bad_ones(
+        client: TestClient) -> None:
+    # issue 9: each gateway carries the direction across it and the detector's confidence,
+    # on the server as in the explorer's JSON; both may be left out (None), never be nonsense
+    pid = new_place(client, "room")
+    body = {"place_a": pid, "x": 1.0, "y": 2.0, "width": 0.9, "direction": -1.5708,
+            "confidence": 0.75}
+    r = client.post("/api/v1/gateways", json=body, headers=OP)
+    assert r.status_code == 201, r.text
+    made = r.json()
+    listed = client.get("/api/v1/gateways", headers=OP).json()
+    assert [(g["direction"], g["confidence"]) for g in listed if g["id"] == made["id"]] == [
+        (-1.5708, 0.75)]
+    bare = client.post("/api/v1/gateways", json={"place_a": pid, "x": 3.0, "y": 2.0,
+                                                "width": 0.9}, headers=OP).json()
+    assert (bare["direction"], bare["confidence"]) == (None, None)
+    for bad in ({"direction": 3.5}, {"direction": "north"}, {"confidence": 1.5},
+                {"confidence": -0.1}, {"confidence": True}):
+        r = client.post("/api/v1/gateways", json={**body, **bad}, headers=OP)
+        assert r.status_code == 422 and r.json()["code"] == "invalid", (bad, r.text)
+    nan = f'{{"place_a": {pid}, "x": 1, "y": 2, "width": 0.9, "direction": NaN}}'
+    for bad_text in (nan, nan.replace('"direction"', '"confidence"')):
+        r = client.post("/api/v1/gateways", content=bad_text,
+                        headers={**OP, "content-type": "application/json"})
+        assert r.status_code == 422 and r.json()["code"] == "invalid", (bad_text, r.text)
+
+
 def test_leases_of_unknown_objects_are_not_found(client: TestClient) -> None:
     a = register(client, "alpha")
     for method, url in (("POST", "/api/v1/places/77/lease"), ("PUT", "/api/v1/places/77/lease"),
