@@ -184,6 +184,9 @@ class Pike:
         self._tokens: dict[str, tuple[int, str]] = {}
         #: when this process last recorded each agent's last_seen (at most one write a second).
         self._touched: dict[int, float] = {}
+        #: agents whose token this process knows is refused (revoked here, or found revoked or
+        #: expired by a session's poll): what their open sessions still send is not taken
+        self.refused: dict[int, str] = {}
         #: agents' newest states, in memory first and in the database in batches
         self.live = StateStore(engine, clock, self._local, settings.state_flush_interval_s,
                                on_flushed=hub.states_flushed, on_revoked=self._forget_agent)
@@ -394,6 +397,7 @@ class Pike:
         if row is None:
             raise NotAuthorized("unknown key or token")
         self._tokens.pop(domain.hash_token(old), None)
+        self.refused.pop(agent_id, None)  # a fresh token is taken again, on a new session
         log.info("agent %s rotated its token", row[0])
         return AgentRegistered(id=agent_id, name=str(row[0]), token=token,
                                token_expires_at=domain.to_datetime(float(row[1])))
@@ -694,6 +698,8 @@ class Pike:
         newer = [(int(p), int(v)) for p, seen, v in watched if v is not None and v > seen]
         refused = (REVOKED_DETAIL if row[3] else
                    "this agent's token has expired: register the agent anew" if row[4] else None)
+        if refused is not None:
+            self.refused[agent_id] = refused
         return SessionPoll(row[0], row[1], newer, int(row[2] or 0), refused)
 
     # --- places and maps ------------------------------------------------------------------
@@ -1382,6 +1388,7 @@ class Pike:
             public = self._agent_public(a, now)
         self._tokens = {k: v for k, v in self._tokens.items() if v[0] != agent_id}
         self._touched.pop(agent_id, None)
+        self.refused[agent_id] = REVOKED_DETAIL
         self.live.forget(agent_id)
         log.info("operator revoked the token of agent %s", public.name)
         # its open sessions, here and on every server, are closed (4401): it must stop

@@ -155,6 +155,12 @@ async def _agent_reader(websocket: WebSocket, pike: Pike, agent_id: int, send: _
                 raise InvalidInput("message must be a JSON object")
             kind = msg.pop("type", None)
             seq = msg.pop("seq", None)
+            why = pike.refused.get(agent_id)
+            if why is not None:
+                # revoked (or expired) while this message was on its way: not taken, and
+                # the session ends (the writer closes it too, at the latest at its next poll)
+                await _refuse(send, why)
+                return
             if seq is not None and not (isinstance(seq, int) and 0 <= seq <= 2**53):
                 raise InvalidInput("seq must be a non-negative integer")
             if kind == "state":

@@ -284,6 +284,24 @@ def test_a_revoked_agents_open_sessions_are_closed_on_every_server(
         assert refused.value.code == 4401
 
 
+def test_what_a_revoked_session_still_sends_is_not_taken(client: TestClient) -> None:
+    # a state already on its way when the operator revokes the agent: the session is closed
+    # (4401) and the state is not recorded, nor acknowledged (issue 14: 401 everywhere after)
+    a = register(client, "alpha")
+    with client.websocket_connect(f"/api/v1/agents/{a.id}/session", headers=a.headers) as ws:
+        assert ws.receive_json()["type"] == "command"
+        ws.send_json({"type": "state", "mode": "exploring", "seq": 1})
+        acks = (m for m in iter(ws.receive_json, None) if m.get("type") == "ack")
+        assert next(acks)["seq"] == 1
+        assert client.post(f"/api/v1/agents/{a.id}/revoke", headers=OP).status_code == 200
+        ws.send_json({"type": "state", "mode": "refining", "seq": 2})
+        got, code = _until_closed(ws)
+    assert code == 4401 and got[-1]["type"] == "revoked"
+    assert not [m for m in got if m.get("type") == "ack"], got
+    agent = client.get(f"/api/v1/agents/{a.id}", headers=OP).json()
+    assert agent["mode"] == "exploring", agent
+
+
 def test_a_session_whose_token_expired_is_closed(tmp_path: Path, clock: FakeClock) -> None:
     settings = make_settings(f"sqlite:///{tmp_path / 'p.db'}", tmp_path,
                              agent_token_ttl_s=3600.0)
