@@ -6,14 +6,8 @@ from __future__ import annotations
 
 import pytest
 
-from pike_server.cli import main
 from tests.server.conftest import OP, OPERATOR_KEY, TestClient, ThreadServer, register
-
-
-def _pike(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
-    code = main(list(argv))
-    captured = capsys.readouterr()
-    return code, captured.out, captured.err
+from tests.server.test_cli_places import _pike
 
 
 def test_gateways_by_state_impassable_why_and_cleared(
