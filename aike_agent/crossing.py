@@ -51,6 +51,18 @@ OTHER_ROBOT_M = 0.55
 #: robot's radius (0.25 m) and the belief's error across a wall after a relocalisation.
 DOORWAY_KEEP_OFF_M = 0.45
 DOORWAY_KEEP_ALONG_M = 0.15
+#: Standing in a doorway, the robot's side sonars read its jambs: a new gateway whose two
+#: sides, read from its wall line, lie farther apart than ``JAMB_RATIO`` times its width and
+#: ``JAMB_SLACK_M`` is no doorway but a gap in the sonar map in open floor (between a wall
+#: and another robot mapped as an obstacle, say), and is not crossed. The slack: the
+#: reading's 1 % + 1 cm noise and the mapped width's error of a cell or two either side; the
+#: ratio: a sonar map narrows a gap by its cone's spread at each jamb, more for a wide opening
+#: seen from afar. Open floor reads metres apart (the room beyond the false gap).
+JAMB_SLACK_M = 0.5
+JAMB_RATIO = 1.5
+#: Where, along the crossing and around the wall line, the side sonars are read (three
+#: readings a side: a sonar misses an echo now and then).
+JAMB_READS_M = (-0.08, 0.0, 0.08)
 
 
 class Blocked(ValueError):
@@ -104,10 +116,17 @@ class Crossing(Localising):
                 log.info("%s: no map to check the pose against: %s", self.name, exc)
 
     def _cross(
-        self, grid: OccupancyGrid, gateway_xy: tuple[float, float], gid: int, known: bool = False
+        self,
+        grid: OccupancyGrid,
+        gateway_xy: tuple[float, float],
+        gid: int,
+        known: bool = False,
+        width: float | None = None,
     ) -> tuple[float, float]:
         """Drive to the near side of a reserved gateway, then through it. The side is the one
-        the robot can reach; the direction is across the doorway, and is returned."""
+        the robot can reach; the direction is across the doorway, and is returned. A new
+        gateway (``width`` given) is crossed only between jambs its side sonars read
+        (``JAMB_RATIO``, ``JAMB_SLACK_M``); else ValueError, with the robot back on its side."""
         assert self.here is not None
         assert gid in self.held_reservations, "never cross without a reservation"
         x, y, _ = self.pose_in_place()
@@ -145,15 +164,46 @@ class Crossing(Localising):
                 lx, ly = -uy * lateral, ux * lateral
                 if not self._drive_place(ax + lx, ay + ly, give_up_on_stall=True):
                     continue
+                back = (ax + lx, ay + ly)
+                if width is not None:
+                    span = self._jamb_span((gx + lx, gy + ly), (ux, uy))
+                    if span is None:  # stalled on a jamb: back out, try a little aside
+                        out = self._drive_place(*back, give_up_on_stall=True)
+                        continue
+                    if span > JAMB_RATIO * width + JAMB_SLACK_M:
+                        if not self._drive_place(*back, attempts=DRIVE_ATTEMPTS):
+                            log.warning("%s: could not back out of gateway %d", self.name, gid)
+                        raise ValueError(
+                            f"gateway {gid}: no doorway's jambs either side ({span:.2f} m "
+                            f"apart for a {width:.2f} m gateway): open floor, not a doorway"
+                        )
                 if self._drive_place(bx + lx, by + ly, give_up_on_stall=True):
                     return ux, uy
-                back = (ax + lx, ay + ly)
                 out = self._drive_place(*back, give_up_on_stall=True)  # back out
         # out of the doorway before the reservation is given back: another robot may take
         # it the moment it is free
         if not out and not self._drive_place(*back, attempts=DRIVE_ATTEMPTS):
             log.warning("%s: could not back out of gateway %d's doorway", self.name, gid)
         raise ValueError(f"gateway {gid}: blocked at every offset")
+
+    def _jamb_span(self, line: tuple[float, float], axis: tuple[float, float]) -> float | None:
+        """Drive onto the doorway's wall line at ``line`` (``axis`` across it), reading both
+        side sonars as they pass it (``JAMB_READS_M``), and return how far apart the nearest
+        echoes either side lie across the robot (inf when one side heard none); None when the
+        robot stalled on the way (a jamb: the caller's sideways tries handle it)."""
+        ux, uy = axis
+        nearest = {True: math.inf, False: math.inf}
+        for t in JAMB_READS_M:
+            for left in (True, False):
+                sonar = self.robot.sonars[side_sonar(self.robot, left)]
+                # the sonar, not the robot's centre, at ``t`` past the wall line
+                px, py = line[0] + ux * (t - sonar.x_m), line[1] + uy * (t - sonar.x_m)
+                if not self._drive_place(px, py, give_up_on_stall=True):
+                    return None
+                reading = self.robot.sense()[sonar.index].range_m
+                if reading is not None:
+                    nearest[left] = min(nearest[left], reading + abs(sonar.y_m))
+        return nearest[True] + nearest[False]
 
     @staticmethod
     def _approach(

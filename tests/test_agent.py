@@ -745,3 +745,54 @@ def test_a_doorway_another_place_has_unexplored_is_not_registered_again(
         assert twin(b, (2.3, 0.9), agent.client.gateways()) is None
     finally:
         _close(agent)
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_a_new_gateway_is_crossed_between_jambs_never_in_open_floor(
+    server: ServerThread, seed: int
+) -> None:
+    """A new gateway is crossed only where the side sonars, on its wall line, read a
+    doorway's jambs no farther apart than its width allows (``JAMB_RATIO``,
+    ``JAMB_SLACK_M``). The building test
+    once linked a 'gateway' 0.5 m off a room's far wall, 3.2 m from any door: too near the
+    wall to feel along, the robot drove across open floor and called it a crossing. Here, in
+    the office (the place frame the world's, the map the world's walls, realistic noise): a
+    0.9 m gateway 0.5 m north of the south-west room's south wall is refused, the robot back
+    on its side; the real 0.9 m doorway of that room is crossed from the corridor."""
+    from aike_agent.crossing import JAMB_RATIO, JAMB_SLACK_M
+    from shared.accuracy import rasterize
+    from shared.grid import OCCUPIED
+
+    world = load_world("office")
+    shape = (int(world.height_m / 0.1), int(world.width_m / 0.1))
+    occ = rasterize(world, 0.1, world.origin, shape)
+    grid = OccupancyGrid(np.where(occ, OCCUPIED, FREE).astype(np.float32), 0.1, world.origin)
+    door = next(d for d in world_doors("office") if (d.x, d.y) == (3.5, -0.1))
+    cases = [
+        # (start, gateway, crossed?): in the room 0.8 m west of the false gateway; in the
+        # corridor 0.9 m north of the doorway
+        ((2.6, -3.3), (3.4, -3.3), False),
+        ((door.x, 0.8), (door.x, door.y), True),
+    ]
+    for k, (start, (gx, gy), crossed) in enumerate(cases):
+        robot = SimRobot(world, start, seed=seed + 10 * k, heading=0.0)
+        agent = _agent(server, f"jambs-{seed}-{k}", robot, session=False)
+        try:
+            pid = agent._create_place(f"office-{seed}-{k}")  # noqa: SLF001 - its own steps
+            agent.here = Here(pid, (-start[0], -start[1]))  # odometry starts at the truth
+            gid = int(agent.client.create_gateway(pid, gx, gy, door.width)["id"])
+            agent._reserve(gid)  # noqa: SLF001
+            if crossed:
+                ux, uy = agent._cross(grid, (gx, gy), gid, width=door.width)  # noqa: SLF001
+                assert (ux, uy) == (0.0, -1.0)  # north to south, into the room
+                assert robot.true_pose.y < door.y - 0.4  # through the doorway, past its wall
+            else:
+                with pytest.raises(ValueError, match="open floor, not a doorway") as exc:
+                    agent._cross(grid, (gx, gy), gid, width=door.width)  # noqa: SLF001
+                # the span read: the south wall's 0.5 m and the room's 3 m to the north
+                span = float(str(exc.value).split("(")[1].split(" m apart")[0])
+                assert span > JAMB_RATIO * door.width + JAMB_SLACK_M
+                # back on its side of the line it would not cross (west of x = 3.4)
+                assert robot.true_pose.x < gx - 0.3
+        finally:
+            _close(agent)

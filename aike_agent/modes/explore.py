@@ -220,7 +220,7 @@ class Exploring(Crossing):
         gid = int(g["id"])
         stored = self.client.map(self.here.place_id)
         door = (float(g["x"]), float(g["y"]))
-        ux, uy = self._cross(stored.grid, door, gid)
+        ux, uy = self._cross(stored.grid, door, gid, width=float(g.get("width") or 1.0))
         # the new place's frame starts where the robot stands; the doorway lies where it was
         # relative to the robot in the old frame (the frames share their axes)
         x_old, y_old, _ = self.pose_in_place()
