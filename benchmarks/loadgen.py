@@ -146,6 +146,8 @@ async def drive(label: str, n: int, exchange: Exchange, seconds: float,
         t_next = loop.time() + (rng.random() / rate_hz if rate_hz else 0.0)
         while True:
             if rate_hz:
+                if t_next >= end:
+                    return  # the schedule is over: no sleeping into the next slot (it would count)
                 wait = t_next - loop.time()
                 if wait > 0:
                     await asyncio.sleep(wait)
