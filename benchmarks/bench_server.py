@@ -421,8 +421,8 @@ def write_report(path: Path, ceiling: dict[str, Any], rows: list[dict[str, Any]]
         f"Measured {started:%Y-%m-%d %H:%M} UTC at {_commit()} on {describe()}. Load average "
         "(1, 5, 15 min) "
         f"at the start: {load_start}; at the end: {load_end}"
-        + (f" — above the {os.cpu_count()} cores: other work shared the machine, so every "
-           "figure here is lower than on a quiet one."
+        + (f" — above half the {os.cpu_count()} cores: other work shared the machine, so "
+           "every figure here is lower than on a quiet one."
            if float(load_start.split(",")[0]) > (os.cpu_count() or 1) * 0.5 else ".")
         + (f" {note}" if note else "")
         + " The load generator (one asyncio process on uvloop, `benchmarks/loadgen.py`) and "
