@@ -65,8 +65,27 @@ JAMB_RATIO = 1.5
 JAMB_READS_M = (-0.08, 0.0, 0.08)
 
 
+#: Before it drives into a doorway, square before it, the robot looks ahead with its front
+#: sonars (those within ``AHEAD_RAD`` of straight ahead): an echo nearer than the doorway's
+#: wall line and ``CLEAR_PAST_M`` past it is something in the doorway (another robot, most
+#: likely one lost by a door's spacing along a corridor, crossing the look-alike door while
+#: believing it at its own). The robot waits for it to clear (``CLEAR_LOOKS`` looks,
+#: ``CLEAR_WAIT_S`` apart), whatever its belief says. The distance: a robot whose centre
+#: stands in the doorway's wall band (0.25 m either side) shows its near side within 0.25 m
+#: past the line; the margin is the reading's noise.
+AHEAD_RAD = math.radians(12.0)
+CLEAR_PAST_M = 0.35
+CLEAR_LOOKS = 40
+CLEAR_WAIT_S = 0.5
+
+
 class Blocked(ValueError):
     """The way stays blocked (another robot, most likely)."""
+
+
+class DoorwayOccupied(Blocked):
+    """Something stays in the doorway the robot is about to drive into: not the doorway's
+    fault (it is not reported impassable); the robot stayed out."""
 
 
 class Crossing(Localising):
@@ -165,6 +184,7 @@ class Crossing(Localising):
                 if not self._drive_place(ax + lx, ay + ly, give_up_on_stall=True):
                     continue
                 back = (ax + lx, ay + ly)
+                self._await_clear_doorway((ux, uy), gid)
                 if width is not None:
                     span = self._jamb_span((gx + lx, gy + ly), (ux, uy))
                     if span is None:  # stalled on a jamb: back out, try a little aside
@@ -185,6 +205,28 @@ class Crossing(Localising):
         if not out and not self._drive_place(*back, attempts=DRIVE_ATTEMPTS):
             log.warning("%s: could not back out of gateway %d's doorway", self.name, gid)
         raise ValueError(f"gateway {gid}: blocked at every offset")
+
+    def _await_clear_doorway(self, axis: tuple[float, float], gid: int) -> None:
+        """Face across the doorway and look ahead until nothing stands in it (see
+        ``CLEAR_PAST_M``); DoorwayOccupied when it never clears."""
+        ux, uy = axis
+        for _ in range(CLEAR_LOOKS):
+            self.control.checkpoint()
+            _, _, th = self.pose_in_place()
+            turn = normalize_angle(math.atan2(uy, ux) - th)
+            if abs(turn) > 1e-3:
+                self.robot.rotate(turn)
+            # two readings each: a sonar misses an echo now and then
+            ahead = [
+                r.range_m + sp.x_m
+                for _ in range(2)
+                for sp, r in zip(self.robot.sonars, self.robot.sense(), strict=True)
+                if abs(normalize_angle(sp.heading_rad)) <= AHEAD_RAD and r.range_m is not None
+            ]
+            if not ahead or min(ahead) > APPROACH_M + CLEAR_PAST_M:
+                return
+            self.control.sleep(CLEAR_WAIT_S)
+        raise DoorwayOccupied(f"gateway {gid}: something stays in the doorway")
 
     def _jamb_span(self, line: tuple[float, float], axis: tuple[float, float]) -> float | None:
         """Drive onto the doorway's wall line at ``line`` (``axis`` across it), reading both
@@ -389,6 +431,10 @@ class Crossing(Localising):
             if found is None or abs(found - expected) > FEEL_MAX_SLIP_M:
                 if known:
                     return False  # crossed before: the belief is off, not the doorway
+                if (self._others_mask(grid) & disc(grid, gx, gy, OTHER_ROBOT_M)).any():
+                    # another robot says it stands in or by the doorway: it hides the opening
+                    raise DoorwayOccupied(f"gateway at ({gx:.2f}, {gy:.2f}): another robot "
+                                          "stands by it")
                 # the wall runs on where the map has an opening: a gap in the sonar map, not a
                 # doorway (a real doorway felt along its whole wall shows)
                 raise ValueError(f"no doorway felt at ({gx:.2f}, {gy:.2f})")

@@ -9,6 +9,7 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -794,5 +795,73 @@ def test_a_new_gateway_is_crossed_between_jambs_never_in_open_floor(
                 assert span > JAMB_RATIO * door.width + JAMB_SLACK_M
                 # back on its side of the line it would not cross (west of x = 3.4)
                 assert robot.true_pose.x < gx - 0.3
+        finally:
+            _close(agent)
+
+
+def test_a_robot_stays_out_of_a_doorway_another_stands_in_and_crosses_once_it_clears(
+    server: ServerThread, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Before it drives into a doorway the robot looks ahead with its front sonar and waits
+    while something stands in it, whatever its belief says (a robot lost by a door's
+    spacing along the corridor crossed the look-alike door that another robot held: the
+    building test's held-out seeds). In the office, a second robot stands in the south-west
+    room's doorway; the first, holding that (linked) gateway, never comes within the
+    doorway's wall band and gives up after its looks (``DoorwayOccupied``: the doorway is not
+    at fault). When the second drives on into the room on the first one's first wait, the
+    first crosses. (A new gateway's feel along the wall finds no opening with a robot in it:
+    the other robot is not on the server here, so that path is not this test's.)"""
+    import aike_agent.crossing as crossing
+    from aike_agent.crossing import DoorwayOccupied
+    from shared.accuracy import rasterize
+    from shared.grid import OCCUPIED
+
+    world = load_world("office")
+    shape = (int(world.height_m / 0.1), int(world.width_m / 0.1))
+    occ = rasterize(world, 0.1, world.origin, shape)
+    # the map as the place's mapper left it: the doorway open (no robot in it then)
+    grid = OccupancyGrid(np.where(occ, OCCUPIED, FREE).astype(np.float32), 0.1, world.origin)
+    door = next(d for d in world_doors("office") if (d.x, d.y) == (3.5, -0.1))
+    monkeypatch.setattr(crossing, "CLEAR_LOOKS", 3)  # fewer looks; the rule is the same
+    for k, clears in enumerate((False, True)):
+        shared = SharedWorld(world)
+        start = (door.x, 0.8)
+        robot = shared.add("crosser", start, seed=21 + k, heading=-math.pi / 2)
+        other = shared.add("in-doorway", (door.x, door.y), seed=31 + k, heading=-math.pi / 2)
+        nearest = [math.inf]  # the crosser's closest approach to the doorway's wall line
+        advance = robot._advance  # noqa: SLF001 - our simulator's own step, watched
+
+        def watched(dt_s: float, advance: Any = advance, robot: SimRobot = robot,
+                    nearest: list[float] = nearest) -> None:
+            advance(dt_s)
+            nearest[0] = min(nearest[0], abs(robot.true_pose.y - door.y))
+
+        monkeypatch.setattr(robot, "_advance", watched)
+        agent = _agent(server, f"waiter-{k}", robot, session=False)
+        try:
+            pid = agent._create_place(f"doorway-{k}")  # noqa: SLF001 - its own steps, driven
+            agent.here = Here(pid, (-start[0], -start[1]))  # odometry starts at the truth
+            gid = int(agent.client.create_gateway(pid, door.x, door.y, door.width)["id"])
+            agent._reserve(gid)  # noqa: SLF001
+            if not clears:
+                with pytest.raises(DoorwayOccupied):
+                    agent._cross(grid, (door.x, door.y), gid, known=True)  # noqa: SLF001
+                # never in the doorway band (0.25 m either side of its wall line) beside it
+                assert nearest[0] > 0.25 + robot.radius_m
+                continue
+            sleep = agent.control.sleep
+            waits: list[float] = []
+
+            def on_wait(seconds: float, sleep: Any = sleep, other: SimRobot = other,
+                        waits: list[float] = waits) -> None:
+                if not waits:
+                    assert not other.move(1.5).stalled  # on into the room, out of the way
+                waits.append(seconds)
+                sleep(seconds)
+
+            monkeypatch.setattr(agent.control, "sleep", on_wait)
+            agent._cross(grid, (door.x, door.y), gid, known=True)  # noqa: SLF001
+            assert waits, "the robot looked before it went in, and waited"
+            assert robot.true_pose.y < door.y - 0.4  # through the doorway
         finally:
             _close(agent)

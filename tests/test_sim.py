@@ -336,3 +336,23 @@ def test_noise_none_is_exact() -> None:
 def test_unknown_noise_model_is_refused() -> None:
     with pytest.raises(ValueError, match="unknown noise model"):
         SimRobot(box_world(5.0, 4.0), start=(1.5, 1.5), noise="loud")
+
+
+def test_a_robot_standing_still_hears_another_robot_move_away() -> None:
+    # the sonar's wall geometry is cached while a robot stands still; the other robots move
+    # on their own and are looked at every time (a stale echo kept a robot waiting before a
+    # doorway the other had left). The office corridor: one robot faces south, 0.6 m north of
+    # a 0.9 m doorway, the other stands in it (0.22 m radius, its near side 0.25 m from the
+    # front sonar, which sits 0.13 m ahead of the centre); then it drives 1.5 m on into the
+    # room, and the front sonar hears the room's far side beyond it.
+    from aike_agent.robot.shared_world import SharedWorld
+    from shared.rosmap import load_world
+
+    shared = SharedWorld(load_world("office"))
+    robot = shared.add("looker", (3.5, 0.5), noise="none", heading=-math.pi / 2)
+    other = shared.add("in-doorway", (3.5, -0.1), noise="none", heading=-math.pi / 2)
+    front = next(s.index for s in robot.sonars if s.heading_rad == 0.0)
+    assert robot.sense()[front].range_m == pytest.approx(0.6 - 0.13 - 0.22, abs=0.01)
+    assert not other.move(1.5).stalled
+    # now the nearest echo ahead is the other robot at 1.5 m farther on
+    assert robot.sense()[front].range_m == pytest.approx(0.25 + 1.5, abs=0.01)

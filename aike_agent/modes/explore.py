@@ -11,7 +11,7 @@ import logging
 import math
 from typing import Any
 
-from aike_agent.crossing import Crossing, disc, shut_doorway
+from aike_agent.crossing import Crossing, DoorwayOccupied, disc, shut_doorway
 from aike_agent.mapping.cleanup import crop_known
 from aike_agent.place_graph import plan_route
 from aike_agent.robot.base import scan_full_turn
@@ -76,6 +76,10 @@ class Exploring(Crossing):
                 continue
             try:
                 self.cross_into_new_place(fresh)
+            except DoorwayOccupied as exc:
+                # someone else is in the doorway: nothing wrong with it; try again later
+                log.info("%s: gateway %s: %s", self.name, g["id"], exc)
+                self._release_gateway(int(g["id"]))
             except ValueError as exc:
                 log.warning("%s: gateway %s is not passable: %s", self.name, g["id"], exc)
                 self._report_impassable(int(g["id"]), str(exc))

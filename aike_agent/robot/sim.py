@@ -249,26 +249,27 @@ class SimRobot(Robot):
 
     def _cast(self, specs: tuple[SonarSpec, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Noise-free cone geometry at the true pose: nearest echo per sonar, axis hit range,
-        and each ray's first hit range (cached while the robot stands still)."""
-        key = (self.true_pose, specs)
-        if self._cast_cache is not None and self._cast_cache[0] == key:
-            return self._cast_cache[1], self._cast_cache[2], self._cast_cache[3]
+        and each ray's first hit range (the walls' part cached while the robot stands still;
+        the other robots, who move on their own, looked at every time)."""
         p = self.true_pose
         c, s = math.cos(p.theta), math.sin(p.theta)
         sx = np.array([p.x + c * sp.x_m - s * sp.y_m for sp in specs])
         sy = np.array([p.y + s * sp.x_m + c * sp.y_m for sp in specs])
         heads = np.array([p.theta + sp.heading_rad for sp in specs])
         ang = heads[:, None] + self._ray_offsets[None, :]  # (S, R)
-        hit, echoes = cast_rays(self.world, sx, sy, ang, self._samples)
-        ranges = np.where(echoes, hit, np.inf)
-        echo = ranges.min(axis=1)
-        axis = hit[:, RAYS_PER_CONE // 2]
+        key = (p, specs)
+        if self._cast_cache is not None and self._cast_cache[0] == key:
+            _, echo, axis, hit = self._cast_cache
+        else:
+            hit, echoes = cast_rays(self.world, sx, sy, ang, self._samples)
+            echo = np.where(echoes, hit, np.inf).min(axis=1)
+            axis = hit[:, RAYS_PER_CONE // 2]
+            self._cast_cache = (key, echo, axis, hit)
         # other robots are round and always echo
         if self.others is not None:
             for ox, oy, orad in self.others():
                 d = disc_hits(sx, sy, ang, ox, oy, orad)
                 echo = np.minimum(echo, d.min(axis=1))
-        self._cast_cache = (key, echo, axis, hit)
         return echo, axis, hit
 
     def _body_fits(self, x: float, y: float) -> bool:
