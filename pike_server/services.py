@@ -191,6 +191,7 @@ class Pike:
         self.live = StateStore(engine, clock, self._local, settings.state_flush_interval_s,
                                on_flushed=hub.states_flushed, on_revoked=self._forget_agent)
         hub.agent_observers.append(self.live.agent_message)
+        hub.agent_observers.append(self._agent_message)
         metrics.gauge("pike_map_cache_bytes", "bytes of map data the building map's cache holds",
                       lambda: self.map_cache.bytes_held)
         metrics.gauge("pike_map_cache_max_bytes", "the building map cache's budget (bytes)",
@@ -476,6 +477,15 @@ class Pike:
             agents = s.scalars(select(Agent).where(Agent.id.in_(agent_ids)).order_by(Agent.id))
             return [{"type": "agent", "agent": self._agent_public(a, now).model_dump(mode="json")}
                     for a in agents]
+
+    def _agent_message(self, agent_id: int, msg: dict[str, Any]) -> None:
+        """A message for one agent, from this process or (through the relay) another: a
+        revocation through any server ends this process's trust in the token at once, not
+        at its next check of the database (``TOUCH_INTERVAL_S``)."""
+        if msg.get("type") == "revoked":
+            self._forget_agent(agent_id)
+            self.refused[agent_id] = str(msg.get("detail") or REVOKED_DETAIL)
+            self.live.forget(agent_id)
 
     def _forget_agent(self, agent_id: int) -> None:
         """This process stops taking the agent's token (revoked through another process)."""

@@ -101,6 +101,39 @@ def test_a_command_given_through_one_process_is_an_event_on_the_others_feed(
             assert got["state"] == ("running" if got["version"] % 2 == 0 else "paused")
 
 
+def test_a_token_revoked_through_one_process_is_refused_by_the_other_at_once(
+        tmp_path: Path) -> None:
+    # B trusts a token it checked against the database for TOUCH_INTERVAL_S (5 s) without
+    # asking again; a revocation through A reaches B over the relay, and B stops trusting
+    # the token then (issue 14: 401 everywhere after), before its session hears of it
+    with _serve_two(tmp_path) as (url_a, url_b):
+        aid, headers = _register(url_a, "alpha")
+
+        def post(k: int) -> None:  # commands through A until B's feed shows one: B listens
+            r = httpx.post(f"{url_a}/api/v1/agents/{aid}/commands", headers=OP, timeout=30,
+                           json={"command": "resume" if k % 2 else "pause"})
+            assert r.status_code == 202
+
+        with _feed(url_b) as feed:
+            assert _post_until_seen(post, feed, lambda k, m: m.get("type") == "command"
+                                    and m["version"] == k + 1) is not None
+        session_url = url_b.replace("http://", "ws://") + f"/api/v1/agents/{aid}/session"
+        with connect(session_url, additional_headers=headers) as session:
+            assert json.loads(session.recv(timeout=HANG_S))["type"] == "command"
+            # B has just checked the token (the session's opening): it trusts it for 5 s
+            assert httpx.get(f"{url_b}/api/v1/agents/{aid}", headers=headers,
+                             timeout=30).status_code == 200
+            r = httpx.post(f"{url_a}/api/v1/agents/{aid}/revoke", headers=OP, timeout=30)
+            assert r.status_code == 200, r.text
+            for _ in range(50):  # B's session is told (over the relay, or at its next poll)
+                if json.loads(session.recv(timeout=HANG_S))["type"] == "revoked":
+                    break
+            else:
+                raise AssertionError("B's session was never told of the revocation")
+            r = httpx.get(f"{url_b}/api/v1/agents/{aid}", headers=headers, timeout=30)
+            assert r.status_code == 401, r.text
+
+
 def test_serve_with_two_workers_takes_states_and_tells_its_feed(tmp_path: Path) -> None:
     with fresh_postgres() as db:
         port = free_port()
