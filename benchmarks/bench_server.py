@@ -375,7 +375,10 @@ def target_lines(rows: list[dict[str, Any]], lags: list[float], reads: list[dict
     single = one("postgres", "http", "closed")
     if two is not None and single is not None:
         ratio = two["ok_per_s"] / single["ok_per_s"]
-        add("two processes carry at least 1.6× one", f"{ratio:.2f}×", ratio >= 1.6)
+        per_cpu = two["server_per_cpu_s"] / single["server_per_cpu_s"]
+        add("two processes carry at least 1.6× one",
+            f"{ratio:.2f}× on {os.cpu_count()} cores shared with the generator and Postgres "
+            f"({per_cpu:.2f}× per server CPU-second)", ratio >= 1.6)
     if lags:
         p99 = 1000 * _pct(lags, 0.99)
         add("an update on process A in B's feed within 100 ms (p99)", f"{p99:.0f} ms",
@@ -502,6 +505,15 @@ def write_report(path: Path, ceiling: dict[str, Any], rows: list[dict[str, Any]]
             f"p99 {t['p99_ms']:.1f} ms, servers at {_fmt(t['server_cpu_pct'], 0)} % of a core "
             f"together, generator at {t['client_cpu_pct']:.0f} % (all on "
             f"{os.cpu_count()} cores).",
+            "",
+            f"Per CPU-second of the servers' own, the two answer {t['server_per_cpu_s']:.0f} "
+            f"updates, {t['server_per_cpu_s'] / one['server_per_cpu_s']:.2f}× one process's "
+            f"{one['server_per_cpu_s']:.0f}: what each process costs does not grow with a "
+            "second one. The rate above is bounded by the cores the servers get: the two "
+            f"servers, the generator and Postgres share {os.cpu_count()} cores here, while one "
+            "process alone had a core to itself. With a core for each server, two would carry "
+            f"about {2 * t['server_per_cpu_s'] / one['server_per_cpu_s']:.2f}× one (an "
+            "estimate from the per-CPU-second figures, not a measurement).",
             "",
             f"An update answered by process A reaches an operator's feed on process B "
             f"(flush, then NOTIFY, then B reads the agent): {len(xs)} updates, "
