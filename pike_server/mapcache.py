@@ -8,15 +8,16 @@ What a request costs:
 - **New versions**: only the new versions' rows are read (by id above the highest seen, or, when
   a version with a lower id committed late, the newest version of each place and author),
   only their places are prepared again (decoded, resampled, own part), and only the
-  placements whose refinement reads a changed map are matched again (``merge.MergeMemo``).
-  The building grid is then fused again from the prepared maps. The answer is the one a
-  merge from scratch gives (the tests compare them).
+  placements whose refinement reads changed cells are matched again (``merge.MergeMemo``).
+  The building grid is painted again only in the windows of the places whose maps or
+  placement changed (when the building's bounds stay), and so are its int8 cells. The answer
+  is the one a merge from scratch gives (the tests compare them).
 
 Memory: the cache holds each place's newest map per author (not its history), prepared once,
-and the last answer (grid, and its JSON). ``nbytes()`` counts all of it (in ``/metrics``,
-``pike_map_cache_bytes``). Past ``max_bytes`` (``PIKE_MAP_CACHE_MAX_BYTES``) it keeps only the
-answer and prepares every place again at the next change (a full merge): slower, never
-larger.
+and the last answer (grid, its int8 cells, and its JSON). ``nbytes()`` counts all of it (in
+``/metrics``, ``pike_map_cache_bytes``). Past ``max_bytes`` (``PIKE_MAP_CACHE_MAX_BYTES``) it
+keeps only the answer and prepares every place again at the next change (a full merge):
+slower, never larger.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
@@ -42,15 +44,19 @@ log = logging.getLogger(__name__)
 
 #: (place id, author id): whose newest version counts
 Source = tuple[int, int | None]
+#: what the layout reads of a gateway
+_GATEWAY_FIELDS = ("place_a", "place_b", "x", "y", "x_b", "y_b")
 
 
 @dataclass
 class Built:
-    """The building map as last merged: the answer, its grid, and the answer's JSON."""
+    """The building map as last merged: the answer, its grid, its cells as int8 (what the
+    answer's data encodes), and the answer's JSON."""
 
     public: BuildingMapPublic
     grid: OccupancyGrid
     body: bytes
+    cells: np.ndarray
 
 
 @dataclass
@@ -79,6 +85,10 @@ class CacheStats:
     trimmed: int = 0
     #: times every version's metadata was read again (a lower id committed late)
     rescans: int = 0
+    #: refinements skipped because the cells they read had not changed
+    same_cells: int = 0
+    #: merges that patched the last building map's cells (not painted whole)
+    patched: int = 0
 
 
 class BuildingMapCache:
@@ -100,7 +110,7 @@ class BuildingMapCache:
         #: the versions folded in: how many, and the highest id
         self._count = 0
         self._max_id = 0
-        self._gateways: list[dict[str, Any]] | None = None
+        self._gateways: list[tuple[Any, ...]] | None = None
         self._built: Built | None = None
         self.stats = CacheStats()
         #: ``nbytes()`` as of the last merge (what /metrics reads, without the lock)
@@ -113,9 +123,9 @@ class BuildingMapCache:
             with self._sessions() as s:
                 count, max_id = s.execute(
                     select(func.count(MapVersion.id), func.max(MapVersion.id))).one()
-                gateways = [dict(r._mapping) for r in s.execute(
-                    select(Gateway.place_a, Gateway.place_b, Gateway.x, Gateway.y, Gateway.x_b,
-                           Gateway.y_b).order_by(Gateway.id))]
+                gateways = [tuple(r) for r in s.execute(
+                    select(*(getattr(Gateway, f) for f in _GATEWAY_FIELDS))
+                    .order_by(Gateway.id))]
                 if not count:
                     raise NotFound("no place has a map yet")
                 changed = self._read_new(s, int(count), int(max_id))
@@ -123,9 +133,12 @@ class BuildingMapCache:
                 self.stats.hits += 1
                 return self._built
             self._gateways = gateways
-            self._built = self._merge(gateways)
-            self._trim()
+            self._built = self._merge([dict(zip(_GATEWAY_FIELDS, g, strict=True))
+                                       for g in gateways])
             self.bytes_held = self.nbytes()
+            if self.bytes_held > self.max_bytes:
+                self._trim()
+                self.bytes_held = self.nbytes()
             return self._built
 
     def nbytes(self) -> int:
@@ -140,7 +153,8 @@ class BuildingMapCache:
                 held[id(g)] = g
         total = sum(int(g.data.nbytes) for g in held.values())
         if self._built is not None:
-            total += int(self._built.grid.data.nbytes) + len(self._built.body)
+            total += (int(self._built.grid.data.nbytes) + int(self._built.cells.nbytes)
+                      + len(self._built.body))
         return total
 
     # --- reading what is new -------------------------------------------------------------------
@@ -221,15 +235,27 @@ class BuildingMapCache:
         if not per_place:
             raise NotFound("no place has a usable map: " + "; ".join(warnings.values()))
         root = min(per_place)
-        before = (self._memo.refines, self._memo.reused)
+        memo = self._memo
+        before = (memo.refines, memo.reused, memo.same_cells, memo.patched)
         merged = merge.merge_building(per_place, gateways, root, self._refine, self.resolution_m,
-                                      self.max_cells, memo=self._memo, keys=keys)
-        self.stats.refines += self._memo.refines - before[0]
-        self.stats.reused += self._memo.reused - before[1]
+                                      self.max_cells, memo=memo, keys=keys)
+        self.stats.refines += memo.refines - before[0]
+        self.stats.reused += memo.reused - before[1]
+        self.stats.same_cells += memo.same_cells - before[2]
+        self.stats.patched += memo.patched - before[3]
         warnings.update(merged.left_out)
         for why in warnings.values():
             log.warning("building map: %s", why)
         grid = merged.grid
+        last = self._built
+        if (merged.changed is not None and last is not None
+                and last.grid.data is merged.since):
+            # only these windows of the grid changed: only they are converted again
+            cells = last.cells.copy()
+            for r0, r1, c0, c1 in merged.changed:
+                cells[r0:r1, c0:c1] = OccupancyGrid(grid.data[r0:r1, c0:c1]).to_int8()
+        else:
+            cells = grid.to_int8()
         public = BuildingMapPublic(
             root_place=root,
             places=[PlaceOffset(place_id=pid, version=versions[pid], x=ox, y=oy)
@@ -238,11 +264,11 @@ class BuildingMapCache:
             origin=[grid.origin[0], grid.origin[1], 0.0],
             width=grid.cols,
             height=grid.rows,
-            data=base64.b64encode(grid.to_int8().tobytes()).decode("ascii"),
+            data=base64.b64encode(cells.tobytes()).decode("ascii"),
             left_out=sorted(warnings),
             warnings=[warnings[pid] for pid in sorted(warnings)],
         )
-        return Built(public, grid, public.model_dump_json().encode())
+        return Built(public, grid, public.model_dump_json().encode(), cells)
 
     def reset(self) -> None:
         """Forget everything (the next answer is merged from scratch)."""
@@ -255,10 +281,7 @@ class BuildingMapCache:
 
     def _trim(self) -> None:
         """Past the budget, let go of the prepared maps (the next change merges in full)."""
-        if self.nbytes() <= self.max_bytes:
-            return
-        self._memo.prepared.clear()
-        self._memo.refined.clear()
+        self._memo.clear()
         for n in self._newest.values():
             n.grid = None
         self.stats.trimmed += 1

@@ -18,6 +18,8 @@ growing with it.
 
 from __future__ import annotations
 
+import hashlib
+import math
 from collections.abc import Callable, Hashable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -107,8 +109,8 @@ def _box(grid: OccupancyGrid, offset: tuple[float, float]) -> Box:
 
 
 def _union(boxes: Sequence[Box]) -> Box:
-    return (min(b[0] for b in boxes), min(b[1] for b in boxes),
-            max(b[2] for b in boxes), max(b[3] for b in boxes))
+    x0, y0, x1, y1 = zip(*boxes, strict=True)
+    return (min(x0), min(y0), max(x1), max(y1))
 
 
 def cells_of(box: Box, res: float) -> int:
@@ -117,6 +119,24 @@ def cells_of(box: Box, res: float) -> int:
     cols = int(np.ceil((box[2] - bx0) / res)) + 1
     rows = int(np.ceil((box[3] - by0) / res)) + 1
     return rows * cols
+
+
+def _lattice(boxes: Sequence[Box], res: float,
+             within: Box | None = None) -> tuple[float, float, int, int]:
+    """The lattice ``fuse`` lays out for maps with these boxes (with ``within``, the part of
+    it inside that box): its lower-left corner, rows and columns."""
+    ux0, uy0, ux1, uy1 = lo_x, lo_y, _, _ = _union(boxes)
+    if within is not None:
+        ux0, uy0 = max(ux0, within[0]), max(uy0, within[1])
+        ux1, uy1 = max(min(ux1, within[2]), ux0), max(min(uy1, within[3]), uy0)
+    # the lattice is anchored where it would be without ``within``
+    ax = np.floor(lo_x / res) * res
+    ay = np.floor(lo_y / res) * res
+    bx0 = ax + np.floor(round((ux0 - ax) / res, 6)) * res
+    by0 = ay + np.floor(round((uy0 - ay) / res, 6)) * res
+    cols = int(np.ceil((ux1 - bx0) / res)) + 1
+    rows = int(np.ceil((uy1 - by0) / res)) + 1
+    return float(bx0), float(by0), rows, cols
 
 
 def fuse(grids: Sequence[tuple[OccupancyGrid, tuple[float, float]]],
@@ -131,20 +151,16 @@ def fuse(grids: Sequence[tuple[OccupancyGrid, tuple[float, float]]],
         if abs(g.resolution_m - res) > 1e-9:
             raise ValueError("maps to merge must share a resolution")
         boxes.append(_box(g, off))
-    ux0, uy0, ux1, uy1 = _union(boxes)
-    if within is not None:
-        ux0, uy0 = max(ux0, within[0]), max(uy0, within[1])
-        ux1, uy1 = max(min(ux1, within[2]), ux0), max(min(uy1, within[3]), uy0)
-    # the lattice is anchored where it would be without ``within``
-    ax = np.floor(min(b[0] for b in boxes) / res) * res
-    ay = np.floor(min(b[1] for b in boxes) / res) * res
-    bx0 = ax + np.floor(round((ux0 - ax) / res, 6)) * res
-    by0 = ay + np.floor(round((uy0 - ay) / res, 6)) * res
-    cols = int(np.ceil((ux1 - bx0) / res)) + 1
-    rows = int(np.ceil((uy1 - by0) / res)) + 1
+    return _fuse([g for g, _ in grids], boxes, res, _lattice(boxes, res, within))
+
+
+def _fuse(grids: Sequence[OccupancyGrid], boxes: Sequence[Box], res: float,
+          lattice: tuple[float, float, int, int]) -> OccupancyGrid:
+    """``fuse`` of the maps (each with its box where it lies) on ``lattice``."""
+    bx0, by0, rows, cols = lattice
     occ = np.zeros((rows, cols), dtype=bool)
     free = np.zeros((rows, cols), dtype=bool)
-    for (g, _), (x0, y0, _, _) in zip(grids, boxes, strict=True):
+    for g, (x0, y0, _, _) in zip(grids, boxes, strict=True):
         r0 = int(round((y0 - by0) / res))
         c0 = int(round((x0 - bx0) / res))
         # the part of g that falls inside the output
@@ -162,13 +178,25 @@ def fuse(grids: Sequence[tuple[OccupancyGrid, tuple[float, float]]],
     return OccupancyGrid(data, res, (float(bx0), float(by0)))
 
 
+#: Where a map lies in a grid: rows r0:r1 and columns c0:c1 of the grid take the map's cells
+#: from its row gr and column gc on (r0, r1, c0, c1, gr, gc).
+Rect = tuple[int, int, int, int, int, int]
+#: A window of a grid's cells: rows r0:r1, columns c0:c1.
+Window = tuple[int, int, int, int]
+
+
 @dataclass
 class Merged:
-    """A building map, where each place's frame lies in it, and the places left out (why)."""
+    """A building map, where each place's frame lies in it, and the places left out (why).
+
+    ``changed``: where the grid may differ from ``since`` (the grid data of the last merge
+    with the same memo, which it was patched from); None when it was painted whole."""
 
     grid: OccupancyGrid
     offsets: dict[int, tuple[float, float]]
     left_out: dict[int, str] = field(default_factory=dict)
+    changed: list[Window] | None = None
+    since: np.ndarray | None = None
 
 
 #: How far around a place's own maps the laid maps are looked at to refine its placement
@@ -180,25 +208,57 @@ def _as_list(maps: PlaceMaps) -> list[OccupancyGrid]:
     return [maps] if isinstance(maps, OccupancyGrid) else list(maps)
 
 
+#: One map as painted into the building map: its place, the map, where it lies.
+Painted = tuple[int, OccupancyGrid, Rect]
+
+
+@dataclass
+class Painting:
+    """The last building map a memo's merge painted: its lattice (corner, rows, columns), the
+    maps in it (the places' own parts, the places' maps), and its cells."""
+
+    lattice: tuple[float, float, int, int, float]
+    own: list[Painted]
+    other: list[Painted]
+    data: np.ndarray
+
+
 @dataclass
 class MergeMemo:
     """What ``merge_building`` may reuse from its last call, so that a new map of one place
     redoes only what that place touches: each place's prepared maps (resampled, its own part),
-    under the caller's key for that place's maps, and each placement's refinement, under
+    under the caller's key for that place's maps; each placement's refinement, under
     everything the refinement reads (the place's maps and estimate, and which laid maps, where,
-    fall in its window). The answer is the one ``merge_building`` gives without a memo. One
-    entry a place: it holds no more than the places' maps once. A memo serves one ``refine``
-    and one resolution (another resolution starts it afresh)."""
+    fall in its window) and, when that changed, under the cells it reads (a new map of a
+    neighbour that leaves the window's cells as they were changes nothing); the links'
+    layout; and the building map's cells, of which only the windows of places whose maps or
+    placement changed are painted again. The answer is the one ``merge_building`` gives
+    without a memo. One entry a place: it holds no more than the places' maps once, and the
+    last building map. A memo serves one ``refine`` and one resolution (another resolution
+    starts it afresh)."""
 
     resolution_m: float | None = None
     #: place id -> (its key, its maps at the resolution, its own part)
     prepared: dict[int, tuple[Hashable, list[OccupancyGrid], OccupancyGrid]] = field(
         default_factory=dict)
-    #: place id -> (what its refinement read, the placement it gave)
-    refined: dict[int, tuple[Hashable, tuple[float, float]]] = field(default_factory=dict)
-    #: refinements computed (memo misses) and reused, over the memo's life
+    #: place id -> (what its refinement read, a digest of the cells it read, the placement)
+    refined: dict[int, tuple[Hashable, bytes | None, tuple[float, float]]] = field(
+        default_factory=dict)
+    #: (places, links, root) -> the places' offsets through the links
+    offsets: tuple[Hashable, dict[int, tuple[float, float]]] | None = None
+    painted: Painting | None = None
+    #: refinements computed (memo misses), reused as read, reused as the same cells read,
+    #: and building maps patched (not painted whole), over the memo's life
     refines: int = 0
     reused: int = 0
+    same_cells: int = 0
+    patched: int = 0
+
+    def clear(self) -> None:
+        """Forget everything (the next merge computes all again)."""
+        self.prepared.clear()
+        self.refined.clear()
+        self.offsets = self.painted = None
 
     def nbytes(self) -> int:
         """The bytes of cell data the memo holds."""
@@ -206,6 +266,8 @@ class MergeMemo:
         for _key, grids, part in self.prepared.values():
             held = {id(g): g for g in (*grids, part)}
             total += sum(int(g.data.nbytes) for g in held.values())
+        if self.painted is not None:
+            total += int(self.painted.data.nbytes)
         return total
 
 
@@ -224,22 +286,195 @@ def _prepare(pid: int, maps: PlaceMaps, res: float, memo: MergeMemo | None,
     return grids, part
 
 
-def _window_key(laid: Sequence[tuple[OccupancyGrid, tuple[float, float]]],
-                laid_boxes: Sequence[Box], laid_keys: Sequence[Hashable], window: Box,
-                res: float) -> Hashable:
-    """Everything ``fuse(laid, within=window)`` depends on: the lattice's anchor, the box it
-    covers, and the laid maps (by key and placement) that reach into that box (two cells of
-    margin for the rounding of the box to cells)."""
-    boxes = np.array(laid_boxes, dtype=np.float64)
-    lo, hi = boxes[:, :2].min(axis=0), boxes[:, 2:].max(axis=0)
-    ux0, uy0 = max(float(lo[0]), window[0]), max(float(lo[1]), window[1])
-    ux1, uy1 = max(min(float(hi[0]), window[2]), ux0), max(min(float(hi[1]), window[3]), uy0)
-    anchor = (float(np.floor(lo[0] / res)), float(np.floor(lo[1] / res)))
+def _offsets(places: Sequence[int], gateways: Sequence[Mapping[str, Any]], root: int,
+             memo: MergeMemo | None) -> dict[int, tuple[float, float]]:
+    """``place_offsets``, from the memo when the places and links are those of its last
+    call (only the fields ``place_offsets`` reads are compared)."""
+    if memo is None:
+        return place_offsets(places, gateways, root)
+    key = (root, tuple(sorted(places)), tuple(
+        (g.get("place_a"), g.get("place_b"), g.get("x"), g.get("y"), g.get("x_b"), g.get("y_b"))
+        for g in gateways))
+    if memo.offsets is None or memo.offsets[0] != key:
+        memo.offsets = (key, place_offsets(places, gateways, root))
+    return dict(memo.offsets[1])
+
+
+def _near(boxes: np.ndarray, lo: tuple[float, float], hi: tuple[float, float],
+          window: Box, res: float) -> tuple[Box, list[int]]:
+    """The box ``fuse(laid, within=window)`` covers, and which laid maps reach into it (two
+    cells of margin for the rounding of the box to cells: every map that has a cell in that
+    fusion is one of them). ``boxes``: the laid maps' boxes (an array of rows x0, y0, x1,
+    y1); ``lo``, ``hi``: their union's corners."""
+    ux0, uy0 = max(lo[0], window[0]), max(lo[1], window[1])
+    ux1, uy1 = max(min(hi[0], window[2]), ux0), max(min(hi[1], window[3]), uy0)
     m = 2 * res
     near = ((boxes[:, 0] < ux1 + m) & (boxes[:, 2] > ux0 - m)
             & (boxes[:, 1] < uy1 + m) & (boxes[:, 3] > uy0 - m))
-    inside = tuple((laid_keys[i], laid[i][1]) for i in np.flatnonzero(near).tolist())
-    return (anchor, (ux0, uy0, ux1, uy1), inside)
+    return (ux0, uy0, ux1, uy1), np.flatnonzero(near).tolist()
+
+
+def _window_key(lo: tuple[float, float], clipped: Box, near: Sequence[int],
+                laid: Sequence[tuple[OccupancyGrid, tuple[float, float]]],
+                laid_keys: Sequence[Hashable], res: float) -> Hashable:
+    """Everything ``fuse(laid, within=window)`` depends on: the lattice's anchor, the box it
+    covers, and the laid maps (by key and placement) that reach into that box (``_near``)."""
+    anchor = (math.floor(lo[0] / res), math.floor(lo[1] / res))
+    return (anchor, clipped, tuple((laid_keys[i], laid[i][1]) for i in near))
+
+
+def _cells_read(part: OccupancyGrid, base: OccupancyGrid, est: tuple[float, float]) -> bytes:
+    """A digest of everything a refinement reads: both grids (cells, corner, resolution) and
+    the estimate."""
+    h = hashlib.blake2b(digest_size=20)
+    for g in (part, base):
+        h.update(repr((g.data.shape, str(g.data.dtype), g.origin, g.resolution_m,
+                       g.yaw)).encode())
+        h.update(np.ascontiguousarray(g.data).tobytes())
+    h.update(repr(est).encode())
+    return h.digest()
+
+
+def _rects(maps: Sequence[OccupancyGrid], boxes: Sequence[Box],
+           inner: tuple[float, float, int, int], shift: tuple[int, int],
+           outer: tuple[int, int], res: float) -> list[Rect | None]:
+    """Where each map (its box where it is laid) lies in the building map, as ``fuse`` lays
+    it on the lattice ``inner`` and that lattice (at ``shift`` cells) on the building map's
+    (``outer``: rows, columns): clipped to both, as the two fusions clip (None: nothing of it
+    inside)."""
+    bx0, by0, rows, cols = inner
+    out: list[Rect | None] = []
+    for g, (x0, y0, _, _) in zip(maps, boxes, strict=True):
+        r0 = int(round((y0 - by0) / res))
+        c0 = int(round((x0 - bx0) / res))
+        # rows of g inside the inner lattice, then inside the outer one
+        gr0 = max(0, -r0, -(r0 + shift[0]))
+        gr1 = min(g.rows, rows - r0, outer[0] - (r0 + shift[0]))
+        gc0 = max(0, -c0, -(c0 + shift[1]))
+        gc1 = min(g.cols, cols - c0, outer[1] - (c0 + shift[1]))
+        if gr1 <= gr0 or gc1 <= gc0:
+            out.append(None)
+            continue
+        r, c = r0 + shift[0], c0 + shift[1]
+        out.append((r + gr0, r + gr1, c + gc0, c + gc1, gr0, gc0))
+    return out
+
+
+def _paint(data: np.ndarray, window: Window, own: Sequence[Painted],
+           other: Sequence[Painted]) -> None:
+    """``data[window]`` from the maps: what the places' own parts say (walls win, then free),
+    and where they say nothing, what the rest says (walls win, then free), else unknown."""
+    wr0, wr1, wc0, wc1 = window
+    shape = (wr1 - wr0, wc1 - wc0)
+    layers = []
+    for maps in (other, own):
+        occ = np.zeros(shape, dtype=bool)
+        free = np.zeros(shape, dtype=bool)
+        for _pid, g, (r0, r1, c0, c1, gr, gc) in maps:
+            a0, a1, b0, b1 = max(r0, wr0), min(r1, wr1), max(c0, wc0), min(c1, wc1)
+            if a1 <= a0 or b1 <= b0:
+                continue
+            part = g.data[gr + a0 - r0:gr + a1 - r0, gc + b0 - c0:gc + b1 - c0]
+            at = (slice(a0 - wr0, a1 - wr0), slice(b0 - wc0, b1 - wc0))
+            occ[at] |= part == OCCUPIED
+            free[at] |= part == FREE
+        layers.append((occ, free))
+    out = np.full(shape, UNKNOWN, dtype=np.float32)
+    for occ, free in layers:  # the own parts last: they override where they know
+        out[free] = FREE
+        out[occ] = OCCUPIED
+    data[wr0:wr1, wc0:wc1] = out
+
+
+def _changed_windows(last: Painting, own: Sequence[Painted], other: Sequence[Painted]
+                     ) -> list[Window]:
+    """The windows of the building map that may differ from ``last`` (same lattice): for each
+    place whose maps or their cells' places changed, the box of its cells before and after
+    (its own part's and its maps', one window a place)."""
+    def by_place(maps: Sequence[Painted]) -> dict[int, list[tuple[OccupancyGrid, Rect]]]:
+        out: dict[int, list[tuple[OccupancyGrid, Rect]]] = {}
+        for pid, g, rect in maps:
+            out.setdefault(pid, []).append((g, rect))
+        return out
+
+    windows: dict[int, Window] = {}
+
+    def grow(pid: int, rects: Sequence[Rect]) -> None:
+        w = windows.get(pid)
+        boxes = [r[:4] for r in rects] + ([w] if w is not None else [])
+        windows[pid] = (min(b[0] for b in boxes), max(b[1] for b in boxes),
+                        min(b[2] for b in boxes), max(b[3] for b in boxes))
+
+    for a_maps, b_maps in ((last.own, own), (last.other, other)):
+        if len(a_maps) == len(b_maps) and all(
+                a[0] == b[0] for a, b in zip(a_maps, b_maps, strict=True)):
+            # the same places' maps in the same order (the common case): compared one by one
+            for (pid, ga, ra), (_b, gb, rb) in zip(a_maps, b_maps, strict=True):
+                if ga is not gb or ra != rb:
+                    grow(pid, (ra, rb))
+            continue
+        was, now = by_place(a_maps), by_place(b_maps)
+        for pid in was.keys() | now.keys():
+            a, b = was.get(pid, []), now.get(pid, [])
+            if len(a) == len(b) and all(ga is gb and ra == rb
+                                        for (ga, ra), (gb, rb) in zip(a, b, strict=True)):
+                continue
+            grow(pid, [r for _g, r in (*a, *b)])
+    return list(windows.values())
+
+
+@dataclass
+class _Laid:
+    """Maps as laid: each with its place and its box where it lies."""
+
+    grids: list[OccupancyGrid] = field(default_factory=list)
+    pids: list[int] = field(default_factory=list)
+    boxes: list[Box] = field(default_factory=list)
+
+    def add(self, pid: int, grid: OccupancyGrid, box: Box) -> None:
+        self.grids.append(grid)
+        self.pids.append(pid)
+        self.boxes.append(box)
+
+
+def _building_grid(laid: _Laid, raw: _Laid, memo: MergeMemo | None
+                   ) -> tuple[OccupancyGrid, list[Window] | None, np.ndarray | None]:
+    """``fill_unknown(fuse(laid), fuse(raw))``, cell for cell, painted in one pass on the
+    lattice that gives; with ``memo``, the last building map patched where it changed (when
+    the lattice is the same): the grid, the windows patched and the data patched from."""
+    # the lattices of fuse(laid), fuse(raw) and of fill_unknown over them (at the resolution
+    # fuse takes: the first map's)
+    res = laid.grids[0].resolution_m
+    lb = _lattice(laid.boxes, res)
+    rb = _lattice(raw.boxes, res)
+    boxes = [(x0 + 0.0, y0 + 0.0, x0 + cols * res, y0 + rows * res)
+             for x0, y0, rows, cols in (lb, rb)]
+    fx0, fy0, frows, fcols = _lattice(boxes, res)
+    shifts = [(int(round((b[1] - fy0) / res)), int(round((b[0] - fx0) / res))) for b in boxes]
+    own, other = ([(pid, g, rect) for pid, g, rect in zip(
+        maps.pids, maps.grids, _rects(maps.grids, maps.boxes, lat, shift, (frows, fcols), res),
+        strict=True) if rect is not None] for maps, lat, shift in ((laid, lb, shifts[0]),
+                                                                   (raw, rb, shifts[1])))
+    lattice = (fx0, fy0, frows, fcols, res)
+    last = memo.painted if memo is not None else None
+    windows: list[Window] | None = None
+    since: np.ndarray | None = None
+    if last is not None and last.lattice == lattice:
+        windows = _changed_windows(last, own, other)
+        if sum((w[1] - w[0]) * (w[3] - w[2]) for w in windows) > frows * fcols // 4:
+            windows = None  # most of it: painted whole
+    if last is not None and windows is not None:
+        data = last.data.copy()
+        for w in windows:
+            _paint(data, w, own, other)
+        since = last.data
+    else:
+        data = np.empty((frows, fcols), dtype=np.float32)
+        _paint(data, (0, frows, 0, fcols), own, other)
+    if memo is not None:
+        memo.painted = Painting(lattice, own, other, data)
+        memo.patched += windows is not None
+    return OccupancyGrid(data, res, (fx0, fy0)), windows, since
 
 
 def merge_building(
@@ -266,16 +501,17 @@ def merge_building(
     root = min(maps) if root is None else root
     res = resolution_m or _as_list(maps[root])[0].resolution_m
     if memo is not None and memo.resolution_m != res:
-        memo.prepared.clear()
-        memo.refined.clear()
+        memo.clear()
         memo.resolution_m = res
     keys = keys or {}
-    offsets = place_offsets(list(maps), gateways, root)
+    offsets = _offsets(list(maps), gateways, root, memo)
     order = sorted(offsets, key=lambda p: (p != root, p))
     laid: list[tuple[OccupancyGrid, tuple[float, float]]] = []
     laid_keys: list[Hashable] = []
-    laid_boxes: list[Box] = []
-    raw: list[tuple[OccupancyGrid, tuple[float, float]]] = []
+    #: the laid maps' boxes (the first len(laid) rows), and their union's corners
+    laid_boxes = np.empty((len(order), 4), dtype=np.float64)
+    lo, hi = (np.inf, np.inf), (-np.inf, -np.inf)
+    own_maps, raw = _Laid(), _Laid()
     placed: dict[int, tuple[float, float]] = {}
     left_out: dict[int, str] = {}
     #: the box of every map laid so far
@@ -295,24 +531,44 @@ def merge_building(
             x0, y0, x1, y1 = _union(mine)
             reach = REFINE_REACH_M
             window = (x0 - reach, y0 - reach, x1 + reach, y1 + reach)
+            clipped, near = _near(laid_boxes[:len(laid)], lo, hi, window, res)
             read: Hashable = None
             if memo is not None and key is not None and None not in laid_keys:
-                read = ((pid, key), est, _window_key(laid, laid_boxes, laid_keys, window, res))
-            hit = memo.refined.get(pid) if memo is not None and read is not None else None
-            if memo is not None and hit is not None and hit[0] == read:
+                read = ((pid, key), est, _window_key(lo, clipped, near, laid, laid_keys, res))
+            hit = memo.refined.get(pid) if memo is not None else None
+            if hit is not None and read is not None and hit[0] == read:
+                assert memo is not None
                 memo.reused += 1
-                est = hit[1]
+                est = hit[2]
             else:
-                est = refine(part, fuse(laid, within=window), est)
-                if memo is not None and read is not None:
-                    memo.refines += 1
-                    memo.refined[pid] = (read, est)
+                # fuse(laid, within=window), from the maps that reach into it
+                lres = laid[0][0].resolution_m
+                base = _fuse([laid[i][0] for i in near], [own_maps.boxes[i] for i in near],
+                             lres, _lattice([(lo[0], lo[1], hi[0], hi[1])], lres, window))
+                cells = _cells_read(part, base, est) if memo is not None else None
+                if memo is not None and hit is not None and hit[1] == cells:
+                    memo.same_cells += 1
+                    fixed = hit[2]
+                else:
+                    fixed = refine(part, base, est)
+                    if memo is not None:
+                        memo.refines += 1
+                if memo is not None:
+                    memo.refined[pid] = (read, cells, fixed)
+                est = fixed
         placed[pid] = est
-        extent[:] = [_union([*extent, *(_box(g, est) for g in grids)])]
+        if est != offsets[pid]:
+            mine = [_box(g, est) for g in grids]
+        extent[:] = [_union([*extent, *mine])]
+        box = _box(part, est)
+        laid_boxes[len(laid)] = box
+        lo, hi = (min(lo[0], box[0]), min(lo[1], box[1])), (max(hi[0], box[2]),
+                                                            max(hi[1], box[3]))
         laid.append((part, est))
-        laid_boxes.append(_box(part, est))
         laid_keys.append((pid, key) if key is not None else None)
-        raw.extend((g, est) for g in grids)
+        own_maps.add(pid, part, box)
+        for g, b in zip(grids, mine, strict=True):
+            raw.add(pid, g, b)
     if memo is not None:
         for pid in list(memo.prepared):
             if pid not in maps:
@@ -323,7 +579,8 @@ def merge_building(
     # each place speaks for its own part; what one glimpsed of another place through a
     # doorway fills in only where no place's own map says anything (own parts keep their
     # maps' lattices, so both fusions share one)
-    return Merged(fill_unknown(fuse(laid), fuse(raw)), placed, left_out)
+    grid, changed, since = _building_grid(own_maps, raw, memo)
+    return Merged(grid, placed, left_out, changed, since)
 
 
 def building_map(
