@@ -231,8 +231,9 @@ class MergeMemo:
     everything the refinement reads (the place's maps and estimate, and which laid maps, where,
     fall in its window) and, when that changed, under the cells it reads (a new map of a
     neighbour that leaves the window's cells as they were changes nothing); the links'
-    layout; and the building map's cells, of which only the windows of places whose maps or
-    placement changed are painted again. The answer is the one ``merge_building`` gives
+    layout; the walk through the places (those before the first that changed are taken as
+    they were); and the building map's cells, of which only the windows of places whose maps
+    or placement changed are painted again. The answer is the one ``merge_building`` gives
     without a memo. One entry a place: it holds no more than the places' maps once, and the
     last building map. A memo serves one ``refine`` and one resolution (another resolution
     starts it afresh)."""
@@ -247,6 +248,7 @@ class MergeMemo:
     #: (places, links, root) -> the places' offsets through the links
     offsets: tuple[Hashable, dict[int, tuple[float, float]]] | None = None
     painted: Painting | None = None
+    walk: _Walk | None = None
     #: refinements computed (memo misses), reused as read, reused as the same cells read,
     #: and building maps patched (not painted whole), over the memo's life
     refines: int = 0
@@ -258,7 +260,7 @@ class MergeMemo:
         """Forget everything (the next merge computes all again)."""
         self.prepared.clear()
         self.refined.clear()
-        self.offsets = self.painted = None
+        self.offsets = self.painted = self.walk = None
 
     def nbytes(self) -> int:
         """The bytes of cell data the memo holds."""
@@ -437,6 +439,25 @@ class _Laid:
         self.boxes.append(box)
 
 
+@dataclass
+class _Walk:
+    """A merge's walk through the places in lay-out order: what each place was laid from (its
+    id, estimate and key), the walk's state before each place and at the end (maps laid,
+    maps, union of the laid boxes' corners, extent), and what it laid."""
+
+    setting: tuple[float, int | None, int]
+    refine: Refine | None
+    seen: list[tuple[int, tuple[float, float], Hashable]]
+    before: list[tuple[int, int, tuple[float, float], tuple[float, float], list[Box]]]
+    laid: list[tuple[OccupancyGrid, tuple[float, float]]]
+    laid_keys: list[Hashable]
+    laid_boxes: np.ndarray
+    own: _Laid
+    raw: _Laid
+    placed: dict[int, tuple[float, float]]
+    left_out: dict[int, str]
+
+
 def _building_grid(laid: _Laid, raw: _Laid, memo: MergeMemo | None
                    ) -> tuple[OccupancyGrid, list[Window] | None, np.ndarray | None]:
     """``fill_unknown(fuse(laid), fuse(raw))``, cell for cell, painted in one pass on the
@@ -516,7 +537,27 @@ def merge_building(
     left_out: dict[int, str] = {}
     #: the box of every map laid so far
     extent: list[Box] = []
-    for pid in order:
+    seen = [(pid, offsets[pid], keys.get(pid)) for pid in order]
+    setting = (res, max_cells, root)
+    start = 0
+    walk = memo.walk if memo is not None else None
+    if walk is not None and walk.setting == setting and walk.refine is refine:
+        # the places before the first that changed (same place, estimate and key, in the
+        # same order) are laid as the last walk laid them: it is what walking them gives
+        while (start < min(len(seen), len(walk.seen)) and seen[start][2] is not None
+               and seen[start] == walk.seen[start]):
+            start += 1
+        nl, nr, lo, hi, ext = walk.before[start]
+        laid, laid_keys = walk.laid[:nl], walk.laid_keys[:nl]
+        laid_boxes[:nl] = walk.laid_boxes[:nl]
+        own_maps = _Laid(walk.own.grids[:nl], walk.own.pids[:nl], walk.own.boxes[:nl])
+        raw = _Laid(walk.raw.grids[:nr], walk.raw.pids[:nr], walk.raw.boxes[:nr])
+        placed = {p: walk.placed[p] for p in order[:start] if p in walk.placed}
+        left_out = {p: walk.left_out[p] for p in order[:start] if p in walk.left_out}
+        extent = list(ext)
+    before = walk.before[:start] if walk is not None else []
+    for pid in order[start:]:
+        before.append((len(laid), len(raw.grids), lo, hi, list(extent)))
         est = offsets[pid]
         key = keys.get(pid)
         grids, part = _prepare(pid, maps[pid], res, memo, key)
@@ -569,7 +610,10 @@ def merge_building(
         own_maps.add(pid, part, box)
         for g, b in zip(grids, mine, strict=True):
             raw.add(pid, g, b)
+    before.append((len(laid), len(raw.grids), lo, hi, list(extent)))
     if memo is not None:
+        memo.walk = _Walk(setting, refine, seen, before, laid, laid_keys, laid_boxes, own_maps,
+                          raw, dict(placed), dict(left_out))
         for pid in list(memo.prepared):
             if pid not in maps:
                 del memo.prepared[pid]
