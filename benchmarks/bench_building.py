@@ -43,6 +43,15 @@ first robot's start frame) at its best translation within 2 cells (``shared.accu
 Every run is bounded: the fleet gets ``--wall-limit-s`` seconds of wall time, then it is halted
 and scored as it stands; the row says how each agent's exploration ended. Runs with several
 agents differ with the threads' timing even on one seed.
+
+**Pose and placement errors** (issue 10: pose error p95 under 0.15 m, no place more than
+0.15 m off), every run: each place's frame origin in the world is recorded by wrapping the
+agent's ``_create_place`` in this process (``_watch_creation``, observation only): the start
+place's is the dock (``DemoFleet.frame_origin``), a place made on crossing has its origin where
+its creator stands (its true pose). A sampler thread reads every running agent's belief
+(``pose_in_place``) every ``SAMPLE_PERIOD_S`` of wall time against the truth in its place's
+frame (``pose_error``): median, p95, max over the run's samples. Each place's offset in the
+merged map (``GET /map``'s ``places``) is compared with its true one (``placement_errors``).
 """
 
 from __future__ import annotations
@@ -60,6 +69,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any, cast
@@ -135,6 +145,145 @@ def _watch_places() -> None:
 
     watched.bench_watch = True  # type: ignore[attr-defined]
     PlaceMapping._map_place = watched  # type: ignore[method-assign]  # noqa: SLF001
+
+
+#: Each place's frame origin in the world in this process's run: place id -> (the name it was
+#: created under, the creating robot's true position when it created it). The start place's
+#: frame is the dock's (``DemoFleet.frame_origin``), whoever created it.
+_ORIGINS: dict[int, tuple[str, tuple[float, float]]] = {}
+#: The agents (by name) inside ``_create_place`` just now: not sampled.
+_CREATING: set[str] = set()
+#: Wall seconds between two samples of every agent's pose error.
+SAMPLE_PERIOD_S = 0.1
+#: Issue 10's targets: pose error p95 and every place's placement in the merged map, metres.
+POSE_P95_TARGET_M = 0.15
+PLACEMENT_TARGET_M = 0.15
+
+
+def _watch_creation() -> None:
+    """Record where each place's frame lies in the world: the agent's ``_create_place``
+    wrapped (observation only, its answer passed on unchanged). A place made on crossing has
+    its frame's origin where the robot stands (``cross_into_new_place``: ``Here(new_id,
+    self._odom_xy())``, read while it stands still), so the creating robot's true position
+    is that origin; an id answered for a name taken before (another agent's place) keeps the
+    origin recorded first."""
+    from aike_agent.agent import FleetAgent
+
+    inner = FleetAgent._create_place  # noqa: SLF001
+    if getattr(inner, "bench_watch", False):
+        return
+
+    def watched(self: Any, name: str) -> int:
+        _CREATING.add(self.name)
+        try:
+            p = self.robot.true_pose
+            place_id = inner(self, name)
+            _ORIGINS.setdefault(int(place_id), (name, (float(p.x), float(p.y))))
+            return place_id
+        finally:
+            _CREATING.discard(self.name)
+
+    watched.bench_watch = True  # type: ignore[attr-defined]
+    FleetAgent._create_place = watched  # type: ignore[method-assign]  # noqa: SLF001
+
+
+def frame_origins(created: dict[int, tuple[str, tuple[float, float]]],
+                  dock: tuple[float, float]) -> dict[int, tuple[float, float]]:
+    """Each place's frame origin in the world from ``_ORIGINS``' records: the dock for the
+    place named ``start``, else where its creator stood."""
+    return {pid: dock if name == "start" else xy for pid, (name, xy) in created.items()}
+
+
+def pose_error(believed: tuple[float, float], true_xy: tuple[float, float],
+               origin: tuple[float, float]) -> float:
+    """How far an agent's belief (x, y in its place's frame) lies from the truth: the robot's
+    true world position less the place frame's true origin (the frames share the world's
+    axes: odometry starts facing as the robot does)."""
+    return math.hypot(believed[0] - (true_xy[0] - origin[0]),
+                      believed[1] - (true_xy[1] - origin[1]))
+
+
+def placement_errors(origins: dict[int, tuple[float, float]], offsets: list[dict[str, Any]],
+                     root: int) -> dict[int, float]:
+    """How far each place lies off in the merged building map: its offset there (``GET
+    /map``'s ``places``, in the root place's frame) against the true one, its frame origin
+    less the root's. Places whose true origin is unknown are left out (all, when the root's
+    is)."""
+    if root not in origins:
+        return {}
+    rx, ry = origins[root]
+    out: dict[int, float] = {}
+    for p in offsets:
+        pid = int(p["place_id"])
+        if pid in origins:
+            ox, oy = origins[pid]
+            out[pid] = math.hypot(float(p["x"]) - (ox - rx), float(p["y"]) - (oy - ry))
+    return out
+
+
+def error_summary(samples: list[float]) -> dict[str, Any]:
+    """Median, 95th percentile (linear interpolation) and max of error samples, and their
+    number (None figures when there are none)."""
+    if not samples:
+        return {"median": None, "p95": None, "max": None, "samples": 0}
+    a = np.asarray(samples, dtype=float)
+    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)),
+            "max": float(a.max()), "samples": len(samples)}
+
+
+class _PoseSampler:
+    """Every ``SAMPLE_PERIOD_S`` of wall time, each running agent's pose error: its belief
+    (``pose_in_place``: odometry less its place's home) against the simulator's truth in that
+    place's frame. An agent in no place, inside ``_create_place``, in a place whose origin
+    is not recorded, or whose exploration has ended, is not sampled; a sample whose place
+    changed while it was read is dropped. The robot's truth and odometry are read one after
+    the other while it may move (by 1 cm increments): a sample may be that much off."""
+
+    def __init__(self, fleet: DemoFleet) -> None:
+        self.fleet = fleet
+        self.samples: dict[str, list[float]] = collections.defaultdict(list)
+        self.by_place: dict[int, list[float]] = collections.defaultdict(list)
+        #: the samples less an agent's repeats while it stands still (same place, belief and
+        #: truth as its sample before): a robot stuck for minutes counts once per stop
+        self.distinct: dict[str, list[float]] = collections.defaultdict(list)
+        self._last: dict[str, tuple[float, ...]] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True, name="bench-pose")
+
+    def start(self) -> _PoseSampler:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+
+    def _loop(self) -> None:
+        while not self._stop.wait(SAMPLE_PERIOD_S):
+            self.sample()
+
+    def sample(self) -> None:
+        fleet = self.fleet
+        if "aike-1" not in fleet.starts:
+            return
+        origins = frame_origins(dict(_ORIGINS), fleet.frame_origin)
+        for a in list(fleet.agents):
+            if a.name in fleet.outcomes or a.name in _CREATING:
+                continue
+            here = a.here
+            if here is None or here.place_id not in origins:
+                continue
+            x, y, _ = a.pose_in_place()
+            p = a.robot.true_pose
+            if a.here is not here:
+                continue
+            e = pose_error((x, y), (p.x, p.y), origins[here.place_id])
+            self.samples[a.name].append(e)
+            self.by_place[here.place_id].append(e)
+            state = (float(here.place_id), x, y, p.x, p.y)
+            if self._last.get(a.name) != state:
+                self.distinct[a.name].append(e)
+            self._last[a.name] = state
 
 
 def _labels_on(plan: Plan, res: float, origin: tuple[float, float],
@@ -228,6 +377,8 @@ def one_run(world_name: str, agents: int, seed: int,
     root.addHandler(counter)
     _watch_places()
     _PLACE_ENDS.clear()
+    _watch_creation()
+    _ORIGINS.clear()
     plan = None if world_name == "office" else load_plan(world_name)
     given = dock
     if isinstance(dock, str):  # "hub"
@@ -242,8 +393,11 @@ def one_run(world_name: str, agents: int, seed: int,
         fleet = DemoFleet(srv.url, FLEET, where, agents, seed=seed, dock=dock,
                           max_steps=cast(int, max_steps))
         t0 = time.perf_counter()
+        sampler = _PoseSampler(fleet)
         fleet.start()
+        sampler.start()
         finished = fleet.join(wall_limit_s)
+        sampler.stop()
         wall = time.perf_counter() - t0
         ended = {a.name: fleet.outcomes.get(a.name, "still exploring at the wall limit")
                  for a in fleet.agents}
@@ -266,6 +420,9 @@ def one_run(world_name: str, agents: int, seed: int,
                 building = None
             grid = (OccupancyGrid(np.full((1, 1), UNKNOWN, dtype=np.float32), 0.1, (0.0, 0.0))
                     if building is None else OccupancyGrid.from_wire(building))
+            origins = frame_origins(dict(_ORIGINS), start)
+            off = ({} if building is None else
+                   placement_errors(origins, building["places"], int(building["root_place"])))
             if plan is None:
                 world = load_world("office")
                 acc, cov = accuracy(grid, world, start, building=True)
@@ -288,13 +445,39 @@ def one_run(world_name: str, agents: int, seed: int,
             "gateways": len(gateways), "linked": linked, "dropped": dropped,
             "warnings": counter.counts.most_common(TOP_WARNINGS),
             "place_ends": collections.Counter(r for r, _ in _PLACE_ENDS).most_common(),
-            **scores}
+            "pose_error": error_summary([e for v in sampler.samples.values() for e in v]),
+            "pose_error_distinct": error_summary(
+                [e for v in sampler.distinct.values() for e in v]),
+            "pose_error_by_agent": {k: error_summary(v) for k, v in sorted(
+                sampler.samples.items())},
+            "pose_error_by_place": {str(k): error_summary(v) for k, v in sorted(
+                sampler.by_place.items())},
+            "placement": _placement(off, origins, building), **scores}
+
+
+def _placement(off: dict[int, float], origins: dict[int, tuple[float, float]],
+               building: dict[str, Any] | None) -> dict[str, Any]:
+    """The merged map's placement errors of a run: the worst, which place, each place's, and
+    how many places of the map have no recorded true origin."""
+    placed = [] if building is None else [int(p["place_id"]) for p in building["places"]]
+    worst = max(off, key=lambda k: off[k]) if off else None
+    return {"max": None if worst is None else off[worst], "worst_place": worst,
+            "root": None if building is None else int(building["root_place"]),
+            "by_place": {str(k): v for k, v in sorted(off.items())},
+            "origins": {str(k): list(v) for k, v in sorted(origins.items())},
+            "placed": len(placed), "no_truth": sum(1 for k in placed if k not in off)}
+
+
+#: What a run's progress line leaves out (long; in the JSON).
+_QUIET = ("world", "warnings", "pose_error_distinct", "pose_error_by_agent",
+          "pose_error_by_place", "placement")
 
 
 def _run(job: tuple[Any, ...]) -> dict[str, Any]:
     r = one_run(*job)
     print(f"{r['world']} agents {r['agents']} seed {r['seed']}: "
-          + ", ".join(f"{k} {v}" for k, v in r.items() if k not in ("world", "warnings")),
+          + ", ".join(f"{k} {v}" for k, v in r.items() if k not in _QUIET)
+          + f", worst placement {r['placement']['max']} (place {r['placement']['worst_place']})",
           flush=True)
     return r
 
@@ -508,16 +691,75 @@ def report(saved: dict[str, Any]) -> str:
         lines += _plan_section(saved, plan_runs)
     if office_runs:
         lines += _office_section(saved, office_runs)
+    measured = [r for r in runs if "pose_error" in r]
+    if measured:
+        lines += _pose_section(measured)
     lines += [
         "## Not measured here",
         "",
-        "- The pose error against the simulator's truth over a building run, and how far each "
-        "place lies off in the merged map (issue 10 asks for both).",
+        *([] if measured else [
+            "- The pose error against the simulator's truth over a building run, and how far "
+            "each place lies off in the merged map (issue 10 asks for both)."]),
         "- Gateways shown impassable with a reason: the server stores none (a gateway is linked "
         "or not); `dropped` counts the unlinked ones some agent gave up on in this run.",
         "",
     ]
     return "\n".join(lines)
+
+
+def _pose_section(runs: list[dict[str, Any]]) -> list[str]:
+    """Pose error and placement error per run, against issue 10's targets."""
+    lines = [
+        "## Pose error and placement in the merged map",
+        "",
+        f"Issue 10's targets: pose error p95 under {POSE_P95_TARGET_M:g} m over a building run, "
+        f"no place placed more than {PLACEMENT_TARGET_M:g} m off. **Pose error**: every "
+        f"{SAMPLE_PERIOD_S:g} s of wall time while the fleet runs, each agent's belief (its "
+        "x, y in its current place's frame, `pose_in_place`) against the simulator's truth "
+        "in that frame (the robot's true position less the frame's true origin); an agent in "
+        "no place, creating one, or whose exploration has ended is not sampled; the figures "
+        "pool every agent's samples. Sampled on wall time, a robot standing still (waiting, "
+        "stuck) weighs with the wall time it stands there: the `standing still once` columns "
+        "count an agent's run of identical samples (same place, belief and true position) "
+        "once. A place's frame origin in the world is recorded by "
+        "wrapping the agent's `_create_place` in the benchmark (observation only): the start "
+        "place's is the dock (the first robot's start), a place made on crossing has its "
+        "origin where its creator stood (its true position). **Placement**: each place's "
+        "offset in the merged map (`GET /map`'s `places`, in its root place's frame) against "
+        "its true one (its origin less the root's); the root is 0 by definition. Wall-clock "
+        "sampling: runs differ with the threads' timing and the machine's load.",
+        "",
+        "| world | agents | seed | pose error median (m) | p95 (m) | max (m) | samples "
+        "| standing still once: median / p95 (m), samples "
+        "| places in the map (no truth) | worst placement error (m), place | targets met |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in runs:
+        pe, pl = r["pose_error"], r["placement"]
+        met = [("p95" if pe["p95"] is not None and pe["p95"] < POSE_P95_TARGET_M else None),
+               ("placement" if pl["max"] is not None and pl["max"] <= PLACEMENT_TARGET_M
+                and not pl["no_truth"] else None)]
+        said = " and ".join(m for m in met if m) or "neither"
+        worst = "-" if pl["max"] is None else f"{pl['max']:.3f}, place {pl['worst_place']}"
+        dd = r.get("pose_error_distinct")
+        once = "-" if dd is None else (f"{_fmt(dd['median'])} / {_fmt(dd['p95'])}, "
+                                       f"{dd['samples']}")
+        lines.append(
+            f"| {r['world']} | {r['agents']} | {r['seed']} | {_fmt(pe['median'])} | "
+            f"{_fmt(pe['p95'])} | {_fmt(pe['max'])} | {pe['samples']} | {once} | "
+            f"{pl['placed']} ({pl['no_truth']}) | {worst} | {said} |")
+    lines += ["", "Each place's placement error (m), and the pose error p95 (m) of the samples "
+              "taken in it (their number), by run:", ""]
+    for r in runs:
+        by = r["placement"]["by_place"]
+        text = ", ".join(f"{k}: {v:.3f}" for k, v in by.items()) or "no map"
+        poses = r.get("pose_error_by_place") or {}
+        said = ", ".join(f"{k}: {_fmt(v['p95'])} ({v['samples']})" for k, v in poses.items())
+        lines.append(f"- {r['world']}, {r['agents']} agent(s), seed {r['seed']}: placement "
+                     f"(root place {r['placement']['root']}) {text}"
+                     + (f"; pose error p95 by place {said}" if said else ""))
+    lines.append("")
+    return lines
 
 
 def _plan_section(saved: dict[str, Any], plan_runs: list[dict[str, Any]]) -> list[str]:
