@@ -302,14 +302,28 @@ def _offsets(places: Sequence[int], gateways: Sequence[Mapping[str, Any]], root:
     return dict(memo.offsets[1])
 
 
+def _clip(lo: tuple[float, float], hi: tuple[float, float], window: Box) -> Box:
+    """The box ``fuse(laid, within=window)`` covers, for laid maps whose union has the
+    corners ``lo`` and ``hi``."""
+    ux0, uy0 = max(lo[0], window[0]), max(lo[1], window[1])
+    return (ux0, uy0, max(min(hi[0], window[2]), ux0), max(min(hi[1], window[3]), uy0))
+
+
+def _touches(boxes: Sequence[Box], clipped: Box, res: float) -> bool:
+    """Whether any of ``boxes`` reaches into ``clipped`` (with ``_near``'s margin)."""
+    ux0, uy0, ux1, uy1 = clipped
+    m = 2 * res
+    return any(b[0] < ux1 + m and b[2] > ux0 - m and b[1] < uy1 + m and b[3] > uy0 - m
+               for b in boxes)
+
+
 def _near(boxes: np.ndarray, lo: tuple[float, float], hi: tuple[float, float],
           window: Box, res: float) -> tuple[Box, list[int]]:
     """The box ``fuse(laid, within=window)`` covers, and which laid maps reach into it (two
     cells of margin for the rounding of the box to cells: every map that has a cell in that
     fusion is one of them). ``boxes``: the laid maps' boxes (an array of rows x0, y0, x1,
     y1); ``lo``, ``hi``: their union's corners."""
-    ux0, uy0 = max(lo[0], window[0]), max(lo[1], window[1])
-    ux1, uy1 = max(min(hi[0], window[2]), ux0), max(min(hi[1], window[3]), uy0)
+    ux0, uy0, ux1, uy1 = _clip(lo, hi, window)
     m = 2 * res
     near = ((boxes[:, 0] < ux1 + m) & (boxes[:, 2] > ux0 - m)
             & (boxes[:, 1] < uy1 + m) & (boxes[:, 3] > uy0 - m))
@@ -498,6 +512,45 @@ def _building_grid(laid: _Laid, raw: _Laid, memo: MergeMemo | None
     return OccupancyGrid(data, res, (fx0, fy0)), windows, since
 
 
+#: Past this many own parts laid differently from the last walk, every later place is
+#: refined (or found in the memo) as usual, not checked against each of them.
+_MOVED_MAX = 64
+
+
+def _placement(refine: Refine, memo: MergeMemo | None, place: tuple[int, Hashable | None],
+               part: OccupancyGrid, est: tuple[float, float], window: Box,
+               laid: Sequence[tuple[OccupancyGrid, tuple[float, float]]],
+               laid_keys: Sequence[Hashable], laid_boxes: np.ndarray, boxes: Sequence[Box],
+               lo: tuple[float, float], hi: tuple[float, float], res: float
+               ) -> tuple[float, float]:
+    """A place's placement refined against the laid maps in ``window``: from the memo when
+    the refinement reads what it read (by key, else by the cells), else computed."""
+    pid, key = place
+    clipped, near = _near(laid_boxes, lo, hi, window, res)
+    read: Hashable = None
+    if memo is not None and key is not None and None not in laid_keys:
+        read = (place, est, _window_key(lo, clipped, near, laid, laid_keys, res))
+    hit = memo.refined.get(pid) if memo is not None else None
+    if memo is not None and hit is not None and read is not None and hit[0] == read:
+        memo.reused += 1
+        return hit[2]
+    # fuse(laid, within=window), from the maps that reach into it
+    lres = laid[0][0].resolution_m
+    base = _fuse([laid[n][0] for n in near], [boxes[n] for n in near], lres,
+                 _lattice([(lo[0], lo[1], hi[0], hi[1])], lres, window))
+    cells = _cells_read(part, base, est) if memo is not None else None
+    if memo is not None and hit is not None and hit[1] == cells:
+        memo.same_cells += 1
+        fixed = hit[2]
+    else:
+        fixed = refine(part, base, est)
+        if memo is not None:
+            memo.refines += 1
+    if memo is not None:
+        memo.refined[pid] = (read, cells, fixed)
+    return fixed
+
+
 def merge_building(
     maps: Mapping[int, PlaceMaps],
     gateways: Sequence[Mapping[str, Any]],
@@ -541,6 +594,13 @@ def merge_building(
     setting = (res, max_cells, root)
     start = 0
     walk = memo.walk if memo is not None else None
+    #: the last walk by place: where each was in it, and its own part (and box) as laid
+    last_at: dict[int, int] = {}
+    last_laid: dict[int, tuple[OccupancyGrid, Box]] = {}
+    #: the boxes, then and now, of the own parts not laid as the last walk laid them: a
+    #: place as it was, in a walk as it was, whose window none of them reaches, reads the
+    #: cells its refinement read then, and is placed where it was
+    moved: list[Box] = []
     if walk is not None and walk.setting == setting and walk.refine is refine:
         # the places before the first that changed (same place, estimate and key, in the
         # same order) are laid as the last walk laid them: it is what walking them gives
@@ -555,9 +615,16 @@ def merge_building(
         placed = {p: walk.placed[p] for p in order[:start] if p in walk.placed}
         left_out = {p: walk.left_out[p] for p in order[:start] if p in walk.left_out}
         extent = list(ext)
+        last_at = {p[0]: j for j, p in enumerate(walk.seen)}
+        last_laid = {p: (g, b) for p, g, b in zip(walk.own.pids, walk.own.grids,
+                                                  walk.own.boxes, strict=True)}
+        now = set(order)
+        moved = [b for p, (_g, b) in last_laid.items() if p not in now]
     before = walk.before[:start] if walk is not None else []
-    for pid in order[start:]:
-        before.append((len(laid), len(raw.grids), lo, hi, list(extent)))
+    for i in range(start, len(order)):
+        pid = order[i]
+        state = (lo, hi, list(extent))
+        before.append((len(laid), len(raw.grids), *state))
         est = offsets[pid]
         key = keys.get(pid)
         grids, part = _prepare(pid, maps[pid], res, memo, key)
@@ -567,36 +634,26 @@ def merge_building(
             if needed > max_cells:
                 left_out[pid] = (f"place {pid} would stretch the building map to {needed} cells "
                                  f"(at most {max_cells}): its maps or links lie too far away")
+                if pid in last_laid:
+                    moved.append(last_laid[pid][1])
                 continue
         if refine is not None and laid:
             x0, y0, x1, y1 = _union(mine)
             reach = REFINE_REACH_M
             window = (x0 - reach, y0 - reach, x1 + reach, y1 + reach)
-            clipped, near = _near(laid_boxes[:len(laid)], lo, hi, window, res)
-            read: Hashable = None
-            if memo is not None and key is not None and None not in laid_keys:
-                read = ((pid, key), est, _window_key(lo, clipped, near, laid, laid_keys, res))
-            hit = memo.refined.get(pid) if memo is not None else None
-            if hit is not None and read is not None and hit[0] == read:
+            j = last_at.get(pid)
+            if (walk is not None and j is not None and key is not None
+                    and seen[i] == walk.seen[j] and walk.before[j][2:] == state
+                    and pid in walk.placed and len(moved) <= _MOVED_MAX
+                    and not _touches(moved, _clip(lo, hi, window), res)):
+                # as it was, in a walk as it was, nothing laid differently near it: placed
+                # where refining it placed it then
                 assert memo is not None
                 memo.reused += 1
-                est = hit[2]
+                est = walk.placed[pid]
             else:
-                # fuse(laid, within=window), from the maps that reach into it
-                lres = laid[0][0].resolution_m
-                base = _fuse([laid[i][0] for i in near], [own_maps.boxes[i] for i in near],
-                             lres, _lattice([(lo[0], lo[1], hi[0], hi[1])], lres, window))
-                cells = _cells_read(part, base, est) if memo is not None else None
-                if memo is not None and hit is not None and hit[1] == cells:
-                    memo.same_cells += 1
-                    fixed = hit[2]
-                else:
-                    fixed = refine(part, base, est)
-                    if memo is not None:
-                        memo.refines += 1
-                if memo is not None:
-                    memo.refined[pid] = (read, cells, fixed)
-                est = fixed
+                est = _placement(refine, memo, (pid, key), part, est, window, laid, laid_keys,
+                                 laid_boxes[:len(laid)], own_maps.boxes, lo, hi, res)
         placed[pid] = est
         if est != offsets[pid]:
             mine = [_box(g, est) for g in grids]
@@ -610,6 +667,9 @@ def merge_building(
         own_maps.add(pid, part, box)
         for g, b in zip(grids, mine, strict=True):
             raw.add(pid, g, b)
+        was = last_laid.get(pid)
+        if was is None or was[0] is not part or was[1] != box:
+            moved.extend([box] if was is None else [was[1], box])
     before.append((len(laid), len(raw.grids), lo, hi, list(extent)))
     if memo is not None:
         memo.walk = _Walk(setting, refine, seen, before, laid, laid_keys, laid_boxes, own_maps,
