@@ -147,6 +147,10 @@ class PikeClient:
     def agents(self) -> list[dict[str, Any]]:
         return list(self._json("GET", "/agents"))
 
+    def positions(self, place_id: int) -> list[dict[str, Any]]:
+        """Where the agents in a place say they stand: agent_id, state, x, y, theta."""
+        return list(self._json("GET", f"/places/{place_id}/positions"))
+
     def agent(self, agent_id: int) -> dict[str, Any]:
         return dict(self._json("GET", f"/agents/{agent_id}"))
 

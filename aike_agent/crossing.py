@@ -65,14 +65,17 @@ JAMB_RATIO = 1.5
 JAMB_READS_M = (-0.08, 0.0, 0.08)
 
 
-#: Before it drives into a doorway, square before it, the robot looks ahead with its front
-#: sonars (those within ``AHEAD_RAD`` of straight ahead): an echo nearer than the doorway's
-#: wall line and ``CLEAR_PAST_M`` past it is something in the doorway (another robot, most
-#: likely one lost by a door's spacing along a corridor, crossing the look-alike door while
-#: believing it at its own). The robot waits for it to clear (``CLEAR_LOOKS`` looks,
-#: ``CLEAR_WAIT_S`` apart), whatever its belief says. The distance: a robot whose centre
-#: stands in the doorway's wall band (0.25 m either side) shows its near side within 0.25 m
-#: past the line; the margin is the reading's noise.
+#: Before it drives into a doorway whose opening it has just felt along the wall, square
+#: before it, the robot looks ahead with its front sonars (those within ``AHEAD_RAD`` of
+#: straight ahead): an echo nearer than the doorway's wall line and ``CLEAR_PAST_M`` past it
+#: is then something standing in the opening (another robot: one lost by a door's spacing
+#: along a corridor crosses the look-alike door while believing it at its own). The robot
+#: waits for it to clear (``CLEAR_LOOKS`` looks, ``CLEAR_WAIT_S`` apart), whatever its belief
+#: says. Without a felt opening, and with no other agent reporting itself by the doorway, an
+#: echo ahead is most often the wall of a gap the sonar map only showed (false gateways in
+#: room walls): the jamb tries and their stalls decide. The
+#: distance: a robot whose centre stands in the doorway's wall band (0.25 m either side)
+#: shows its near side within 0.25 m past the line; the margin is the reading's noise.
 AHEAD_RAD = math.radians(12.0)
 CLEAR_PAST_M = 0.35
 CLEAR_LOOKS = 40
@@ -184,7 +187,8 @@ class Crossing(Localising):
                 if not self._drive_place(ax + lx, ay + ly, give_up_on_stall=True):
                     continue
                 back = (ax + lx, ay + ly)
-                self._await_clear_doorway((ux, uy), gid)
+                if found or self._other_by_doorway(grid, gx, gy):
+                    self._await_clear_doorway((ux, uy), gid)
                 if width is not None:
                     span = self._jamb_span((gx + lx, gy + ly), (ux, uy))
                     if span is None:  # stalled on a jamb: back out, try a little aside
@@ -205,6 +209,11 @@ class Crossing(Localising):
         if not out and not self._drive_place(*back, attempts=DRIVE_ATTEMPTS):
             log.warning("%s: could not back out of gateway %d's doorway", self.name, gid)
         raise ValueError(f"gateway {gid}: blocked at every offset")
+
+    def _other_by_doorway(self, grid: OccupancyGrid, gx: float, gy: float) -> bool:
+        """Whether another agent reports that it stands within ``OTHER_ROBOT_M`` of the
+        doorway at (gx, gy) of this place."""
+        return bool((self._others_mask(grid) & disc(grid, gx, gy, OTHER_ROBOT_M)).any())
 
     def _await_clear_doorway(self, axis: tuple[float, float], gid: int) -> None:
         """Face across the doorway and look ahead until nothing stands in it (see
@@ -368,15 +377,14 @@ class Crossing(Localising):
         assert self.here is not None
         mask = np.zeros(grid.data.shape, dtype=bool)
         try:
-            agents = self.client.agents()
-        except PikeError:
+            others = self.client.positions(self.here.place_id)
+        except PikeError as exc:
+            # not knowing where the others stand is not "nobody there": say so
+            log.warning("%s: where the other robots stand is not known: %s", self.name, exc)
             return mask
-        for a in agents:
-            if a["id"] == self.agent_id or a.get("place_id") != self.here.place_id:
-                continue
-            if a.get("x") is None or a.get("y") is None:
-                continue
-            mask |= disc(grid, float(a["x"]), float(a["y"]), radius_m)
+        for a in others:
+            if a["agent_id"] != self.agent_id:
+                mask |= disc(grid, float(a["x"]), float(a["y"]), radius_m)
         return mask
 
     def _feel_for_door(
@@ -431,7 +439,7 @@ class Crossing(Localising):
             if found is None or abs(found - expected) > FEEL_MAX_SLIP_M:
                 if known:
                     return False  # crossed before: the belief is off, not the doorway
-                if (self._others_mask(grid) & disc(grid, gx, gy, OTHER_ROBOT_M)).any():
+                if self._other_by_doorway(grid, gx, gy):
                     # another robot says it stands in or by the doorway: it hides the opening
                     raise DoorwayOccupied(f"gateway at ({gx:.2f}, {gy:.2f}): another robot "
                                           "stands by it")

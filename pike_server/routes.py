@@ -50,6 +50,7 @@ from pike_server.schemas import (
     PlaceCreate,
     PlacePublic,
     PlaceUpdate,
+    PositionPublic,
     Shown,
 )
 
@@ -161,6 +162,14 @@ def list_places(
 def get_place(place_id: PlaceId, pike: PikeDep, _caller: ReaderDep) -> PlacePublic:
     """One place."""
     return pike.get_place(place_id)
+
+
+@router.get("/places/{place_id}/positions", tags=["places"])
+def place_positions(place_id: PlaceId, pike: PikeDep, _caller: ReaderDep
+                    ) -> list[PositionPublic]:
+    """Where the agents in this place say they stand (any agent, or the operator): agents
+    plan around each other with it; names, modes and statuses stay the operator's."""
+    return pike.place_positions(place_id)
 
 
 @router.patch("/places/{place_id}", tags=["places"])

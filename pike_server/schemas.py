@@ -135,6 +135,18 @@ class AgentPublic(Out):
     last_seen: datetime | None
 
 
+class PositionPublic(Out):
+    """Where an agent in a place says it stands (in the place's frame): what another agent
+    needs to keep off it, and no more."""
+
+    agent_id: int
+    state: Shown
+    x: float
+    y: float
+    theta: float | None
+    last_seen: datetime | None
+
+
 class CommandIn(In):
     command: Literal["pause", "resume", "halt"]
 

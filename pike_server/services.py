@@ -89,6 +89,7 @@ from pike_server.schemas import (
     PlaceCreate,
     PlacePublic,
     PlaceUpdate,
+    PositionPublic,
 )
 from pike_server.settings import Settings
 from shared import merge
@@ -426,6 +427,15 @@ class Pike:
                     if limit is not None and len(out) >= limit:
                         break
             return out
+
+    def place_positions(self, place_id: int) -> list[PositionPublic]:
+        """Where each agent in the place says it stands (those that gave a position), by id;
+        NotFound for no such place."""
+        self.get_place(place_id)
+        return [PositionPublic(agent_id=a.id, state=a.state, x=a.x, y=a.y, theta=a.theta,
+                               last_seen=a.last_seen)
+                for a in self.list_agents(place_id=place_id)
+                if a.x is not None and a.y is not None]
 
     def get_agent(self, agent_id: int) -> AgentPublic:
         now = self.clock()

@@ -799,18 +799,19 @@ def test_a_new_gateway_is_crossed_between_jambs_never_in_open_floor(
             _close(agent)
 
 
+@pytest.mark.parametrize("known", [False, True])
 def test_a_robot_stays_out_of_a_doorway_another_stands_in_and_crosses_once_it_clears(
-    server: ServerThread, monkeypatch: pytest.MonkeyPatch
+    server: ServerThread, monkeypatch: pytest.MonkeyPatch, known: bool
 ) -> None:
-    """Before it drives into a doorway the robot looks ahead with its front sonar and waits
-    while something stands in it, whatever its belief says (a robot lost by a door's
-    spacing along the corridor crossed the look-alike door that another robot held: the
-    building test's held-out seeds). In the office, a second robot stands in the south-west
-    room's doorway; the first, holding that (linked) gateway, never comes within the
-    doorway's wall band and gives up after its looks (``DoorwayOccupied``: the doorway is not
-    at fault). When the second drives on into the room on the first one's first wait, the
-    first crosses. (A new gateway's feel along the wall finds no opening with a robot in it:
-    the other robot is not on the server here, so that path is not this test's.)"""
+    """Before it drives into a doorway another agent reports itself by (or whose opening it
+    has just felt), the robot looks ahead with its front sonar and waits while something
+    stands in it, whatever its own belief says (a robot lost by a door's spacing along the
+    corridor crossed the look-alike door that another robot held: the building test's
+    held-out seeds). In the office a second agent's robot stands in the south-west room's
+    doorway and says so; the first, holding that gateway (new or crossed before), never
+    comes within the doorway's wall band and gives up (``DoorwayOccupied``: the doorway is
+    not at fault, nor reported). When the second drives on into the room (on the first
+    one's first wait; for a new gateway, before its next try) the first crosses."""
     import aike_agent.crossing as crossing
     from aike_agent.crossing import DoorwayOccupied
     from shared.accuracy import rasterize
@@ -837,17 +838,39 @@ def test_a_robot_stays_out_of_a_doorway_another_stands_in_and_crosses_once_it_cl
             nearest[0] = min(nearest[0], abs(robot.true_pose.y - door.y))
 
         monkeypatch.setattr(robot, "_advance", watched)
-        agent = _agent(server, f"waiter-{k}", robot, session=False)
+        tag = f"{int(known)}-{k}"
+        agent = _agent(server, f"waiter-{tag}", robot, session=False)
+        stander = _agent(server, f"stander-{tag}", other, session=False)
         try:
-            pid = agent._create_place(f"doorway-{k}")  # noqa: SLF001 - its own steps, driven
+            pid = agent._create_place(f"doorway-{tag}")  # noqa: SLF001 - its own steps, driven
             agent.here = Here(pid, (-start[0], -start[1]))  # odometry starts at the truth
             gid = int(agent.client.create_gateway(pid, door.x, door.y, door.width)["id"])
+            # the other agent knows where it stands in the place (the frame is the world's)
+            # and reports it, as every agent does
+            stander.here = Here(pid, (-door.x, -door.y))
+            _wait(lambda pid=pid, agent=agent, stander=stander: any(
+                a["agent_id"] == stander.agent_id for a in agent.client.positions(pid)))
             agent._reserve(gid)  # noqa: SLF001
+            how = {"known": True} if known else {"width": door.width}
             if not clears:
                 with pytest.raises(DoorwayOccupied):
-                    agent._cross(grid, (door.x, door.y), gid, known=True)  # noqa: SLF001
+                    agent._cross(grid, (door.x, door.y), gid, **how)  # noqa: SLF001
                 # never in the doorway band (0.25 m either side of its wall line) beside it
                 assert nearest[0] > 0.25 + robot.radius_m
+                continue
+            if not known:
+                # a new gateway: the feel along the wall finds the opening hidden by the robot
+                # the server places there, and the crossing is left for later; once that
+                # robot has gone on, the next try crosses
+                with pytest.raises(DoorwayOccupied):
+                    agent._cross(grid, (door.x, door.y), gid, **how)  # noqa: SLF001
+                assert nearest[0] > 0.25 + robot.radius_m
+                assert not other.move(1.5).stalled
+                _wait(lambda pid=pid, agent=agent: all(
+                    a["y"] < door.y - 1.0 for a in agent.client.positions(pid)
+                    if a["agent_id"] != agent.agent_id))
+                agent._cross(grid, (door.x, door.y), gid, **how)  # noqa: SLF001
+                assert robot.true_pose.y < door.y - 0.4  # through the doorway
                 continue
             sleep = agent.control.sleep
             waits: list[float] = []
@@ -860,8 +883,9 @@ def test_a_robot_stays_out_of_a_doorway_another_stands_in_and_crosses_once_it_cl
                 sleep(seconds)
 
             monkeypatch.setattr(agent.control, "sleep", on_wait)
-            agent._cross(grid, (door.x, door.y), gid, known=True)  # noqa: SLF001
+            agent._cross(grid, (door.x, door.y), gid, **how)  # noqa: SLF001
             assert waits, "the robot looked before it went in, and waited"
             assert robot.true_pose.y < door.y - 0.4  # through the doorway
         finally:
             _close(agent)
+            _close(stander)

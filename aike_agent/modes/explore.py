@@ -77,9 +77,16 @@ class Exploring(Crossing):
             try:
                 self.cross_into_new_place(fresh)
             except DoorwayOccupied as exc:
-                # someone else is in the doorway: nothing wrong with it; try again later
-                log.info("%s: gateway %s: %s", self.name, g["id"], exc)
-                self._release_gateway(int(g["id"]))
+                # something stays in the doorway (a robot standing there): nothing wrong with
+                # the doorway, so it is not reported; tried again later, and left to the
+                # others when it stays occupied (as a way that keeps failing is)
+                gid = int(g["id"])
+                self.route_failures[gid] = self.route_failures.get(gid, 0) + 1
+                log.warning("%s: gateway %d (%d of %d): %s", self.name, gid,
+                            self.route_failures[gid], ROUTE_ATTEMPTS, exc)
+                if self.route_failures[gid] >= ROUTE_ATTEMPTS:
+                    self.skipped.add(gid)
+                self._release_gateway(gid)
             except ValueError as exc:
                 log.warning("%s: gateway %s is not passable: %s", self.name, g["id"], exc)
                 self._report_impassable(int(g["id"]), str(exc))

@@ -145,3 +145,30 @@ def test_state_report_after_being_lost_finds_leases_lapsed(client: TestClient,
     assert client.get("/api/v1/leases", headers=OP).json() == []
     r = client.put(f"/api/v1/places/{pid}/lease", headers=a.headers)
     assert r.status_code == 409 and r.json()["code"] == "lease_expired"
+
+
+def test_an_agent_sees_where_the_others_in_a_place_stand_and_nothing_more(
+        client: TestClient) -> None:
+    # agents plan around each other: any agent reads the positions of the agents in a place
+    # (in its frame); who they are beyond an id, and the rest of the fleet list, stay the
+    # operator's (GET /agents is the operator's)
+    a, b, c = register(client, "alpha"), register(client, "beta"), register(client, "gamma")
+    here, there = new_place(client, "here"), new_place(client, "there")
+    for agent, place, x in ((a, here, 1.0), (b, here, 2.5), (c, there, 7.0)):
+        r = client.put(f"/api/v1/agents/{agent.id}/state", headers=agent.headers,
+                       json={"mode": "exploring", "place_id": place, "x": x, "y": -0.5,
+                             "theta": 0.25})
+        assert r.status_code == 200, r.text
+    r = client.get(f"/api/v1/places/{here}/positions", headers=c.headers)
+    assert r.status_code == 200, r.text
+    assert [(p["agent_id"], p["x"], p["y"], p["theta"]) for p in r.json()] == [
+        (a.id, 1.0, -0.5, 0.25), (b.id, 2.5, -0.5, 0.25)]
+    assert set(r.json()[0]) == {"agent_id", "state", "x", "y", "theta", "last_seen"}
+    # an agent that gave no position is not in the answer, nor one elsewhere
+    d = register(client, "delta")
+    assert client.put(f"/api/v1/agents/{d.id}/state", headers=d.headers,
+                      json={"mode": "idle", "place_id": there}).status_code == 200
+    there_now = client.get(f"/api/v1/places/{there}/positions", headers=OP).json()
+    assert [p["agent_id"] for p in there_now] == [c.id]
+    assert client.get("/api/v1/places/99999/positions", headers=a.headers).status_code == 404
+    assert client.get("/api/v1/agents", headers=a.headers).status_code == 403

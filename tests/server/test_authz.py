@@ -68,6 +68,8 @@ def _rows(client: TestClient, pid: int, gid: int, a_id: int) -> list[Row]:
         ("PATCH", place, name, {"op": 200, "self": 200, "other": 403}),
         ("GET", "/api/v1/places", None, read),
         ("GET", place, None, read),
+        # where the agents in a place stand: every agent plans around the others with it
+        ("GET", f"{place}/positions", None, read),
         ("POST", f"{place}/lease", None, {"op": 403, "other": 409, "self": 201}),
         ("PUT", f"{place}/lease", None, {"op": 403, "other": 409, "self": 200}),
         ("POST", f"{place}/maps", map_body, {"op": 403, "other": 409, "self": 201}),
