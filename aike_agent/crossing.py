@@ -16,7 +16,7 @@ import numpy as np
 from aike_agent.doorway import FEEL_MAX_SLIP_M, feel_along_wall, feel_run, side_sonar
 from aike_agent.mapping.planning import CLEARANCE_M, astar, free_space, reachable, simplify
 from aike_agent.place_graph import sides
-from aike_agent.pose import RELOCALISE_WINDOW_M, Localising
+from aike_agent.pose import OTHER_ROBOT_M, RELOCALISE_WINDOW_M, Localising
 from aike_agent.robot.base import normalize_angle
 from aike_agent.session import Here
 from aike_agent.strategies.base import anchor_cell
@@ -41,9 +41,6 @@ DRIVE_ATTEMPTS = 20
 #: Stalls on one leg before planning around the other robots, and how often to do that.
 STALLS_BEFORE_DETOUR = 4
 DETOURS = 2
-#: How far around another robot's reported position a path keeps off (the robot's centre:
-#: both bodies' radii, a little more).
-OTHER_ROBOT_M = 0.55
 #: A planned path keeps the robot's centre this far off the wall line of every doorway of
 #: the place but the one it crosses holding its reservation, and this far past each jamb: a
 #: robot that stands in a doorway it does not hold may meet one crossing it (a detour round
@@ -374,17 +371,9 @@ class Crossing(Localising):
     def _others_mask(self, grid: OccupancyGrid, radius_m: float = OTHER_ROBOT_M) -> np.ndarray:
         """Cells within ``radius_m`` of where the other agents in this place report they
         are."""
-        assert self.here is not None
         mask = np.zeros(grid.data.shape, dtype=bool)
-        try:
-            others = self.client.positions(self.here.place_id)
-        except PikeError as exc:
-            # not knowing where the others stand is not "nobody there": say so
-            log.warning("%s: where the other robots stand is not known: %s", self.name, exc)
-            return mask
-        for a in others:
-            if a["agent_id"] != self.agent_id:
-                mask |= disc(grid, float(a["x"]), float(a["y"]), radius_m)
+        for x, y in self._others_here():
+            mask |= disc(grid, x, y, radius_m)
         return mask
 
     def _feel_for_door(

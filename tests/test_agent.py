@@ -889,3 +889,45 @@ def test_a_robot_stays_out_of_a_doorway_another_stands_in_and_crosses_once_it_cl
         finally:
             _close(agent)
             _close(stander)
+
+
+def test_a_scan_for_the_pose_leaves_out_the_echoes_off_other_robots(
+        server: ServerThread) -> None:
+    """The scans the pose is corrected from (relocalise, recovery) leave out what echoes off
+    another robot where it reports it stands: a robot is not a wall, and one by a corridor's
+    wall reads as a door's jamb to the wall odometry and the matcher. In the office corridor
+    a second agent's robot stands 1 m east of the first, which scans: the plain full-turn
+    scan hears it; the scan for the pose keeps every other echo and none off it."""
+    from aike_agent.robot.base import scan_full_turn
+
+    world = load_world("office")
+    shared = SharedWorld(world)
+    start, there = (6.0, 0.8), (7.0, 0.8)
+    robot = shared.add("scanner", start, seed=41, noise="none", heading=0.0)
+    other = shared.add("standing", there, seed=42, noise="none", heading=0.0)
+    agent = _agent(server, "scanner", robot, session=False)
+    stander = _agent(server, "standing", other, session=False)
+    try:
+        pid = agent._create_place("corridor")  # noqa: SLF001 - the agent's own steps, driven
+        agent.here = Here(pid, (-start[0], -start[1]))  # the place frame is the world's
+        stander.here = Here(pid, (-there[0], -there[1]))
+        _wait(lambda: any(a["agent_id"] == stander.agent_id for a in agent.client.positions(pid)))
+
+        def ends(rays: list[Any]) -> list[tuple[float, float]]:
+            # echo points, in the world (odometry started at the truth)
+            return [(r.x + r.range_m * math.cos(r.bearing) + start[0],
+                     r.y + r.range_m * math.sin(r.bearing) + start[1])
+                    for r in rays if r.range_m is not None]
+
+        def off_other(p: tuple[float, float]) -> bool:
+            return math.hypot(p[0] - there[0], p[1] - there[1]) < 0.55
+
+        plain = ends(scan_full_turn(robot))
+        walls = ends(agent._scan_of_walls())  # noqa: SLF001
+        assert any(off_other(p) for p in plain)  # the other robot echoes
+        assert not any(off_other(p) for p in walls)
+        # the rest is kept: the corridor's walls, as the plain scan has them
+        assert len(walls) >= len([p for p in plain if not off_other(p)]) - 2
+    finally:
+        _close(agent)
+        _close(stander)
