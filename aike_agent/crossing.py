@@ -83,6 +83,11 @@ class Blocked(ValueError):
     """The way stays blocked (another robot, most likely)."""
 
 
+class WayBlocked(Blocked):
+    """The way to a doorway's approach stayed blocked (another robot, a belief gone off on
+    the way): nothing shows the doorway cannot be crossed."""
+
+
 class DoorwayOccupied(Blocked):
     """Something stays in the doorway the robot is about to drive into: not the doorway's
     fault (it is not reported impassable); the robot stayed out."""
@@ -170,7 +175,10 @@ class Crossing(Localising):
         # doorway whatever dead reckoning says; failing that, match a scan against the map
         found = self._feel_for_door(grid, reach, (gx, gy), (ux, uy), known=known)
         if not found:
-            self._go_to(grid, reach, (ax, ay))
+            try:
+                self._go_to(grid, reach, (ax, ay))
+            except ValueError as exc:
+                raise WayBlocked(f"gateway {gid}: {exc}") from None
         windows = (None,) if found else (RELOCALISE_WINDOW_M,)
         out, back = True, (ax, ay)  # whether the robot stands on the approach side, and where
         for window in (*windows, 2 * RELOCALISE_WINDOW_M):

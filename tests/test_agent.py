@@ -931,3 +931,37 @@ def test_a_scan_for_the_pose_leaves_out_the_echoes_off_other_robots(
     finally:
         _close(agent)
         _close(stander)
+
+
+def test_a_way_to_a_doorway_that_stays_blocked_is_not_the_doorways_fault(
+        server: ServerThread) -> None:
+    """When the way to a new gateway's doorway stays blocked (here two robots the agent
+    knows nothing of stand across the office corridor between it and the south-west room's
+    doorway), the crossing ends in ``WayBlocked``: a way problem, retried later with the
+    pose corrected, not a doorway shown impassable (the building test's lost rooms: every
+    agent reported one doorway impassable for 'could not reach' its approach)."""
+    from aike_agent.crossing import WayBlocked
+    from shared.accuracy import rasterize
+    from shared.grid import OCCUPIED
+
+    world = load_world("office")
+    shape = (int(world.height_m / 0.1), int(world.width_m / 0.1))
+    occ = rasterize(world, 0.1, world.origin, shape)
+    grid = OccupancyGrid(np.where(occ, OCCUPIED, FREE).astype(np.float32), 0.1, world.origin)
+    door = next(d for d in world_doors("office") if (d.x, d.y) == (3.5, -0.1))
+    shared = SharedWorld(world)
+    start = (6.5, 0.8)
+    robot = shared.add("crosser", start, seed=51, heading=math.pi)
+    for k, y in enumerate((0.35, 1.25)):  # 0.46 m between them: too narrow for a Pioneer
+        shared.add(f"blocker-{k}", (4.8, y), seed=61 + k)
+    agent = _agent(server, "blocked-way", robot, session=False)
+    try:
+        pid = agent._create_place("corridor")  # noqa: SLF001 - the agent's own steps, driven
+        agent.here = Here(pid, (-start[0], -start[1]))  # odometry starts at the truth
+        gid = int(agent.client.create_gateway(pid, door.x, door.y, door.width)["id"])
+        agent._reserve(gid)  # noqa: SLF001
+        with pytest.raises(WayBlocked, match=f"gateway {gid}"):
+            agent._cross(grid, (door.x, door.y), gid, width=door.width)  # noqa: SLF001
+        assert robot.true_pose.x > 4.8  # it never got past them
+    finally:
+        _close(agent)

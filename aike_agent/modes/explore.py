@@ -11,7 +11,7 @@ import logging
 import math
 from typing import Any
 
-from aike_agent.crossing import Crossing, DoorwayOccupied, disc, shut_doorway
+from aike_agent.crossing import Blocked, Crossing, DoorwayOccupied, disc, shut_doorway
 from aike_agent.mapping.cleanup import crop_known
 from aike_agent.place_graph import plan_route
 from aike_agent.robot.base import scan_full_turn
@@ -76,17 +76,24 @@ class Exploring(Crossing):
                 continue
             try:
                 self.cross_into_new_place(fresh)
-            except DoorwayOccupied as exc:
-                # something stays in the doorway (a robot standing there): nothing wrong with
-                # the doorway, so it is not reported; tried again later, and left to the
-                # others when it stays occupied (as a way that keeps failing is)
+            except Blocked as exc:
+                # the way to the doorway, or its opening, is blocked now (a robot standing
+                # there, a belief gone off on the way): nothing shows the doorway cannot be
+                # crossed. Tried again later (the pose corrected first); after ROUTE_ATTEMPTS
+                # a way that stays blocked is reported with its reason, a doorway that stays
+                # occupied is left to the others
                 gid = int(g["id"])
-                self.route_failures[gid] = self.route_failures.get(gid, 0) + 1
-                log.warning("%s: gateway %d (%d of %d): %s", self.name, gid,
-                            self.route_failures[gid], ROUTE_ATTEMPTS, exc)
-                if self.route_failures[gid] >= ROUTE_ATTEMPTS:
+                n = self.route_failures[gid] = self.route_failures.get(gid, 0) + 1
+                log.warning("%s: gateway %d (%d of %d): %s", self.name, gid, n,
+                            ROUTE_ATTEMPTS, exc)
+                occupied = isinstance(exc, DoorwayOccupied)
+                if n >= ROUTE_ATTEMPTS and occupied:
                     self.skipped.add(gid)
+                elif n >= ROUTE_ATTEMPTS:
+                    self._report_impassable(gid, str(exc))
                 self._release_gateway(gid)
+                if not occupied and n < ROUTE_ATTEMPTS:
+                    self.recover()
             except ValueError as exc:
                 log.warning("%s: gateway %s is not passable: %s", self.name, g["id"], exc)
                 self._report_impassable(int(g["id"]), str(exc))
