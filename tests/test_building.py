@@ -106,10 +106,14 @@ def server(tmp_path: Path) -> Iterator[ServerThread]:
 #: has 0.890 for development seed 0 and 0.885 for held-out seed 10).
 MIN_BUILDING_ACCURACY = 0.85
 #: The robots' noise seeds this test runs: development seeds 0 and 1 of bench_building.py
-#: (DEV_SEEDS). Its held-out seeds 10 and 20 are not run here yet: under load (two suites at
-#: once on 2 cores) both showed two robots in one doorway, a robot lost along the corridor
-#: crossing the look-alike door beside the one it held (issue 16; the code must change). The
-#: run also varies with the threads' timing (who gets a token first, where the others stand).
+#: (DEV_SEEDS). Held-out seeds are not run here yet. Seeds 10 and 20 once showed two robots
+#: in one doorway under load (a robot lost along the corridor crossing the look-alike door
+#: beside the one it held); since the look ahead before a doorway (a174de7) no run has, but
+#: in the runs of this test at 4e30775..cb3dfef seed 10 passed 2 of 2, seed 20 3 of 4, seed
+#: 30 1 of 1 and seed 40 0 of 4: one room never became a place (every agent gave up on its
+#: doorway: "could not reach", "blocked at every offset", "no doorway felt"). The code must
+#: change before they join (issue 16). The run also varies with the threads' timing (who gets
+#: a token first, where the others stand).
 SEEDS = (0, 1)
 
 
