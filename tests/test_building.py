@@ -110,10 +110,10 @@ MIN_BUILDING_ACCURACY = 0.85
 #: in one doorway under load (a robot lost along the corridor crossing the look-alike door
 #: beside the one it held); since the look ahead before a doorway (a174de7) no run has, but
 #: in the runs of this test at 4e30775..cb3dfef seed 10 passed 2 of 2, seed 20 3 of 4, seed
-#: 30 1 of 1 and seed 40 0 of 4: one room never became a place (every agent gave up on its
-#: doorway: "could not reach", "blocked at every offset", "no doorway felt"). The code must
-#: change before they join (issue 16). The run also varies with the threads' timing (who gets
-#: a token first, where the others stand).
+#: 30 1 of 1 and seed 40 0 of 4: the NE room never became a place (seed 20: every agent
+#: gave up on its doorway, "could not reach"; seed 40: the corridor never registered it). The
+#: code must change before they join (issue 16). The run also varies with the threads'
+#: timing (who gets a token first, where the others stand).
 SEEDS = (0, 1)
 
 
