@@ -85,8 +85,6 @@ REVIEWED: dict[tuple[str, str], tuple[str, str]] = {
         "reviewed", "one try of a start-up poll (caught and tried again, up to 600 times)"),
     ("server/test_two_servers.py", "p.wait(5)"): (
         "reviewed", "reaping a process just killed, in clean-up; nothing is asserted"),
-    ("server/test_scale_fanout.py", "proc.wait(5)"): (
-        "reviewed", "reaping a process just killed, in clean-up; nothing is asserted"),
     ("pioneer/test_faults.py", "robot = connect(emu.url, answer_timeout_s=0.5)"): (
         "open", "issue 15: the fault under test (no SIPs) is detected on the wall clock; "
         "the test asserts the fault, not its timing, but a loaded machine can make it early"),

@@ -17,7 +17,7 @@ from websockets.sync.client import ClientConnection, connect
 from websockets.sync.connection import Connection
 
 from tests.server.conftest import FLEET, OP, OPERATOR_KEY, free_port, fresh_postgres
-from tests.server.test_two_servers import _pike_command, _serve_two
+from tests.server.test_two_servers import _pike_command, _serve_two, stop_group
 
 #: how long one read of a feed may hang before the test calls it lost (a hang bound on a
 #: loaded machine, not a timing expectation)
@@ -143,7 +143,8 @@ def test_serve_with_two_workers_takes_states_and_tells_its_feed(tmp_path: Path) 
         log = (tmp_path / "serve.log").open("w")
         proc = subprocess.Popen([*_pike_command(), "serve", "--workers", "2", "--database-url",
                                  db, "--port", str(port), "--log-level", "warning"],
-                                env=env, stdout=log, stderr=subprocess.STDOUT)
+                                env=env, stdout=log, stderr=subprocess.STDOUT,
+                                start_new_session=True)
         try:
             for _ in range(600):  # up to a minute of 0.1 s waits for both workers
                 assert proc.poll() is None, (tmp_path / "serve.log").read_text()
@@ -163,10 +164,5 @@ def test_serve_with_two_workers_takes_states_and_tells_its_feed(tmp_path: Path) 
                 assert _post_until_seen(post, feed, lambda k, m: m.get("type") == "agent"
                                         and m["agent"]["x"] == float(k)) is not None
         finally:
-            proc.terminate()
-            try:
-                proc.wait(20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5)
+            stop_group([proc])
             log.close()

@@ -3,8 +3,10 @@ holders of a refinement token, because the database, not a process, holds the in
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -33,6 +35,25 @@ def _pike_command() -> list[str]:
     return [str(script)] if script.exists() else [sys.executable, "-m", "pike_server.cli"]
 
 
+def stop_group(procs: list[subprocess.Popen[bytes]]) -> None:
+    """Stop each process started with ``start_new_session`` and whatever it started: the
+    whole process group (faketime runs the server as its child, and uvicorn's workers are
+    the supervisor's: stopping the first alone left the server running after the suite)."""
+    for p in procs:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGKILL)
+            p.wait(5)
+    for p in procs:  # the group's other members, once its leader is gone
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)
+
+
 @contextmanager
 def _serve_two(tmp_path: Path, second_env: dict[str, str] | None = None,
                second_wrap: tuple[str, ...] = ()) -> Iterator[list[str]]:
@@ -51,7 +72,7 @@ def _serve_two(tmp_path: Path, second_env: dict[str, str] | None = None,
                      "--database-url", url, "--host", "127.0.0.1",
                      "--port", str(port), "--log-level", "warning"],
                     env={**env, **(second_env or {})} if i == 1 else env,
-                    stdout=log, stderr=subprocess.STDOUT))
+                    stdout=log, stderr=subprocess.STDOUT, start_new_session=True))
                 log.close()
                 urls.append(f"http://127.0.0.1:{port}")
             # a bound on waiting, not a speed claim: two servers migrating one database on
@@ -69,14 +90,7 @@ def _serve_two(tmp_path: Path, second_env: dict[str, str] | None = None,
                     time.sleep(0.1)
             yield urls
         finally:
-            for p in procs:
-                p.terminate()
-            for p in procs:
-                try:
-                    p.wait(10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait(5)
+            stop_group(procs)
 
 
 @pytest.fixture
