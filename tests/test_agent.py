@@ -547,6 +547,18 @@ def test_navigating_in_an_unknown_building_explores_it_first(server: ServerThrea
         _close(agent)
 
 
+def _world_grid(world: Any) -> tuple[OccupancyGrid, np.ndarray]:
+    """A world's walls as a place map on the explorer's 0.1 m lattice in the world's frame
+    (the map as a perfect mapper would leave it), and its occupied cells."""
+    from shared.accuracy import rasterize
+    from shared.grid import OCCUPIED
+
+    shape = (int(world.height_m / 0.1), int(world.width_m / 0.1))
+    occ = rasterize(world, 0.1, world.origin, shape)
+    grid = OccupancyGrid(np.where(occ, OCCUPIED, FREE).astype(np.float32), 0.1, world.origin)
+    return grid, occ
+
+
 @pytest.mark.parametrize("sign", [-1.0, 1.0])
 def test_a_doorway_is_found_with_the_belief_far_off_along_the_corridor(
     server: ServerThread, sign: float
@@ -558,14 +570,10 @@ def test_a_doorway_is_found_with_the_belief_far_off_along_the_corridor(
     # puts the belief right along the wall.
     from aike_agent.agent import APPROACH_M, Here
     from aike_agent.doorway import BELIEF_OFF_M, DOOR_MAX_M, FEEL_MIN_M
-    from shared.accuracy import rasterize
-    from shared.grid import OCCUPIED
     from shared.rosmap import world_doors
 
     world = load_world("office")
-    shape = (int(world.height_m / 0.1), int(world.width_m / 0.1))
-    occ = rasterize(world, 0.1, world.origin, shape)
-    grid = OccupancyGrid(np.where(occ, OCCUPIED, FREE).astype(np.float32), 0.1, world.origin)
+    grid, occ = _world_grid(world)
     reach = ~occ
     off = sign * BELIEF_OFF_M
     doors = world_doors("office")
@@ -761,13 +769,9 @@ def test_a_new_gateway_is_crossed_between_jambs_never_in_open_floor(
     0.9 m gateway 0.5 m north of the south-west room's south wall is refused, the robot back
     on its side; the real 0.9 m doorway of that room is crossed from the corridor."""
     from aike_agent.crossing import JAMB_RATIO, JAMB_SLACK_M
-    from shared.accuracy import rasterize
-    from shared.grid import OCCUPIED
 
     world = load_world("office")
-    shape = (int(world.height_m / 0.1), int(world.width_m / 0.1))
-    occ = rasterize(world, 0.1, world.origin, shape)
-    grid = OccupancyGrid(np.where(occ, OCCUPIED, FREE).astype(np.float32), 0.1, world.origin)
+    grid, _ = _world_grid(world)
     door = next(d for d in world_doors("office") if (d.x, d.y) == (3.5, -0.1))
     cases = [
         # (start, gateway, crossed?): in the room 0.8 m west of the false gateway; in the
@@ -814,14 +818,10 @@ def test_a_robot_stays_out_of_a_doorway_another_stands_in_and_crosses_once_it_cl
     one's first wait; for a new gateway, before its next try) the first crosses."""
     import aike_agent.crossing as crossing
     from aike_agent.crossing import DoorwayOccupied
-    from shared.accuracy import rasterize
-    from shared.grid import OCCUPIED
 
     world = load_world("office")
-    shape = (int(world.height_m / 0.1), int(world.width_m / 0.1))
-    occ = rasterize(world, 0.1, world.origin, shape)
     # the map as the place's mapper left it: the doorway open (no robot in it then)
-    grid = OccupancyGrid(np.where(occ, OCCUPIED, FREE).astype(np.float32), 0.1, world.origin)
+    grid, _ = _world_grid(world)
     door = next(d for d in world_doors("office") if (d.x, d.y) == (3.5, -0.1))
     monkeypatch.setattr(crossing, "CLEAR_LOOKS", 3)  # fewer looks; the rule is the same
     for k, clears in enumerate((False, True)):
@@ -941,13 +941,9 @@ def test_a_way_to_a_doorway_that_stays_blocked_is_not_the_doorways_fault(
     pose corrected, not a doorway shown impassable (the building test's lost rooms: every
     agent reported one doorway impassable for 'could not reach' its approach)."""
     from aike_agent.crossing import WayBlocked
-    from shared.accuracy import rasterize
-    from shared.grid import OCCUPIED
 
     world = load_world("office")
-    shape = (int(world.height_m / 0.1), int(world.width_m / 0.1))
-    occ = rasterize(world, 0.1, world.origin, shape)
-    grid = OccupancyGrid(np.where(occ, OCCUPIED, FREE).astype(np.float32), 0.1, world.origin)
+    grid, _ = _world_grid(world)
     door = next(d for d in world_doors("office") if (d.x, d.y) == (3.5, -0.1))
     shared = SharedWorld(world)
     start = (6.5, 0.8)
