@@ -267,8 +267,48 @@ async def cross_process(url_a: str, url_b: str, agent: tuple[int, str], samples:
     return out
 
 
-def _row(run: Run, server_cpu_s: float | None, extra: dict[str, Any] | None = None
-         ) -> dict[str, Any]:
+def gc_state(url: str) -> dict[str, float]:
+    """The server's full (generation 2) collections so far from its ``/metrics``: how many,
+    their total pause, how many paused over 50 ms, the longest."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    text = httpx.get(f"{url}/metrics", timeout=30,
+                     headers={"Authorization": f"Bearer {OPERATOR_KEY}"}).text
+    out = {"count": 0.0, "sum_s": 0.0, "upto_50ms": 0.0, "longest_s": 0.0}
+    for fam in text_string_to_metric_families(text):
+        for smp in fam.samples:
+            if smp.labels.get("generation") != "2":
+                continue
+            if smp.name == "pike_gc_pause_seconds_count":
+                out["count"] = smp.value
+            elif smp.name == "pike_gc_pause_seconds_sum":
+                out["sum_s"] = smp.value
+            elif smp.name == "pike_gc_pause_seconds_bucket" and smp.labels["le"] == "0.05":
+                out["upto_50ms"] = smp.value
+            elif smp.name == "pike_gc_pause_longest_seconds":
+                out["longest_s"] = smp.value
+    return out
+
+
+def gc_delta(before: list[dict[str, float]], after: list[dict[str, float]]) -> dict[str, Any]:
+    """What the servers' full collections did over a row (summed over the processes); the
+    longest is known only when it set a new record in the row, else it is at most the
+    record before it (``longest_ms_at_most``)."""
+    n = sum(a["count"] - b["count"] for b, a in zip(before, after, strict=True))
+    over = sum((a["count"] - a["upto_50ms"]) - (b["count"] - b["upto_50ms"])
+               for b, a in zip(before, after, strict=True))
+    new = [a["longest_s"] for b, a in zip(before, after, strict=True)
+           if a["longest_s"] > b["longest_s"]]
+    return {"gen2_collections": int(n),
+            "gen2_pause_ms": round(1000 * sum(a["sum_s"] - b["sum_s"]
+                                              for b, a in zip(before, after, strict=True)), 1),
+            "gen2_over_50ms": int(over),
+            "gen2_longest_ms": round(1000 * max(new), 1) if new else None,
+            "gen2_longest_ms_at_most": round(1000 * max(b["longest_s"] for b in before), 1)}
+
+
+def _row(run: Run, server_cpu_s: float | None, gc_row: dict[str, Any] | None = None,
+         extra: dict[str, Any] | None = None) -> dict[str, Any]:
     row = run.summary()
     row["server_cpu_pct"] = (round(100.0 * server_cpu_s / (run.seconds + 0.5), 1)
                              if server_cpu_s is not None else None)
@@ -276,15 +316,20 @@ def _row(run: Run, server_cpu_s: float | None, extra: dict[str, Any] | None = No
     # comparison (the rate above is whatever CPU share the processes got)
     busy = (server_cpu_s or 0.0) * run.seconds / (run.seconds + 0.5)
     row["server_per_cpu_s"] = round(run.ok / busy) if busy > 0 else None
+    row["gc"] = gc_row
     row.update(extra or {})
     print(json.dumps(row), flush=True)
     return row
 
 
-def _timed(pids: list[int], coro: Any) -> tuple[Run, float]:
+def _timed(servers: list[tuple[str, int]], coro: Any) -> tuple[Run, float, dict[str, Any]]:
+    """Run ``coro``: its run, the servers' CPU seconds and full collections over it."""
+    pids = [pid for _, pid in servers]
+    gc_before = [gc_state(url) for url, _ in servers]
     before = sum(proc_cpu_s(p) for p in pids)
     run = asyncio.run(coro)
-    return run, sum(proc_cpu_s(p) for p in pids) - before
+    cpu = sum(proc_cpu_s(p) for p in pids) - before
+    return run, cpu, gc_delta(gc_before, [gc_state(url) for url, _ in servers])
 
 
 def bench_backend(backend: str, database_url: str, seconds: float, n_agents: int
@@ -296,20 +341,21 @@ def bench_backend(backend: str, database_url: str, seconds: float, n_agents: int
         asyncio.run(_warm([url], agents))
         noop = request_bytes("GET", "/api/v1/noop", "127.0.0.1")
         tag = {"backend": backend, "processes": 1}
-        run, cpu = _timed([pid], closed_http("noop max", [(url, noop)] * CLOSED_CONNS, seconds))
-        rows.append(_row(run, cpu, {**tag, "kind": "noop", "load": "closed"}))
+        run, cpu, gcd = _timed(servers, closed_http("noop max", [(url, noop)] * CLOSED_CONNS,
+                                                    seconds))
+        rows.append(_row(run, cpu, gcd, {**tag, "kind": "noop", "load": "closed"}))
         reqs = [(url, _put_state(aid, tok, 2)) for aid, tok in agents[:CLOSED_CONNS]]
-        run, cpu = _timed([pid], closed_http("state max (http)", reqs, seconds))
-        rows.append(_row(run, cpu, {**tag, "kind": "http", "load": "closed"}))
-        run, cpu = _timed([pid], ws_run("state max (ws)", url, agents[:CLOSED_CONNS],
-                                        seconds, None))
-        rows.append(_row(run, cpu, {**tag, "kind": "ws", "load": "closed"}))
-        run, cpu = _timed([pid], paced_http(f"{n_agents} × 10 Hz (http)", url, agents,
-                                            seconds))
-        rows.append(_row(run, cpu, {**tag, "kind": "http", "load": "paced"}))
-        run, cpu = _timed([pid], ws_run(f"{n_agents} × 10 Hz (ws)", url, agents, seconds,
-                                        RATE_HZ))
-        rows.append(_row(run, cpu, {**tag, "kind": "ws", "load": "paced"}))
+        run, cpu, gcd = _timed(servers, closed_http("state max (http)", reqs, seconds))
+        rows.append(_row(run, cpu, gcd, {**tag, "kind": "http", "load": "closed"}))
+        run, cpu, gcd = _timed(servers, ws_run("state max (ws)", url, agents[:CLOSED_CONNS],
+                                                seconds, None))
+        rows.append(_row(run, cpu, gcd, {**tag, "kind": "ws", "load": "closed"}))
+        run, cpu, gcd = _timed(servers, paced_http(f"{n_agents} × 10 Hz (http)", url,
+                                                    agents, seconds))
+        rows.append(_row(run, cpu, gcd, {**tag, "kind": "http", "load": "paced"}))
+        run, cpu, gcd = _timed(servers, ws_run(f"{n_agents} × 10 Hz (ws)", url, agents,
+                                                seconds, RATE_HZ))
+        rows.append(_row(run, cpu, gcd, {**tag, "kind": "ws", "load": "paced"}))
     return rows
 
 
@@ -322,8 +368,8 @@ def bench_two(database_url: str, seconds: float) -> tuple[list[dict[str, Any]], 
         asyncio.run(_warm([url_a, url_b], agents))
         reqs = [((url_a, url_b)[i % 2], _put_state(aid, tok, 3))
                 for i, (aid, tok) in enumerate(agents)]
-        run, cpu = _timed([pid_a, pid_b], closed_http("state max, 2 processes", reqs, seconds))
-        rows.append(_row(run, cpu, {"backend": "postgres", "processes": 2, "kind": "http",
+        run, cpu, gcd = _timed(servers, closed_http("state max, 2 processes", reqs, seconds))
+        rows.append(_row(run, cpu, gcd, {"backend": "postgres", "processes": 2, "kind": "http",
                                     "load": "closed"}))
         lags = asyncio.run(cross_process(url_a, url_b, agents[0], 100))
     return rows, lags
@@ -405,6 +451,14 @@ def target_lines(rows: list[dict[str, Any]], lags: list[float], reads: list[dict
     return [*out, ""]
 
 
+def _gc_cells(g: dict[str, Any] | None) -> str:
+    if not g:
+        return "- | -"
+    longest = (f"{g['gen2_longest_ms']:.0f}" if g["gen2_longest_ms"] is not None
+               else f"≤ {g['gen2_longest_ms_at_most']:.0f}" if g["gen2_collections"] else "-")
+    return f"{g['gen2_collections']} ({g['gen2_over_50ms']}) | {longest}"
+
+
 def _ratio(x: float | None, y: float | None) -> str:
     return f"{x / y:.2f}" if x and y else "-"
 
@@ -452,11 +506,15 @@ def write_report(path: Path, ceiling: dict[str, Any], rows: list[dict[str, Any]]
         "most the server does). `paced`: every agent one update every "
         f"{1000 / RATE_HZ:.0f} ms on its own connection, latency counted from the scheduled "
         "moment. `×noop` compares with the no-op route's closed-loop rate of the same "
-        f"backend. Each row {seconds:g} s after 0.5 s warm-up. CPU: % of one core over the row.",
+        f"backend. Each row {seconds:g} s after 0.5 s warm-up. CPU: % of one core over the row. "
+        "Full GCs: the server's generation-2 garbage collections during the row (from its "
+        "`pike_gc_pause_seconds`), how many paused over 50 ms, and the longest (`≤ X`: "
+        "no new record in the row, so at most the one before it).",
         "",
         "| backend | route | load | ok/s | ×noop | p50 ms | p99 ms | non-2xx | errors "
-        "| server CPU % | per server CPU-s | ×noop per CPU-s | generator CPU % |",
-        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| server CPU % | per server CPU-s | ×noop per CPU-s | generator CPU % "
+        "| full GCs (> 50 ms) | longest GC ms |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     names = {"noop": "GET /noop", "http": "PUT /agents/{id}/state",
              "ws": "state message on the session"}
@@ -471,7 +529,8 @@ def write_report(path: Path, ceiling: dict[str, Any], rows: list[dict[str, Any]]
             f"{r['ok_per_s'] / base:.2f} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | {bad} | "
             f"{r['errors']} | {_fmt(r['server_cpu_pct'], 0)} | "
             f"{_fmt(r['server_per_cpu_s'], 0)} | "
-            f"{_ratio(r['server_per_cpu_s'], per_cpu)} | {r['client_cpu_pct']:.0f} |")
+            f"{_ratio(r['server_per_cpu_s'], per_cpu)} | {r['client_cpu_pct']:.0f} | "
+            f"{_gc_cells(r.get('gc'))} |")
     lines.append("")
     for backend in noop:
         closed = {r["kind"]: r for r in rows if r["backend"] == backend

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 import time
 from collections.abc import AsyncIterator
@@ -85,6 +86,9 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
 
             relay = PgRelay(settings.effective_database_url, hub).start()
             hub.relay = relay
+        if settings.gc_freeze:
+            gc.collect()
+            gc.freeze()
         yield
         hub.relay = None
         pike.live.close()  # a clean stop writes every state taken

@@ -63,6 +63,11 @@ class Settings(BaseSettings):
     #: the most bytes the building map's cache may hold (prepared place maps and the last
     #: answer); past it the cache keeps only the answer and the next change merges in full.
     map_cache_max_bytes: int = Field(default=256 * 1024 * 1024, ge=1 << 20, le=1 << 36)
+    #: once started, keep the heap built so far (every module imported, the app) out of the
+    #: garbage collector's full collections (``gc.freeze``): walking it held every request
+    #: for tens of milliseconds (``docs/SERVER_BENCH.md``, the full-GC column). Off for a
+    #: process that builds many apps (the test suite): each app's cycles would be kept.
+    gc_freeze: bool = True
     #: how often agents' newest states, taken in memory, are written to the database in one
     #: batch: what a crash can lose (at most this long of acknowledged state updates), and how
     #: late other server processes see an update.

@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from tests.server.conftest import fresh_postgres
+
+# The suite builds hundreds of apps in one process: a started app freezes the heap out of the
+# full collections (``Settings.gc_freeze``), which would keep every earlier app's cycles. The
+# tests that check the freeze turn it on for their app.
+os.environ.setdefault("PIKE_GC_FREEZE", "0")
 
 
 @pytest.fixture(params=["sqlite", "postgres"])

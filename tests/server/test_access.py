@@ -3,6 +3,7 @@ operator revoking an agent's token or a single lease, and no key or token in any
 
 from __future__ import annotations
 
+import gc
 import logging
 import stat
 import threading
@@ -326,3 +327,43 @@ def test_the_agents_session_tells_it_of_the_revocation_and_does_not_dial_again(
             assert "revoked" in msg["detail"]
             assert s.wait_ended(HANG_S)  # the session ended: it does not dial again
             assert s.connects == 1 and isinstance(s.error, NotAuthorized)
+
+
+def test_metrics_time_the_garbage_collectors_pauses(client: TestClient) -> None:
+    # a full collection while the app runs shows in its histogram and the longest pause
+    def full() -> tuple[float, float]:
+        text = client.get("/metrics", headers=OP).text
+        count = next(float(line.split()[-1]) for line in text.splitlines()
+                     if line.startswith('pike_gc_pause_seconds_count{generation="2"}'))
+        longest = next(float(line.split()[-1]) for line in text.splitlines()
+                       if line.startswith('pike_gc_pause_longest_seconds{generation="2"}'))
+        return count, longest
+
+    before, _ = full()
+    gc.collect()
+    gc.collect()
+    after, longest = full()
+    assert after >= before + 2
+    assert longest > 0.0
+
+
+def test_a_started_server_keeps_its_start_up_heap_out_of_full_collections(
+        tmp_path: Path) -> None:
+    # gc_freeze (the default outside the test suite): once started, what was built is frozen
+    db_url = f"sqlite:///{tmp_path / 'p.db'}"
+    app = create_app(make_settings(db_url, tmp_path / "d", gc_freeze=True))
+    try:
+        with TestClient(app) as c:
+            assert c.get("/healthz").status_code == 200
+            assert gc.get_freeze_count() > 0
+    finally:
+        gc.unfreeze()
+        app.state.pike.engine.dispose()
+    assert gc.get_freeze_count() == 0
+    # off (as the suite runs): nothing is frozen
+    app = create_app(make_settings(db_url, tmp_path / "e", gc_freeze=False))
+    try:
+        with TestClient(app):
+            assert gc.get_freeze_count() == 0
+    finally:
+        app.state.pike.engine.dispose()
