@@ -17,7 +17,7 @@ Everything it writes to ``docs/SERVER_BENCH.md`` is computed by this run (machin
 ratios, the command). Measured, never asserted.
 
     python benchmarks/bench_server.py [--seconds 5] [--agents 100] [--postgres-url URL]
-        [--reads-agents 1000 --places 200 --versions 20 --rounds 30 | --no-reads] [--note TEXT]
+        [--reads-agents 1000 --places 200 --versions 20 --rounds 100 | --no-reads] [--note TEXT]
 """
 
 from __future__ import annotations
@@ -607,7 +607,7 @@ def main() -> int:
     parser.add_argument("--reads-agents", type=int, default=1000)
     parser.add_argument("--places", type=int, default=200)
     parser.add_argument("--versions", type=int, default=20)
-    parser.add_argument("--rounds", type=int, default=30,
+    parser.add_argument("--rounds", type=int, default=100,
                         help="new versions posted, each followed by a map read")
     parser.add_argument("--no-reads", action="store_true", help="skip the reads at scale")
     parser.add_argument("--note", default="",

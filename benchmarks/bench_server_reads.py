@@ -328,7 +328,7 @@ def main() -> int:
     parser.add_argument("--places", type=int, default=200)
     parser.add_argument("--versions", type=int, default=20)
     parser.add_argument("--seconds", type=float, default=5.0)
-    parser.add_argument("--rounds", type=int, default=30)
+    parser.add_argument("--rounds", type=int, default=100)
     parser.add_argument("--postgres-url", default=None)
     args = parser.parse_args()
     new_loop_policy()
