@@ -85,7 +85,17 @@ def build_library(
     fleet = DemoFleet(url, fleet_key, "office", agents, seed=seed).start()
     fleet.join(600.0)
     fleet.stop()
+    for a in fleet.agents:
+        taken_away(url, a.agent_id, a.client.token)
     return fleet.frame_origin
+
+
+def taken_away(url: str, agent_id: int, token: str | None) -> None:
+    """The robot is taken out of the building (the trials' worlds hold none of the robots
+    before them): its agent reports that it stands in no place, so no later robot plans
+    round, or leaves out the echoes of, a robot that is not there."""
+    with PikeClient(url, token) as client:
+        client.put_state(agent_id, "idle")
 
 
 def run_trials(
@@ -142,6 +152,7 @@ def run_trials(
         finally:
             agent.stop()
             client.close()
+            taken_away(url, reg.id, reg.token)
         t = robot.true_pose
         ok = room(t.x, t.y) == place_room[int(goal)]
         rows.append((k, names[int(here)], names[int(goal)], outcome, ok))

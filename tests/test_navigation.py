@@ -42,16 +42,21 @@ def test_nine_of_ten_seeded_trials_reach_the_named_place(tmp_path: Path) -> None
     bench = _bench()
     settings = Settings(data_dir=tmp_path, operator_key=OP_KEY, fleet_key=FLEET_KEY, dev=True)
     srv = ServerThread(create_app(settings)).start()
+    op = PikeClient(srv.url, OP_KEY)
     try:
         # the start place carries a flag: whoever leaves it runs the flag's handler first
-        op = PikeClient(srv.url, OP_KEY)
         start_id = int(op.create_place("start", flags=["elevator"])["id"])
-        op.close()
         origin = bench.build_library(srv.url, FLEET_KEY)
+        # the library's robots are out of the trials' world, and out of every place on the
+        # server: no trial plans round, or drops the echoes near, a robot not there
+        assert all(op.positions(int(p["id"])) == [] for p in op.places())
         called: list[tuple[str, int]] = []
         handlers = {"elevator": lambda agent, place_id: called.append((agent.name, place_id))}
         rows = bench.run_trials(srv.url, OP_KEY, FLEET_KEY, 10, origin, handlers=handlers)
+        # so is every trial's robot after its trial
+        assert all(op.positions(int(p["id"])) == [] for p in op.places())
     finally:
+        op.close()
         srv.stop()
     reached = [r for r in rows if r[4]]
     assert len(reached) >= 9, rows
