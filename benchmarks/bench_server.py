@@ -55,6 +55,7 @@ from loadgen import (  # noqa: E402
     ws_exchange,
 )
 
+from pike_server.services import TOUCH_INTERVAL_S  # noqa: E402
 from pike_server.settings import mask_url  # noqa: E402
 from shared.machine import describe  # noqa: E402
 
@@ -307,6 +308,29 @@ def gc_delta(before: list[dict[str, float]], after: list[dict[str, float]]) -> d
             "gen2_longest_ms_at_most": round(1000 * max(b["longest_s"] for b in before), 1)}
 
 
+async def rejoin_burst(url: str, agents: list[tuple[int, str]]) -> list[float]:
+    """Every agent at once sends one report, each on its own connection: each one's latency
+    (seconds). Run after a silence longer than ``TOUCH_INTERVAL_S``, after which the server
+    checks each agent's token in the database again: a fleet back from a network outage, or
+    agents that had stopped reporting."""
+    conns = await http_conns("127.0.0.1", _port(url), len(agents))
+    loop = asyncio.get_running_loop()
+
+    async def one(i: int) -> float:
+        aid, tok = agents[i]
+        t0 = loop.time()
+        status, _ = await conns[i].send(_put_state(aid, tok, 4))
+        if not 200 <= status < 300:
+            raise RuntimeError(f"a report after the silence was answered {status}")
+        return loop.time() - t0
+
+    try:
+        return list(await asyncio.gather(*(one(i) for i in range(len(agents)))))
+    finally:
+        for c in conns:
+            c.close()
+
+
 def _row(run: Run, server_cpu_s: float | None, gc_row: dict[str, Any] | None = None,
          extra: dict[str, Any] | None = None) -> dict[str, Any]:
     row = run.summary()
@@ -350,6 +374,16 @@ def bench_backend(backend: str, database_url: str, seconds: float, n_agents: int
         run, cpu, gcd = _timed(servers, ws_run("state max (ws)", url, agents[:CLOSED_CONNS],
                                                 seconds, None))
         rows.append(_row(run, cpu, gcd, {**tag, "kind": "ws", "load": "closed"}))
+        # the closed rows used the first CLOSED_CONNS agents: every agent is silent here
+        # for longer than TOUCH_INTERVAL_S, then all report at once (measured on its own);
+        # the paced rows after it measure the steady state
+        time.sleep(TOUCH_INTERVAL_S + 0.5)
+        lat = asyncio.run(rejoin_burst(url, agents))
+        rows.append({**tag, "kind": "rejoin", "load": "burst", "n": len(lat),
+                     "p50_ms": round(1000 * _pct(lat, 0.5), 2),
+                     "p99_ms": round(1000 * _pct(lat, 0.99), 2),
+                     "max_ms": round(1000 * max(lat), 2)})
+        print(json.dumps(rows[-1]), flush=True)
         run, cpu, gcd = _timed(servers, paced_http(f"{n_agents} × 10 Hz (http)", url,
                                                     agents, seconds))
         rows.append(_row(run, cpu, gcd, {**tag, "kind": "http", "load": "paced"}))
@@ -519,7 +553,7 @@ def write_report(path: Path, ceiling: dict[str, Any], rows: list[dict[str, Any]]
     names = {"noop": "GET /noop", "http": "PUT /agents/{id}/state",
              "ws": "state message on the session"}
     for r in rows:
-        if r["processes"] != 1:
+        if r["processes"] != 1 or r["kind"] == "rejoin":
             continue
         base = noop[r["backend"]]["ok_per_s"]
         per_cpu = noop[r["backend"]]["server_per_cpu_s"]
@@ -549,6 +583,16 @@ def write_report(path: Path, ceiling: dict[str, Any], rows: list[dict[str, Any]]
             f"{paced['http']['ok_per_s']:.0f}/s at p99 {paced['http']['p99_ms']:.1f} ms "
             f"(HTTP), {paced['ws']['ok_per_s']:.0f}/s at p99 {paced['ws']['p99_ms']:.1f} ms "
             "(websocket).")
+        rejoin = next((r for r in rows if r["backend"] == backend and r["kind"] == "rejoin"),
+                      None)
+        if rejoin is not None:
+            lines.append(
+                f"- {backend}: {rejoin['n']} agents silent for over {TOUCH_INTERVAL_S:g} s "
+                "(the server then checks each token in the database again) reporting all at "
+                f"once, each on its own connection: p50 {rejoin['p50_ms']:.0f} ms, p99 "
+                f"{rejoin['p99_ms']:.0f} ms, max {rejoin['max_ms']:.0f} ms. Measured before "
+                "the paced rows, which so start from agents heard from lately (the steady "
+                "state they measure).")
     two = [r for r in rows if r["processes"] == 2]
     if two:
         one = next(r for r in rows if r["backend"] == "postgres" and r["processes"] == 1
