@@ -21,12 +21,13 @@ import base64
 import binascii
 import hmac
 import logging
+import math
 import zlib
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import datetime
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 from sqlalchemy import (
@@ -44,6 +45,7 @@ from sqlalchemy import (
     update,
 )
 from sqlalchemy.dialects import postgresql, sqlite
+from sqlalchemy.engine import CursorResult
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 from sqlalchemy.sql.elements import ColumnElement
@@ -219,6 +221,12 @@ class Pike:
         """``_at`` now (reads this process's clock only where the statement has no clock)."""
         return self._clock_sql if self._clock_sql is not None else literal(self.clock(), Float)
 
+    def _decision_now(self) -> float:
+        """``now`` for statements that decide by ``_at``: this process's reading where they
+        have no clock of their own (SQLite); on Postgres they read the database's, so the
+        value is not used and no round trip is spent reading it."""
+        return self.clock() if self._clock_sql is None else math.nan
+
     def _cutoff(self, now: float) -> ColumnElement[float]:
         """Agents last seen before this moment are lost."""
         return self._at(now) - self.settings.agent_timeout_s
@@ -345,12 +353,25 @@ class Pike:
         return Caller("agent", agent_id, name)
 
     def touch(self, agent_id: int) -> None:
-        """Note that the agent was heard from; a lost agent's leases lapse for good first."""
-        now = self.clock()
+        """Note that the agent was heard from; a lost agent's leases lapse for good first.
+
+        The common case, an agent still live, is one conditional UPDATE (live by the same
+        clock and cutoff as the lapse); only when it matched nothing (the agent was lost, or
+        never seen) do the lapse and the update run. No reading of the database's clock of
+        its own: the statements read it (``_decision_now``)."""
+        now = self._decision_now()
         with self.tx() as s:
-            self._lapse_if_lost(s, agent_id, now)
-            s.execute(update(Agent).where(Agent.id == agent_id).values(last_seen=self._at(now)),
-                      execution_options={"synchronize_session": False})
+            live = cast(CursorResult[Any], s.execute(
+                update(Agent).where(Agent.id == agent_id, Agent.last_seen.is_not(None),
+                                    Agent.last_seen >= self._cutoff(now))
+                .values(last_seen=self._at(now)),
+                execution_options={"synchronize_session": False},
+            )).rowcount
+            if not live:
+                self._lapse_if_lost(s, agent_id, now)
+                s.execute(update(Agent).where(Agent.id == agent_id)
+                          .values(last_seen=self._at(now)),
+                          execution_options={"synchronize_session": False})
         self._touched[agent_id] = self._local()
 
     # --- agents ---------------------------------------------------------------------------

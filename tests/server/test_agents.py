@@ -147,6 +147,31 @@ def test_state_report_after_being_lost_finds_leases_lapsed(client: TestClient,
     assert r.status_code == 409 and r.json()["code"] == "lease_expired"
 
 
+def test_any_request_after_being_lost_finds_leases_lapsed_and_a_live_agent_keeps_its_own(
+        client: TestClient, clock: FakeClock) -> None:
+    # the token check of an agent silent past TOUCH_INTERVAL_S notes it heard from: one that
+    # was lost meanwhile (agent timeout 30 s) finds its leases lapsed first; one still live
+    # keeps its own (the live case is one conditional UPDATE, the lost one the full lapse)
+    client.app.state.pike.settings.lease_ttl_s = 300  # type: ignore[attr-defined]
+    a, b = register(client, "alpha"), register(client, "beta")
+    hall, room = new_place(client, "hall"), new_place(client, "room")
+    assert client.post(f"/api/v1/places/{hall}/lease", headers=a.headers).status_code == 201
+    assert client.post(f"/api/v1/places/{room}/lease", headers=b.headers).status_code == 201
+    clock.advance(20)
+    assert client.get("/api/v1/places", headers=b.headers).status_code == 200
+    clock.advance(15)  # alpha silent 35 s: lost; beta heard 15 s ago
+    assert client.get("/api/v1/places", headers=a.headers).status_code == 200
+    assert client.get("/api/v1/places", headers=b.headers).status_code == 200
+    held = [(x["resource_id"], x["holder"]) for x in client.get("/api/v1/leases",
+                                                                  headers=OP).json()]
+    assert held == [(room, b.id)]
+    shown = {x["name"]: x["state"] for x in client.get("/api/v1/agents", headers=OP).json()}
+    assert shown == {"alpha": "running", "beta": "running"}  # both heard from just now
+    r = client.put(f"/api/v1/places/{hall}/lease", headers=a.headers)
+    assert r.status_code == 409 and r.json()["code"] == "lease_expired"
+    assert client.put(f"/api/v1/places/{room}/lease", headers=b.headers).status_code == 200
+
+
 def test_an_agent_sees_where_the_others_in_a_place_stand_and_nothing_more(
         client: TestClient) -> None:
     # agents plan around each other: any agent reads the positions of the agents in a place
