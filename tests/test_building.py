@@ -111,8 +111,10 @@ MIN_BUILDING_ACCURACY = 0.85
 #: beside the one it held); since the look ahead before a doorway (a174de7) no run has, but
 #: in the runs of this test at 4e30775..cb3dfef seed 10 passed 2 of 2, seed 20 3 of 4, seed
 #: 30 1 of 1 and seed 40 0 of 4: the NE room never became a place (seed 20: every agent
-#: gave up on its doorway, "could not reach"; seed 40: the corridor never registered it). The
-#: code must change before they join (issue 16). The run also varies with the threads'
+#: gave up on its doorway, "could not reach"; seed 40: the corridor never registered it: its
+#: exploration ended done, and its map has the wall there in two broken one-cell rows, so no
+#: row shows the gap between three wall cells each side, the detector's jamb rule). The code
+#: must change before they join (issue 16). The run also varies with the threads'
 #: timing (who gets a token first, where the others stand).
 SEEDS = (0, 1)
 
