@@ -333,6 +333,17 @@ class Pike:
         # the database decides, at least every TOUCH_INTERVAL_S per agent and process: a
         # token revoked or replaced through any server stops working here within that time
         digest = domain.hash_token(key)
+        cached = self._tokens.get(digest)
+        if cached is not None:
+            # a token this process knows, of an agent still live: one statement checks it
+            # and notes the agent heard from (a fleet back after a silence); anything else
+            # (revoked, replaced, expired, lost) takes the full check below
+            now = self._decision_now()
+            with self.tx() as s:
+                fresh = self._touch_if_live(s, cached[0], now, digest)
+            if fresh:
+                self._touched[cached[0]] = self._local()
+                return Caller("agent", cached[0], cached[1])
         with self._sessions() as s:
             row = s.execute(
                 select(Agent.id, Agent.name,
@@ -352,6 +363,23 @@ class Pike:
         self.heard_from(agent_id)
         return Caller("agent", agent_id, name)
 
+    def _touch_if_live(self, s: Session, agent_id: int, now: float,
+                       digest: str | None = None) -> bool:
+        """Note the agent heard from when it is live (seen within the timeout, by the clock
+        and cutoff the lapse uses) and, given ``digest``, that token is still its own and
+        unexpired: one conditional UPDATE; whether it matched."""
+        at = self._at(now)
+        where = [Agent.id == agent_id, Agent.last_seen.is_not(None),
+                 Agent.last_seen >= self._cutoff(now)]
+        if digest is not None:
+            where += [Agent.token_hash == digest,
+                      or_(Agent.token_expires_at.is_(None), Agent.token_expires_at > at)]
+        done = cast(CursorResult[Any], s.execute(
+            update(Agent).where(*where).values(last_seen=at),
+            execution_options={"synchronize_session": False},
+        ))
+        return bool(done.rowcount == 1)
+
     def touch(self, agent_id: int) -> None:
         """Note that the agent was heard from; a lost agent's leases lapse for good first.
 
@@ -361,13 +389,7 @@ class Pike:
         its own: the statements read it (``_decision_now``)."""
         now = self._decision_now()
         with self.tx() as s:
-            live = cast(CursorResult[Any], s.execute(
-                update(Agent).where(Agent.id == agent_id, Agent.last_seen.is_not(None),
-                                    Agent.last_seen >= self._cutoff(now))
-                .values(last_seen=self._at(now)),
-                execution_options={"synchronize_session": False},
-            )).rowcount
-            if not live:
+            if not self._touch_if_live(s, agent_id, now):
                 self._lapse_if_lost(s, agent_id, now)
                 s.execute(update(Agent).where(Agent.id == agent_id)
                           .values(last_seen=self._at(now)),

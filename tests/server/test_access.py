@@ -285,6 +285,24 @@ def test_a_revoked_agents_open_sessions_are_closed_on_every_server(
         assert refused.value.code == 4401
 
 
+def test_a_token_replaced_through_another_server_is_refused_here_after_its_next_check(
+        client: TestClient, settings: Settings, clock: FakeClock) -> None:
+    # this server knows alpha's token (its cache, and alpha heard from lately); the token is
+    # replaced through another server; once the silence passes TOUCH_INTERVAL_S this server
+    # checks again, in the one statement that notes alpha heard from, and refuses the old one
+    from pike_server.services import TOUCH_INTERVAL_S
+
+    a = register(client, "alpha")
+    assert client.get(f"/api/v1/agents/{a.id}", headers=a.headers).status_code == 200
+    with TestClient(create_app(settings, clock=clock)) as other:
+        r = other.post(f"/api/v1/agents/{a.id}/token", headers=a.headers)
+        assert r.status_code == 200
+        fresh = {"Authorization": f"Bearer {r.json()['token']}"}
+    clock.advance(TOUCH_INTERVAL_S + 1)
+    assert client.get(f"/api/v1/agents/{a.id}", headers=a.headers).status_code == 401
+    assert client.get(f"/api/v1/agents/{a.id}", headers=fresh).status_code == 200
+
+
 def test_what_a_revoked_session_still_sends_is_not_taken(client: TestClient) -> None:
     # a state already on its way when the operator revokes the agent: the session is closed
     # (4401) and the state is not recorded, nor acknowledged (issue 14: 401 everywhere after)
