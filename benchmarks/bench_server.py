@@ -268,26 +268,30 @@ async def cross_process(url_a: str, url_b: str, agent: tuple[int, str], samples:
     return out
 
 
-def gc_state(url: str) -> dict[str, float]:
-    """The server's full (generation 2) collections so far from its ``/metrics``: how many,
-    their total pause, how many paused over 50 ms, the longest."""
+def metric_samples(url: str) -> list[Any]:
+    """Every sample the server's ``/metrics`` shows now (name, labels, value)."""
     from prometheus_client.parser import text_string_to_metric_families
 
     text = httpx.get(f"{url}/metrics", timeout=30,
                      headers={"Authorization": f"Bearer {OPERATOR_KEY}"}).text
+    return [smp for fam in text_string_to_metric_families(text) for smp in fam.samples]
+
+
+def gc_state(url: str) -> dict[str, float]:
+    """The server's full (generation 2) collections so far from its ``/metrics``: how many,
+    their total pause, how many paused over 50 ms, the longest."""
     out = {"count": 0.0, "sum_s": 0.0, "upto_50ms": 0.0, "longest_s": 0.0}
-    for fam in text_string_to_metric_families(text):
-        for smp in fam.samples:
-            if smp.labels.get("generation") != "2":
-                continue
-            if smp.name == "pike_gc_pause_seconds_count":
-                out["count"] = smp.value
-            elif smp.name == "pike_gc_pause_seconds_sum":
-                out["sum_s"] = smp.value
-            elif smp.name == "pike_gc_pause_seconds_bucket" and smp.labels["le"] == "0.05":
-                out["upto_50ms"] = smp.value
-            elif smp.name == "pike_gc_pause_longest_seconds":
-                out["longest_s"] = smp.value
+    for smp in metric_samples(url):
+        if smp.labels.get("generation") != "2":
+            continue
+        if smp.name == "pike_gc_pause_seconds_count":
+            out["count"] = smp.value
+        elif smp.name == "pike_gc_pause_seconds_sum":
+            out["sum_s"] = smp.value
+        elif smp.name == "pike_gc_pause_seconds_bucket" and smp.labels["le"] == "0.05":
+            out["upto_50ms"] = smp.value
+        elif smp.name == "pike_gc_pause_longest_seconds":
+            out["longest_s"] = smp.value
     return out
 
 

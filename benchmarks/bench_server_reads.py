@@ -43,6 +43,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_server import (  # noqa: E402
     OPERATOR_KEY,
     _port,
+    metric_samples,
     pike_serve,
     postgres_db,
     proc_cpu_s,
@@ -209,13 +210,8 @@ def page_through(url: str, path: str, limit: int, headers: dict[str, str]
 
 
 def scrape(url: str) -> dict[str, float]:
-    text = httpx.get(f"{url}/metrics", headers=OP, timeout=30).text
-    out = {}
-    for line in text.splitlines():
-        if line and not line.startswith("#") and "{" not in line.split()[0]:
-            name, value = line.split()[:2]
-            out[name] = float(value)
-    return out
+    """The server's unlabelled metrics now, by name."""
+    return {smp.name: float(smp.value) for smp in metric_samples(url) if not smp.labels}
 
 
 def run(backend: str, database_url: str, n_agents: int, n_places: int, n_versions: int,

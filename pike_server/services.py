@@ -217,15 +217,15 @@ class Pike:
         ``now``, this process's reading (SQLite: the one clock there is)."""
         return self._clock_sql if self._clock_sql is not None else literal(now, Float)
 
-    def _now_sql(self) -> ColumnElement[float]:
-        """``_at`` now (reads this process's clock only where the statement has no clock)."""
-        return self._clock_sql if self._clock_sql is not None else literal(self.clock(), Float)
-
     def _decision_now(self) -> float:
         """``now`` for statements that decide by ``_at``: this process's reading where they
         have no clock of their own (SQLite); on Postgres they read the database's, so the
         value is not used and no round trip is spent reading it."""
         return self.clock() if self._clock_sql is None else math.nan
+
+    def _now_sql(self) -> ColumnElement[float]:
+        """``_at`` now (reads this process's clock only where the statement has no clock)."""
+        return self._at(self._decision_now())
 
     def _cutoff(self, now: float) -> ColumnElement[float]:
         """Agents last seen before this moment are lost."""
