@@ -8,7 +8,8 @@ of it known), measured over HTTP with the lean generator (``benchmarks/loadgen.p
 1. the first ``GET /api/v1/map`` (a merge from scratch of every place's newest version);
 2. ``GET /api/v1/map`` closed loop with nothing new (the cache's answer);
 3. a new version posted, then ``GET /api/v1/map`` (the cache updated by that version), over
-   ``--rounds`` rounds, each answer checked to hold the new version;
+   ``--rounds`` rounds, each answer checked to hold the new version (timed to the body's last
+   byte; the check's JSON parse is not timed);
 4. ``GET /api/v1/map`` closed loop while an agent posts a new version every second;
 5. every agent, and every place, read page by page (``?limit=``), checked complete and without
    repeats;
@@ -19,6 +20,7 @@ of it known), measured over HTTP with the lean generator (``benchmarks/loadgen.p
 its own it prints them. Measured, never asserted (except that each answer is right).
 
     python benchmarks/bench_server_reads.py [--agents 1000 --places 200 --versions 20]
+    python benchmarks/bench_server_reads.py --only-after-new-version   # rows 1 and 3 only
 """
 
 from __future__ import annotations
@@ -146,7 +148,11 @@ def post_version(c: httpx.Client, agent: tuple[int, str], pid: int, k: int) -> i
 def after_new_versions(url: str, agent: tuple[int, str], pids: list[int], rounds: int
                        ) -> tuple[list[float], int]:
     """Each round a new version of a random place, then the map read and checked to hold it:
-    the read's latencies, and how many answers lacked the new version (0 when right)."""
+    the read's latencies, and how many answers lacked the new version (0 when right).
+
+    Timed: from sending the GET to its body's last byte (``httpx`` reads the whole body
+    before ``get`` returns), what the server is judged on; parsing the JSON to check the
+    answer comes after the time is taken."""
     rng = random.Random(7)
     lat, wrong = [], 0
     with httpx.Client(base_url=url, timeout=120) as c:
@@ -154,8 +160,10 @@ def after_new_versions(url: str, agent: tuple[int, str], pids: list[int], rounds
             pid = rng.choice(pids)
             version = post_version(c, agent, pid, k)
             t0 = time.perf_counter()
-            body = c.get("/api/v1/map", headers=OP).json()
+            r = c.get("/api/v1/map", headers=OP)
             lat.append(time.perf_counter() - t0)
+            r.raise_for_status()
+            body = r.json()
             got = {p["place_id"]: p["version"] for p in body["places"]}
             wrong += got.get(pid) != version
     return lat, wrong
@@ -215,8 +223,9 @@ def scrape(url: str) -> dict[str, float]:
 
 
 def run(backend: str, database_url: str, n_agents: int, n_places: int, n_versions: int,
-        seconds: float, rounds: int) -> dict[str, Any]:
-    """Every measurement above on one server over ``database_url``."""
+        seconds: float, rounds: int, only_after: bool = False) -> dict[str, Any]:
+    """Every measurement above on one server over ``database_url`` (with ``only_after``, only
+    1 and 3: the first map and the reads after a new version)."""
     out: dict[str, Any] = {"backend": backend, "agents": n_agents, "places": n_places,
                            "versions": n_versions}
     env = {"PIKE_RATE_PLACES_PER_MIN": "100000", "PIKE_RATE_MAP_VERSIONS_PER_MIN": "100000"}
@@ -236,16 +245,23 @@ def run(backend: str, database_url: str, n_agents: int, n_places: int, n_version
         out["map_cells"] = body["width"] * body["height"]
         out["map_bytes"] = len(first.content)
         out["map_places"] = len(body["places"])
+
+        def after() -> dict[str, Any]:
+            cpu0 = proc_cpu_s(pid)
+            lat, wrong = after_new_versions(url, agents[1], pids, rounds)
+            # the post (lease, version, release) and the read after it
+            return {**_ms(lat), "answers_without_it": wrong,
+                    "server_cpu_ms_per_round": _per(proc_cpu_s(pid) - cpu0, rounds)}
+
+        if only_after:
+            out["after_new_version"] = after()
+            print(json.dumps(out), flush=True)
+            return out
         cpu0 = proc_cpu_s(pid)
         cached = asyncio.run(map_readers(url, seconds, "map reads, nothing new"))
         out["cached"] = {**cached.summary(),
                          "server_cpu_ms_per_read": _per(proc_cpu_s(pid) - cpu0, cached.done)}
-        cpu0 = proc_cpu_s(pid)
-        lat, wrong = after_new_versions(url, agents[1], pids, rounds)
-        # the post (lease, version, release) and the read after it
-        out["after_new_version"] = {**_ms(lat), "answers_without_it": wrong,
-                                    "server_cpu_ms_per_round": _per(proc_cpu_s(pid) - cpu0,
-                                                                    rounds)}
+        out["after_new_version"] = after()
         cpu0 = proc_cpu_s(pid)
         mixed, written = asyncio.run(readers_with_writer(url, agents[2], pids, seconds))
         out["mixed"] = {**mixed.summary(), "versions_posted": written,
@@ -326,17 +342,21 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=5.0)
     parser.add_argument("--rounds", type=int, default=100)
     parser.add_argument("--postgres-url", default=None)
+    parser.add_argument("--only-after-new-version", action="store_true",
+                        help="only the first map and the reads after a new version (rows 1 "
+                             "and 3): their figures as JSON, no report")
     args = parser.parse_args()
     new_loop_policy()
+    shape = (args.agents, args.places, args.versions, args.seconds, args.rounds)
+    only = args.only_after_new_version
     if args.postgres_url:
         with postgres_db(args.postgres_url) as url:
-            r = run("postgres", url, args.agents, args.places, args.versions, args.seconds,
-                    args.rounds)
+            r = run("postgres", url, *shape, only_after=only)
     else:
         with tempfile.TemporaryDirectory() as tmp:
-            r = run("sqlite", f"sqlite:///{tmp}/reads.sqlite3", args.agents, args.places,
-                    args.versions, args.seconds, args.rounds)
-    print("\n".join(report_lines(r)))
+            r = run("sqlite", f"sqlite:///{tmp}/reads.sqlite3", *shape, only_after=only)
+    if not only:
+        print("\n".join(report_lines(r)))
     return 0
 
 
