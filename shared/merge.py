@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy import ndimage
+from scipy import ndimage, signal
 
 from shared.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 
@@ -749,14 +749,77 @@ REFINE_MARGIN = 0.2
 
 def refine_by_matching(window_m: float = 0.4, margin: float = REFINE_MARGIN) -> Refine:
     """A ``Refine`` that corrects a placement by grid matching within ``window_m``, when the
-    grids agree better elsewhere by more than ``margin``."""
-    from shared.matching import match
+    grids agree better elsewhere by more than ``margin``: ``shared.matching.match`` (no
+    rotations, near the estimate) within ``window_m``, against its score at the estimate
+    (within half a cell of it). Both come from one set of correlations (``_near_scores``),
+    with the same values the two ``match`` calls give."""
 
     def refine(
         part: OccupancyGrid, base: OccupancyGrid, est: tuple[float, float]
     ) -> tuple[float, float]:
-        m = match(part, base, rotations=False, near=est, window_m=window_m)
-        here = match(part, base, rotations=False, near=est, window_m=part.resolution_m / 2)
-        return (m.dx, m.dy) if m.score - here.score > margin else est
+        scores = _near_scores(part, base, est)
+        if scores is None:
+            return est
+        (wide, _), (_, here) = (_best_near(*scores, est, w) for w in (window_m,
+                                                                       part.resolution_m / 2))
+        if wide is not None and wide[2] - here > margin:
+            return wide[0], wide[1]
+        return est
 
     return refine
+
+
+#: ``shared.matching.match``'s prior: score per metre (L1) away from the estimate
+_PRIOR_PER_M = 0.2
+
+
+def _near_scores(part: OccupancyGrid, base: OccupancyGrid, est: tuple[float, float]
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """What ``shared.matching.match(part, base, rotations=False, near=est)`` scores, for every
+    offset (full-mode correlation, the same operations, so the same values): the scores with
+    the prior's cost taken, and the offsets' dy (rows) and dx (columns); None when ``part``
+    knows no cell."""
+    if abs(part.resolution_m - base.resolution_m) > 1e-9:
+        raise ValueError("maps must share a resolution")
+    res = base.resolution_m
+    p_occ = (base.data == OCCUPIED).astype(np.float64)
+    p_free = (base.data == FREE).astype(np.float64)
+    q_occ = (part.data == OCCUPIED).astype(np.float64)
+    q_free = (part.data == FREE).astype(np.float64)
+    n_known = q_occ.sum() + q_free.sum()
+    if n_known == 0:
+        return None
+    agree = signal.correlate(p_occ, q_occ, mode="full", method="fft")
+    agree += signal.correlate(p_free, q_free, mode="full", method="fft")
+    clash = signal.correlate(p_occ, q_free, mode="full", method="fft")
+    clash += signal.correlate(p_free, q_occ, mode="full", method="fft")
+    score = (agree - 2.0 * clash) / n_known
+    h, w = part.data.shape
+    # the corner of part's frame as match takes it (no quarter turn: the corners' least x, y)
+    x0, y0 = part.origin
+    x1, y1 = x0 + part.cols * part.resolution_m, y0 + part.rows * part.resolution_m
+    corners = np.array([(x0, y0), (x1, y0), (x0, y1), (x1, y1)]) @ np.array([[1.0, 0.0],
+                                                                            [-0.0, 1.0]])
+    ox, oy = float(corners[:, 0].min()), float(corners[:, 1].min())
+    dys = base.origin[1] + (np.arange(score.shape[0]) - h + 1) * res - oy
+    dxs = base.origin[0] + (np.arange(score.shape[1]) - w + 1) * res - ox
+    dist = np.hypot(dys - est[1], 0)[:, None] + np.abs(dxs - est[0])[None, :]
+    return score - _PRIOR_PER_M * dist, dys, dxs
+
+
+def _best_near(score: np.ndarray, dys: np.ndarray, dxs: np.ndarray, est: tuple[float, float],
+               window_m: float) -> tuple[tuple[float, float, float] | None, float]:
+    """``match``'s answer within ``window_m`` of ``est``: (dx, dy, score) of the first best
+    offset in row-major order (None when the window holds no offset), and its score (-inf
+    when none). The window is a rectangle of rows and columns: the first best in it is the
+    first best of the whole array with everything outside it at -inf."""
+    rows = np.flatnonzero(~(np.abs(dys - est[1]) > window_m))
+    cols = np.flatnonzero(~(np.abs(dxs - est[0]) > window_m))
+    sub = score[np.ix_(rows, cols)]
+    if not np.isfinite(sub).any():
+        return None, -np.inf
+    i, j = np.unravel_index(int(np.argmax(sub)), sub.shape)
+    best = float(sub[i, j])
+    if not best > -np.inf:
+        return None, -np.inf
+    return (float(dxs[cols[j]]), float(dys[rows[i]]), best), best
