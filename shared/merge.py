@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from scipy import fft as sp_fft
 from scipy import ndimage, signal
 
 from shared.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
@@ -357,23 +358,25 @@ def _rects(maps: Sequence[OccupancyGrid], boxes: Sequence[Box],
     """Where each map (its box where it is laid) lies in the building map, as ``fuse`` lays
     it on the lattice ``inner`` and that lattice (at ``shift`` cells) on the building map's
     (``outer``: rows, columns): clipped to both, as the two fusions clip (None: nothing of it
-    inside)."""
+    inside). All maps at once (``np.rint`` rounds half to even, as ``round`` does)."""
+    if not maps:
+        return []
     bx0, by0, rows, cols = inner
-    out: list[Rect | None] = []
-    for g, (x0, y0, _, _) in zip(maps, boxes, strict=True):
-        r0 = int(round((y0 - by0) / res))
-        c0 = int(round((x0 - bx0) / res))
-        # rows of g inside the inner lattice, then inside the outer one
-        gr0 = max(0, -r0, -(r0 + shift[0]))
-        gr1 = min(g.rows, rows - r0, outer[0] - (r0 + shift[0]))
-        gc0 = max(0, -c0, -(c0 + shift[1]))
-        gc1 = min(g.cols, cols - c0, outer[1] - (c0 + shift[1]))
-        if gr1 <= gr0 or gc1 <= gc0:
-            out.append(None)
-            continue
-        r, c = r0 + shift[0], c0 + shift[1]
-        out.append((r + gr0, r + gr1, c + gc0, c + gc1, gr0, gc0))
-    return out
+    corner = np.array([b[:2] for b in boxes], dtype=np.float64)
+    size = np.array([g.data.shape for g in maps], dtype=np.int64)
+    r0 = np.rint((corner[:, 1] - by0) / res).astype(np.int64)
+    c0 = np.rint((corner[:, 0] - bx0) / res).astype(np.int64)
+    r, c = r0 + shift[0], c0 + shift[1]
+    zero = np.zeros_like(r0)
+    # rows of g inside the inner lattice, then inside the outer one
+    gr0 = np.maximum(np.maximum(zero, -r0), -r)
+    gr1 = np.minimum(np.minimum(size[:, 0], rows - r0), outer[0] - r)
+    gc0 = np.maximum(np.maximum(zero, -c0), -c)
+    gc1 = np.minimum(np.minimum(size[:, 1], cols - c0), outer[1] - c)
+    rects = zip((r + gr0).tolist(), (r + gr1).tolist(), (c + gc0).tolist(),
+                (c + gc1).tolist(), gr0.tolist(), gc0.tolist(), strict=True)
+    inside = ((gr1 > gr0) & (gc1 > gc0)).tolist()
+    return [rect if ok else None for ok, rect in zip(inside, rects, strict=True)]
 
 
 def _paint(data: np.ndarray, window: Window, own: Sequence[Painted],
@@ -789,10 +792,26 @@ def _near_scores(part: OccupancyGrid, base: OccupancyGrid, est: tuple[float, flo
     n_known = q_occ.sum() + q_free.sum()
     if n_known == 0:
         return None
-    agree = signal.correlate(p_occ, q_occ, mode="full", method="fft")
-    agree += signal.correlate(p_free, q_free, mode="full", method="fft")
-    clash = signal.correlate(p_occ, q_free, mode="full", method="fft")
-    clash += signal.correlate(p_free, q_occ, mode="full", method="fft")
+    if min(*p_occ.shape, *q_occ.shape) > 1:
+        # signal.correlate(p, q, mode="full", method="fft") is, step for step, the inverse
+        # transform of the product of p's and reversed q's transforms at the next fast
+        # lengths, cut to the full size: each plane's transform is taken once, not twice
+        full = [a + b - 1 for a, b in zip(p_occ.shape, q_occ.shape, strict=True)]
+        fshape = [sp_fft.next_fast_len(n, True) for n in full]
+        cut = (slice(full[0]), slice(full[1]))
+        po, pf, qo, qf = (sp_fft.rfftn(x, fshape, axes=[0, 1]) for x in (
+            p_occ, p_free, q_occ[::-1, ::-1].conj(), q_free[::-1, ::-1].conj()))
+
+        def corr(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+            return np.asarray(sp_fft.irfftn(a * b, fshape, axes=[0, 1]))[cut]
+
+        agree = corr(po, qo) + corr(pf, qf)
+        clash = corr(po, qf) + corr(pf, qo)
+    else:  # an axis of length 1 is broadcast, not transformed: as correlate does it
+        agree = signal.correlate(p_occ, q_occ, mode="full", method="fft")
+        agree += signal.correlate(p_free, q_free, mode="full", method="fft")
+        clash = signal.correlate(p_occ, q_free, mode="full", method="fft")
+        clash += signal.correlate(p_free, q_occ, mode="full", method="fft")
     score = (agree - 2.0 * clash) / n_known
     h, w = part.data.shape
     # the corner of part's frame as match takes it (no quarter turn: the corners' least x, y)

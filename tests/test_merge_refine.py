@@ -60,6 +60,12 @@ def _cases() -> list[tuple[OccupancyGrid, OccupancyGrid, tuple[float, float]]]:
     hall = box_map(-3.0, -1.0, 3.0, 1.0, door_x=0.0)
     for est in ((0.3, 0.2), (-0.2, 0.1), (0.0, 0.35), (0.05, 0.05)):
         cases.append((own_part(hall), hall, est))
+    # grids one row or one column thick (no transform along that axis)
+    for shape in ((1, 30), (25, 1)):
+        line = OccupancyGrid(np.full(shape, FREE, dtype=np.float32), RES, (-1.2, -0.05))
+        line.data[0, 0] = OCCUPIED
+        cases.append((line, hall, (0.1, 0.2)))
+        cases.append((own_part(hall), line, (0.0, 0.0)))
     # a part that knows nothing
     blank = OccupancyGrid(np.full((10, 12), UNKNOWN, dtype=np.float32), RES, (-0.6, -0.5))
     cases.append((blank, hall, (0.0, 0.0)))
