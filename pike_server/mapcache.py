@@ -10,8 +10,10 @@ What a request costs:
   only their places are prepared again (decoded, resampled, own part), and only the
   placements whose refinement reads changed cells are matched again (``merge.MergeMemo``).
   The building grid is painted again only in the windows of the places whose maps or
-  placement changed (when the building's bounds stay), and so are its int8 cells. The answer
-  is the one a merge from scratch gives (the tests compare them).
+  placement changed (when the building's bounds stay), and so are its int8 cells and their
+  base64 (only the 3-byte groups those windows' rows touch are encoded again); the JSON is
+  the rest of the answer rendered, with that base64 spliced in. The answer is the one a
+  merge from scratch gives (the tests compare them).
 
 Memory: the cache holds each place's newest map per author (not its history), prepared once,
 and the last answer (grid, its int8 cells, and its JSON). ``nbytes()`` counts all of it (in
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import base64
 import logging
+import math
 import threading
 import zlib
 from collections.abc import Callable
@@ -57,6 +60,39 @@ class Built:
     grid: OccupancyGrid
     body: bytes
     cells: np.ndarray
+
+
+#: how the answer's JSON holds its data while the rest of it is rendered (only there: a quote
+#: inside a JSON string is escaped)
+_NO_DATA = b'"data":""'
+
+
+def patch_base64(encoded: bytes, raw: bytes, spans: list[tuple[int, int]]) -> bytes:
+    """``base64.b64encode(raw)``, given ``encoded`` (the encoding of a ``raw`` of the same
+    length that differs from it only within ``spans``, [start, end) byte ranges): only the
+    3-byte groups the spans touch are encoded again."""
+    if not spans:
+        return encoded
+    out = bytearray(encoded)
+    n = len(raw)
+    for start, end in spans:
+        a, e = start // 3 * 3, min(n, -(-end // 3) * 3)
+        if e > a:
+            out[a // 3 * 4:a // 3 * 4 + -(-(e - a) // 3) * 4] = base64.b64encode(raw[a:e])
+    return bytes(out)
+
+
+def _same(a: float, b: float) -> bool:
+    """The same float, to its sign (0.0 and -0.0 are written apart)."""
+    return a == b and math.copysign(1.0, a) == math.copysign(1.0, b)
+
+
+def render(public: BuildingMapPublic, data: bytes) -> bytes:
+    """``public.model_dump_json()`` (whose ``data`` is ``data``, base64) as bytes, the big
+    string spliced in rather than serialised (base64 needs no escaping in JSON)."""
+    head = public.model_copy(update={"data": ""}).model_dump_json().encode()
+    at = head.index(_NO_DATA) + len(_NO_DATA) - 1
+    return b"".join((head[:at], data, head[at:]))
 
 
 @dataclass
@@ -112,6 +148,8 @@ class BuildingMapCache:
         self._max_id = 0
         self._gateways: list[tuple[Any, ...]] | None = None
         self._built: Built | None = None
+        #: each place's offset in the last answer
+        self._offsets: dict[int, PlaceOffset] = {}
         self.stats = CacheStats()
         #: ``nbytes()`` as of the last merge (what /metrics reads, without the lock)
         self.bytes_held = 0
@@ -250,25 +288,39 @@ class BuildingMapCache:
         last = self._built
         if (merged.changed is not None and last is not None
                 and last.grid.data is merged.since):
-            # only these windows of the grid changed: only they are converted again
+            # only these windows of the grid changed: only they are converted and encoded
+            # again (each window's rows as one span of the row-major cells)
             cells = last.cells.copy()
+            spans = []
             for r0, r1, c0, c1 in merged.changed:
                 cells[r0:r1, c0:c1] = OccupancyGrid(grid.data[r0:r1, c0:c1]).to_int8()
+                if r1 > r0 and c1 > c0:
+                    spans.append((r0 * grid.cols + c0, (r1 - 1) * grid.cols + c1))
+            data = patch_base64(last.public.data.encode("ascii"), cells.tobytes(), spans)
         else:
             cells = grid.to_int8()
+            data = base64.b64encode(cells.tobytes())
+        places = []
+        for pid, (ox, oy) in sorted(merged.offsets.items()):
+            # a place laid as last time keeps its object (answers never change them)
+            off = self._offsets.get(pid)
+            if (off is None or off.version != versions[pid] or not _same(off.x, ox)
+                    or not _same(off.y, oy)):
+                off = self._offsets[pid] = PlaceOffset(place_id=pid, version=versions[pid],
+                                                       x=ox, y=oy)
+            places.append(off)
         public = BuildingMapPublic(
             root_place=root,
-            places=[PlaceOffset(place_id=pid, version=versions[pid], x=ox, y=oy)
-                    for pid, (ox, oy) in sorted(merged.offsets.items())],
+            places=places,
             resolution=grid.resolution_m,
             origin=[grid.origin[0], grid.origin[1], 0.0],
             width=grid.cols,
             height=grid.rows,
-            data=base64.b64encode(cells.tobytes()).decode("ascii"),
+            data=data.decode("ascii"),
             left_out=sorted(warnings),
             warnings=[warnings[pid] for pid in sorted(warnings)],
         )
-        return Built(public, grid, public.model_dump_json().encode(), cells)
+        return Built(public, grid, render(public, data), cells)
 
     def reset(self) -> None:
         """Forget everything (the next answer is merged from scratch)."""
@@ -277,6 +329,7 @@ class BuildingMapCache:
             self._newest.clear()
             self._count = self._max_id = 0
             self._gateways = self._built = None
+            self._offsets.clear()
             self.bytes_held = 0
 
     def _trim(self) -> None:

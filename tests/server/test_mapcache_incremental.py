@@ -2,10 +2,11 @@
 ``shared.merge.MergeMemo``): after each new version only the windows of the places whose maps
 or placement changed are painted again, and only refinements whose cells changed are matched
 again; yet every answer is, byte for byte, the one a fresh process (an empty cache: a merge
-from scratch) gives on the same database, and the map the test merges itself from what it
-uploaded. The sequence covers a version that shrinks its place's bounds, one that grows the
-building's, a place left out (its newest version unreadable) and back, and a version with the
-same cells as the last.
+from scratch) gives on the same database, the map the test merges itself from what it
+uploaded, and the JSON pydantic writes for the answer the cache holds (its body is patched
+and spliced, not written whole). The sequence covers a version that shrinks its place's
+bounds, one that grows the building's, a place left out (its newest version unreadable) and
+back, and a version with the same cells as the last.
 """
 
 from __future__ import annotations
@@ -95,6 +96,9 @@ def test_each_answer_is_patched_yet_byte_for_byte_a_merge_from_scratch(
         r = client.get("/api/v1/map", headers=OP)
         assert r.status_code == 200, r.text
         assert r.content == _from_scratch(settings, clock)
+        # the body (its base64 patched, spliced into the rest) is what pydantic writes for
+        # the answer the cache holds
+        assert r.content == cache.get().public.model_dump_json().encode()
         body: dict[str, object] = r.json()
         _assert_is_full_merge(body, lib)
         assert cache.stats.versions_read == read + 1  # only the new version was read
