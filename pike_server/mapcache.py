@@ -204,7 +204,14 @@ class BuildingMapCache:
                       MapVersion.version).order_by(MapVersion.id)
         rows = s.execute(meta.where(MapVersion.id > self._max_id)).all()
         top = max((int(r.id) for r in rows), default=self._max_id)
-        upto = int(s.scalar(select(func.count(MapVersion.id)).where(MapVersion.id <= top)) or 0)
+        if top == max_id and self._count + len(rows) == count:
+            # what the count just read says of the versions up to the highest id: the rows
+            # folded and these are all of them (a version that commits later, with a lower
+            # id, shows in the next read's count)
+            upto = count
+        else:
+            upto = int(s.scalar(select(func.count(MapVersion.id))
+                                .where(MapVersion.id <= top)) or 0)
         if self._count + len(rows) != upto:
             # a version with a lower id than one seen committed later: every place's newest
             # per author again (metadata only; folding a version twice changes nothing)

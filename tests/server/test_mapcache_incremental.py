@@ -16,6 +16,7 @@ import zlib
 import numpy as np
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
+from sqlalchemy import func, select
 
 from pike_server.app import create_app
 from pike_server.models import MapVersion
@@ -29,6 +30,8 @@ from tests.server.test_map_cache import (
     Library,
     _assert_is_full_merge,
     _building,
+    _row,
+    _versions,
     _with_box,
 )
 
@@ -129,3 +132,35 @@ def test_each_answer_is_patched_yet_byte_for_byte_a_merge_from_scratch(
     again = step((a.id, pids[1]), lib.newest[(pids[1], a.id)], patched=True)
     assert cache.stats.refines == refines and cache.stats.same_cells > same
     assert again["data"] == before["data"]
+
+
+def test_a_late_lower_id_that_lands_with_a_higher_one_is_not_missed(
+        client: TestClient, app: FastAPI, settings: Settings, clock: FakeClock) -> None:
+    """Between two reads a version with a lower id than one already read commits, and so does
+    one with a higher id: the versions above the highest seen are one fewer than the count
+    grew by, so the cache reads every version's metadata again (it takes the count as read
+    only when the new rows account for all of it)."""
+    cache = app.state.pike.map_cache
+    lib, pids, a, _b = _building(client)
+    pike = app.state.pike
+    # each place's next version number (whoever wrote its last)
+    nxt = {pid: 1 + max(v for (p, _w), v in _versions(app).items() if p == pid)
+           for pid in pids}
+    with pike.tx() as s:
+        top = int(s.scalar(select(func.max(MapVersion.id))))
+        template = s.scalars(select(MapVersion).where(MapVersion.place_id == pids[1])).first()
+        assert template is not None and template.author_id == a.id
+        grids = {pid: _with_box(lib.newest[(pid, a.id)], 0.5, 0.5) for pid in pids[1:4]}
+        s.add(_row(template, top + 10, pids[1], grids[pids[1]], nxt[pids[1]]))
+    lib.newest[(pids[1], a.id)] = grids[pids[1]]
+    assert client.get("/api/v1/map", headers=OP).content == _from_scratch(settings, clock)
+    rescans = cache.stats.rescans
+    with pike.tx() as s:
+        s.add(_row(template, top + 5, pids[2], grids[pids[2]], nxt[pids[2]]))
+        s.add(_row(template, top + 20, pids[3], grids[pids[3]], nxt[pids[3]]))
+    lib.newest[(pids[2], a.id)] = grids[pids[2]]
+    lib.newest[(pids[3], a.id)] = grids[pids[3]]
+    r = client.get("/api/v1/map", headers=OP)
+    assert r.content == _from_scratch(settings, clock)
+    _assert_is_full_merge(r.json(), lib)
+    assert cache.stats.rescans == rescans + 1
