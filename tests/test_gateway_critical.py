@@ -116,3 +116,23 @@ def test_a_room_with_no_opening_has_no_gateway() -> None:
     d = _grid(56, 56)
     _room(d, 2, 2, 51, 53)
     assert building_gateways(OccupancyGrid(d, RES, (0.0, 0.0))) == []
+
+
+def test_a_corridors_cross_section_is_no_gateway_but_its_door_is() -> None:
+    """A corridor 2.8 m wide and 12 m long between thick walls (three cells, as sonar maps a
+    real wall seen from both sides), a room south of it through a 0.9 m door: wall to wall,
+    every cross-section of the corridor is a gap of a door's shape along the grid, with walls
+    running on in line at both ends, but only the door bounds a place (the free space narrows
+    there, not along the corridor)."""
+    d = _grid(70, 126)
+    d[27:61, 1:124] = OCCUPIED  # the corridor's walls, three cells thick
+    d[30:58, 2:122] = FREE  # the corridor, rows 30-57 (2.8 m), closed at both ends
+    _room(d, 5, 40, 26, 70)  # the room south of it (its north wall is the corridor's)
+    d[27:30, 50:59] = FREE  # the door, columns 50-58 (0.9 m), through the thick wall
+    grid = OccupancyGrid(d, RES, (0.0, 0.0))
+    found = building_gateways(grid)
+    assert len(found) == 1, found
+    (g,) = found
+    cx, cy = _at(grid, 28, 54)
+    assert math.hypot(g.x - cx, g.y - cy) <= 0.3, (g, cx, cy)
+    assert abs(g.width - 0.9) <= 0.15, g

@@ -36,6 +36,7 @@ from aike_agent.mapping.gateways import (
     MIN_WIDTH_M,
     Gateway,
     find_gateways,
+    pinches,
     separating,
 )
 from shared.grid import FREE, OCCUPIED, OccupancyGrid
@@ -264,13 +265,15 @@ def _seen_through(
 def building_gateways(grid: OccupancyGrid, max_width_m: float = MAX_WIDTH_M) -> list[Gateway]:
     """Every opening of a cleaned map: the critical points of its free space, and the gaps in
     its walls along the grid (``find_gateways``: doors the skeleton misses where the wall
-    beyond is not seen) that have the place on both sides joined only through them
+    beyond is not seen) where the free space narrows (``pinches``: a corridor's cross-section,
+    wall to wall, is a gap of the same shape but bounds no place, as the explorer already
+    holds while it explores), that have the place on both sides joined only through them
     (``separating``) and free space seen on both sides; one gateway per opening."""
     free = grid.data == FREE
     res = grid.resolution_m
     depth = int(math.ceil(GAP_DEPTH_M / res))
     gaps = []
-    for g in separating(grid, find_gateways(grid, max_width_m=max_width_m)):
+    for g in separating(grid, pinches(grid, find_gateways(grid, max_width_m=max_width_m))):
         mid = grid.world_to_cell(g.x, g.y)
         v = (math.sin(g.direction), math.cos(g.direction))
         if _seen_through(free, (float(mid[0]), float(mid[1])), v, depth):
