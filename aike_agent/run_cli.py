@@ -36,6 +36,9 @@ def register(sub: Any) -> None:
     p.add_argument("--goal", help="the place to navigate to or refine")
     p.add_argument("--speed", default="max", help="simulated seconds per second, or max")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-steps", type=int, metavar="N",
+                   help="each place's step budget (default: a safety net growing with the "
+                   "place's mapped area)")
     p.add_argument("--noise", default="realistic", choices=["realistic", "none"])
     p.add_argument("--state-dir", help="where the agent keeps its token (AIKE_STATE_DIR)")
     p.add_argument("--stay", action="store_true",
@@ -122,6 +125,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from shared.world import WorldError
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    if args.max_steps is not None and args.max_steps < 1:
+        raise UsageError("--max-steps must be at least 1")
     start_pose = parse_xy(args.start_pose, "--start-pose") if args.start_pose else None
     robot: Robot
     if args.robot.startswith("sim:"):
@@ -175,7 +180,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise UsageError(f"cannot reach {args.server}: {exc}") from None
     agent = FleetAgent(
         client, agent_id, args.name, robot, seed=args.seed, start_pose=start_pose,
-        deadlines=deadlines, order_seen=order_seen,
+        deadlines=deadlines, order_seen=order_seen, max_steps=args.max_steps,
     )
     session = AgentSession(args.server, agent_id, token, on_message=agent.on_message)
     agent.session = session

@@ -74,7 +74,7 @@ class AgentBase:
         robot: Robot,
         session: AgentSession | None = None,
         state_period_s: float = 0.5,
-        max_steps: int = 150,
+        max_steps: int | None = None,
         seed: int = 0,
         handlers: dict[str, Callable[[Any, int], None]] | None = None,
         start_pose: tuple[float, float] | None = None,
@@ -91,6 +91,8 @@ class AgentBase:
         self.robot = GuardedRobot(robot, self.control)
         self.session = session
         self.state_period_s = state_period_s
+        #: each place's step budget: None is the explorer's automatic one (Explorer.budget,
+        #: growing with the place's mapped area), so a hall or a long corridor is not cut short.
         self.max_steps = max_steps
         self.seed = seed
         self.handlers = handlers or {}

@@ -5,7 +5,7 @@ PIKE server on SQLite in a thread, simulated agents sharing one world at full sp
 Usage: python benchmarks/bench_building.py [--dev-seeds 0,1,2,3] [--held-out-seeds 10,20,30,40]
                                            [--plans Freiburg101_scan,office_c,lab_b_scan,office_d]
                                            [--plan-seeds 0] [--dock NAME=X,Y ...]
-                                           [--agents 1,2,3] [--budget-agents 3]
+                                           [--agents 1,2,3] [--fixed-agents 3]
                                            [--wall-limit-s 720] [--jobs 1]
                                            [--out docs/BUILDING_BENCH.md]
 (``--jobs N`` runs up to N explorations at once, each in its own process with its own server:
@@ -29,9 +29,10 @@ runs from the dock ``pike demo`` picks without ``--start`` (``pike_server.demo.d
 world's start, else ``World.open_spot``, the most central clear spot of the largest open region),
 the other robots behind it; ``--dock NAME=X,Y`` adds runs of that plan from a given dock,
 ``--dock NAME=hub`` from the clearest point of the true room with the most doorways. Each
-place's exploration has ``pike demo``'s fixed step budget (``DemoFleet.max_steps``); the
-``--budget-agents`` counts also run with the explorer's automatic budget (``max_steps=None``,
-growing with the place's free space). Scored on the merged building map (``GET /map``, in the
+place's exploration has ``pike demo``'s step budget (``DemoFleet.max_steps``: None, the
+explorer's automatic one, growing with the place's free space); the ``--fixed-agents`` counts
+also run with the fixed ``FIXED_STEPS`` a place that the fleet had before, to show what a fixed
+budget costs. Scored on the merged building map (``GET /map``, in the
 first robot's start frame) at its best translation within 2 cells (``shared.accuracy.Scorer``):
 
 - **rooms reached**: true rooms at least ``REACHED_FRACTION`` of whose free cells the map shows
@@ -72,7 +73,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 
@@ -103,8 +104,11 @@ HELD_OUT_SEEDS = (10, 20, 30, 40)
 #: development half's smallest, 10 rooms; office_c, 34; lab_b_scan and office_d, the held-out
 #: half's two smallest unfurnished, 24 and 25).
 PLANS = ("Freiburg101_scan", "office_c", "lab_b_scan", "office_d")
-#: The step budget of each place's exploration in ``pike demo`` (``DemoFleet.max_steps``).
+#: The step budget of each place's exploration in ``pike demo`` (``DemoFleet.max_steps``;
+#: None: the explorer's automatic budget).
 DEMO_STEPS = DemoFleet.max_steps
+#: The fixed budget a place the fleet had until 2026-12-17, run beside it for comparison.
+FIXED_STEPS = 150
 #: A true room is reached when the merged map shows at least this share of its cells free.
 REACHED_FRACTION = 0.5
 #: A picked dock in a true room smaller than this is called out (the robots crowd it).
@@ -388,10 +392,8 @@ def one_run(world_name: str, agents: int, seed: int,
     with tempfile.TemporaryDirectory() as d:
         settings = Settings(data_dir=Path(d), operator_key=OP, fleet_key=FLEET, dev=True)
         srv = ServerThread(create_app(settings)).start()
-        # max_steps None reaches the explorer as its automatic budget (FleetAgent passes it
-        # on), though DemoFleet's field is typed int
         fleet = DemoFleet(srv.url, FLEET, where, agents, seed=seed, dock=dock,
-                          max_steps=cast(int, max_steps))
+                          max_steps=max_steps)
         t0 = time.perf_counter()
         sampler = _PoseSampler(fleet)
         fleet.start()
@@ -559,10 +561,10 @@ def _cell(text: str) -> str:
 
 def plan_settings(args: argparse.Namespace) -> list[tuple[int, int | None]]:
     """(agents, step budget) of the plan runs: every agent count with the demo's budget, then
-    the ``--budget-agents`` counts with the automatic one; the most agents first."""
+    the ``--fixed-agents`` counts with ``FIXED_STEPS``; the most agents first."""
     out: list[tuple[int, int | None]] = [(n, DEMO_STEPS) for n in sorted(args.agents,
                                                                             reverse=True)]
-    out += [(n, None) for n in sorted(args.budget_agents, reverse=True)]
+    out += [(n, FIXED_STEPS) for n in sorted(args.fixed_agents, reverse=True)]
     return out
 
 
@@ -575,9 +577,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--dock", type=_dock, action="append", default=[],
                     help="NAME=X,Y or NAME=hub: also run that plan from this dock (besides "
                     "the one picked as pike demo does)")
-    ap.add_argument("--budget-agents", type=_seeds, default=(3,),
-                    help="agent counts that also run the plans with the explorer's automatic "
-                    "step budget per place (instead of the demo's fixed one)")
+    ap.add_argument("--fixed-agents", type=_seeds, default=(3,),
+                    help=f"agent counts that also run the plans with a fixed budget of "
+                    f"{FIXED_STEPS} steps a place (instead of the demo's automatic one)")
     ap.add_argument("--agents", type=_seeds, default=(1, 2, 3))
     ap.add_argument("--wall-limit-s", type=float, default=720.0,
                     help="each fleet is halted after this much wall time")
@@ -627,7 +629,7 @@ def main() -> None:
                f"'{listed(args.plans)}' --plan-seeds {listed(args.plan_seeds)} "
                + "".join(f"--dock {k}={v if isinstance(v, str) else f'{v[0]:g},{v[1]:g}'} "
                          for k, v in args.dock)
-               + f"--agents {listed(args.agents)} --budget-agents '{listed(args.budget_agents)}' "
+               + f"--agents {listed(args.agents)} --fixed-agents '{listed(args.fixed_agents)}' "
                f"--wall-limit-s {args.wall_limit_s:g} "
                f"--jobs {args.jobs}")
     saved = {
@@ -775,10 +777,11 @@ def _plan_section(saved: dict[str, Any], plan_runs: list[dict[str, Any]]) -> lis
         "server / linked (crossed, the place beyond known) / left unlinked after some agent "
         "dropped them.",
         "",
-        f"Step budget: `{saved['demo_steps']}` is `pike demo`'s (each place's exploration "
-        "stops after that many steps, `DemoFleet.max_steps`); `auto` is the explorer's own "
-        "(`max_steps=None`: it grows with the free space), run to see what the fixed budget "
-        "costs. Dock: `picked` as `pike demo` picks it without `--start`; `given` by `--dock "
+        f"Step budget: `{steps_of.get(saved['demo_steps'], saved['demo_steps'])}` is `pike "
+        "demo`'s (`DemoFleet.max_steps`; `auto`: the explorer's own, `max_steps=None`, a "
+        "safety net growing with the place's free space); a number is a fixed budget a place "
+        "(each place's exploration stops after that many steps), run to see what it costs. "
+        "Dock: `picked` as `pike demo` picks it without `--start`; `given` by `--dock "
         "NAME=X,Y`; `hub` by `--dock NAME=hub`, the clearest point of the true room with the "
         "most doorways (the corridor or hall a fleet would be set down in; from the ground "
         "truth, no tuning); the true room the dock lies in, its area and doorways. Place "

@@ -89,7 +89,7 @@ class DemoFleet:
     count: int = 3
     speed: float | None = None
     noise: str = "realistic"
-    max_steps: int = 150
+    max_steps: int | None = None  # each place's step budget (None: the explorer's automatic one)
     seed: int = 0
     stagger_s: float = 0.5
     dock: tuple[float, float] | None = None  # the first robot's start (default: the world's)
@@ -234,6 +234,9 @@ def _configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--speed", default="20", help="simulated seconds per second, or max")
+    p.add_argument("--max-steps", type=int, metavar="N",
+                   help="each place's step budget (default: a safety net growing with the "
+                   "place's mapped area)")
     p.add_argument("--database-url", help="SQLAlchemy URL (default: SQLite in the data dir)")
     p.add_argument("--data-dir", help="PIKE data directory (PIKE_DATA_DIR)")
 
@@ -256,6 +259,8 @@ def _demo(args: argparse.Namespace) -> int:
             raise CliError(f"--speed must be a number or max, got {args.speed!r}", 2) from None
         if not (speed > 0 and math.isfinite(speed)):
             raise CliError("--speed must be positive", 2)
+    if args.max_steps is not None and args.max_steps < 1:
+        raise CliError("--max-steps must be at least 1", 2)
     dock = _parse_dock(args.start)
     try:
         world = load_world(args.world)
@@ -314,7 +319,7 @@ def _run_demo(args: argparse.Namespace, speed: float | None, world: Any,
         previous = {sig: signal.signal(sig, lambda *_a: stopping.set())
                     for sig in (signal.SIGINT, signal.SIGTERM)}
     fleet = DemoFleet(server.url, fleet_key_of(settings), args.world, args.agents, speed,
-                      dock=starts[0])
+                      max_steps=args.max_steps, dock=starts[0])
     try:
         fleet.start()
         for line in demo_banner(server.url, settings, args, starts[0], dock is None, scratch):

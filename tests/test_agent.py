@@ -479,7 +479,7 @@ def test_an_agent_without_work_sees_others_still_mapping(server: ServerThread) -
         _close(busy)
 
 
-def test_a_bad_start_pose_is_one_clear_line(tmp_path: Path) -> None:
+def test_a_bad_start_pose_or_step_budget_is_one_clear_line(tmp_path: Path) -> None:
     import os
     import subprocess
     import sys
@@ -490,6 +490,10 @@ def test_a_bad_start_pose_is_one_clear_line(tmp_path: Path) -> None:
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=60, env=dict(os.environ))
     assert done.returncode == 2
     assert "--start-pose" in done.stderr and "Traceback" not in done.stderr
+    done = subprocess.run([*cmd[:-4], "--max-steps", "0", *cmd[-2:]], capture_output=True,
+                          text=True, timeout=60, env=dict(os.environ))
+    assert done.returncode == 2
+    assert "--max-steps must be at least 1" in done.stderr and "Traceback" not in done.stderr
 
 
 def test_a_docked_agent_knows_where_it_stands_in_the_start_place(server: ServerThread) -> None:

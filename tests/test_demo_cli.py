@@ -190,3 +190,16 @@ def test_demo_with_a_bad_start_says_why_in_one_line(tmp_path: Path, start: str,
     )
     assert done.returncode == 2, (done.stdout, done.stderr)
     assert why in done.stderr and "Traceback" not in done.stderr + done.stdout, done.stderr
+
+
+def test_demo_with_a_step_budget_below_one_says_why_in_one_line(tmp_path: Path) -> None:
+    # the budget is each place's; none at all would end every exploration before its first move
+    done = subprocess.run(
+        [str(Path(sys.executable).parent / "pike"), "demo", "--world", str(_plan(tmp_path)),
+         "--max-steps", "0", "--port", str(free_port())],
+        env=_clean_env(tmp_path), capture_output=True, text=True, timeout=HANG_S,
+    )
+    assert done.returncode == 2, (done.stdout, done.stderr)
+    assert "--max-steps must be at least 1" in done.stderr, done.stderr
+    assert "Traceback" not in done.stderr + done.stdout
+
