@@ -1,8 +1,8 @@
 """Every use of the wall clock in ``tests/``, found by pattern and judged one by one.
 
 No test may assert on wall time or thread timing (it must hold on a loaded 2-core machine).
-This script finds each place a test reads the clock, sleeps, or waits with a wall-clock limit,
-and says what it is:
+This script finds each place a test reads the clock, sleeps, sets a timer (``threading.Timer``)
+or waits with a wall-clock limit, and says what it is:
 
 - **hang bound**: a wait that fails (with a message, or an exception) only when nothing happens
   at all, with a limit of at least ``HANG_FLOOR_S``; how fast it happens is not under test;
@@ -43,6 +43,7 @@ HANG_FLOOR_S = 10.0
 CLOCKS = {("time", "time"), ("time", "monotonic"), ("time", "perf_counter"),
           ("time", "process_time"), ("datetime", "now"), ("datetime", "utcnow")}
 SLEEPS = {("time", "sleep"), ("asyncio", "sleep")}
+TIMERS = {("threading", "Timer")}
 WAIT_METHODS = {"wait", "join", "recv", "result", "acquire", "get"}
 MARKER = "wall-clock:"
 
@@ -66,18 +67,6 @@ REVIEWED: dict[tuple[str, str], tuple[str, str]] = {
     ("test_motion_right.py", "time.sleep(min(timeout or 0.05, 0.05))"): (
         "reviewed", "a fake websocket's recv that has nothing to say: paces its caller's "
         "loop, no assertion on time"),
-    ("pioneer/conftest.py", 'kw.setdefault("answer_timeout_s", 1.0)'): (
-        "open", "issue 15: the driver's fault detection runs on the wall clock against an "
-        "emulator in wall-clock ticks (time_scale 5); a loaded machine that delays a SIP "
-        "1 s fails a test that is not about faults. Move the emulator tests to the stepped "
-        "clock"),
-    ("pioneer/conftest.py", 'kw.setdefault("sync_timeout_s", 0.5)'): (
-        "open", "issue 15: as answer_timeout_s: a wall-clock limit under test load"),
-    ("pioneer/conftest.py", "end = time.monotonic() + timeout_s"): (
-        "open", "issue 15: wait_until's 5 s wall-clock default for emulator waits; callers "
-        "assert its result. Raise it to a hang bound or step the emulator's clock"),
-    ("pioneer/conftest.py", "while time.monotonic() < end:"): (
-        "open", "issue 15: wait_until's check of that 5 s limit"),
     ("server/test_two_servers.py", 'httpx.get(f"{u}/healthz", timeout=1)'): (
         "reviewed", "one try of a start-up poll (a refusal or a timeout is caught and tried "
         "again); the poll's own limit is the 240 s deadline"),
@@ -85,28 +74,23 @@ REVIEWED: dict[tuple[str, str], tuple[str, str]] = {
         "reviewed", "one try of a start-up poll (caught and tried again, up to 600 times)"),
     ("server/test_two_servers.py", "p.wait(5)"): (
         "reviewed", "reaping a process just killed, in clean-up; nothing is asserted"),
-    ("pioneer/test_faults.py", "robot = connect(emu.url, answer_timeout_s=0.5)"): (
-        "open", "issue 15: the fault under test (no SIPs) is detected on the wall clock; "
-        "the test asserts the fault, not its timing, but a loaded machine can make it early"),
-    ("pioneer/test_faults.py", "robot = connect(emu.pty_path, answer_timeout_s=0.5)"): (
-        "open", "issue 15: as above, on the pty"),
+    ("pioneer/test_faults.py", "sync_timeout_s=PioneerConfig.sync_timeout_s"): (
+        "reviewed", "the driver's default (1 s), the pace of its SYNC retries: a SYNC echo that "
+        "lost a byte is sent again after it, and one that is only late (a loaded machine) is "
+        "sent again too and the late echo skipped, so the test connects either way; four "
+        "misses in a row would fail it (the driver's sync_tries), as with any client"),
     ("pioneer/test_faults.py", "PioneerConfig(sync_timeout_s=0.2, sync_tries=3)"): (
-        "open", "issue 15: a sync that must fail; it fails whatever the load (no answer), "
-        "the limit only sets how long it takes"),
-    ("pioneer/test_faults.py", 'PioneerConfig(answer_timeout_s=0.3)'): (
-        "open", "issue 15: loop:// never answers, so the fault comes whatever the load; "
-        "the limit only sets how long it takes"),
-    ("pioneer/test_driver.py", "baudrate=9600, timeout=0.5"): (
-        "open", "issue 15: a serial read limit on the emulator's pty under test load"),
+        "reviewed", "the silent robot never answers, so the sync fails whatever the load: the "
+        "limit sets only how long it takes; the test asserts the error and the three SYNC0 "
+        "tries the robot heard (an event count, waited for with a hang bound)"),
+    ("pioneer/test_faults.py", "PioneerConfig(answer_timeout_s=0.3)"): (
+        "reviewed", "loop:// echoes the SYNCs but never sends a SIP, so the fault comes "
+        "whatever the load: the limit sets only how long it takes"),
 }
 
 
 #: Helpers read by hand whose every call with a short limit shares one verdict.
-WAITERS: dict[str, tuple[str, str]] = {
-    "wait_until": ("open", "issue 15: an emulator wait on the wall clock (the emulator runs "
-                   "in wall-clock ticks at time_scale 5) whose result is asserted; raise the "
-                   "default to a hang bound or run the emulator on its stepped clock"),
-}
+WAITERS: dict[str, tuple[str, str]] = {}
 
 
 @dataclass
@@ -162,13 +146,13 @@ def _names(tree: ast.Module) -> dict[str, float]:
             put(node.targets[0].id, _number(node.value, out))
         elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
             put(node.target.id, _number(node.value, out))
-    for node in ast.walk(tree):
-        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-            args = node.args.posonlyargs + node.args.args
-            for arg, default in zip(args[len(args) - len(node.args.defaults):],
-                                    node.args.defaults, strict=True):
+    for fn in ast.walk(tree):
+        if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            args = fn.args.posonlyargs + fn.args.args
+            for arg, default in zip(args[len(args) - len(fn.args.defaults):],
+                                    fn.args.defaults, strict=True):
                 put(arg.arg, _number(default, out))
-            for arg, kwd in zip(node.args.kwonlyargs, node.args.kw_defaults, strict=True):
+            for arg, kwd in zip(fn.args.kwonlyargs, fn.args.kw_defaults, strict=True):
                 put(arg.arg, _number(kwd, out))
     return out
 
@@ -205,13 +189,22 @@ def _bound(verdict_of: float | None) -> tuple[str, str]:
     return "unreviewed", f"a limit of {verdict_of:g} s, under the {HANG_FLOOR_S:g} s floor"
 
 
-def _imported(tree: ast.Module, trees: dict[str, ast.Module]) -> dict[str, float]:
-    """Constants a test imports from another module of tests/ (``from tests.x import N``)."""
+def _imported(tree: ast.Module, trees: dict[str, ast.Module],
+              here: str = "") -> dict[str, float]:
+    """Constants a test imports from another module of tests/ (``from tests.x import N``, or
+    ``from .x import N`` in the module ``here``)."""
     out: dict[str, float] = {}
     for node in tree.body:
-        if isinstance(node, ast.ImportFrom) and node.module \
-                and node.module.split(".")[0] == "tests":
+        if not isinstance(node, ast.ImportFrom) or not node.module:
+            continue
+        rel = ""
+        if node.level == 0 and node.module.split(".")[0] == "tests":
             rel = "/".join(node.module.split(".")[1:]) + ".py"
+        elif node.level > 0:
+            base = Path(here).parent.parts
+            base = base[:len(base) - (node.level - 1)] if node.level > 1 else base
+            rel = "/".join([*base, *node.module.split(".")]) + ".py"
+        if rel:
             if rel in trees:
                 theirs = _names(trees[rel])
                 out.update({a.asname or a.name: theirs[a.name] for a in node.names
@@ -277,6 +270,10 @@ def scan_file(rel: str, text: str, tree: ast.Module,
                     add(node, "deadline check", verdict, f"checks the limit set on line {line}")
                 else:
                     add(node, "clock read", "unreviewed", "")
+            elif name in TIMERS:  # threading.Timer(s, fn): fn runs s wall seconds later
+                given = node.args[0] if node.args else next(
+                    (k.value for k in node.keywords if k.arg == "interval"), None)
+                add(node, "timer", *_bound(_number(given, names)))
             elif name in SLEEPS:
                 if in_loop(node):
                     add(node, "sleep", "poll", "paces a loop that waits for an event")
@@ -305,7 +302,7 @@ def scan_file(rel: str, text: str, tree: ast.Module,
             else:  # kw.setdefault("answer_timeout_s", 1.0), setattr(m, "AUTH_TIMEOUT_S", 0.05)
                 for key, value in zip(node.args, node.args[1:], strict=False):
                     if isinstance(key, ast.Constant) and "timeout" in str(key.value).lower():
-                        add(node, f"limit ({key.value})", *_bound(_number(value, names)))
+                        add(node, f"limit ({str(key.value)})", *_bound(_number(value, names)))
             if isinstance(node.func, ast.Attribute) and node.func.attr == "timeout" \
                     and _dotted(node.func.value) == ("pytest", "mark") \
                     or _dotted(node.func) == ("mark", "timeout"):
@@ -344,7 +341,7 @@ def scan(root: Path = TESTS) -> tuple[list[Hit], list[tuple[str, str]]]:
     trees = {rel: ast.parse(t) for rel, t in texts.items()}
     waiters = _waiters(trees)
     hits = [h for rel in texts for h in scan_file(rel, texts[rel], trees[rel], waiters,
-                                                  _imported(trees[rel], trees))]
+                                                  _imported(trees[rel], trees, rel))]
     used: set[tuple[str, str]] = set()
     for h in hits:
         for (path, fragment), (verdict, reason) in REVIEWED.items():
@@ -408,9 +405,10 @@ def report(hits: list[Hit], stale: list[tuple[str, str]]) -> str:
             "- Tolerances that a wall-clock simulation widens: the Pioneer emulator moves in "
             "wall-clock ticks (`tests/pioneer`, time_scale 5), so its distance and angle "
             "tolerances (0.01 m, 1.5 degrees) may depend on how late a tick comes; no clock "
-            "is on those lines, so they are not in the table. The emulator's waits and the "
-            "driver's fault limits are listed above as open (issue 15): the emulator's "
-            "stepped clock, used by its replay tests, would remove both."]
+            "is on those lines, so they are not in the table. The tests' waits on the emulator "
+            "are hang bounds (`HANG_S` in tests/pioneer/conftest.py), its faults are "
+            "injected by event order (a command it hears, a step of its simulation), not by "
+            "timers, and the driver's fault limits that a test sets are read above."]
     if stale:
         out += ["", "Review entries that matched nothing (stale): "
                 + "; ".join(f"{p}: `{f}`" for p, f in stale)]

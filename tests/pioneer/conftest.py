@@ -11,6 +11,10 @@ from aike_agent.robot.sim import SimRobot
 from shared.world import World
 
 TIME_SCALE = 5.0
+#: A bound on a hang (wall seconds), never a timing: every wait here is for an event (a SIP, a
+#: command the emulator logged, a count reaching a value) and fails only if it never comes.
+#: The emulator runs in wall-clock ticks, so how soon it comes depends on the machine's load.
+HANG_S = 60.0
 
 
 def box_world(size_m: float = 6.0, res: float = 0.05) -> World:
@@ -45,12 +49,14 @@ def make_emulator(world):
 
 @pytest.fixture
 def connect():
-    """Connect drivers (closed at teardown); quick fault detection for tests."""
+    """Connect drivers (closed at teardown). The driver's wall-clock fault limits default to a
+    hang bound here: a test that is not about a silent robot must not fail because a loaded
+    machine delayed a SIP or an echo; a test about one passes its own limit."""
     robots: list[PioneerRobot] = []
 
     def conn(url: str, **kw) -> PioneerRobot:
-        kw.setdefault("answer_timeout_s", 1.0)
-        kw.setdefault("sync_timeout_s", 0.5)
+        kw.setdefault("answer_timeout_s", HANG_S)
+        kw.setdefault("sync_timeout_s", HANG_S)
         robot = PioneerRobot.connect(url, PioneerConfig(**kw))
         robots.append(robot)
         return robot
@@ -60,8 +66,9 @@ def connect():
         robot.close()
 
 
-def wait_until(cond, timeout_s: float = 5.0, poll_s: float = 0.005) -> bool:
-    """Poll ``cond`` until true or ``timeout_s`` (wall) passes."""
+def wait_until(cond, timeout_s: float = HANG_S, poll_s: float = 0.005) -> bool:
+    """Poll ``cond`` until true; False only if ``timeout_s`` (wall, a hang bound) passes first.
+    Callers assert the event, never how soon it came."""
     import time
 
     end = time.monotonic() + timeout_s

@@ -11,7 +11,7 @@ from aike_agent.robot.base import PIONEER1_SONARS, RobotError, normalize_angle, 
 from aike_agent.robot.pioneer import protocol as p
 from aike_agent.robot.pioneer.driver import turn_goal
 
-from .conftest import wait_until
+from .conftest import HANG_S, wait_until
 
 
 def test_connect_over_tcp_reads_name_class_subclass_and_picks_pioneer1_units(
@@ -107,12 +107,15 @@ def test_driver_over_a_pty_connects_moves_rotates_and_senses(make_emulator, conn
 
 def test_robot_left_open_by_a_crashed_client_is_closed_and_resynced(make_emulator, connect):
     emu = make_emulator(pty=True, tcp=False)
-    # a client that syncs and opens, then dies without CLOSE: the robot keeps streaming SIPs
-    port = serial.serial_for_url(emu.pty_path, baudrate=9600, timeout=0.5)
-    for cmd in (0, 1, 2, 1):
+    # a client that syncs and opens, then dies without CLOSE: the robot keeps streaming SIPs.
+    # It reads each SYNC echo whole (the read ends when the bytes are there; the limit is a
+    # hang bound), so no echo is left on the line for the driver to take for its own
+    port = serial.serial_for_url(emu.pty_path, baudrate=9600, timeout=HANG_S)
+    echoes = [b"\x00", b"\x01", p.encode_sync2(emu.name, "Pioneer", emu.model)]
+    for cmd, echo in zip((0, 1, 2), echoes, strict=True):
         port.write(p.encode_command(cmd))
-        if cmd != 1 or emu.sips_sent == 0:
-            port.read(3 if cmd != 2 else 60)
+        assert port.read(len(p.frame(echo))) == p.frame(echo)
+    port.write(p.encode_command(p.Command.OPEN))
     assert wait_until(lambda: emu.sips_sent > 3)
     port.close()
     robot = connect(emu.pty_path)

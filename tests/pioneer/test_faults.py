@@ -7,7 +7,6 @@ import _thread
 import collections
 import math
 import signal
-import threading
 
 import pytest
 
@@ -18,18 +17,69 @@ from aike_agent.robot.pioneer.protocol import Command
 
 from .conftest import wait_until
 
+#: The driver's limit for a silent robot in the test about one: a hang bound (see
+#: conftest.HANG_S), so only a robot that really went silent trips it, never a SIP that a loaded
+#: machine delayed. The fault is the limit's expiry; how soon it comes is not under test.
+SILENT_S = 10.0
 
-def _later(seconds: float, fn) -> threading.Timer:
-    t = threading.Timer(seconds, fn)
-    t.daemon = True
-    t.start()
-    return t
+
+class _OnCommand(collections.deque):
+    """The emulator's command log, calling ``action`` (once, in the emulator's thread) when the
+    first command that ``when`` accepts arrives: by event order, not by a timer, so the fault
+    comes while the motion is surely under way (a timer fires late on a loaded machine, after
+    the motion had ended)."""
+
+    def __init__(self, log: collections.deque, when, action) -> None:
+        super().__init__(log, maxlen=log.maxlen)
+        self.when, self.action, self.fired = when, action, False
+
+    def append(self, item: tuple[float, int, int | bytes | None]) -> None:
+        super().append(item)
+        _, cmd, arg = item
+        if not self.fired and self.when(cmd, arg):
+            self.fired = True
+            self.action()
+
+
+def _on(emu, when, action) -> _OnCommand:
+    hook = _OnCommand(emu.commands, when, action)
+    emu.commands = hook
+    return hook
+
+
+class _Once:
+    fired = False
+
+
+def _on_motion(emu, when, action) -> _Once:
+    """Call ``action`` (once, in the emulator's thread, between two steps of its simulation)
+    at the first simulated step at which ``when(v_mps, w_radps)`` holds: the motion is under
+    way, whatever the load, and any command that started it has been acted on."""
+    step, once = emu.sim.step, _Once()
+
+    def stepped(v_mps: float, w_radps: float, dt_s: float) -> bool:
+        blocked = step(v_mps, w_radps, dt_s)
+        if not once.fired and when(v_mps, w_radps):
+            once.fired = True
+            action()
+        return blocked
+
+    emu.sim.step = stepped
+    return once
+
+
+def _driving(cmd: int, arg: int | bytes | None) -> bool:
+    """A forward velocity: a move's first command."""
+    return cmd == Command.VEL and bool(arg)
+
 
 
 def test_dropped_bytes_corrupt_checksums_and_garbage_are_survived(make_emulator, connect):
     faults = Faults(drop_byte_p=0.002, corrupt_p=0.1, garbage_p=0.1)
     emu = make_emulator(faults=faults, seed=3)
-    robot = connect(emu.url)
+    # a SYNC echo that lost a byte is tried again after sync_timeout_s (a late one is skipped
+    # when it comes): the driver's own default, not the hang bound, or a lost echo costs 60 s
+    robot = connect(emu.url, sync_timeout_s=PioneerConfig.sync_timeout_s)
     assert len(robot.sense()) == 7
     # a motion ends at rest on the reported pose, lost SIPs or not: within the driver's
     # tolerances (5 mm, 1 degree) and one odometry unit
@@ -59,14 +109,17 @@ def test_stalled_wheels_end_the_move_with_a_stall_and_stop(make_emulator, connec
 
 def test_robot_that_stops_answering_mid_move_is_stopped_and_reported(make_emulator, connect):
     emu = make_emulator()
-    robot = connect(emu.url, answer_timeout_s=0.5)
-    _later(0.15, lambda: setattr(emu.faults, "mute", True))
-    with pytest.raises(RobotError, match="stopped answering"):
-        robot.move(3.0)
+    robot = connect(emu.url, answer_timeout_s=SILENT_S)
+    hook = _on(emu, _driving, lambda: setattr(emu.faults, "mute", True))
+    with pytest.raises(RobotError, match=r"stopped answering \(no SIP for"):
+        robot.move(3.0)  # the reader thread's fault, not a waiting call's own give-up
+    assert hook.fired  # the robot went silent during the move, after its first command
     # the fault ended the move: the robot got nowhere near the 3 m it was sent
     assert robot.odometry().y < 2.5
-    # the driver sent STOP although the robot no longer talks back
+    # the driver sent STOP although the robot no longer talks back, after the move's start
     assert wait_until(lambda: emu.stops >= 1) and not emu.motors_running
+    cmds = [c for _, c, _ in emu.commands]
+    assert Command.STOP in cmds[cmds.index(Command.VEL):]
     with pytest.raises(RobotError, match="stopped answering"):
         robot.sense()
     robot.close()  # never raises
@@ -75,11 +128,11 @@ def test_robot_that_stops_answering_mid_move_is_stopped_and_reported(make_emulat
 
 def test_disconnect_mid_rotate_over_tcp_is_reported(make_emulator, connect):
     emu = make_emulator()
-    robot = connect(emu.url, answer_timeout_s=0.5)
-    _later(0.1, emu.disconnect)
-    with pytest.raises(RobotError, match="lost the connection|stopped answering"):
+    robot = connect(emu.url)  # answer_timeout_s a hang bound: the loss itself is the event
+    hook = _on_motion(emu, lambda v, w: w != 0.0, emu.disconnect)
+    with pytest.raises(RobotError, match="lost the connection"):
         robot.rotate(math.radians(720))
-    assert not emu.motors_running
+    assert hook.fired and not emu.motors_running
     robot.close()
     # the emulator still listens: a new client connects and drives
     again = connect(emu.url)
@@ -88,11 +141,11 @@ def test_disconnect_mid_rotate_over_tcp_is_reported(make_emulator, connect):
 
 def test_disconnect_mid_move_over_a_pty_is_reported(make_emulator, connect):
     emu = make_emulator(pty=True, tcp=False)
-    robot = connect(emu.pty_path, answer_timeout_s=0.5)
-    _later(0.1, emu.disconnect)
-    with pytest.raises(RobotError):
+    robot = connect(emu.pty_path)  # answer_timeout_s a hang bound: the loss is the event
+    hook = _on_motion(emu, lambda v, w: v > 0.0, emu.disconnect)
+    with pytest.raises(RobotError, match="lost the connection"):
         robot.move(3.0)
-    assert not emu.motors_running
+    assert hook.fired and not emu.motors_running
     robot.close()
 
 
@@ -111,26 +164,13 @@ def test_unopenable_port_fails_with_a_clear_error(tmp_path):
         PioneerRobot.connect("socket://127.0.0.1:1")
 
 
-class _CtrlCOnFirstVel(collections.deque):
-    """The emulator's command log, pressing Ctrl-C (in the main thread) when the first
-    forward velocity arrives: by event order, so the move is surely under way (a timer
-    fired late on a loaded machine, after the move had ended)."""
-
-    def append(self, item: tuple[float, int, int | bytes | None]) -> None:
-        super().append(item)
-        _, cmd, arg = item
-        if cmd == Command.VEL and arg and not getattr(self, "pressed", False):
-            self.pressed = True
-            _thread.interrupt_main()
-
-
 def test_ctrl_c_during_a_move_stops_the_motors(make_emulator, connect):
     # Ctrl-C as a command line gets it: Python's own handler, whatever a test before this
     # one left installed (interrupt_main does nothing under SIG_IGN or SIG_DFL)
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     emu = make_emulator()
     robot = connect(emu.url)
-    emu.commands = _CtrlCOnFirstVel(emu.commands, maxlen=emu.commands.maxlen)
+    _on(emu, _driving, _thread.interrupt_main)  # Ctrl-C once the move is under way
     try:
         with pytest.raises(KeyboardInterrupt):
             robot.move(3.0)
@@ -154,9 +194,13 @@ def test_watchdog_is_only_a_warning_on_mobilesim(make_emulator, connect):
 def test_stop_from_another_thread_ends_a_running_move(make_emulator, connect):
     emu = make_emulator()
     robot = connect(emu.url)
-    _later(0.2, robot.stop)  # e.g. an operator's pause arriving over the websocket
+    # e.g. an operator's pause arriving over the websocket: sent from the emulator's thread
+    # once the robot has driven 0.2 m (in simulated, not wall, time)
+    start_y = emu.sim.true_pose.y
+    hook = _on_motion(emu, lambda v, w: emu.sim.true_pose.y - start_y > 0.2, robot.stop)
     result = robot.move(2.0)
-    assert 0.0 < result.distance_m < 1.5 and not result.stalled
+    assert hook.fired
+    assert 0.2 < result.distance_m < 1.5 and not result.stalled
     assert wait_until(lambda: not emu.motors_running) and emu.stops >= 1
     assert robot.move(0.2).distance_m == pytest.approx(0.2, abs=0.02)  # usable afterwards
 
