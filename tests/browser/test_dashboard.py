@@ -399,10 +399,13 @@ def test_robots_moving_redraw_only_the_robots_and_a_zoom_ends_sharp_at_the_new_v
     before = p.locator("#map-picture").bounding_box()
     wall = _screen_of(p, 2.0, -0.55, building)
     p.mouse.move(*wall)
+    k0 = p.evaluate("window.pikeDashboard.view.k")  # px per metre before the wheel
     for _ in range(3):
         p.mouse.wheel(0, -200)
-    k0 = before["width"] / (building["width"] * building["resolution"])  # px per metre
-    p.wait_for_function("(k) => window.pikeDashboard.view.k > 2 * k", arg=k0)
+    # all three turns taken (each scales by exp(0.0015 * 200)), however late the page gets
+    # them: wait for the view they make, not for part of it
+    p.wait_for_function("(k) => window.pikeDashboard.view.k >= 0.999 * k",
+                        arg=k0 * math.exp(0.0015 * 600))
     p.wait_for_function(settled)
     after = p.locator("#map-picture").bounding_box()
     assert after["width"] == pytest.approx(before["width"] * math.exp(0.0015 * 600), rel=0.01)
