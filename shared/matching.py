@@ -27,7 +27,12 @@ class Match:
     score: float
 
 
-def _planes(data: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+#: ``match``'s prior near an estimate: score per metre (L1) away from it.
+PRIOR_PER_M = 0.2
+
+
+def planes(data: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A trinary grid's occupied and free cells as 0/1 planes (what the scores correlate)."""
     return (data == OCCUPIED).astype(np.float64), (data == FREE).astype(np.float64)
 
 
@@ -37,7 +42,7 @@ def match(
     rotations: bool = True,
     near: tuple[float, float] | None = None,
     window_m: float = 0.5,
-    prior_per_m: float = 0.2,
+    prior_per_m: float = PRIOR_PER_M,
     free_at: tuple[float, float] | None = None,
 ) -> Match:
     """The best placement of ``partial`` in ``place`` (both on lattices of one resolution);
@@ -51,11 +56,11 @@ def match(
     if free_at is not None:
         rotations = False
     res = place.resolution_m
-    p_occ, p_free = _planes(place.data)
+    p_occ, p_free = planes(place.data)
     best = Match(0.0, 0.0, 0, -np.inf)
     for k in range(4 if rotations else 1):
         data = np.rot90(partial.data, k)
-        q_occ, q_free = _planes(data)
+        q_occ, q_free = planes(data)
         n_known = q_occ.sum() + q_free.sum()
         if n_known == 0:
             continue
@@ -67,7 +72,7 @@ def match(
         score = (agree - 2.0 * clash) / n_known
         h, w = data.shape
         # partial's rotated frame: its lower-left corner lies at the rotated origin
-        ox, oy = _rotated_origin(partial, k)
+        ox, oy = rotated_origin(partial, k)
         if near is not None:
             # full-mode index (i, j) puts partial cell (0, 0) on place cell (i - h + 1, j - w + 1)
             dys = place.origin[1] + (np.arange(score.shape[0]) - h + 1) * res - oy
@@ -115,7 +120,7 @@ def _lands_free(
     return out
 
 
-def _rotated_origin(g: OccupancyGrid, k: int) -> tuple[float, float]:
+def rotated_origin(g: OccupancyGrid, k: int) -> tuple[float, float]:
     """Lower-left corner of ``g`` after rotating its frame by k quarter turns about (0, 0)."""
     res = g.resolution_m
     x0, y0 = g.origin

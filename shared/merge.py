@@ -29,6 +29,7 @@ from scipy import fft as sp_fft
 from scipy import ndimage, signal
 
 from shared.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
+from shared.matching import PRIOR_PER_M, planes, rotated_origin
 
 #: A refinement of a placement: (partial, base, estimate) -> corrected offset (dx, dy).
 Refine = Callable[[OccupancyGrid, OccupancyGrid, tuple[float, float]], tuple[float, float]]
@@ -772,10 +773,6 @@ def refine_by_matching(window_m: float = 0.4, margin: float = REFINE_MARGIN) -> 
     return refine
 
 
-#: ``shared.matching.match``'s prior: score per metre (L1) away from the estimate
-_PRIOR_PER_M = 0.2
-
-
 def _near_scores(part: OccupancyGrid, base: OccupancyGrid, est: tuple[float, float]
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """What ``shared.matching.match(part, base, rotations=False, near=est)`` scores, for every
@@ -785,10 +782,8 @@ def _near_scores(part: OccupancyGrid, base: OccupancyGrid, est: tuple[float, flo
     if abs(part.resolution_m - base.resolution_m) > 1e-9:
         raise ValueError("maps must share a resolution")
     res = base.resolution_m
-    p_occ = (base.data == OCCUPIED).astype(np.float64)
-    p_free = (base.data == FREE).astype(np.float64)
-    q_occ = (part.data == OCCUPIED).astype(np.float64)
-    q_free = (part.data == FREE).astype(np.float64)
+    p_occ, p_free = planes(base.data)
+    q_occ, q_free = planes(part.data)
     n_known = q_occ.sum() + q_free.sum()
     if n_known == 0:
         return None
@@ -814,16 +809,11 @@ def _near_scores(part: OccupancyGrid, base: OccupancyGrid, est: tuple[float, flo
         clash += signal.correlate(p_free, q_occ, mode="full", method="fft")
     score = (agree - 2.0 * clash) / n_known
     h, w = part.data.shape
-    # the corner of part's frame as match takes it (no quarter turn: the corners' least x, y)
-    x0, y0 = part.origin
-    x1, y1 = x0 + part.cols * part.resolution_m, y0 + part.rows * part.resolution_m
-    corners = np.array([(x0, y0), (x1, y0), (x0, y1), (x1, y1)]) @ np.array([[1.0, 0.0],
-                                                                            [-0.0, 1.0]])
-    ox, oy = float(corners[:, 0].min()), float(corners[:, 1].min())
+    ox, oy = rotated_origin(part, 0)  # the corner of part's frame as match takes it
     dys = base.origin[1] + (np.arange(score.shape[0]) - h + 1) * res - oy
     dxs = base.origin[0] + (np.arange(score.shape[1]) - w + 1) * res - ox
     dist = np.hypot(dys - est[1], 0)[:, None] + np.abs(dxs - est[0])[None, :]
-    return score - _PRIOR_PER_M * dist, dys, dxs
+    return score - PRIOR_PER_M * dist, dys, dxs
 
 
 def _best_near(score: np.ndarray, dys: np.ndarray, dxs: np.ndarray, est: tuple[float, float],
