@@ -55,10 +55,6 @@ REVIEWED: dict[tuple[str, str], tuple[str, str]] = {
     ("server/test_ws.py", 'monkeypatch.setattr(ws_module, "AUTH_TIMEOUT_S", 0.05)'): (
         "reviewed", "the server's limit for a first message, shortened so a silent socket "
         "is closed soon; the test asserts the close code (4401), the same whenever it comes"),
-    ("test_agent_session.py", "if self.released.wait(HANG_S):"): (
-        "open", "issue 10 (the session's test, new): HANG_S is 5 s; on a loaded machine a "
-        "release later than that makes the stub's renewal succeed, and the test passes "
-        "without the race it is about. Raise HANG_S past the 10 s floor"),
     ("test_agent_session.py", "datetime.now(UTC) + timedelta(seconds=15.0)"): (
         "reviewed", "the stub server's answer: an expiry it hands back; nothing is measured"),
     ("server/test_client.py", "timeout=httpx.Timeout(2.0, connect=1.0)"): (
