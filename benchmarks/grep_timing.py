@@ -2,7 +2,10 @@
 
 No test may assert on wall time or thread timing (it must hold on a loaded 2-core machine).
 This script finds each place a test reads the clock, sleeps, sets a timer (``threading.Timer``)
-or waits with a wall-clock limit, and says what it is:
+or waits with a wall-clock limit, under its own name or another (``from time import sleep as
+nap``, ``import time as clock``, ``pause = time.sleep``, a helper of tests/ reached through
+``from . import helpers`` or renamed, a limit read from such a helper's constant), and says
+what it is:
 
 - **hang bound**: a wait that fails (with a message, or an exception) only when nothing happens
   at all, with a limit of at least ``HANG_FLOOR_S``; how fast it happens is not under test;
@@ -119,6 +122,8 @@ def _number(node: ast.AST | None, names: dict[str, float]) -> float | None:
         return float(node.value)
     if isinstance(node, ast.Name):
         return names.get(node.id)
+    if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name):
+        return names.get(f"{node.value.id}.{node.attr}")  # helpers.HANG_S
     if isinstance(node, ast.BinOp):
         a, b = _number(node.left, names), _number(node.right, names)
         if a is None or b is None:
@@ -190,33 +195,117 @@ def _imported(tree: ast.Module, trees: dict[str, ast.Module],
     """Constants a test imports from another module of tests/ (``from tests.x import N``, or
     ``from .x import N`` in the module ``here``)."""
     out: dict[str, float] = {}
-    for node in tree.body:
-        if not isinstance(node, ast.ImportFrom) or not node.module:
+    for node in ast.walk(tree):
+        if not isinstance(node, ast.ImportFrom):
             continue
-        rel = ""
-        if node.level == 0 and node.module.split(".")[0] == "tests":
-            rel = "/".join(node.module.split(".")[1:]) + ".py"
-        elif node.level > 0:
-            base = Path(here).parent.parts
-            base = base[:len(base) - (node.level - 1)] if node.level > 1 else base
-            rel = "/".join([*base, *node.module.split(".")]) + ".py"
-        if rel:
-            if rel in trees:
-                theirs = _names(trees[rel])
-                out.update({a.asname or a.name: theirs[a.name] for a in node.names
-                            if a.name in theirs})
+        pkg = _package(node, here)
+        if pkg is None:
+            continue
+        rel = "/".join(pkg) + ".py"
+        if rel in trees:  # from .helpers import HANG_S [as LONG]
+            theirs = _names(trees[rel])
+            out.update({a.asname or a.name: theirs[a.name] for a in node.names
+                        if a.name in theirs})
+        for a in node.names:  # from . import helpers [as h]: then helpers.HANG_S
+            mod = "/".join([*pkg, a.name]) + ".py"
+            if mod in trees:
+                out.update({f"{a.asname or a.name}.{k}": v
+                            for k, v in _names(trees[mod]).items()})
+    return out
+
+
+def _package(node: ast.ImportFrom, here: str) -> list[str] | None:
+    """The path under tests/ that ``from X import ...`` names, as parts (``from . import``
+    in tests/pioneer/x.py: ['pioneer']); None when X is outside tests/."""
+    mod = node.module.split(".") if node.module else []
+    if node.level == 0:
+        return mod[1:] if mod and mod[0] == "tests" else None
+    base = list(Path(here).parent.parts)
+    if node.level > 1:
+        base = base[:len(base) - (node.level - 1)]
+    return [*base, *mod]
+
+
+def _aliases(tree: ast.Module) -> tuple[dict[str, tuple[str, str]], dict[str, str]]:
+    """The names a file gives what it imports: ``from time import sleep as nap`` (nap ->
+    ('time', 'sleep')), ``import time as clock`` (clock -> 'time'), and a name assigned one
+    (``pause = time.sleep``), so that a clock, a sleep or a timer under another name is
+    still found. Modules by their last part
+    (``datetime.datetime``: 'datetime'), as ``_dotted`` reads them."""
+    names: dict[str, tuple[str, str]] = {}
+    modules: dict[str, str] = {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                if a.asname:
+                    modules[a.asname] = a.name.split(".")[-1]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0 \
+                and node.module.split(".")[0] != "tests":
+            for a in node.names:
+                names[a.asname or a.name] = (node.module.split(".")[-1], a.name)
+        elif isinstance(node, ast.ImportFrom):  # of tests/: from .helpers import wait as w
+            for a in node.names:
+                names[a.asname or a.name] = ("", a.name)
+    for node in ast.walk(tree):  # pause = time.sleep; now = clock.monotonic
+        if isinstance(node, ast.Assign) and len(node.targets) == 1 \
+                and isinstance(node.targets[0], ast.Name) \
+                and isinstance(node.value, ast.Attribute) \
+                and isinstance(node.value.value, ast.Name):
+            owner = node.value.value.id
+            names[node.targets[0].id] = (modules.get(owner, owner), node.value.attr)
+    return names, modules
+
+
+def _test_modules(tree: ast.Module, here: str, test_files: set[str]) -> set[str]:
+    """The names under which a file imports other modules of tests/ (``from . import x``)."""
+    out: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            pkg = _package(node, here)
+            if pkg is not None:
+                out |= {a.asname or a.name for a in node.names
+                        if "/".join([*pkg, a.name]) + ".py" in test_files}
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                parts = a.name.split(".")
+                if a.asname and parts[0] == "tests" and "/".join(parts[1:]) + ".py" in test_files:
+                    out.add(a.asname)
     return out
 
 
 def scan_file(rel: str, text: str, tree: ast.Module,
               waiters: dict[str, tuple[int, str, float | None]],
-              imported: dict[str, float] | None = None) -> list[Hit]:
+              imported: dict[str, float] | None = None,
+              test_files: set[str] | None = None) -> list[Hit]:
     names = {**(imported or {}), **_names(tree)}
+    imports, modules = _aliases(tree)
+
+    def dotted(node: ast.AST) -> tuple[str, str] | None:
+        """``_dotted`` with the file's import names undone: nap -> ('time', 'sleep'),
+        clock.sleep -> ('time', 'sleep'), dt.now -> ('datetime', 'now'); a module of tests/
+        imported by name keeps it (helpers.wait_until -> ('helpers', 'wait_until'))."""
+        got = _dotted(node)
+        if got is None:
+            return None
+        owner, attr = got
+        if owner == "" and attr in imports:
+            return imports[attr]
+        if owner in modules:
+            return modules[owner], attr
+        if owner in imports and imports[owner][0]:  # from datetime import datetime as dt
+            return imports[owner][1], attr
+        return got
+
     lines = text.splitlines()
     parents: dict[ast.AST, ast.AST] = {}
     for node in ast.walk(tree):
         for child in ast.iter_child_nodes(node):
             parents[child] = node
+    # a helper of tests/ called through its module: ``from . import helpers`` (or ``as h``)
+    # and then ``helpers.wait_until(...)``; names of modules that are not tests' are not
+    # helpers (``page.wait_for(...)``)
+    waiter_paths = {f"{owner}.{fn}" for owner in _test_modules(tree, rel, test_files or set())
+                    for fn in waiters}
     hang_vars: dict[str, tuple[int, float | None]] = {}  # deadline = clock() + limit
     hits: dict[int, Hit] = {}
 
@@ -248,14 +337,14 @@ def scan_file(rel: str, text: str, tree: ast.Module,
     for node in ast.walk(tree):  # first the deadlines, so their checks can refer to them
         if isinstance(node, ast.Assign) and isinstance(node.value, ast.BinOp) \
                 and isinstance(node.value.left, ast.Call) \
-                and _dotted(node.value.left.func) in CLOCKS \
+                and dotted(node.value.left.func) in CLOCKS \
                 and len(node.targets) == 1 and isinstance(node.targets[0], ast.Name):
             limit = _number(node.value.right, names)
             hang_vars[node.targets[0].id] = (node.lineno, limit)
             add(node, "wall deadline", *_bound(limit))
     for node in sorted(ast.walk(tree), key=lambda n: getattr(n, "lineno", 0)):
         if isinstance(node, ast.Call):
-            name = _dotted(node.func)
+            name = dotted(node.func)
             if name in CLOCKS:
                 stmt = parents.get(node)
                 checked = [n.id for n in ast.walk(stmt) if isinstance(n, ast.Name)
@@ -275,7 +364,8 @@ def scan_file(rel: str, text: str, tree: ast.Module,
                     add(node, "sleep", "poll", "paces a loop that waits for an event")
                 else:
                     add(node, "sleep", "unreviewed", "a sleep outside a waiting loop")
-            elif name is not None and name[1] in waiters and name[0] == "":
+            elif name is not None and name[1] in waiters and (
+                    name[0] == "" or f"{name[0]}.{name[1]}" in waiter_paths):
                 pos, kw, default = waiters[name[1]]
                 given = next((k.value for k in node.keywords if k.arg == kw), None)
                 if given is None and len(node.args) > pos:
@@ -300,8 +390,8 @@ def scan_file(rel: str, text: str, tree: ast.Module,
                     if isinstance(key, ast.Constant) and "timeout" in str(key.value).lower():
                         add(node, f"limit ({str(key.value)})", *_bound(_number(value, names)))
             if isinstance(node.func, ast.Attribute) and node.func.attr == "timeout" \
-                    and _dotted(node.func.value) == ("pytest", "mark") \
-                    or _dotted(node.func) == ("mark", "timeout"):
+                    and dotted(node.func.value) == ("pytest", "mark") \
+                    or dotted(node.func) == ("mark", "timeout"):
                 add(node, "pytest-timeout", "hang bound",
                     "pytest-timeout fails a hung test; no speed is under test")
             for k in node.keywords:
@@ -337,7 +427,7 @@ def scan(root: Path = TESTS) -> tuple[list[Hit], list[tuple[str, str]]]:
     trees = {rel: ast.parse(t) for rel, t in texts.items()}
     waiters = _waiters(trees)
     hits = [h for rel in texts for h in scan_file(rel, texts[rel], trees[rel], waiters,
-                                                  _imported(trees[rel], trees, rel))]
+                                                  _imported(trees[rel], trees, rel), set(trees))]
     used: set[tuple[str, str]] = set()
     for h in hits:
         for (path, fragment), (verdict, reason) in REVIEWED.items():

@@ -58,6 +58,89 @@ def test_the_scan_flags_wall_clock_assertions_and_passes_hang_bounds(tmp_path: P
     assert at("time.sleep(0.3)") == "reviewed"  # its reason stands just above it
 
 
+#: Timers, and waits reached through aliases and relative imports: a helper module beside the
+#: test (``helpers.py``), imported as a module and by name, under its own name and another.
+HELPERS = '''
+import threading
+
+HANG_S = 60.0
+SHORT_S = 0.5
+
+
+def wait_until(ev: threading.Event, timeout: float = 60.0) -> bool:
+    return ev.wait(timeout)
+'''
+
+PLANTED_IMPORTS = '''
+import asyncio as aio
+import threading
+import threading as th
+import time as clock
+from datetime import datetime as dt
+from threading import Timer
+from time import monotonic
+from time import sleep as nap
+
+from . import helpers
+from . import helpers as h
+from .helpers import HANG_S as LONG
+from .helpers import wait_until as until
+
+pause = clock.sleep
+
+
+def test_imports(ev: threading.Event) -> None:
+    threading.Timer(0.5, ev.set).start()
+    Timer(0.25, ev.set).start()
+    th.Timer(helpers.HANG_S, ev.set).start()
+    nap(0.2)
+    clock.sleep(0.1)
+    started = monotonic()
+    stamp = dt.now()
+    assert until(ev, 1.0)
+    assert helpers.wait_until(ev, 2.0)
+    assert h.wait_until(ev, h.HANG_S)
+    assert ev.wait(helpers.SHORT_S)
+    assert ev.wait(LONG)
+    while not ev.is_set():
+        nap(0.01)
+    pause(0.3)
+    print(started, stamp)
+
+
+async def test_async(ev: threading.Event) -> None:
+    await aio.sleep(0.2)
+'''
+
+
+def test_the_scan_sees_timers_and_waits_through_aliases_and_relative_imports(
+        tmp_path: Path) -> None:
+    (tmp_path / "helpers.py").write_text(HELPERS)
+    (tmp_path / "test_imports.py").write_text(PLANTED_IMPORTS)
+    hits, _ = grep_timing.scan(tmp_path)
+    verdict = {h.line: h.verdict for h in hits if h.path == "test_imports.py"}
+    lines = PLANTED_IMPORTS.splitlines()
+
+    def at(fragment: str) -> str:
+        return verdict.get(next(k + 1 for k, s in enumerate(lines) if fragment in s), "none")
+
+    assert at("threading.Timer(0.5") == "unreviewed"  # ev.set runs 0.5 wall seconds later
+    assert at("Timer(0.25") == "unreviewed"  # the same, imported by name
+    assert at("th.Timer(helpers.HANG_S") == "hang bound"  # a module alias; a helper's constant
+    assert at("nap(0.2)") == "unreviewed"  # time.sleep under another name
+    assert at("clock.sleep(0.1)") == "unreviewed"  # the time module under another name
+    assert at("started = monotonic()") == "unreviewed"
+    assert at("stamp = dt.now()") == "unreviewed"
+    assert at("until(ev, 1.0)") == "unreviewed"  # a helper's wait, renamed, with 1 s
+    assert at("helpers.wait_until(ev, 2.0)") == "unreviewed"  # through ``from . import``
+    assert at("h.wait_until(ev, h.HANG_S)") == "hang bound"
+    assert at("ev.wait(helpers.SHORT_S)") == "unreviewed"  # 0.5 s, read from the helper
+    assert at("ev.wait(LONG)") == "hang bound"  # 60 s under another name
+    assert at("nap(0.01)") == "poll"
+    assert at("pause(0.3)") == "unreviewed"  # a sleep assigned another name
+    assert at("aio.sleep(0.2)") == "unreviewed"
+
+
 def test_no_wall_clock_use_in_tests_is_left_unreviewed() -> None:
     hits, _ = grep_timing.scan()  # (review entries gone stale are listed in the doc only)
     bad = [f"tests/{h.path}:{h.line}: {h.what}: {h.source} ({h.reason})"
