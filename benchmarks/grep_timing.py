@@ -73,11 +73,12 @@ REVIEWED: dict[tuple[str, str], tuple[str, str]] = {
         "reviewed", "one try of a start-up poll (caught and tried again, up to 600 times)"),
     ("server/test_two_servers.py", "p.wait(5)"): (
         "reviewed", "reaping a process just killed, in clean-up; nothing is asserted"),
-    ("pioneer/test_faults.py", "sync_timeout_s=PioneerConfig.sync_timeout_s"): (
-        "reviewed", "the driver's default (1 s), the pace of its SYNC retries: a SYNC echo that "
-        "lost a byte is sent again after it, and one that is only late (a loaded machine) is "
-        "sent again too and the late echo skipped, so the test connects either way; four "
-        "misses in a row would fail it (the driver's sync_tries), as with any client"),
+    ("pioneer/test_faults.py", '"sync_timeout_s": PioneerConfig.sync_timeout_s'): (
+        "reviewed", "the driver's default (1 s), the pace of its SYNC retries on the stepped "
+        "clock: a SYNC echo that lost a byte is sent again after it (the robot, not open, "
+        "sends nothing more as time passes), and a late one is skipped when it comes, so the "
+        "test connects either way; four misses in a row would fail it (the driver's "
+        "sync_tries), as with any client"),
     ("pioneer/test_faults.py", "PioneerConfig(sync_timeout_s=0.2, sync_tries=3)"): (
         "reviewed", "the silent robot never answers, so the sync fails whatever the load: the "
         "limit sets only how long it takes; the test asserts the error and the three SYNC0 "
@@ -406,6 +407,11 @@ def scan_file(rel: str, text: str, tree: ast.Module,
                             "a setting on the test's own clock (clock=...): simulated time")
                     else:
                         add(k.value, f"limit ({k.arg}=)", *_bound(_seconds(k.value, names)))
+        elif isinstance(node, ast.Dict):  # config={"sync_timeout_s": 1.0}, a setting's dict
+            for key, value in zip(node.keys, node.values, strict=True):
+                if isinstance(key, ast.Constant) and isinstance(key.value, str) \
+                        and ("timeout" in key.value or "ttl" in key.value):
+                    add(key, f"limit ({key.value})", *_bound(_seconds(value, names)))
         elif isinstance(node, ast.Name) and any(w in node.id.lower()
                                                 for w in ("elapsed", "duration")):
             add(node, "elapsed time", "unreviewed", "")
@@ -488,13 +494,17 @@ def report(hits: list[Hit], stale: list[tuple[str, str]]) -> str:
             "(`*_ttl_s=`, `*timeout*`); one named otherwise is not. Periods (a heartbeat, "
             "`events_resync_s`) are not limits: a short one makes the awaited event come "
             "sooner, and the wait for it is bounded as above.",
-            "- Tolerances that a wall-clock simulation widens: the Pioneer emulator moves in "
-            "wall-clock ticks (`tests/pioneer`, time_scale 5), so its distance and angle "
-            "tolerances (0.01 m, 1.5 degrees) may depend on how late a tick comes; no clock "
-            "is on those lines, so they are not in the table. The tests' waits on the emulator "
-            "are hang bounds (`HANG_S` in tests/pioneer/conftest.py), its faults are "
-            "injected by event order (a command it hears, a step of its simulation), not by "
-            "timers, and the driver's fault limits that a test sets are read above."]
+            "- Tolerances that a wall-clock simulation widens (no clock is on those lines). "
+            "The Pioneer tests that bound how closely a motion ends run the emulator on a "
+            "stepped clock (`tests/pioneer/stepped.py`, the emulator's `SteppedPort`: a SIP "
+            "period passes only when the whole driver waits for the robot), and assert the "
+            "driver's own tolerances (`PioneerConfig.dist_tolerance_mm`, "
+            "`angle_tolerance_deg`) and an odometry unit; those on the wall clock (over a pty, "
+            "TCP faults) assert what the transport carries or how far a fault let a motion "
+            "get, not how closely it ends. Their waits on the emulator are hang bounds "
+            "(`HANG_S` in tests/pioneer/conftest.py), its faults are injected by event order "
+            "(a command it hears, a step of its simulation), not by timers, and the driver's "
+            "fault limits that a test sets are read above."]
     if stale:
         out += ["", "Review entries that matched nothing (stale): "
                 + "; ".join(f"{p}: `{f}`" for p, f in stale)]

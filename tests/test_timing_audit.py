@@ -33,6 +33,7 @@ def test_speed(ev: threading.Event, t: threading.Thread) -> None:
     assert ev.is_set()
     # wall-clock: a fake device's pace, nothing asserted on it
     time.sleep(0.3)
+    config = {"answer_timeout_s": 0.3, "lease_ttl_s": HANG_S}
 '''
 
 
@@ -56,6 +57,7 @@ def test_the_scan_flags_wall_clock_assertions_and_passes_hang_bounds(tmp_path: P
     assert at("time.sleep(0.01)") == "poll"
     assert at("time.sleep(0.5)") == "unreviewed"  # a for loop that never breaks waits for nothing
     assert at("time.sleep(0.3)") == "reviewed"  # its reason stands just above it
+    assert at('"answer_timeout_s": 0.3') == "unreviewed"  # a limit in a settings dict
 
 
 #: Timers, and waits reached through aliases and relative imports: a helper module beside the

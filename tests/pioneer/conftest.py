@@ -10,6 +10,8 @@ from aike_agent.robot.pioneer.emulator import PioneerEmulator
 from aike_agent.robot.sim import SimRobot
 from shared.world import World
 
+from .stepped import stepped_robot
+
 TIME_SCALE = 5.0
 #: A bound on a hang (wall seconds), never a timing: every wait here is for an event (a SIP, a
 #: command the emulator logged, a count reaching a value) and fails only if it never comes.
@@ -45,6 +47,23 @@ def make_emulator(world):
     yield make
     for emu in started:
         emu.stop()
+
+
+@pytest.fixture
+def stepped(world):
+    """Emulators on a stepped clock (simulated time; see tests/pioneer/stepped.py), each with
+    a driver connected: ``make(...) -> (emulator, robot, port)``; closed at teardown."""
+    robots: list[PioneerRobot] = []
+
+    def make(start=(3.0, 3.0), noise="none", config=None, **kw):
+        emu = PioneerEmulator(SimRobot(world, start, noise=noise, seed=1), **kw)
+        robot, port = stepped_robot(emu, **(config or {}))
+        robots.append(robot)
+        return emu, robot, port
+
+    yield make
+    for robot in robots:
+        robot.close()
 
 
 @pytest.fixture

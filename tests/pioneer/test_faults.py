@@ -74,26 +74,29 @@ def _driving(cmd: int, arg: int | bytes | None) -> bool:
 
 
 
-def test_dropped_bytes_corrupt_checksums_and_garbage_are_survived(make_emulator, connect):
+def test_dropped_bytes_corrupt_checksums_and_garbage_are_survived(stepped):
     faults = Faults(drop_byte_p=0.002, corrupt_p=0.1, garbage_p=0.1)
-    emu = make_emulator(faults=faults, seed=3)
-    # a SYNC echo that lost a byte is tried again after sync_timeout_s (a late one is skipped
-    # when it comes): the driver's own default, not the hang bound, or a lost echo costs 60 s
-    robot = connect(emu.url, sync_timeout_s=PioneerConfig.sync_timeout_s)
+    # on a stepped clock (simulated time): a SYNC echo that lost a byte is tried again after
+    # sync_timeout_s (a late one is skipped when it comes): the driver's own default, not the
+    # hang bound, or a lost echo costs 60 s
+    emu, robot, _ = stepped(faults=faults, seed=3,
+                            config={"sync_timeout_s": PioneerConfig.sync_timeout_s})
     assert len(robot.sense()) == 7
-    # a motion ends at rest on the reported pose, lost SIPs or not: within the driver's
-    # tolerances (5 mm, 1 degree) and one odometry unit
-    assert robot.move(0.6).distance_m == pytest.approx(0.6, abs=0.006)
-    assert math.degrees(robot.rotate(math.radians(90))) == pytest.approx(90, abs=1.4)
+    # a motion ends at rest on the reported pose, lost SIPs or not: each SIP carries the
+    # whole pose, so within the driver's tolerances (5 mm, 1 degree) of what it asked
+    cfg = robot.config
+    assert robot.move(0.6).distance_m == pytest.approx(0.6, abs=cfg.dist_tolerance_mm / 1000)
+    turned = math.degrees(robot.rotate(math.radians(90)))
+    assert turned == pytest.approx(90, abs=cfg.angle_tolerance_deg)
     stats = robot.stats
     assert stats["bad_checksum"] > 0 and stats["garbage_bytes"] > 0
     assert robot.fault is None
-    # no damaged packet was taken for data: the odometry is exactly the robot's own (the
-    # robot is at rest, so the next whole SIP says where)
+    # no damaged packet was taken for data: the odometry is exactly the robot's own, to
+    # within an odometry unit (the robot is at rest, so the last whole SIP says where)
     assert not emu.motors_running
     pose, own = robot.odometry(), emu.sim.odometry()
-    assert (pose.x, pose.y) == pytest.approx((own.x, own.y), abs=0.002)
-    assert math.cos(pose.theta - own.theta) > math.cos(math.radians(0.5))
+    assert (pose.x, pose.y) == pytest.approx((own.x, own.y), abs=robot.table.dist_conv / 1000)
+    assert math.cos(pose.theta - own.theta) >= math.cos(robot.table.angle_conv)
 
 
 def test_stalled_wheels_end_the_move_with_a_stall_and_stop(make_emulator, connect):

@@ -193,6 +193,13 @@ class PioneerRobot(Robot):
         if isinstance(sock, socket.socket):
             with contextlib.suppress(OSError):
                 sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        return cls.attach(port, url, config)
+
+    @classmethod
+    def attach(cls, port: Any, url: str, config: PioneerConfig | None = None) -> PioneerRobot:
+        """``connect`` over a port already open (anything with pyserial's ``read``,
+        ``write``, ``in_waiting``, ``reset_input_buffer`` and ``close``, such as the
+        emulator's ``SteppedPort``): sync, OPEN, ENABLE, and wait for the first SIP."""
         robot = cls(port, url, config)
         try:
             robot._handshake()

@@ -39,6 +39,7 @@ import socket
 import threading
 import time
 import tty
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -722,6 +723,138 @@ class PioneerEmulator:
         return sip.encode()
 
 
+class SteppedPort:
+    """A client's port to the emulator on a stepped clock: a memory link with pyserial's
+    ``read``, ``write``, ``in_waiting``, ``reset_input_buffer`` and ``close``, for
+    ``PioneerRobot.attach``. The emulator's thread is not used (do not ``start`` it).
+
+    Simulated time moves by event order, never by the wall clock: a ``read`` that finds
+    nothing to read advances the emulator one SIP period (``PioneerEmulator.step``) when the
+    client waits for the robot (``client_waits()``: by default always; a client with threads
+    tells when all of them wait, see ``nudge``), and never while a robot that is not open
+    has nothing to send. So each SIP reaches the client, and the client's answer to it
+    reaches the robot, before the next SIP: one SIP of latency however loaded the machine.
+    ``advance`` and ``run_until`` move time from a thread outside the client. The read
+    ``timeout`` (wall) only paces a reader that waits while its client is busy."""
+
+    def __init__(self, emu: PioneerEmulator, timeout: float | None = 0.05,
+                 hang_s: float = 60.0) -> None:
+        self.emu = emu
+        self.link = emu.connect_memory()
+        self.timeout = timeout
+        #: a bound on a hang only (wall seconds): how long ``advance`` waits for the reader
+        self.hang_s = hang_s
+        self.client_waits: Callable[[], bool] = lambda: True
+        self.is_open = True
+        self.steps = 0  # SIP periods this port advanced
+        self._buf = bytearray()
+        self._cv = threading.Condition()
+        self._reading = False  # a read waits with nothing left to read
+
+    # --- pyserial's side -----------------------------------------------------------------------
+    def write(self, data: bytes) -> int:
+        if not self.is_open:
+            raise OSError("the stepped port is closed")
+        self.emu.feed(self.link, bytes(data))
+        self.nudge()
+        return len(data)
+
+    def read(self, size: int = 1) -> bytes:
+        end = None if self.timeout is None else time.monotonic() + self.timeout
+        stepped = False
+        with self._cv:
+            while self.is_open:
+                self._pull()
+                if self._buf:
+                    out = bytes(self._buf[:size])
+                    del self._buf[:size]
+                    return out
+                if not stepped and self._can_step() and self.client_waits():
+                    self._step()
+                    stepped = True  # once a read: a robot that sends nothing stays silent
+                    continue
+                left = None if end is None else end - time.monotonic()
+                if left is not None and left <= 0:
+                    break
+                self._reading = True
+                self._cv.notify_all()
+                try:
+                    self._cv.wait(left)
+                finally:
+                    self._reading = False
+            return b""
+
+    @property
+    def in_waiting(self) -> int:
+        with self._cv:
+            self._pull()
+            return len(self._buf)
+
+    def reset_input_buffer(self) -> None:
+        with self._cv:
+            self._pull()
+            self._buf.clear()
+
+    def close(self) -> None:
+        with self._cv:
+            self.is_open = False
+            self._cv.notify_all()
+        with self.emu._lock:  # noqa: SLF001  # the emulator's own lock, as its thread takes
+            self.emu._drop_link(self.link)  # noqa: SLF001
+
+    # --- the clock -----------------------------------------------------------------------------
+    def nudge(self) -> None:
+        """Tell a waiting read that the client may have come to wait (call it when a client
+        thread starts to wait for the robot; a write calls it). It never blocks, so it is
+        safe under any lock: when the port is busy (a read or a step under way) the read
+        looks again anyway, at once or when its ``timeout`` ends."""
+        if self._cv.acquire(blocking=False):
+            try:
+                self._cv.notify_all()
+            finally:
+                self._cv.release()
+
+    def advance(self, n: int = 1) -> None:
+        """Advance ``n`` SIP periods from outside the client, each once the client's reader
+        has taken everything sent before it and waits for more."""
+        for _ in range(n):
+            with self._cv:
+                if not self._cv.wait_for(self._drained, self.hang_s):
+                    raise RuntimeError("the stepped port's reader never came back to read")
+                self._step()
+
+    def run_until(self, cond: Callable[[], bool], max_steps: int) -> bool:
+        """Advance one SIP period at a time until ``cond()`` holds (checked whenever the
+        reader has taken every SIP so far), at most ``max_steps``: whether it came."""
+        for _ in range(max_steps):
+            with self._cv:
+                if not self._cv.wait_for(self._drained, self.hang_s):
+                    raise RuntimeError("the stepped port's reader never came back to read")
+            if cond():
+                return True
+            self.advance()
+        with self._cv:
+            self._cv.wait_for(self._drained, self.hang_s)
+        return cond()
+
+    def _drained(self) -> bool:
+        return self._reading and not self._buf and not self.link.inbox
+
+    def _can_step(self) -> bool:
+        """Whether simulated time can bring the client anything: SIPs to an open link, or
+        answers the robot holds for its next update (AMRISim's SYNC echoes)."""
+        return self.link.state == "open" or bool(self.link.outbox)
+
+    def _step(self) -> None:
+        self.emu.step()
+        self.steps += 1
+        self._cv.notify_all()
+
+    def _pull(self) -> None:
+        with self.emu._lock:  # noqa: SLF001
+            self._buf += self.emu.take(self.link)
+
+
 def ray_ranges(
     sim: SimRobot, specs: tuple[SonarSpec, ...], max_range_m: float
 ) -> list[float | None]:
@@ -759,4 +892,4 @@ def _approach(value: float, target: float, step: float) -> float:
     return max(target, value - step)
 
 
-__all__ = ["FLAVOURS", "Faults", "PioneerEmulator", "ray_ranges"]
+__all__ = ["FLAVOURS", "Faults", "PioneerEmulator", "SteppedPort", "ray_ranges"]
