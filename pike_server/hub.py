@@ -7,7 +7,8 @@ not miss (commanded state, new map versions) also lives in the database, and eac
 it, so a message lost on the way (a relay reconnecting) still arrives within the poll interval.
 
 Agents' state updates are not relayed one by one (a thousand a second): the state store says
-which agents it flushed (``states_flushed``), and a process that has operator feeds reads those
+which agents it flushed (``states_flushed``: a flush begins as soon as an update is pending, at
+most one per ``state_flush_interval_s``), and a process that has operator feeds reads those
 agents once per flush (``agent_loader``) and tells its feeds.
 """
 

@@ -4,14 +4,22 @@ The state-update hot path (``PUT /agents/{id}/state`` and state messages on the 
 session, 10 Hz per agent) must not cost one database transaction each. :class:`StateStore`
 keeps each agent's newest state in memory, where this process's reads find it at once
 (``overlay``), and a background thread writes every changed agent's newest state in one
-transaction every ``state_flush_interval_s`` (``PIKE_STATE_FLUSH_INTERVAL_S``).
+transaction.
+
+When a flush runs: as soon as something is pending, but no sooner than
+``state_flush_interval_s`` (``PIKE_STATE_FLUSH_INTERVAL_S``) after the previous flush began.
+An update that finds the store quiet is written, and the other processes told of it, at once
+(not at the next tick of a clock: waiting for one was most of the time an update took to reach
+an operator's feed on another process); under load, what arrives while a flush runs or within
+the interval after one began goes together in the next flush, so a thousand updates a second
+still cost at most one flush per interval.
 
 What an acknowledgement means: the update was accepted into memory. A clean stop (the app's
 shutdown) flushes what is pending. A crash (kill -9, power loss) loses at most the updates
-accepted since the last successful flush: one flush interval of each agent's newest state
-(older states of that interval were superseded anyway). Other server processes on the same
-database read an update once the flush that writes it committed, and hear of it then through
-the fan-out (``on_flushed``).
+accepted since the last successful flush: at most one flush interval and one flush's time of
+each agent's newest state (older states of that interval were superseded anyway). Other
+server processes on the same database read an update once the flush that writes it
+committed, and hear of it then through the fan-out (``on_flushed``).
 
 While a flush fails (the database is away), new updates are refused (503 with Retry-After)
 instead of being acknowledged into memory that might never reach the database; memory holds one
@@ -25,7 +33,9 @@ clock liveness is judged by (on Postgres the database's, a round trip to read). 
 from __future__ import annotations
 
 import logging
+import math
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, cast
@@ -43,8 +53,11 @@ Clock = Callable[[], float]
 STATE_FIELDS = ("mode", "place_id", "x", "y", "theta", "battery", "status")
 #: the fields of an agent's row a state answer shows besides its state.
 ROW_FIELDS = ("name", "commanded", "command_version", "order_version")
-#: flush rounds with nothing to write after which the flusher thread ends
-IDLE_ROUNDS = 50
+#: seconds with nothing to write after which the flusher thread ends (the next accept starts
+#: a new one)
+IDLE_S = 5.0
+#: seconds between tries of a flush the database refused (updates are refused meanwhile)
+RETRY_S = 0.5
 
 
 @dataclass
@@ -136,6 +149,7 @@ class StateStore:
             self._latest[agent_id] = entry
             self._dirty.add(agent_id)
         self._ensure_thread()
+        self._wake.set()  # after the add: the flusher's next batch holds it
         return entry
 
     # --- what the database path tells it ------------------------------------------------------
@@ -205,19 +219,28 @@ class StateStore:
                 self._thread.start()
 
     def _run(self) -> None:
-        idle = 0
+        """Flush whenever something is pending (``accept`` sets ``_wake``), no sooner than
+        ``interval_s`` after the previous flush began; what arrives meanwhile joins it."""
+        began = -math.inf  # time.monotonic() when the last flush began
         while not self._stop.is_set():
-            self._wake.wait(self.interval_s)
+            if not self._wake.wait(IDLE_S):
+                with self._lock:
+                    # nothing to write for a while: end (the next accept starts a new thread)
+                    if not self._dirty:
+                        self._thread = None
+                        return
+                continue
+            rest = began + self.interval_s - time.monotonic()
+            if rest > 0 and self._stop.wait(rest):
+                break  # close() writes what is pending
+            # cleared before flush() takes its batch: an accept from now on wakes the next one
             self._wake.clear()
+            began = time.monotonic()
             try:
-                idle = 0 if self.flush() else idle + 1
-            except Exception:  # logged in flush; the next round tries again
-                idle = 0
-            with self._lock:
-                # nothing to write for a while: end (the next accept starts a new thread)
-                if idle >= IDLE_ROUNDS and not self._dirty:
-                    self._thread = None
-                    return
+                self.flush()
+            except Exception:  # logged in flush; the batch is pending again: try it again
+                self._stop.wait(RETRY_S)
+                self._wake.set()
 
     def held(self) -> int:
         """How many agents' newest states this process holds (one entry an agent at most)."""

@@ -68,10 +68,13 @@ class Settings(BaseSettings):
     #: for tens of milliseconds (``docs/SERVER_BENCH.md``, the full-GC column). Off for a
     #: process that builds many apps (the test suite): each app's cycles would be kept.
     gc_freeze: bool = True
-    #: how often agents' newest states, taken in memory, are written to the database in one
-    #: batch: what a crash can lose (at most this long of acknowledged state updates), and how
-    #: late other server processes see an update.
-    state_flush_interval_s: float = Field(default=0.1, ge=0.005, le=3600)
+    #: the shortest time between two flushes of agents' newest states (taken in memory,
+    #: written to the database in one batch, ``pike_server.live``): an update that finds no
+    #: flush begun for this long is written, and other server processes told, at once; those
+    #: arriving sooner wait for the rest of it and go in one batch. So it bounds the flushes a
+    #: second under load, what a crash can lose (about this long of acknowledged updates), and
+    #: how long, besides the flush itself, other processes may wait to see an update.
+    state_flush_interval_s: float = Field(default=0.02, ge=0.0, le=3600)
     #: the most HTTP requests in flight at once; past it the server answers 503 with
     #: Retry-After at once instead of queueing without bound.
     max_in_flight: int = Field(default=256, ge=1, le=100_000)

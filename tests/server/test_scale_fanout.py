@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import pytest
 from websockets.sync.client import ClientConnection, connect
 from websockets.sync.connection import Connection
 
@@ -83,6 +84,53 @@ def test_an_update_posted_to_one_process_is_an_event_on_the_others_feed(
         # B was told after the update was written: B's answer is the same
         shown = httpx.get(f"{url_b}/api/v1/agents/{aid}", headers=OP, timeout=30).json()
         assert shown["x"] == got["agent"]["x"]
+
+
+def _held(url: str) -> float:
+    """Agents whose newest state the process holds in memory (its /metrics)."""
+    text = httpx.get(f"{url}/metrics", headers=OP, timeout=30).text
+    return next(float(line.split()[-1]) for line in text.splitlines()
+                if line.startswith("pike_state_store_agents "))
+
+
+def test_an_update_in_memory_on_one_process_reaches_the_others_feed_before_the_interval(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # an hour between flushes: the old flusher (one flush every interval) told B nothing
+    # here; an update that finds the store quiet is written and relayed at once
+    monkeypatch.setenv("PIKE_STATE_FLUSH_INTERVAL_S", "3600")
+    monkeypatch.setenv("PIKE_EVENTS_RESYNC_S", "1")  # quiet feeds send snapshots: no hang
+    with _serve_two(tmp_path) as (url_a, url_b):
+        aid, headers = _register(url_a, "alpha")
+
+        def command(k: int) -> None:
+            r = httpx.post(f"{url_a}/api/v1/agents/{aid}/commands", headers=OP, timeout=30,
+                           json={"command": "resume" if k % 2 else "pause"})
+            assert r.status_code == 202
+
+        with _feed(url_b) as feed:
+            # a command through A on B's feed: B listens, A's relay sends
+            assert _post_until_seen(command, feed, lambda k, m: m.get("type") == "command"
+                                    and m["version"] == k + 1) is not None
+            # reports until one is taken into A's memory (the first meets the database, and
+            # so does one after a long stall: those reach B without any flush)
+            for k in range(TRIES):
+                r = httpx.put(f"{url_a}/api/v1/agents/{aid}/state", headers=headers,
+                              json={"mode": "exploring", "x": float(k)}, timeout=30)
+                assert r.status_code == 200, r.text
+                if _held(url_a) == 1:
+                    break
+            else:
+                raise AssertionError("A never took a report into memory")
+            for _ in range(60):  # B's feed, snapshots at least each second meanwhile
+                msg = json.loads(feed.recv(timeout=HANG_S))
+                if msg.get("type") == "agent" and msg["agent"]["id"] == aid \
+                        and msg["agent"]["x"] == float(k):
+                    break
+            else:
+                raise AssertionError("the update held by A never reached B's feed as an event")
+        # B was told after the update was written: B reads it from the database
+        assert httpx.get(f"{url_b}/api/v1/agents/{aid}", headers=OP, timeout=30
+                         ).json()["x"] == float(k)
 
 
 def test_a_command_given_through_one_process_is_an_event_on_the_others_feed(

@@ -191,3 +191,95 @@ def test_a_refused_state_update_is_503_with_retry_after() -> None:
 
     answer = error_response(ServerUnavailable("state updates are paused", retry_after_s=2))
     assert answer.status_code == 503 and answer.headers["retry-after"] == "2"
+
+
+#: how long a test waits for the flusher before calling it stuck (a hang bound on a loaded
+#: machine, not a timing expectation: the flush interval in these tests is an hour)
+HANG_S = 60.0
+
+
+class _Flushes:
+    """Records what the state store says it flushed (then tells the hub, as it did); with
+    ``hold``, the first call waits for ``release``: the flusher is busy with that flush."""
+
+    def __init__(self, then: Any, hold: bool = False) -> None:
+        self.then = then
+        self.calls: list[list[int]] = []
+        self.changed = threading.Condition()
+        self.entered = threading.Event()
+        self.release = threading.Event()
+        self.hold = hold
+
+    def __call__(self, ids: list[int]) -> None:
+        with self.changed:
+            self.calls.append(list(ids))
+            self.changed.notify_all()
+        if self.hold and len(self.calls) == 1:
+            self.entered.set()
+            assert self.release.wait(HANG_S)
+        self.then(ids)
+
+    def wait_for(self, n: int) -> list[list[int]]:
+        with self.changed:
+            assert self.changed.wait_for(lambda: len(self.calls) >= n, HANG_S), self.calls
+            return list(self.calls)
+
+
+def _report(c: TestClient, who: Any, **body: Any) -> None:
+    r = c.put(f"/api/v1/agents/{who.id}/state", json={"mode": "exploring", **body},
+              headers=who.headers)
+    assert r.status_code == 200, r.text
+
+
+def test_an_update_is_flushed_at_once_not_at_the_next_interval(
+        db_url: str, tmp_path: Path, clock: FakeClock) -> None:
+    # an interval of an hour: the old flusher (a flush every interval) wrote nothing here
+    settings = make_settings(db_url, tmp_path / "data", state_flush_interval_s=3600)
+    with TestClient(create_app(settings, clock=clock)) as c:
+        live = c.app.state.pike.live  # type: ignore[attr-defined]
+        flushes = _Flushes(live.on_flushed)
+        live.on_flushed = flushes
+        a, b = register(c, "alpha"), register(c, "beta")
+        for who in (a, b):  # the first report goes to the database itself
+            _report(c, who, x=0.0)
+        _report(c, a, x=1.0)  # into memory: the store was quiet, so it is flushed at once
+        assert flushes.wait_for(1) == [[a.id]]
+        # written without anyone calling flush(): another process reads it
+        with TestClient(create_app(settings, clock=clock)) as other:
+            assert _agents(other)[a.id]["x"] == 1.0
+        # within the interval after that flush began: held, and written together
+        _report(c, a, x=2.0)
+        _report(c, b, x=3.0)
+        assert live.pending() == 2 and flushes.calls == [[a.id]]
+    # the clean stop wrote both in one batch
+    assert flushes.calls == [[a.id], sorted([a.id, b.id])]
+    with TestClient(create_app(settings, clock=clock)) as c2:
+        got = _agents(c2)
+        assert (got[a.id]["x"], got[b.id]["x"]) == (2.0, 3.0)
+
+
+def test_what_arrives_while_a_flush_runs_goes_in_the_next_one(
+        db_url: str, tmp_path: Path, clock: FakeClock) -> None:
+    # no interval at all: a flush as soon as something is pending; batching comes from the
+    # updates that arrive while one runs
+    settings = make_settings(db_url, tmp_path / "data", state_flush_interval_s=0)
+    with TestClient(create_app(settings, clock=clock)) as c:
+        live = c.app.state.pike.live  # type: ignore[attr-defined]
+        flushes = _Flushes(live.on_flushed, hold=True)
+        live.on_flushed = flushes
+        agents = [register(c, f"a{i}") for i in range(4)]
+        for who in agents:
+            _report(c, who, x=0.0)
+        _report(c, agents[0], x=1.0)
+        assert flushes.entered.wait(HANG_S)  # the flusher is in that flush's fan-out
+        for k, who in enumerate(agents):  # meanwhile: all four, the first one twice
+            _report(c, who, x=10.0 + k)
+        _report(c, agents[0], x=20.0)
+        assert flushes.calls == [[agents[0].id]] and live.pending() == 4
+        flushes.release.set()
+        # the four, newest states each, in one flush
+        assert flushes.wait_for(2) == [[agents[0].id], sorted(w.id for w in agents)]
+        with TestClient(create_app(settings, clock=clock)) as other:
+            got = _agents(other)
+            assert [got[w.id]["x"] for w in agents] == [20.0, 11.0, 12.0, 13.0]
+    assert len(flushes.calls) == 2  # nothing was left for the clean stop
