@@ -181,8 +181,16 @@ def demo_starts(
     the others stand close behind it, as robots
     dropped off together do: on the side away from the bulk of the place, so the first one
     maps the place without them in its way, and in the part it maps first, so they can then
-    recognise where they are in its map."""
+    recognise where they are in its map.
+
+    Where nothing is behind it (a dock in a room's corner), they stand where they do not box
+    the first robot in: each spot keeps at least ``KEEP_SHARE`` of the floor around the dock
+    (``WINDOW_M``) within the first robot's reach, the others' bodies in the way
+    (``_reachable``). Two of them beside a robot in a corner otherwise close it in with the
+    walls, and its exploration ends after a step or two."""
     from scipy import ndimage
+
+    from aike_agent.pose import START_NEAR_M
 
     first = dock or world.default_start or world.open_spot()
     if not world.clearance_ok(*first, DOCK_CLEAR_M):
@@ -204,20 +212,77 @@ def demo_starts(
         world.origin[1] + (prow.mean() + 0.5) * res - first[1],
     )
     behind = (xs - first[0]) * bulk[0] + (ys - first[1]) * bulk[1] <= 0
-    order = np.argsort(np.hypot(xs - first[0], ys - first[1]) - 100.0 * behind)
+    dist = np.hypot(xs - first[0], ys - first[1])
+    order = [k for k in np.argsort(dist - 100.0 * behind) if dist[k] <= START_NEAR_M]
+    floor = _Floor(world, clear, first)
     starts = [first]
-    for k in order:
-        if len(starts) >= count:
-            break
-        x, y = float(xs[k]), float(ys[k])
-        if all(math.hypot(x - sx, y - sy) >= STAND_APART_M for sx, sy in starts):
-            starts.append((round(x, 2), round(y, 2)))
+    while len(starts) < count:
+        best: tuple[float, tuple[float, float]] | None = None
+        for k in order:
+            x, y = float(xs[k]), float(ys[k])
+            if any(math.hypot(x - sx, y - sy) < STAND_APART_M for sx, sy in starts):
+                continue
+            kept = floor.kept(starts[1:] + [(x, y)])
+            if best is None or kept > best[0]:
+                best = (kept, (round(x, 2), round(y, 2)))
+            if kept >= KEEP_SHARE:
+                break
+        if best is None:
+            break  # no standing room left near the dock
+        starts.append(best[1])
     return starts
+
+
+class _Floor:
+    """The floor around the dock that the first robot can drive on (the planner's clearance
+    from walls), and how much of it it still reaches with other robots standing about."""
+
+    def __init__(self, world: Any, clear: np.ndarray, first: tuple[float, float]) -> None:
+        from aike_agent.mapping.planning import CLEARANCE_M
+
+        res = world.resolution_m
+        r, c = world.cell_of(*first)
+        half = int(round(WINDOW_M / res))
+        self.r0, self.c0 = max(r - half, 0), max(c - half, 0)
+        win = clear[self.r0 : r + half + 1, self.c0 : c + half + 1]
+        self.drivable = win >= CLEARANCE_M
+        self.res, self.origin = res, world.origin
+        self.rr, self.cc = np.mgrid[0 : win.shape[0], 0 : win.shape[1]]
+        # where the first robot sets off from: its own floor, as far as it turns in place
+        self.home = np.hypot(self.rr - (r - self.r0), self.cc - (c - self.c0)) * res <= TURN_M
+
+    def kept(self, others: list[tuple[float, float]]) -> float:
+        """The share of the floor the first robot reaches from its own (``TURN_M`` about the
+        dock) with ``others`` standing, each a disc of ``SEEN_ROBOT_M`` its map walls off; the
+        discs are left out of the count."""
+        from scipy import ndimage
+
+        blocked = np.zeros_like(self.drivable)
+        for x, y in others:
+            orow = (y - self.origin[1]) / self.res - 0.5 - self.r0
+            ocol = (x - self.origin[0]) / self.res - 0.5 - self.c0
+            blocked |= np.hypot(self.rr - orow, self.cc - ocol) * self.res < SEEN_ROBOT_M
+        open_ = self.drivable & ~blocked
+        labels, _ = ndimage.label(open_)
+        starts = np.unique(labels[self.home & open_])
+        reach = np.isin(labels, starts[starts > 0])
+        return float(reach.sum()) / max(int(open_.sum()), 1)
 
 
 #: Where the demo's robots stand: clear of walls by this, and this far apart.
 STAND_CLEAR_M = 0.45
 STAND_APART_M = 0.6
+#: ...and keep at least this share of the floor within WINDOW_M (m) of the dock within the
+#: first robot's reach.
+KEEP_SHARE = 0.5
+WINDOW_M = 6.0
+#: The first robot's own floor at the dock: where it turns in place, its body's width.
+TURN_M = 0.45
+#: What another robot walls off in the first one's map, for its centre: the robot's body,
+#: the planner's clearance from walls (0.3 m), and the spread of a sonar's 15-degree half
+#: cone at a metre (a sonar draws its nearest echo on its axis, so a robot reads as a wall
+#: wider than itself).
+SEEN_ROBOT_M = 0.8
 #: How long the demo waits for halted agents to release what they hold before it closes them.
 STOP_WAIT_S = 30.0
 #: How often the demo's main thread looks for a stop signal or the fleet's end, in seconds.
