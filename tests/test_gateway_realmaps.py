@@ -2,8 +2,9 @@
 (``../shared/maps/ipa`` beside the checkout, or ``$AIKE_IPA_DIR``), explored as
 ``benchmarks/bench_realmaps.py`` explores it (strategy ``aike``, realistic noise, seed 0).
 
-The benchmark found one of this room's two doorways at seed 0 (docs/REALMAPS.md): the run must
-find it again, and every gateway it reports must carry a width of 0.5-3 m, a confidence in
+The run's final map shows both of this room's doorways open (``door_state``): both must be found
+(the square-window pinch rule found one; the other's skeleton passes by another branch of less
+clearance), and every gateway it reports must carry a width of 0.5-3 m, a confidence in
 [0, 1] and a direction across that leads out of the true room (a point 0.5 m ahead of a right
 gateway lies outside the room, one 0.5 m behind it inside). Skipped, saying why, where the
 plans are absent.
@@ -20,7 +21,6 @@ import pytest
 from tests.bench_module import load_benchmark
 
 PLACE = "lab_f_scan#46"
-FOUND = 1  # true doorways matched at seed 0 in the benchmark
 
 
 def _bench() -> Any:
@@ -47,10 +47,14 @@ def test_a_real_rooms_doorway_is_found_with_width_confidence_and_the_way_out() -
     plan = bench.load_plan(building)
     place = next(p for p in bench.places_of(plan, "dev") if p.name == PLACE)
     run = bench.explore_place(plan, place, "aike", 0)
-    assert run.gateways.matched >= FOUND, run.gateways
     sx, sy = place.start
     dx, dy = run.shift[1] * 0.1, run.shift[0] * 0.1
     doors = [d for d in plan.truth.doorways if place.room in d.rooms]
+    offset = (sx + dx, sy + dy)
+    mapped_open = [d for d in doors if bench.door_state(run.result.grid, d, offset) == "open"]
+    assert len(mapped_open) == 2, "the map this test is about shows both doorways open"
+    assert run.gateways_open is not None
+    assert run.gateways_open.matched == len(mapped_open), run.gateways
     right = 0
     for g in run.result.gateways:
         assert 0.5 - 1e-9 <= g.width <= 3.0 + 1e-9, g
@@ -62,4 +66,4 @@ def test_a_real_rooms_doorway_is_found_with_width_confidence_and_the_way_out() -
         ux, uy = math.cos(g.direction), math.sin(g.direction)
         assert _room_at(plan.truth, x - 0.5 * ux, y - 0.5 * uy) == place.room, g
         assert _room_at(plan.truth, x + 0.5 * ux, y + 0.5 * uy) != place.room, g
-    assert right >= FOUND
+    assert right >= len(mapped_open)

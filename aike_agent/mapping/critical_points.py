@@ -179,10 +179,14 @@ def critical_gateways(
     cand = skel & (width >= min_width_m - 1e-9) & (width <= max_width_m + 1e-9)
     if not cand.any():
         return []
-    # least clearance among the skeleton within the window (a pinch along it)
+    # least clearance along the skeleton within PINCH_M of the cell (a pinch along it: only
+    # the skeleton's own branch counts, not another branch that passes near, by a wall's
+    # corner or a desk)
     rad = int(math.ceil(PINCH_M / res))
-    on_skel = np.where(skel, dist, np.inf)
-    low = ndimage.minimum_filter(on_skel, size=2 * rad + 1, mode="constant", cval=np.inf)
+    low = np.where(skel, dist, np.inf)
+    for _ in range(rad):
+        low = np.where(skel, np.minimum(low, ndimage.minimum_filter(
+            low, size=3, mode="constant", cval=np.inf)), np.inf)
     # the free space is wider somewhere near it (before or behind the gap)
     high = ndimage.maximum_filter(np.where(free, dist, 0.0), size=2 * rad + 1)
     crit = cand & (dist <= low + 0.5) & (high * res >= dist * res + WIDER_M / 2)
