@@ -80,6 +80,13 @@ def proc_cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _flush_interval_s() -> float:
+    """The servers' default shortest gap between two state flushes (``pike_server.settings``)."""
+    from pike_server.settings import Settings
+
+    return float(Settings.model_fields["state_flush_interval_s"].default)
+
+
 @contextmanager
 def postgres_db(admin_url: str) -> Iterator[str]:
     name = f"pike_bench_{secrets.token_hex(4)}"
@@ -626,7 +633,9 @@ def write_report(path: Path, ceiling: dict[str, Any], rows: list[dict[str, Any]]
             f"(flush, then NOTIFY, then B reads the agent): {len(xs)} updates, "
             f"p50 {1000 * xs[len(xs) // 2]:.0f} ms, "
             f"p99 {1000 * xs[min(len(xs) - 1, int(0.99 * len(xs)))]:.0f} ms, "
-            f"max {1000 * xs[-1]:.0f} ms (flush interval 100 ms, the default)."
+            f"max {1000 * xs[-1]:.0f} ms (a flush begins as soon as an update is pending, at "
+            f"most every {1000 * _flush_interval_s():.0f} ms: `state_flush_interval_s`, "
+            "the default)."
             if xs else "No cross-process sample came back.",
         ]
     lines += ["", *target_lines(rows, lags, reads or [])]
