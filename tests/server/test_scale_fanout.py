@@ -93,6 +93,16 @@ def _held(url: str) -> float:
                 if line.startswith("pike_state_store_agents "))
 
 
+def _commander(url: str, aid: int) -> Callable[[int], None]:
+    """Posts the k-th command through ``url``: pause, resume, pause, ...: each one a change."""
+    def post(k: int) -> None:
+        r = httpx.post(f"{url}/api/v1/agents/{aid}/commands", headers=OP, timeout=30,
+                       json={"command": "resume" if k % 2 else "pause"})
+        assert r.status_code == 202
+
+    return post
+
+
 def test_an_update_in_memory_on_one_process_reaches_the_others_feed_before_the_interval(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # an hour between flushes: the old flusher (one flush every interval) told B nothing
@@ -102,14 +112,10 @@ def test_an_update_in_memory_on_one_process_reaches_the_others_feed_before_the_i
     with _serve_two(tmp_path) as (url_a, url_b):
         aid, headers = _register(url_a, "alpha")
 
-        def command(k: int) -> None:
-            r = httpx.post(f"{url_a}/api/v1/agents/{aid}/commands", headers=OP, timeout=30,
-                           json={"command": "resume" if k % 2 else "pause"})
-            assert r.status_code == 202
-
         with _feed(url_b) as feed:
             # a command through A on B's feed: B listens, A's relay sends
-            assert _post_until_seen(command, feed, lambda k, m: m.get("type") == "command"
+            assert _post_until_seen(_commander(url_a, aid), feed,
+                                    lambda k, m: m.get("type") == "command"
                                     and m["version"] == k + 1) is not None
             # reports until one is taken into A's memory (the first meets the database, and
             # so does one after a long stall: those reach B without any flush)
@@ -137,13 +143,9 @@ def test_a_command_given_through_one_process_is_an_event_on_the_others_feed(
         tmp_path: Path) -> None:
     with _serve_two(tmp_path) as (url_a, url_b):
         aid, _ = _register(url_a, "alpha")
-        def post(k: int) -> None:  # pause, resume, pause, ...: each one a change
-            r = httpx.post(f"{url_a}/api/v1/agents/{aid}/commands", headers=OP, timeout=30,
-                           json={"command": "resume" if k % 2 else "pause"})
-            assert r.status_code == 202
-
         with _feed(url_b) as feed:
-            got = _post_until_seen(post, feed, lambda k, m: m.get("type") == "command"
+            got = _post_until_seen(_commander(url_a, aid), feed,
+                                   lambda k, m: m.get("type") == "command"
                                    and m.get("agent_id") == aid and m["version"] == k + 1)
             assert got is not None, "no command given through A reached B's feed"
             assert got["state"] == ("running" if got["version"] % 2 == 0 else "paused")
@@ -157,13 +159,9 @@ def test_a_token_revoked_through_one_process_is_refused_by_the_other_at_once(
     with _serve_two(tmp_path) as (url_a, url_b):
         aid, headers = _register(url_a, "alpha")
 
-        def post(k: int) -> None:  # commands through A until B's feed shows one: B listens
-            r = httpx.post(f"{url_a}/api/v1/agents/{aid}/commands", headers=OP, timeout=30,
-                           json={"command": "resume" if k % 2 else "pause"})
-            assert r.status_code == 202
-
-        with _feed(url_b) as feed:
-            assert _post_until_seen(post, feed, lambda k, m: m.get("type") == "command"
+        with _feed(url_b) as feed:  # commands through A until B's feed shows one: B listens
+            assert _post_until_seen(_commander(url_a, aid), feed,
+                                    lambda k, m: m.get("type") == "command"
                                     and m["version"] == k + 1) is not None
         session_url = url_b.replace("http://", "ws://") + f"/api/v1/agents/{aid}/session"
         with connect(session_url, additional_headers=headers) as session:
