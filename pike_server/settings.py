@@ -73,8 +73,11 @@ class Settings(BaseSettings):
     #: flush begun for this long is written, and other server processes told, at once; those
     #: arriving sooner wait for the rest of it and go in one batch. So it bounds the flushes a
     #: second under load, what a crash can lose (about this long of acknowledged updates), and
-    #: how long, besides the flush itself, other processes may wait to see an update.
-    state_flush_interval_s: float = Field(default=0.02, ge=0.0, le=3600)
+    #: how long, besides the flush itself, other processes may wait to see an update. 50 ms:
+    #: at 1,000 updates/s on Postgres, 20 ms (50 flushes a second, each with its NOTIFY) took
+    #: the websocket row to a full core and p99 82 ms in benchmarks/bench_server.py; 50 ms
+    #: kept it at 15 ms with the other process's feed at p99 50 ms (target 100 ms).
+    state_flush_interval_s: float = Field(default=0.05, ge=0.0, le=3600)
     #: the most HTTP requests in flight at once; past it the server answers 503 with
     #: Retry-After at once instead of queueing without bound.
     max_in_flight: int = Field(default=256, ge=1, le=100_000)
