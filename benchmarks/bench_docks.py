@@ -55,7 +55,6 @@ def walled_in(world: Any, dock: tuple[float, float], count: int, seed: int) -> b
     """Whether the first of ``count`` robots set down at ``dock`` (the others where
     ``demo_starts`` stands them) ends its exploration ``done`` within EARLY_STEPS steps."""
     from aike_agent.explorer import Explorer
-    from aike_agent.place_map import FLEET_STRATEGY
     from aike_agent.robot.shared_world import SharedWorld
     from aike_agent.strategies import make_strategy
     from pike_server.demo import demo_starts
@@ -63,7 +62,7 @@ def walled_in(world: Any, dock: tuple[float, float], count: int, seed: int) -> b
     shared = SharedWorld(world)
     starts = demo_starts(world, count, dock)
     robots = [shared.add(f"r{k}", s, seed=seed + k) for k, s in enumerate(starts)]
-    result = Explorer(robots[0], make_strategy(FLEET_STRATEGY), max_steps=CAP_STEPS,
+    result = Explorer(robots[0], make_strategy(FLEET_STRATEGY_NAME), max_steps=CAP_STEPS,
                       seed=seed).run()
     return result.stop_reason == "done" and result.steps <= EARLY_STEPS
 

@@ -186,7 +186,7 @@ def demo_starts(
     Where nothing is behind it (a dock in a room's corner), they stand where they do not box
     the first robot in: each spot keeps at least ``KEEP_SHARE`` of the floor around the dock
     (``WINDOW_M``) within the first robot's reach, the others' bodies in the way
-    (``_reachable``). Two of them beside a robot in a corner otherwise close it in with the
+    (``_Floor.kept``). Two of them beside a robot in a corner otherwise close it in with the
     walls, and its exploration ends after a step or two."""
     from scipy import ndimage
 

@@ -380,12 +380,17 @@ class PioneerEmulator:
             for _ in range(n):
                 self._tick()
 
-    @staticmethod
-    def take(link: _Link) -> bytes:
+    def take(self, link: _Link) -> bytes:
         """What the robot sent on a memory link since the last call."""
-        data = bytes(link.inbox)
-        link.inbox.clear()
+        with self._lock:
+            data = bytes(link.inbox)
+            link.inbox.clear()
         return data
+
+    def close_memory(self, link: _Link) -> None:
+        """The client hangs up a memory link (``connect_memory``)."""
+        with self._lock:
+            self._drop_link(link)
 
     # --- the protocol --------------------------------------------------------------------------
     def _send(self, link: _Link, payload: bytes, sip: bool = False) -> None:
@@ -799,8 +804,7 @@ class SteppedPort:
         with self._cv:
             self.is_open = False
             self._cv.notify_all()
-        with self.emu._lock:  # noqa: SLF001  # the emulator's own lock, as its thread takes
-            self.emu._drop_link(self.link)  # noqa: SLF001
+        self.emu.close_memory(self.link)
 
     # --- the clock -----------------------------------------------------------------------------
     def nudge(self) -> None:
@@ -851,8 +855,7 @@ class SteppedPort:
         self._cv.notify_all()
 
     def _pull(self) -> None:
-        with self.emu._lock:  # noqa: SLF001
-            self._buf += self.emu.take(self.link)
+        self._buf += self.emu.take(self.link)
 
 
 def ray_ranges(
