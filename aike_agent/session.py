@@ -108,6 +108,9 @@ class AgentBase:
         self.skipped: set[int] = set()
         #: gateways whose way there failed, and how often (see ``ROUTE_ATTEMPTS``).
         self.route_failures: dict[int, int] = {}
+        #: gateways this agent failed to cross, and how often (see ``GATEWAY_TRIES``): its own
+        #: count, for when the server's list does not show it
+        self.crossing_failures: dict[int, int] = {}
         self.fault: str | None = None
         self._shortest_ttl = math.inf  # of the leases granted: renewals come thrice per TTL
         self.events: list[dict[str, Any]] = []

@@ -14,6 +14,7 @@ import pytest
 from aike_agent.agent import ROUTE_ATTEMPTS, FleetAgent, Here
 from aike_agent.client import PikeClient
 from aike_agent.localise import map_of_world
+from aike_agent.modes.explore import GATEWAY_TRIES
 from aike_agent.robot.base import Pose
 from pike_server.demo import ServerThread
 from shared.rosmap import load_world
@@ -110,9 +111,10 @@ def test_a_gateway_that_cannot_be_crossed_is_reported_to_pike_and_left_until_cle
     server: ServerThread, monkeypatch: pytest.MonkeyPatch  # noqa: F811 - the fixture
 ) -> None:
     # the crossing itself fails (no doorway felt where the map has one): the agent tells PIKE
-    # why while it still holds the reservation, gives the doorway back and leaves it; the
-    # dashboard and the other agents see it as impassable, and when the operator clears it
-    # (the door was opened) the agent takes it up again
+    # why while it still holds the reservation and gives the doorway back; it tries once more
+    # later (GATEWAY_TRIES: one failure shows little), then leaves it; the dashboard and the
+    # other agents see it as impassable, and when the operator clears it (the door was
+    # opened) the agent takes it up again
     robot = TickingSim(load_world("gateway"), seed=3)
     agent = _agent(server, robot)
     op = PikeClient(server.url, OP_KEY)
@@ -135,10 +137,11 @@ def test_a_gateway_that_cannot_be_crossed_is_reported_to_pike_and_left_until_cle
         monkeypatch.setattr(agent, "cross_into_new_place", cross)
         monkeypatch.setattr(agent.client, "report_gateway_failure", reported)
         agent.explore_building()  # ends: the one gateway is left
-        assert held_when_reported == [{gid}]
+        assert held_when_reported == [{gid}] * GATEWAY_TRIES
         (g,) = op.gateways(pid)
         assert g["impassable"] and g["impassable_reason"] == "no doorway felt at (1.00, 0.00)"
-        assert [f["agent_id"] for f in g["failures"]] == [agent.agent_id]
+        assert [(f["agent_id"], f["count"]) for f in g["failures"]] == [
+            (agent.agent_id, GATEWAY_TRIES)]
         assert g["reservation"] is None and agent.held_reservations == set()
         assert agent.skipped == set()  # PIKE holds it, not the agent's memory
         op.clear_gateway_failures(gid)
@@ -146,4 +149,36 @@ def test_a_gateway_that_cannot_be_crossed_is_reported_to_pike_and_left_until_cle
         assert plan is not None and int(plan[1]["id"]) == gid
     finally:
         op.close()
+        agent.client.close()
+
+
+def test_a_gateway_failed_once_waits_until_the_others_are_tried(
+    server: ServerThread  # noqa: F811 - the fixture
+) -> None:
+    # the second try at a failed gateway comes after every gateway the agent has not failed
+    # at, nearer or not, and none comes after GATEWAY_TRIES failures
+    robot = TickingSim(load_world("gateway"), seed=3)
+    agent = _agent(server, robot)
+    try:
+        pid = agent._create_place("room")  # noqa: SLF001
+        agent.here = Here(pid, (0.0, 0.0))
+        x, y, _ = agent.pose_in_place()
+        near = int(agent.client.create_gateway(pid, x + 1.0, y, 0.9)["id"])
+        far = int(agent.client.create_gateway(pid, x + 4.0, y, 0.9)["id"])
+        plan = agent.next_unexplored()
+        assert plan is not None and int(plan[1]["id"]) == near
+        agent.client.report_gateway_failure(near, "no doorway felt")
+        plan = agent.next_unexplored()
+        assert plan is not None and int(plan[1]["id"]) == far
+        agent.client.report_gateway_failure(far, "no doorway felt")
+        plan = agent.next_unexplored()  # both failed once: the nearer again
+        assert plan is not None and int(plan[1]["id"]) == near
+        for _ in range(GATEWAY_TRIES - 1):
+            agent.client.report_gateway_failure(near, "no doorway felt")
+        plan = agent.next_unexplored()
+        assert plan is not None and int(plan[1]["id"]) == far
+        for _ in range(GATEWAY_TRIES - 1):
+            agent.client.report_gateway_failure(far, "no doorway felt")
+        assert agent.next_unexplored() is None
+    finally:
         agent.client.close()

@@ -36,6 +36,12 @@ ROUTE_ATTEMPTS = 3
 #: Exploration steps mapped around the robot before matching it against a place's map: a
 #: corridor's end looks like much else until enough of it is seen.
 LOCALISE_STEPS = 20
+#: An agent gives a gateway up after failing to cross it this many times (the server counts
+#: each agent's failures). One failure shows little: the belief off along the wall, another
+#: robot hiding the opening or standing in the way. A failed gateway waits until the agent
+#: has tried every gateway it has not failed at, so the second try comes later, from
+#: wherever that work left the robot (issue 10: "tried again later, from another approach").
+GATEWAY_TRIES = 2
 
 
 class Exploring(Crossing):
@@ -104,6 +110,7 @@ class Exploring(Crossing):
         holds the doorway: the dashboard shows it, and this agent leaves it (until the
         operator clears it: the door was opened). Unreported (the server out of reach), the
         agent remembers it itself."""
+        self.crossing_failures[gid] = self.crossing_failures.get(gid, 0) + 1
         try:
             self.client.report_gateway_failure(gid, why)
         except PikeError as exc:
@@ -111,16 +118,19 @@ class Exploring(Crossing):
             self.skipped.add(gid)
 
     def next_unexplored(self) -> tuple[list[tuple[dict[str, Any], int]], dict[str, Any]] | None:
-        """The nearest unexplored gateway (fewest places to cross) that nobody else holds."""
+        """The nearest unexplored gateway (fewest places to cross) that nobody else holds; one
+        this agent failed at only once those it has not are done (``GATEWAY_TRIES``)."""
         assert self.here is not None
         gateways = self.client.gateways()
-        best: tuple[int, float, list[tuple[dict[str, Any], int]], dict[str, Any]] | None = None
+        best: tuple[int, int, float, list[tuple[dict[str, Any], int]], dict[str, Any]] | None
+        best = None
         x, y, _ = self.pose_in_place()
         for g in gateways:
             gid = int(g["id"])
             if g.get("place_b") is not None or gid in self.skipped:
                 continue
-            if any(f.get("agent_id") == self.agent_id for f in g.get("failures") or []):
+            failed = self.failed_crossings(g)
+            if failed >= GATEWAY_TRIES:
                 continue  # this agent could not cross it (the operator may clear that)
             held = g.get("reservation")
             if held and held.get("holder") not in (None, self.agent_id):
@@ -129,10 +139,23 @@ class Exploring(Crossing):
             if route is None:
                 continue
             d = math.hypot(float(g["x"]) - x, float(g["y"]) - y) if not route else 0.0
-            key = (len(route), d)
-            if best is None or key < (best[0], best[1]):
-                best = (len(route), d, route, g)
-        return None if best is None else (best[2], best[3])
+            key = (failed, len(route), d)
+            if best is None or key < best[:3]:
+                best = (failed, len(route), d, route, g)
+        return None if best is None else (best[3], best[4])
+
+    def failed_crossings(self, g: dict[str, Any]) -> int:
+        """How often this agent failed to cross gateway ``g``: the server's count since the
+        operator last cleared it, or the agent's own where the server shows no failure of it
+        (only the latest few agents' are listed)."""
+        counted = [int(f.get("count") or 1) for f in g.get("failures") or []
+                   if f.get("agent_id") == self.agent_id]
+        if counted:
+            return counted[0]
+        if not g.get("failures"):  # none, or the operator cleared them
+            self.crossing_failures.pop(int(g["id"]), None)
+            return 0
+        return self.crossing_failures.get(int(g["id"]), 0)
 
     def _others_still_mapping(self) -> bool:
         """Whether another agent holds a place's token or a doorway now (what it maps may
