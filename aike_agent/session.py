@@ -111,6 +111,8 @@ class AgentBase:
         #: gateways this agent failed to cross, and how often (see ``GATEWAY_TRIES``): its own
         #: count, for when the server's list does not show it
         self.crossing_failures: dict[int, int] = {}
+        #: gateways whose last failed crossing had another robot by: tried once more
+        self.second_chance: set[int] = set()
         self.fault: str | None = None
         self._shortest_ttl = math.inf  # of the leases granted: renewals come thrice per TTL
         self.events: list[dict[str, Any]] = []

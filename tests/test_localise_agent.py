@@ -14,7 +14,7 @@ import pytest
 from aike_agent.agent import ROUTE_ATTEMPTS, FleetAgent, Here
 from aike_agent.client import PikeClient
 from aike_agent.localise import map_of_world
-from aike_agent.modes.explore import GATEWAY_TRIES
+from aike_agent.modes.explore import CROWDED_M, GATEWAY_TRIES
 from aike_agent.robot.base import Pose
 from pike_server.demo import ServerThread
 from shared.rosmap import load_world
@@ -111,10 +111,10 @@ def test_a_gateway_that_cannot_be_crossed_is_reported_to_pike_and_left_until_cle
     server: ServerThread, monkeypatch: pytest.MonkeyPatch  # noqa: F811 - the fixture
 ) -> None:
     # the crossing itself fails (no doorway felt where the map has one): the agent tells PIKE
-    # why while it still holds the reservation and gives the doorway back; it tries once more
-    # later (GATEWAY_TRIES: one failure shows little), then leaves it; the dashboard and the
-    # other agents see it as impassable, and when the operator clears it (the door was
-    # opened) the agent takes it up again
+    # why while it still holds the reservation, gives the doorway back and leaves it (no
+    # other robot stood by: see the next test); the dashboard and the other agents see it as
+    # impassable, and when the operator clears it (the door was opened) the agent takes it
+    # up again
     robot = TickingSim(load_world("gateway"), seed=3)
     agent = _agent(server, robot)
     op = PikeClient(server.url, OP_KEY)
@@ -137,11 +137,10 @@ def test_a_gateway_that_cannot_be_crossed_is_reported_to_pike_and_left_until_cle
         monkeypatch.setattr(agent, "cross_into_new_place", cross)
         monkeypatch.setattr(agent.client, "report_gateway_failure", reported)
         agent.explore_building()  # ends: the one gateway is left
-        assert held_when_reported == [{gid}] * GATEWAY_TRIES
+        assert held_when_reported == [{gid}]
         (g,) = op.gateways(pid)
         assert g["impassable"] and g["impassable_reason"] == "no doorway felt at (1.00, 0.00)"
-        assert [(f["agent_id"], f["count"]) for f in g["failures"]] == [
-            (agent.agent_id, GATEWAY_TRIES)]
+        assert [(f["agent_id"], f["count"]) for f in g["failures"]] == [(agent.agent_id, 1)]
         assert g["reservation"] is None and agent.held_reservations == set()
         assert agent.skipped == set()  # PIKE holds it, not the agent's memory
         op.clear_gateway_failures(gid)
@@ -152,11 +151,13 @@ def test_a_gateway_that_cannot_be_crossed_is_reported_to_pike_and_left_until_cle
         agent.client.close()
 
 
-def test_a_gateway_failed_once_waits_until_the_others_are_tried(
-    server: ServerThread  # noqa: F811 - the fixture
+def test_a_gateway_failed_beside_another_robot_is_tried_again_after_the_others(
+    server: ServerThread, monkeypatch: pytest.MonkeyPatch  # noqa: F811 - the fixture
 ) -> None:
-    # the second try at a failed gateway comes after every gateway the agent has not failed
-    # at, nearer or not, and none comes after GATEWAY_TRIES failures
+    # a crossing that failed with another robot within CROWDED_M of the doorway shows little
+    # (its echoes hide the opening, it stands in the way): the agent tries once more, after
+    # every gateway it has not failed at, and gives up after GATEWAY_TRIES; one that failed
+    # with nobody by is left at once
     robot = TickingSim(load_world("gateway"), seed=3)
     agent = _agent(server, robot)
     try:
@@ -164,21 +165,25 @@ def test_a_gateway_failed_once_waits_until_the_others_are_tried(
         agent.here = Here(pid, (0.0, 0.0))
         x, y, _ = agent.pose_in_place()
         near = int(agent.client.create_gateway(pid, x + 1.0, y, 0.9)["id"])
-        far = int(agent.client.create_gateway(pid, x + 4.0, y, 0.9)["id"])
-        plan = agent.next_unexplored()
-        assert plan is not None and int(plan[1]["id"]) == near
-        agent.client.report_gateway_failure(near, "no doorway felt")
-        plan = agent.next_unexplored()
-        assert plan is not None and int(plan[1]["id"]) == far
-        agent.client.report_gateway_failure(far, "no doorway felt")
-        plan = agent.next_unexplored()  # both failed once: the nearer again
-        assert plan is not None and int(plan[1]["id"]) == near
+        far = int(agent.client.create_gateway(pid, x + 4.0 + CROWDED_M, y, 0.9)["id"])
+        other = (x + 1.0 + 0.9 * CROWDED_M, y)  # within CROWDED_M of near only
+        monkeypatch.setattr(agent, "_others_here", lambda: [other])
+
+        def gateway(gid: int) -> dict[str, Any]:
+            return next(g for g in agent.client.gateways(pid) if int(g["id"]) == gid)
+
+        def planned() -> int | None:
+            plan = agent.next_unexplored()
+            return None if plan is None else int(plan[1]["id"])
+
+        assert planned() == near
+        agent._report_impassable(gateway(near), "no doorway felt")  # noqa: SLF001
+        assert planned() == far  # the failed one waits, though nearer
+        agent._report_impassable(gateway(far), "no doorway felt")  # noqa: SLF001
+        assert planned() == near  # far failed with nobody by: left; near tried again
         for _ in range(GATEWAY_TRIES - 1):
-            agent.client.report_gateway_failure(near, "no doorway felt")
-        plan = agent.next_unexplored()
-        assert plan is not None and int(plan[1]["id"]) == far
-        for _ in range(GATEWAY_TRIES - 1):
-            agent.client.report_gateway_failure(far, "no doorway felt")
-        assert agent.next_unexplored() is None
+            agent._report_impassable(gateway(near), "no doorway felt")  # noqa: SLF001
+        assert planned() is None
+        assert [f["count"] for f in gateway(near)["failures"]] == [GATEWAY_TRIES]
     finally:
         agent.client.close()

@@ -36,12 +36,18 @@ ROUTE_ATTEMPTS = 3
 #: Exploration steps mapped around the robot before matching it against a place's map: a
 #: corridor's end looks like much else until enough of it is seen.
 LOCALISE_STEPS = 20
-#: An agent gives a gateway up after failing to cross it this many times (the server counts
-#: each agent's failures). One failure shows little: the belief off along the wall, another
-#: robot hiding the opening or standing in the way. A failed gateway waits until the agent
-#: has tried every gateway it has not failed at, so the second try comes later, from
-#: wherever that work left the robot (issue 10: "tried again later, from another approach").
+#: An agent gives a gateway up after failing to cross it once, or, where another robot stood
+#: within ``CROWDED_M`` of the doorway when it failed, this many times (the server counts each
+#: agent's failures). A robot near a doorway hides its opening from the side sonar, reads as
+#: a jamb or stands in the way: such a failure shows little about the doorway. The second try
+#: waits until the agent has tried every gateway it has not failed at, so it comes later,
+#: from wherever that work left the robot, the others most likely elsewhere (issue 10: "tried
+#: again later, from another approach").
 GATEWAY_TRIES = 2
+#: How near the doorway another robot makes a failed crossing inconclusive: the feel run's
+#: reach along the wall (about 1.5 m from the doorway's centre) and the side sonar's across
+#: it (a metre).
+CROWDED_M = 2.5
 
 
 class Exploring(Crossing):
@@ -96,21 +102,27 @@ class Exploring(Crossing):
                 if n >= ROUTE_ATTEMPTS and occupied:
                     self.skipped.add(gid)
                 elif n >= ROUTE_ATTEMPTS:
-                    self._report_impassable(gid, str(exc))
+                    self._report_impassable(g, str(exc))
                 self._release_gateway(gid)
                 if not occupied and n < ROUTE_ATTEMPTS:
                     self.recover()
             except ValueError as exc:
                 log.warning("%s: gateway %s is not passable: %s", self.name, g["id"], exc)
-                self._report_impassable(int(g["id"]), str(exc))
+                self._report_impassable(g, str(exc))
                 self._release_gateway(int(g["id"]))
 
-    def _report_impassable(self, gid: int, why: str) -> None:
+    def _report_impassable(self, g: dict[str, Any], why: str) -> None:
         """Tell PIKE that this agent could not cross the gateway, and why, while it still
         holds the doorway: the dashboard shows it, and this agent leaves it (until the
-        operator clears it: the door was opened). Unreported (the server out of reach), the
-        agent remembers it itself."""
+        operator clears it: the door was opened), or tries it once more later where another
+        robot stood by (``GATEWAY_TRIES``). Unreported (the server out of reach), the agent
+        remembers it itself."""
+        gid = int(g["id"])
         self.crossing_failures[gid] = self.crossing_failures.get(gid, 0) + 1
+        if self._crowded(g):
+            self.second_chance.add(gid)
+        else:
+            self.second_chance.discard(gid)
         try:
             self.client.report_gateway_failure(gid, why)
         except PikeError as exc:
@@ -119,7 +131,8 @@ class Exploring(Crossing):
 
     def next_unexplored(self) -> tuple[list[tuple[dict[str, Any], int]], dict[str, Any]] | None:
         """The nearest unexplored gateway (fewest places to cross) that nobody else holds; one
-        this agent failed at only once those it has not are done (``GATEWAY_TRIES``)."""
+        this agent failed at (with another robot by) only once those it has not are done
+        (``GATEWAY_TRIES``)."""
         assert self.here is not None
         gateways = self.client.gateways()
         best: tuple[int, int, float, list[tuple[dict[str, Any], int]], dict[str, Any]] | None
@@ -130,7 +143,7 @@ class Exploring(Crossing):
             if g.get("place_b") is not None or gid in self.skipped:
                 continue
             failed = self.failed_crossings(g)
-            if failed >= GATEWAY_TRIES:
+            if failed >= (GATEWAY_TRIES if gid in self.second_chance else 1):
                 continue  # this agent could not cross it (the operator may clear that)
             held = g.get("reservation")
             if held and held.get("holder") not in (None, self.agent_id):
@@ -143,6 +156,14 @@ class Exploring(Crossing):
             if best is None or key < best[:3]:
                 best = (failed, len(route), d, route, g)
         return None if best is None else (best[3], best[4])
+
+    def _crowded(self, g: dict[str, Any]) -> bool:
+        """Whether another agent says it stands within ``CROWDED_M`` of gateway ``g`` (this
+        agent in the gateway's place)."""
+        if self.here is None or self.here.place_id != int(g["place_a"]):
+            return False
+        gx, gy = float(g["x"]), float(g["y"])
+        return any(math.hypot(x - gx, y - gy) < CROWDED_M for x, y in self._others_here())
 
     def failed_crossings(self, g: dict[str, Any]) -> int:
         """How often this agent failed to cross gateway ``g``: the server's count since the
