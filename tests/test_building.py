@@ -115,7 +115,11 @@ MIN_BUILDING_ACCURACY = 0.85
 #: exploration ended done, and its map has the wall there in two broken one-cell rows, so no
 #: row shows the gap between three wall cells each side, the detector's jamb rule). The code
 #: must change before they join (issue 16). The run also varies with the threads'
-#: timing (who gets a token first, where the others stand).
+#: timing (who gets a token first, where the others stand): at d4f39dc seeds 0 and 1 lost a
+#: room in 1 of 6 runs (three agents each failed its door once, beside the others); since
+#: the second try after a crowded failure (9825cc5) 21 of 22 runs of seeds 0 and 1 mapped
+#: all 7 rooms, one linked a look-alike (a false gateway crossed at the real door 1.7 m
+#: along: the belief off by as much), and seeds 10, 20 and 30 passed 1 of 1, 40 0 of 1.
 SEEDS = (0, 1)
 
 
