@@ -108,9 +108,6 @@ class AgentBase:
         self.skipped: set[int] = set()
         #: gateways whose way there failed, and how often (see ``ROUTE_ATTEMPTS``).
         self.route_failures: dict[int, int] = {}
-        #: gateways this agent failed to cross, and how often (see ``GATEWAY_TRIES``): its own
-        #: count, for when the server's list does not show it
-        self.crossing_failures: dict[int, int] = {}
         #: gateways whose last failed crossing had another robot by: tried once more
         self.second_chance: set[int] = set()
         self.fault: str | None = None

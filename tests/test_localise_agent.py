@@ -17,6 +17,7 @@ from aike_agent.localise import map_of_world
 from aike_agent.modes.explore import CROWDED_M, GATEWAY_TRIES
 from aike_agent.robot.base import Pose
 from pike_server.demo import ServerThread
+from pike_server.schemas import FAILURES_SHOWN
 from shared.rosmap import load_world
 from tests.simtime import TickingSim
 from tests.test_agent import FLEET_KEY, OP_KEY, server  # noqa: F401, F811 - the server fixture
@@ -185,5 +186,27 @@ def test_a_gateway_failed_beside_another_robot_is_tried_again_after_the_others(
             agent._report_impassable(gateway(near), "no doorway felt")  # noqa: SLF001
         assert planned() is None
         assert [f["count"] for f in gateway(near)["failures"]] == [GATEWAY_TRIES]
+    finally:
+        agent.client.close()
+
+
+def test_a_gateway_many_agents_failed_at_counts_as_failed_where_the_list_leaves_this_one_out(
+    server: ServerThread  # noqa: F811 - the fixture
+) -> None:
+    # the server lists the latest FAILURES_SHOWN agents' failures of a gateway; an agent left
+    # out of that list cannot tell whether it failed there too, so it counts the gateway as
+    # failed once rather than stepping into a doorway that many robots could not cross
+    robot = TickingSim(load_world("gateway"), seed=3)
+    agent = _agent(server, robot)
+    try:
+        others = [{"agent_id": agent.agent_id + 100 + i, "count": 1}
+                  for i in range(FAILURES_SHOWN)]
+        listed = {"failures": others, "failed_agents": FAILURES_SHOWN + 1}
+        assert agent.failed_crossings(listed) == 1
+        assert agent.failed_crossings({**listed, "failed_agents": FAILURES_SHOWN}) == 0
+        mine = {"failures": [{"agent_id": agent.agent_id, "count": 2}, *others[1:]],
+                "failed_agents": FAILURES_SHOWN + 1}
+        assert agent.failed_crossings(mine) == 2
+        assert agent.failed_crossings({"failures": [], "failed_agents": 0}) == 0
     finally:
         agent.client.close()

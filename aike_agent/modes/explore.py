@@ -116,9 +116,8 @@ class Exploring(Crossing):
         holds the doorway: the dashboard shows it, and this agent leaves it (until the
         operator clears it: the door was opened), or tries it once more later where another
         robot stood by (``GATEWAY_TRIES``). Unreported (the server out of reach), the agent
-        remembers it itself."""
+        leaves it itself (``skipped``)."""
         gid = int(g["id"])
-        self.crossing_failures[gid] = self.crossing_failures.get(gid, 0) + 1
         if self._crowded(g):
             self.second_chance.add(gid)
         else:
@@ -166,17 +165,15 @@ class Exploring(Crossing):
         return any(math.hypot(x - gx, y - gy) < CROWDED_M for x, y in self._others_here())
 
     def failed_crossings(self, g: dict[str, Any]) -> int:
-        """How often this agent failed to cross gateway ``g``: the server's count since the
-        operator last cleared it, or the agent's own where the server shows no failure of it
-        (only the latest few agents' are listed)."""
-        counted = [int(f.get("count") or 1) for f in g.get("failures") or []
-                   if f.get("agent_id") == self.agent_id]
-        if counted:
-            return counted[0]
-        if not g.get("failures"):  # none, or the operator cleared them
-            self.crossing_failures.pop(int(g["id"]), None)
-            return 0
-        return self.crossing_failures.get(int(g["id"]), 0)
+        """How often this agent failed to cross gateway ``g`` since the operator last cleared
+        it: the server's count. Where the server's list leaves this agent out (it shows the
+        latest ``FAILURES_SHOWN`` agents only), a gateway that many agents failed at counts as
+        failed once; a failure the server never heard of is in ``skipped``."""
+        failures = g.get("failures") or []
+        for f in failures:
+            if f.get("agent_id") == self.agent_id:
+                return int(f.get("count") or 1)
+        return 1 if int(g.get("failed_agents") or 0) > len(failures) else 0
 
     def _others_still_mapping(self) -> bool:
         """Whether another agent holds a place's token or a doorway now (what it maps may
