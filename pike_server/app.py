@@ -26,7 +26,7 @@ from pike_server.routes import router
 from pike_server.schemas import ErrorPublic, Health
 from pike_server.services import Pike
 from pike_server.settings import Settings, mask_url, resolve_keys
-from pike_server.ws import ws_router
+from pike_server.ws import SessionPolls, ws_router
 from shared.errors import ServerUnavailable
 
 log = logging.getLogger(__name__)
@@ -105,6 +105,7 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
         redoc_url=None,
     )
     app.state.pike = pike
+    app.state.session_polls = SessionPolls(pike)
     app.state.settings = settings
     install_error_handlers(app)
     install_docs(app)

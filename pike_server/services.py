@@ -119,6 +119,9 @@ REVOKED_DETAIL = "the operator revoked this agent's token"
 #: how stale last_seen may get before an agent's request refreshes it (saves a write per
 #: request; well below any sensible agent timeout).
 TOUCH_INTERVAL_S = 5.0
+#: agents a session poll's query asks about at once (well inside every backend's limit on a
+#: statement's parameters)
+POLL_BATCH = 500
 
 
 @dataclass(frozen=True)
@@ -736,34 +739,52 @@ class Pike:
 
     def session_poll(self, agent_id: int) -> SessionPoll:
         """The agent's commanded state and the watched places with a version it has not seen."""
-        with self._sessions() as s:
-            row = s.execute(
-                select(Agent.commanded, Agent.command_version, Agent.order_version,
-                       Agent.token_hash.startswith(REVOKED_PREFIX),
-                       and_(Agent.token_expires_at.is_not(None),
-                            Agent.token_expires_at <= self._now_sql()))
-                .where(Agent.id == agent_id)
-            ).first()
-            if row is None:
-                raise NotFound(f"no agent {agent_id}")
-            # Per watched place, the newest version via the (place_id, version) unique index:
-            # cheap however long the map library grows.
-            latest = (
-                select(func.max(MapVersion.version))
-                .where(MapVersion.place_id == MapWatch.place_id)
-                .correlate(MapWatch)
-                .scalar_subquery()
-            )
-            watched = s.execute(
-                select(MapWatch.place_id, MapWatch.seen_version, latest)
-                .where(MapWatch.agent_id == agent_id)
-            ).tuples().all()
-        newer = [(int(p), int(v)) for p, seen, v in watched if v is not None and v > seen]
-        refused = (REVOKED_DETAIL if row[3] else
-                   "this agent's token has expired: register the agent anew" if row[4] else None)
-        if refused is not None:
-            self.refused[agent_id] = refused
-        return SessionPoll(row[0], row[1], newer, int(row[2] or 0), refused)
+        poll = self.session_polls([agent_id]).get(agent_id)
+        if poll is None:
+            raise NotFound(f"no agent {agent_id}")
+        return poll
+
+    def session_polls(self, agent_ids: list[int]) -> dict[int, SessionPoll]:
+        """``session_poll`` for many agents in two queries a ``POLL_BATCH`` of them (what one
+        process's websocket sessions ask every ``poll_interval_s``); agents that do not exist
+        are left out."""
+        out: dict[int, SessionPoll] = {}
+        # Per watched place, the newest version via the (place_id, version) unique index:
+        # cheap however long the map library grows.
+        latest = (
+            select(func.max(MapVersion.version))
+            .where(MapVersion.place_id == MapWatch.place_id)
+            .correlate(MapWatch)
+            .scalar_subquery()
+        )
+        for i in range(0, len(agent_ids), POLL_BATCH):
+            ids = agent_ids[i:i + POLL_BATCH]
+            with self._sessions() as s:
+                rows = s.execute(
+                    select(Agent.id, Agent.commanded, Agent.command_version,
+                           Agent.order_version, Agent.token_hash.startswith(REVOKED_PREFIX),
+                           and_(Agent.token_expires_at.is_not(None),
+                                Agent.token_expires_at <= self._now_sql()))
+                    .where(Agent.id.in_(ids))
+                ).tuples().all()
+                watched = s.execute(
+                    select(MapWatch.agent_id, MapWatch.place_id, MapWatch.seen_version, latest)
+                    .where(MapWatch.agent_id.in_(ids))
+                    .order_by(MapWatch.agent_id, MapWatch.place_id)
+                ).tuples().all()
+            newer: dict[int, list[tuple[int, int]]] = {}
+            for a, p, seen, v in watched:
+                if v is not None and v > seen:
+                    newer.setdefault(int(a), []).append((int(p), int(v)))
+            for a, commanded, version, order, revoked, expired in rows:
+                refused = (REVOKED_DETAIL if revoked else
+                           "this agent's token has expired: register the agent anew"
+                           if expired else None)
+                if refused is not None:
+                    self.refused[int(a)] = refused
+                out[int(a)] = SessionPoll(commanded, version, newer.get(int(a), []),
+                                          int(order or 0), refused)
+        return out
 
     # --- places and maps ------------------------------------------------------------------
     def _place_public(self, s: Session, p: Place, now: float) -> PlacePublic:

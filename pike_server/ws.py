@@ -24,7 +24,8 @@ poll interval at the latest: an agent with a revoked token has no open line to t
 The current commanded state is sent first on every (re)connect. Agent → server:
 ``{"type": "state", "mode", "place_id", "x", "y", "theta", ..., "seq"?}`` and ``{"type": "ping"}``.
 Commands and map versions also live in the database, and the session polls it every
-``poll_interval_s``, so changes made through another server process reach the agent too.
+``poll_interval_s``, so changes made through another server process reach the agent too (one
+query for all of a process's sessions: ``SessionPolls``).
 
 Operator events ``WS /api/v1/events`` (operator key): a ``snapshot`` first, then every change
 made through this server process at once; a fresh ``snapshot`` when the reader falls behind and
@@ -38,6 +39,8 @@ import asyncio
 import contextlib
 import json
 import logging
+import math
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -48,8 +51,8 @@ from starlette.concurrency import run_in_threadpool
 from pike_server import domain
 from pike_server.hub import Subscriber
 from pike_server.schemas import MAX_ID, AgentStateIn
-from pike_server.services import Caller, Pike
-from shared.errors import InvalidInput, NotAuthorized, PikeError
+from pike_server.services import Caller, Pike, SessionPoll
+from shared.errors import InvalidInput, NotAuthorized, NotFound, PikeError
 
 log = logging.getLogger(__name__)
 
@@ -124,6 +127,34 @@ async def _authenticate(websocket: WebSocket, pike: Pike, allowed: Callable[[Cal
     return caller
 
 
+class SessionPolls:
+    """The agent sessions' periodic database polls, one batch for all of this process's
+    sessions (``Pike.session_polls``): a session asks every ``poll_interval_s`` and is answered
+    from a batch at most that old. Polled one by one, 100 sessions made 200 queries a second
+    on the thread pool, and on Postgres the sessions' state messages queued behind them. A
+    session's first poll, on (re)connect, is its own (``Pike.session_poll``): fresh."""
+
+    def __init__(self, pike: Pike) -> None:
+        self.pike = pike
+        self.at = -math.inf
+        self.polls: dict[int, SessionPoll] = {}
+        self._lock: asyncio.Lock | None = None
+
+    async def poll(self, agent_id: int) -> SessionPoll:
+        if self._lock is None:
+            self._lock = asyncio.Lock()
+        async with self._lock:
+            now = time.monotonic()
+            if agent_id not in self.polls or now - self.at >= self.pike.settings.poll_interval_s:
+                ids = sorted(self.pike.hub.connected_agents() | {agent_id})
+                self.polls = await run_in_threadpool(self.pike.session_polls, ids)
+                self.at = now
+        poll = self.polls.get(agent_id)
+        if poll is None:
+            raise NotFound(f"no agent {agent_id}")
+        return poll
+
+
 class _Sender:
     """Serialises sends from the reader and writer tasks of one socket."""
 
@@ -191,7 +222,8 @@ async def _refuse(send: _Sender, why: str) -> None:
     await send.websocket.close(code=CLOSE_NOT_AUTHORIZED, reason=why[:120])
 
 
-async def _agent_writer(pike: Pike, agent_id: int, sub: Subscriber, send: _Sender) -> None:
+async def _agent_writer(pike: Pike, polls: SessionPolls, agent_id: int, sub: Subscriber,
+                        send: _Sender) -> None:
     poll = await run_in_threadpool(pike.session_poll, agent_id)
     if poll.refused is not None:
         await _refuse(send, poll.refused)
@@ -231,7 +263,7 @@ async def _agent_writer(pike: Pike, agent_id: int, sub: Subscriber, send: _Sende
         try:
             pending = [await asyncio.wait_for(sub.queue.get(), timeout=interval)]
         except TimeoutError:
-            poll = await run_in_threadpool(pike.session_poll, agent_id)
+            poll = await polls.poll(agent_id)
             if poll.refused is not None:
                 pending = [{"type": "revoked", "detail": poll.refused}]
                 continue
@@ -275,7 +307,7 @@ async def agent_session(websocket: WebSocket, agent_id: int) -> None:
     try:
         await _run_until_first_ends(
             _agent_reader(websocket, pike, agent_id, send),
-            _agent_writer(pike, agent_id, sub, send),
+            _agent_writer(pike, websocket.app.state.session_polls, agent_id, sub, send),
         )
     except Exception:
         log.exception("agent session %s failed", agent_id)

@@ -163,6 +163,34 @@ def test_agents_that_fetched_a_place_hear_of_new_versions(client: TestClient) ->
         assert _next(ws, "map_updated")["version"] == 3
 
 
+def test_one_batch_poll_answers_every_session_as_its_own_poll_would(app: FastAPI,
+                                                                    client: TestClient) -> None:
+    # a process's sessions are polled in one batch (ws.SessionPolls): per agent it must say
+    # what that agent's own poll says (commanded state, newer watched maps, a revoked
+    # token), and leave out an agent that does not exist
+    pike = app.state.pike
+    writer, reader, paused, revoked = (register(client, n)
+                                       for n in ("writer", "reader", "paused", "revoked"))
+    pid, other = new_place(client, "hall"), new_place(client, "yard")
+    grid = OccupancyGrid.unknown(5, 5).to_wire()
+    for place in (pid, other):
+        f = client.post(f"/api/v1/places/{place}/lease", headers=writer.headers).json()
+        client.post(f"/api/v1/places/{place}/maps", json={**grid, "fencing": f["fencing"]},
+                    headers=writer.headers)
+        assert client.get(f"/api/v1/places/{place}/maps/latest",
+                          headers=reader.headers).status_code == 200
+        client.post(f"/api/v1/places/{place}/maps", json={**grid, "fencing": f["fencing"]},
+                    headers=writer.headers)
+    client.post(f"/api/v1/agents/{paused.id}/commands", json={"command": "pause"}, headers=OP)
+    assert client.post(f"/api/v1/agents/{revoked.id}/revoke", headers=OP).status_code == 200
+    ids = [writer.id, reader.id, paused.id, revoked.id]
+    batch = pike.session_polls([*ids, max(ids) + 100])
+    assert batch == {i: pike.session_poll(i) for i in ids}
+    assert sorted(batch[reader.id].newer_maps) == [(pid, 2), (other, 2)]
+    assert (batch[paused.id].commanded, batch[paused.id].command_version) == ("paused", 1)
+    assert batch[revoked.id].refused is not None and batch[writer.id].refused is None
+
+
 def test_operator_events_start_with_a_snapshot_then_changes(client: TestClient) -> None:
     a = register(client, "alpha")
     with client.websocket_connect("/api/v1/events", headers=OP) as ws:
