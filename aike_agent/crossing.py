@@ -16,8 +16,8 @@ import numpy as np
 from aike_agent.doorway import FEEL_MAX_SLIP_M, feel_along_wall, feel_run, side_sonar
 from aike_agent.mapping.planning import CLEARANCE_M, astar, free_space, reachable, simplify
 from aike_agent.place_graph import sides
-from aike_agent.pose import RELOCALISE_WINDOW_M, Localising
-from aike_agent.robot.base import OTHER_ROBOT_M, normalize_angle
+from aike_agent.pose import OTHER_ROBOT_M, RELOCALISE_WINDOW_M, Localising
+from aike_agent.robot.base import normalize_angle
 from aike_agent.session import Here
 from aike_agent.strategies.base import anchor_cell
 from shared.errors import (

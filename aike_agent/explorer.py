@@ -33,7 +33,6 @@ from aike_agent.robot.base import (
     Robot,
     ScanRay,
     normalize_angle,
-    off_robots,
     scan_full_turn,
     turn_rays,
 )
@@ -166,7 +165,6 @@ class Explorer:
         should_stop: Callable[[], bool] | None = None,
         wall_odometry: bool = True,
         closed: list[tuple[float, float, float, float]] | None = None,
-        others: Callable[[], list[tuple[float, float]]] | None = None,
     ) -> None:
         # wall odometry corrects the belief as the robot goes: it needs a correctable robot
         if wall_odometry and not isinstance(robot, CorrectedRobot):
@@ -176,10 +174,6 @@ class Explorer:
         #: Segments (x0, y0, x1, y1; odometry frame) the robot treats as walls: the doorway
         #: it came in by, which leads to a place already mapped.
         self.closed = list(closed or [])
-        #: Where the other robots stand (odometry frame), asked before each scan: their
-        #: echoes are left out of the map and of the wall odometry (a robot beside this one
-        #: reads as a wall wider than itself, and two of them with a wall close it in).
-        self.others = others
         self._walls: tuple[list[float | None], tuple[float, float]] | None = None
         self.strategy = strategy
         self.max_steps = max_steps
@@ -301,8 +295,6 @@ class Explorer:
         """A full turn in place (alternating direction, so the turn error cancels) and one
         MapPlace mapping pass with it."""
         rays = scan_full_turn(self.robot)
-        if self.others is not None:
-            rays = off_robots(rays, self.others())
         if self.wall_odometry:
             rays = self._track(rays)
         pose = self.robot.odometry()

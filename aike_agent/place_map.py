@@ -15,7 +15,6 @@ from aike_agent.mapping.local_grid import LOCAL_SIZE_M, apply_scan
 from aike_agent.robot.base import ScanRay
 from aike_agent.session import AgentBase, Here
 from aike_agent.strategies import make_strategy
-from shared.errors import PikeError
 from shared.grid import OccupancyGrid
 
 log = logging.getLogger(__name__)
@@ -59,7 +58,7 @@ class PlaceMapping(AgentBase):
         closed: list[tuple[float, float, float, float]] | None = None,
     ) -> PlaceResult:
         """Explore the place around the robot (stopping at its gateways, and at the
-        ``closed`` doorways), with the other robots in the place left out of its map."""
+        ``closed`` doorways)."""
         explorer = Explorer(
             self.robot,
             make_strategy(FLEET_STRATEGY),
@@ -67,30 +66,10 @@ class PlaceMapping(AgentBase):
             seed=self.seed,
             should_stop=self._should_stop,
             closed=closed,
-            others=lambda: self._others_odom(here),
         )
         result = explorer.run()
         self.control.checkpoint()  # a halt (or an order, a lost lease) ends the mode here
         return PlaceResult(result, here)
-
-    def _others_here(self, here: Here | None = None) -> list[tuple[float, float]]:
-        """Where the other agents in the current place (or ``here``'s) report they stand, in
-        its frame; none when that cannot be learnt (said in the log: not knowing is not
-        "nobody there"), or for a partial map of no place of the library yet."""
-        here = here or self.here
-        if here is None or here.place_id < 0:
-            return []
-        try:
-            others = self.client.positions(here.place_id)
-        except PikeError as exc:
-            log.warning("%s: where the other robots stand is not known: %s", self.name, exc)
-            return []
-        return [(float(a["x"]), float(a["y"])) for a in others if a["agent_id"] != self.agent_id]
-
-    def _others_odom(self, here: Here) -> list[tuple[float, float]]:
-        """``_others_here`` in the odometry frame (where the rays of a scan are)."""
-        hx, hy = here.home_odom
-        return [(x + hx, y + hy) for x, y in self._others_here(here)]
 
     def _should_stop(self) -> bool:
         """The explorer's check between steps: holds while the robot may not move, and

@@ -24,7 +24,6 @@ from aike_agent.robot.base import (
     Robot,
     ScanRay,
     normalize_angle,
-    off_robots,
     scan_full_turn,
     turn_rays,
 )
@@ -51,6 +50,9 @@ RECOVER_SIGMA_M = 0.8
 RECOVER_SIGMA_RAD = math.radians(10.0)
 RECOVER_PARTICLES = 1500
 RECOVER_MAX_STD_M = 0.15
+#: How far around another robot's reported position a path keeps off (the robot's centre:
+#: both bodies' radii, a little more), and within which of it an echo is that robot's.
+OTHER_ROBOT_M = 0.55
 #: A library match within this of the best one, in another place, makes that place a
 #: look-alike: the match alone does not say which of them the robot is in.
 LOCALISE_MARGIN = 0.08
@@ -59,13 +61,37 @@ LOCALISE_MARGIN = 0.08
 class Localising(PlaceMapping):
     """Where the robot is, in a place's frame."""
 
+    def _others_here(self) -> list[tuple[float, float]]:
+        """Where the other agents in the current place report they stand (its frame); none
+        when that cannot be learnt (said in the log: not knowing is not "nobody there")."""
+        assert self.here is not None
+        try:
+            others = self.client.positions(self.here.place_id)
+        except PikeError as exc:
+            log.warning("%s: where the other robots stand is not known: %s", self.name, exc)
+            return []
+        return [(float(a["x"]), float(a["y"])) for a in others if a["agent_id"] != self.agent_id]
+
     def _scan_of_walls(self) -> list[ScanRay]:
         """A full-turn scan with the echoes off other robots taken out (within
         ``OTHER_ROBOT_M`` of where they report they stand): a robot is not a wall, and one
         standing by a corridor's wall reads as a door's jamb to the wall odometry and the
         matcher, which then shift the belief along the corridor."""
         assert self.here is not None
-        return off_robots(scan_full_turn(self.robot), self._others_odom(self.here))
+        rays = scan_full_turn(self.robot)
+        hx, hy = self.here.home_odom
+        others = [(x + hx, y + hy) for x, y in self._others_here()]  # odometry frame
+        if not others:
+            return rays
+
+        def off_a_robot(r: ScanRay) -> bool:
+            if r.range_m is None:
+                return False
+            ex = r.x + r.range_m * math.cos(r.bearing)
+            ey = r.y + r.range_m * math.sin(r.bearing)
+            return any(math.hypot(ex - ox, ey - oy) < OTHER_ROBOT_M for ox, oy in others)
+
+        return [r for r in rays if not off_a_robot(r)]
 
     def relocalise(self, grid: OccupancyGrid, window_m: float = RELOCALISE_WINDOW_M) -> float:
         """A full-turn scan here (less the echoes off other robots), matched against the

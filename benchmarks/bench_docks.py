@@ -51,13 +51,9 @@ EARLY_STEPS = 6
 DOCK_CLEAR_M = 0.45
 
 
-def walled_in(world: Any, dock: tuple[float, float], count: int, seed: int,
-              mates_out: bool = True) -> bool:
+def walled_in(world: Any, dock: tuple[float, float], count: int, seed: int) -> bool:
     """Whether the first of ``count`` robots set down at ``dock`` (the others where
-    ``demo_starts`` stands them) ends its exploration ``done`` within EARLY_STEPS steps.
-    ``mates_out``: its explorer is told where the others stand (as the agent is by PIKE: they
-    stand still, so where they say is where they are) and leaves their echoes out of its map;
-    else it maps them as walls (the agent before 2026-12-17)."""
+    ``demo_starts`` stands them) ends its exploration ``done`` within EARLY_STEPS steps."""
     from aike_agent.explorer import Explorer
     from aike_agent.robot.shared_world import SharedWorld
     from aike_agent.strategies import make_strategy
@@ -66,11 +62,8 @@ def walled_in(world: Any, dock: tuple[float, float], count: int, seed: int,
     shared = SharedWorld(world)
     starts = demo_starts(world, count, dock)
     robots = [shared.add(f"r{k}", s, seed=seed + k) for k, s in enumerate(starts)]
-    # the first robot's odometry starts at (0, 0) where it stands, with the world's axes
-    (x0, y0), mates = starts[0], starts[1:]
-    others = [(x - x0, y - y0) for x, y in mates]
     result = Explorer(robots[0], make_strategy(FLEET_STRATEGY_NAME), max_steps=CAP_STEPS,
-                      seed=seed, others=(lambda: others) if mates_out else None).run()
+                      seed=seed).run()
     return result.stop_reason == "done" and result.steps <= EARLY_STEPS
 
 
@@ -93,26 +86,24 @@ def walled_rows(n: int) -> list[str]:
     rng = random.Random(0)
     out = []
     for half, names in (("dev", DEV_BUILDINGS), ("held-out", HELD_OUT_BUILDINGS)):
-        rules = [(rule, out) for rule in ("floor", "nearest") for out in (True, False)]
-        counts = dict.fromkeys(rules, 0)
-        closets = 0
+        counts = {"floor": 0, "nearest": 0, "alone": 0}
         total = 0
         for name in names:
             world = load_plan(name).world
             for k, xy in enumerate(random_docks(world, n, rng)):
                 total += 1
                 if walled_in(world, xy, 1, k):
-                    closets += 1  # a closet: stops as early with nobody beside it
+                    counts["alone"] += 1  # a closet: stops as early with nobody beside it
                     continue
                 saved = demo.KEEP_SHARE
-                for rule, out_of_map in rules:
-                    demo.KEEP_SHARE = saved if rule == "floor" else 0.0
+                for rule, share in (("floor", saved), ("nearest", 0.0)):
+                    demo.KEEP_SHARE = share
                     try:
-                        counts[rule, out_of_map] += walled_in(world, xy, 3, k, out_of_map)
+                        counts[rule] += walled_in(world, xy, 3, k)
                     finally:
                         demo.KEEP_SHARE = saved
-        out.append(f"| {half} | {total} | " + " | ".join(str(counts[r]) for r in rules)
-                   + f" | {closets} |")
+        out.append(f"| {half} | {total} | {counts['floor']} | {counts['nearest']} | "
+                   f"{counts['alone']} |")
     return out
 
 
@@ -183,18 +174,15 @@ def main() -> None:
             f"{args.walled_docks} random docks per plan (at least {DOCK_CLEAR_M} m from any "
             f"wall; seed 0), three robots where `demo_starts` stands them; the first explores "
             f"for {CAP_STEPS} steps ({FLEET_STRATEGY_NAME}, realistic noise) and is *walled "
-            f"in* when it ends `done` within {EARLY_STEPS}. Where the others stand: *floor*, "
-            "today's rule (each spot keeps half the floor within 6 m of the dock within the "
-            f"first robot's reach, another robot a disc of {SEEN_M} m); *nearest*, the nearest "
-            "spots behind it, whichever side (the same code with no floor rule). How the first "
-            "robot maps them: *left out*, today's (told where the others stand, as PIKE tells "
-            "an agent, its explorer leaves their echoes out of the map); *as walls*, before "
-            "(their echoes mapped like any other). *closets*: docks where the first robot "
-            "stops that early alone, left out of the other counts.",
+            f"in* when it ends `done` within {EARLY_STEPS}. *floor*: today's rule (each spot "
+            "keeps half the floor within 6 m of the dock within the first robot's reach, "
+            "another robot a disc of "
+            f"{SEEN_M} m); *nearest*: the nearest spots behind it, whichever side (the same "
+            "code with no floor rule). *closets*: docks where the first robot stops that "
+            "early alone, left out of both counts.",
             "",
-            "| half | docks | walled in: floor, left out | floor, as walls | nearest, left out "
-            "| nearest, as walls | closets |",
-            "|---|---|---|---|---|---|---|",
+            "| half | docks | walled in, floor | walled in, nearest | closets |",
+            "|---|---|---|---|---|",
             *walled_rows(args.walled_docks),
             "",
         ]

@@ -13,16 +13,13 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
 import pytest
 
-import pike_server.demo as demo
 from aike_agent.explorer import Explorer
 from aike_agent.place_map import FLEET_STRATEGY
 from aike_agent.robot.shared_world import SharedWorld
 from aike_agent.strategies import make_strategy
 from pike_server.demo import STAND_APART_M, demo_starts
-from shared.grid import OCCUPIED, OccupancyGrid
 from shared.rosmap import load_world
 from tests.bench_module import load_benchmark
 
@@ -47,41 +44,6 @@ def test_robots_set_down_in_a_corner_leave_the_first_a_way_out(office_c: Any, se
     result = Explorer(robots[0], make_strategy(FLEET_STRATEGY), max_steps=BUDGET, seed=seed).run()
     assert not (result.stop_reason == "done" and result.steps <= EARLY), (
         f"the first robot stopped after {result.steps} steps with the others at {starts[1:]}")
-
-
-def _walls_at(grid: OccupancyGrid, spots: list[tuple[float, float]], radius_m: float) -> int:
-    """Occupied cells of ``grid`` whose centre lies within ``radius_m`` of one of ``spots``."""
-    rows, cols = np.indices(grid.data.shape)
-    cx = grid.origin[0] + (cols + 0.5) * grid.resolution_m
-    cy = grid.origin[1] + (rows + 0.5) * grid.resolution_m
-    return sum(int((grid.data[np.hypot(cx - x, cy - y) < radius_m] == OCCUPIED).sum())
-               for x, y in spots)
-
-
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_a_robot_told_where_the_others_stand_maps_no_wall_there(
-    office_c: Any, seed: int, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    # the others where the earlier rule stood them (the nearest spots, no floor kept): mapped
-    # as walls they close the first robot in with the corner's walls, or nearly; told where
-    # they stand (as PIKE tells an agent), its explorer leaves their echoes out of the map,
-    # and it explores on. Within a robot's radius (0.25 m) of where another stands no wall
-    # can be: the others stand at least 0.3 m clear of the plan's walls
-    monkeypatch.setattr(demo, "KEEP_SHARE", 0.0)
-    starts = demo_starts(office_c, 3, CORNER_DOCK)
-    (x0, y0), mates = starts[0], starts[1:]
-    others = [(x - x0, y - y0) for x, y in mates]  # the first robot's odometry frame
-    results = {}
-    for told in (False, True):
-        shared = SharedWorld(office_c)
-        robots = [shared.add(f"r{k}", s, seed=seed + k) for k, s in enumerate(starts)]
-        results[told] = Explorer(robots[0], make_strategy(FLEET_STRATEGY), max_steps=BUDGET,
-                                 seed=seed, others=(lambda: others) if told else None).run()
-    assert _walls_at(results[False].grid, others, 0.25) > 0  # they do echo, as walls
-    assert _walls_at(results[True].grid, others, 0.25) == 0
-    told = results[True]
-    assert not (told.stop_reason == "done" and told.steps <= EARLY), (
-        f"the first robot stopped after {told.steps} steps with the others at {mates}")
 
 
 @pytest.mark.parametrize("world", ["office", "complex", "l-place"])

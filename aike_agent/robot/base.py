@@ -153,29 +153,6 @@ def turn_rays(
     ]
 
 
-#: Within this of where another robot stands (its centre), an echo is that robot's: both
-#: bodies' radii and a little more (also how far a planned path keeps off it).
-OTHER_ROBOT_M = 0.55
-
-
-def off_robots(
-    rays: list[ScanRay], others: list[tuple[float, float]], radius_m: float = OTHER_ROBOT_M
-) -> list[ScanRay]:
-    """The rays less those whose echo lands within ``radius_m`` of another robot standing at
-    one of ``others`` (the odometry frame, as the rays): a robot is not a wall."""
-    if not others:
-        return rays
-
-    def on_a_robot(r: ScanRay) -> bool:
-        if r.range_m is None:
-            return False
-        ex = r.x + r.range_m * math.cos(r.bearing)
-        ey = r.y + r.range_m * math.sin(r.bearing)
-        return any(math.hypot(ex - ox, ey - oy) < radius_m for ox, oy in others)
-
-    return [r for r in rays if not on_a_robot(r)]
-
-
 def scan_full_turn(
     robot: Robot, steps: int = 24, readings: int = 3, clockwise: bool | None = None
 ) -> list[ScanRay]:
