@@ -38,6 +38,9 @@ RELOCALISE_EVERY_M = 1.5
 #: Sideways offsets tried, in turn, when a doorway's jamb is in the way.
 CROSSING_OFFSETS_M = (0.0, 0.12, -0.12, 0.24, -0.24, 0.36, -0.36)
 DRIVE_ATTEMPTS = 20
+#: How long an agent refused a doorway's reservation (another agent holds it, or a doorway
+#: beside it) waits before it asks again, or chooses again.
+RESERVE_WAIT_S = 0.3
 #: Stalls on one leg before planning around the other robots, and how often to do that.
 STALLS_BEFORE_DETOUR = 4
 DETOURS = 2
@@ -121,7 +124,7 @@ class Crossing(Localising):
                     self._reserve(gid)
                     break
                 except GatewayBusy:
-                    self.control.sleep(0.3)
+                    self.control.sleep(RESERVE_WAIT_S)
             try:
                 stored = self.client.map(self.here.place_id)
                 self._cross(stored.grid, (gx, gy), gid, known=True)

@@ -119,6 +119,16 @@ REVOKED_DETAIL = "the operator revoked this agent's token"
 #: how stale last_seen may get before an agent's request refreshes it (saves a write per
 #: request; well below any sensible agent timeout).
 TOUCH_INTERVAL_S = 5.0
+#: Doorways in one wall whose centres lie this near each other along it (in one place's
+#: frame) are reserved as one: a robot whose belief is that far off along a wall crosses the
+#: doorway beside the one it holds (seen: a false gateway 1.7 m from a corridor's door,
+#: another 1.9 m from a room's entry, each crossed at the real door), and there meets a robot
+#: that holds that one. In one wall: within ``SAME_WALL_M`` of each other across it (a wall's
+#: thickness and a doorway's mapped error); the walls pin a belief down across them, so a
+#: doorway across a corridor is not one beside. Gateways that say no direction: within
+#: ``BESIDE_M`` at all.
+BESIDE_M = 2.0
+SAME_WALL_M = 0.5
 #: agents a session poll's query asks about at once (well inside every backend's limit on a
 #: statement's parameters)
 POLL_BATCH = 500
@@ -1323,6 +1333,16 @@ class Pike:
                 raise NotFound(f"no agent {agent_id}")
             if me.commanded == "halted":
                 raise Halted("a halted agent gets no new leases; resume it first")
+            beside = self._reserved_beside(s, resource_id, agent_id, now) \
+                if kind == "gateway" else None
+            if beside is not None:
+                other, held = beside
+                self.metrics.lease_conflicts.labels(kind).inc()
+                raise GatewayBusy(
+                    f"gateway {other} beside gateway {resource_id} (in its wall, within "
+                    f"{BESIDE_M} m) is reserved by another agent: they are reserved as one",
+                    holder=held.holder, holder_name=held.holder_name,
+                    expires_at=held.model_dump(mode="json")["expires_at"])
             lost = select(Agent.id).where(
                 or_(Agent.last_seen.is_(None), Agent.last_seen < self._cutoff(now))
             )
@@ -1354,6 +1374,50 @@ class Pike:
             raise conflict
         self.metrics.leases_granted.labels(kind).inc()
         return self._granted("granted", kind, resource_id, agent_id, row[0], row[1], ttl)
+
+    def _reserved_beside(self, s: Session, gateway_id: int, agent_id: int, now: float
+                         ) -> tuple[int, LeasePublic] | None:
+        """A gateway beside gateway ``gateway_id`` in one of its places' frames (in its wall,
+        within ``BESIDE_M`` along it), reserved by another agent, with the reservation; None
+        when there is none.
+        The places' rows are locked first (in id order), so that of two claims on doorways
+        beside each other one decides after the other has (SQLite: BEGIN IMMEDIATE)."""
+        g = s.get(Gateway, gateway_id)
+        if g is None:
+            return None  # the claim itself answers NotFound
+        points = {g.place_a: (g.x, g.y)}
+        if g.place_b is not None and g.x_b is not None and g.y_b is not None:
+            points[g.place_b] = (g.x_b, g.y_b)
+        places = sorted(points)
+        s.execute(select(Place.id).where(Place.id.in_(places)).order_by(Place.id)
+                  .with_for_update()).all()
+        near: list[int] = []
+        for h in s.scalars(select(Gateway).where(
+                Gateway.id != gateway_id,
+                or_(Gateway.place_a.in_(places), Gateway.place_b.in_(places)))):
+            # the frames of two places share their axes: one direction serves in both
+            direction = g.direction if g.direction is not None else h.direction
+            for place, (x, y) in points.items():
+                at = ((h.x, h.y) if h.place_a == place else
+                      (h.x_b, h.y_b) if h.place_b == place else (None, None))
+                if at[0] is None or at[1] is None:
+                    continue
+                dx, dy = at[0] - x, at[1] - y
+                if direction is None:
+                    beside = math.hypot(dx, dy) < BESIDE_M
+                else:
+                    ux, uy = math.cos(direction), math.sin(direction)
+                    beside = (abs(dx * ux + dy * uy) < SAME_WALL_M
+                              and abs(dx * uy - dy * ux) < BESIDE_M)
+                if beside:
+                    near.append(h.id)
+                    break
+        if not near:
+            return None
+        for hid, held in sorted(self._leases(s, "gateway", near, now).items()):
+            if held is not None and held.holder != agent_id:
+                return hid, held
+        return None
 
     def _granted(self, event: str, kind: LeaseKind, resource_id: int, agent_id: int,
                  fencing: Any, expires_at: Any, ttl: float) -> LeaseGrant:

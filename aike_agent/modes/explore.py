@@ -11,7 +11,14 @@ import logging
 import math
 from typing import Any
 
-from aike_agent.crossing import Blocked, Crossing, DoorwayOccupied, disc, shut_doorway
+from aike_agent.crossing import (
+    RESERVE_WAIT_S,
+    Blocked,
+    Crossing,
+    DoorwayOccupied,
+    disc,
+    shut_doorway,
+)
 from aike_agent.mapping.cleanup import crop_known
 from aike_agent.place_graph import plan_route
 from aike_agent.robot.base import scan_full_turn
@@ -189,6 +196,9 @@ class Exploring(Crossing):
         try:
             self._reserve(gid)
         except GatewayBusy:
+            # another agent holds it, or a doorway beside it (PIKE reserves those as one):
+            # give that crossing a moment before choosing again
+            self.control.sleep(RESERVE_WAIT_S)
             return None
         fresh = next((x for x in self.client.gateways() if int(x["id"]) == gid), None)
         if fresh is None or fresh.get("place_b") is not None:

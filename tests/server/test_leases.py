@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
@@ -252,3 +253,73 @@ def test_two_apps_on_one_database_never_grant_twice(settings: object, clock: Fak
     finally:
         for app in apps:
             app.state.pike.engine.dispose()
+
+
+def _gateway(client: TestClient, place_a: int, x: float, y: float, **kw: object) -> int:
+    r = client.post("/api/v1/gateways", json={"place_a": place_a, "x": x, "y": y, "width": 0.9,
+                                              **kw}, headers=OP)
+    assert r.status_code == 201, r.text
+    return int(r.json()["id"])
+
+
+def test_doorways_beside_each_other_are_reserved_as_one(client: TestClient,
+                                                        clock: FakeClock) -> None:
+    # a robot whose belief is off along a wall crosses the doorway beside the one it holds:
+    # doorways in one wall within BESIDE_M of each other along it, in a place's frame (their
+    # own side or the side beyond a linked one), are reserved as one; a doorway across the
+    # corridor, a farther one and the holder itself are not held back, and a holder lost to
+    # the server holds nothing. Gateways that say no direction: within BESIDE_M at all
+    from pike_server.services import BESIDE_M, SAME_WALL_M
+
+    a, b = register(client, "alpha"), register(client, "beta")
+    hall, room = new_place(client, "hall"), new_place(client, "room")
+    north = math.pi / 2  # across these doorways: their walls run east-west
+    g1 = _gateway(client, hall, 0.0, 1.0, direction=north)
+    g2 = _gateway(client, hall, BESIDE_M - 0.3, 1.0, direction=north)
+    across = _gateway(client, hall, 0.5, 1.0 - (SAME_WALL_M + 1.0), direction=north)
+    far = _gateway(client, hall, 2 * BESIDE_M + 0.5, 1.0, direction=north)
+    linked = _gateway(client, hall, 0.0, -6.0, place_b=room, x_b=1.0, y_b=-0.7,
+                      direction=north)
+    in_room = _gateway(client, room, 1.0 + (BESIDE_M - 0.3), -0.7, direction=north)
+    plain = [_gateway(client, room, 8.0, 8.0), _gateway(client, room, 9.0, 9.0)]  # 1.4 m
+    url = "/api/v1/gateways/{}/reservation"
+    assert client.post(url.format(g1), headers=a.headers).status_code == 201
+    r = client.post(url.format(g2), headers=b.headers)
+    assert r.status_code == 409
+    assert r.json()["code"] == "gateway_reserved" and r.json()["holder"] == a.id
+    assert f"gateway {g1}" in r.json()["detail"]
+    assert client.post(url.format(across), headers=b.headers).status_code == 201
+    assert client.post(url.format(far), headers=b.headers).status_code == 201
+    assert client.post(url.format(g2), headers=a.headers).status_code == 201  # its own
+    assert client.delete(url.format(g2), headers=a.headers).status_code == 204
+    assert client.post(url.format(linked), headers=a.headers).status_code == 201
+    r = client.post(url.format(in_room), headers=b.headers)
+    assert r.status_code == 409 and f"gateway {linked}" in r.json()["detail"]
+    assert client.post(url.format(plain[0]), headers=a.headers).status_code == 201
+    assert client.post(url.format(plain[1]), headers=b.headers).status_code == 409
+    assert client.delete(url.format(g1), headers=a.headers).status_code == 204
+    assert client.delete(url.format(across), headers=b.headers).status_code == 204
+    assert client.post(url.format(g2), headers=b.headers).status_code == 201
+    # alpha goes silent past the agent timeout: its reservations hold nothing
+    clock.advance(client.app.state.pike.settings.agent_timeout_s + 1)  # type: ignore[attr-defined]
+    client.put(f"/api/v1/agents/{b.id}/state", json={"mode": "idle"}, headers=b.headers)
+    assert client.post(url.format(in_room), headers=b.headers).status_code == 201
+    assert client.post(url.format(plain[1]), headers=b.headers).status_code == 201
+
+
+def test_a_race_for_doorways_beside_each_other_has_one_winner(client: TestClient) -> None:
+    # half the racers claim one doorway, half the one beside it, at once: one claim wins in
+    # all (the claims on one place's doorways decide one after another)
+    agents = [register(client, f"b{i}") for i in range(RACERS)]
+    pid = new_place(client, "corridor")
+    gids = [_gateway(client, pid, 0.0, 1.0), _gateway(client, pid, 1.0, 1.0)]
+    barrier = threading.Barrier(len(agents))
+
+    def claim(i: int) -> int:
+        barrier.wait(10)
+        return client.post(f"/api/v1/gateways/{gids[i % 2]}/reservation",
+                           headers=agents[i].headers).status_code
+
+    with ThreadPoolExecutor(len(agents)) as pool:
+        codes = list(pool.map(claim, range(len(agents))))
+    assert codes.count(201) == 1 and codes.count(409) == RACERS - 1, codes
