@@ -103,7 +103,7 @@ def server(tmp_path: Path) -> Iterator[ServerThread]:
 
 #: The merged map's accuracy over the whole building, at least (measured 0.876-0.894 over the
 #: development seeds 0-3 of benchmarks/bench_building.py, when it was set; docs/BUILDING_BENCH.md
-#: has 0.890 for development seed 0 and 0.885 for held-out seed 10).
+#: has 0.895 for development seed 0 and 0.890 for held-out seed 10, at fd89fe4).
 MIN_BUILDING_ACCURACY = 0.85
 #: The robots' noise seeds this test runs: development seeds 0 and 1 of bench_building.py
 #: (DEV_SEEDS). Held-out seeds are not run here yet. Seeds 10 and 20 once showed two robots
