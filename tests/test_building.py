@@ -120,6 +120,10 @@ MIN_BUILDING_ACCURACY = 0.85
 #: the second try after a crowded failure (9825cc5) 21 of 22 runs of seeds 0 and 1 mapped
 #: all 7 rooms, one linked a look-alike (a false gateway crossed at the real door 1.7 m
 #: along: the belief off by as much), and seeds 10, 20 and 30 passed 1 of 1, 40 0 of 1.
+#: At 019dccc seeds 0 and 1 passed 1 of 1, and in a one-fleet script with this test's room,
+#: link and doorway checks (not its accuracy) 30 passed 1 of 1, 40 0 of 1 (6 of 7 rooms); with
+#: doorways beside each other reserved as one (fd89fe4) 0 and 1 1 of 1, the script's 10 and
+#: 20 1 of 1.
 SEEDS = (0, 1)
 
 
