@@ -1307,12 +1307,19 @@ class Pike:
                     for g in gateways]
 
     # --- leases ----------------------------------------------------------------------------
-    def _conflict(self, kind: LeaseKind, holder: LeasePublic | None, resource_id: int
-                  ) -> Exception:
+    def _conflict(self, kind: LeaseKind, holder: LeasePublic | None, resource_id: int,
+                  beside: int | None = None) -> Exception:
+        """The refusal of a claim on ``resource_id`` that ``holder`` holds (or, ``beside``,
+        holds the gateway beside it: see ``BESIDE_M``)."""
         shown = holder.model_dump(mode="json") if holder else {}
         extra = {k: shown.get(k) for k in ("holder", "holder_name", "expires_at")}
         if kind == "place":
             return PlaceLeased(f"place {resource_id} is being refined by another agent", **extra)
+        if beside is not None:
+            return GatewayBusy(
+                f"gateway {beside} beside gateway {resource_id} (in its wall, within "
+                f"{BESIDE_M} m) is reserved by another agent: they are reserved as one",
+                **extra)
         return GatewayBusy(f"gateway {resource_id} is reserved by another agent", **extra)
 
     def _ttl(self, kind: LeaseKind) -> float:
@@ -1338,11 +1345,7 @@ class Pike:
             if beside is not None:
                 other, held = beside
                 self.metrics.lease_conflicts.labels(kind).inc()
-                raise GatewayBusy(
-                    f"gateway {other} beside gateway {resource_id} (in its wall, within "
-                    f"{BESIDE_M} m) is reserved by another agent: they are reserved as one",
-                    holder=held.holder, holder_name=held.holder_name,
-                    expires_at=held.model_dump(mode="json")["expires_at"])
+                raise self._conflict(kind, held, resource_id, beside=other)
             lost = select(Agent.id).where(
                 or_(Agent.last_seen.is_(None), Agent.last_seen < self._cutoff(now))
             )
