@@ -13,13 +13,20 @@ from typing import Any
 
 import numpy as np
 
-from aike_agent.doorway import FEEL_MAX_SLIP_M, feel_along_wall, feel_run, side_sonar
+from aike_agent.doorway import (
+    FEEL_MAX_SLIP_M,
+    FEEL_REACH_M,
+    feel_openings,
+    feel_run,
+    side_sonar,
+)
 from aike_agent.mapping.planning import CLEARANCE_M, astar, free_space, reachable, simplify
 from aike_agent.place_graph import sides
 from aike_agent.pose import OTHER_ROBOT_M, RELOCALISE_WINDOW_M, Localising
 from aike_agent.robot.base import normalize_angle
 from aike_agent.session import Here
 from aike_agent.strategies.base import anchor_cell
+from shared.doorways import beside
 from shared.errors import (
     GatewayBusy,
     PikeError,
@@ -63,6 +70,16 @@ JAMB_RATIO = 1.5
 #: Where, along the crossing and around the wall line, the side sonars are read (three
 #: readings a side: a sonar misses an echo now and then).
 JAMB_READS_M = (-0.08, 0.0, 0.08)
+
+#: Feeling for a new doorway that has a surer one beside it in its wall (``shared.doorways``;
+#: surer: crossed already, or its detector more confident), the run along the wall also reads
+#: where that one must be if the opening felt is this one, past its jambs by ``BESIDE_READ_M``
+#: (the sonar cone's half width on the wall and a reading or two). No opening within
+#: ``BESIDE_FELT_M`` of it (the two gateways' mapped error), and the opening felt is as likely
+#: the surer one's, reached with the belief off by their spacing (the look-alike doorway): the
+#: new doorway is not crossed.
+BESIDE_READ_M = 0.35
+BESIDE_FELT_M = 0.5
 
 
 #: Before it drives into a doorway whose opening it has just felt along the wall, square
@@ -176,7 +193,8 @@ class Crossing(Localising):
         ux, uy = ux / norm, uy / norm
         # feel along the doorway's wall for the opening: it puts the robot square before the
         # doorway whatever dead reckoning says; failing that, match a scan against the map
-        found = self._feel_for_door(grid, reach, (gx, gy), (ux, uy), known=known)
+        surer = self._surer_beside(gid, (gx, gy)) if width is not None else []
+        found = self._feel_for_door(grid, reach, (gx, gy), (ux, uy), known=known, beside=surer)
         if not found:
             try:
                 self._go_to(grid, reach, (ax, ay))
@@ -287,6 +305,32 @@ class Crossing(Localising):
                 best = (d, (ax, ay), (bx, by))
         return None if best is None else (reach, best[1], best[2])
 
+    def _surer_beside(self, gid: int, at: tuple[float, float]
+                      ) -> list[tuple[int, float, float, float]]:
+        """The current place's gateways beside gateway ``gid`` (at ``at``) in its wall that are
+        surer doorways than it (linked, or seen with more confidence): (id, x, y, width)."""
+        assert self.here is not None
+        here = self.here.place_id
+        try:
+            gateways = self.client.gateways(here)
+        except PikeError:
+            return []
+        g = next((h for h in gateways if int(h["id"]) == gid), None)
+        if g is None:
+            return []
+        sure = float(g.get("confidence") or 0.0)
+        out = []
+        for h in gateways:
+            if int(h["id"]) == gid:
+                continue
+            if h.get("place_b") is None and float(h.get("confidence") or 0.0) <= sure:
+                continue
+            (hx, hy), _, _ = sides(h, here)
+            direction = g.get("direction") if g.get("direction") is not None else h.get("direction")
+            if beside(hx - at[0], hy - at[1], direction):
+                out.append((int(h["id"]), hx, hy, float(h.get("width") or 1.0)))
+        return out
+
     def _doorways_mask(self, grid: OccupancyGrid, but: int) -> np.ndarray:
         """The cells a robot's centre keeps out of: every doorway of the current place
         (``DOORWAY_KEEP_OFF_M`` either side of its wall, ``DOORWAY_KEEP_ALONG_M`` past its
@@ -394,11 +438,15 @@ class Crossing(Localising):
         door: tuple[float, float],
         axis: tuple[float, float],
         known: bool = False,
+        beside: list[tuple[int, float, float, float]] | None = None,
     ) -> bool:
         """Drive along the doorway's wall, ``APPROACH_M`` off it, reading the side sonar
         (``aike_agent.doorway``), and correct the belief along the wall by where the opening
         is. False when there is no room for the run; when no opening showed, ValueError
-        (or False for a ``known`` doorway, one crossed before)."""
+        (or False for a ``known`` doorway, one crossed before). With ``beside`` (surer
+        doorways beside it in its wall: id, x, y, width) the run reads their wall too, and
+        one not felt where it must be makes this opening the look-alike: ValueError
+        (``BESIDE_READ_M``)."""
         gx, gy = door
         ux, uy = axis
         ax, ay = gx - ux * APPROACH_M, gy - uy * APPROACH_M
@@ -409,9 +457,15 @@ class Crossing(Localising):
                 r, c = grid.world_to_cell(ax + vx * t, ay + vy * t)
                 return grid.in_bounds(r, c) and bool(reach[r, c])
 
+            # the doorways beside: how far along the run from this one, and their half widths
+            # with the margin the sonar needs to show their jambs
+            others = [(hid, (hx - gx) * vx + (hy - gy) * vy, w / 2 + BESIDE_READ_M)
+                      for hid, hx, hy, w in beside or []]
+            reach_before = max([FEEL_REACH_M] + [half - o for _, o, half in others if o < 0])
+            reach_beyond = max([FEEL_REACH_M] + [o + half for _, o, half in others if o > 0])
             # as long a run as the wall leaves room for (``aike_agent.doorway.feel_run``)
             forward = self.robot.sonars[side_sonar(self.robot, sgn > 0)].x_m
-            extents = feel_run(fits, forward, grid.resolution_m)
+            extents = feel_run(fits, forward, grid.resolution_m, reach_before, reach_beyond)
             if extents is None:
                 continue
             before, beyond = extents
@@ -426,15 +480,18 @@ class Crossing(Localising):
             self.robot.rotate(normalize_angle(math.atan2(vy, vx) - th))
             px, py, _ = self.pose_in_place()
             expected = (gx - px) * vx + (gy - py) * vy
-            found, whole = feel_along_wall(
+            felt = feel_openings(
                 self.robot,
                 before + beyond,
                 expected,
                 left=sgn > 0,
                 keep_going=lambda: not self.control.interrupt(),
+                read_to_m=max([expected + o + half for _, o, half in others if o > 0],
+                              default=None),
             )
+            found = felt.nearest(expected)
             self.control.checkpoint()
-            if not whole and found is None:
+            if not felt.whole and found is None:
                 return False  # cut short (a robot in the way?): no evidence either way
             if found is None or abs(found - expected) > FEEL_MAX_SLIP_M:
                 if known:
@@ -446,6 +503,15 @@ class Crossing(Localising):
                 # the wall runs on where the map has an opening: a gap in the sonar map, not a
                 # doorway (a real doorway felt along its whole wall shows)
                 raise ValueError(f"no doorway felt at ({gx:.2f}, {gy:.2f})")
+            for hid, o, half in others:
+                at = found + o
+                if felt.read(at - half, at + half) and all(
+                    abs(c - at) > BESIDE_FELT_M for c in felt.openings
+                ):
+                    raise ValueError(
+                        f"the opening felt at ({gx:.2f}, {gy:.2f}) may be gateway {hid}'s, "
+                        f"{abs(o):.2f} m along the wall: no opening where that one must be"
+                    )
             slip = expected - found
             self.robot.correct(vx * slip, vy * slip)
             self.events.append({"felt_door": door, "slip": slip})

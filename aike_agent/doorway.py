@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 
 from aike_agent.robot.base import Robot
 
@@ -61,6 +62,41 @@ def feel_along_wall(
     on both sides; and whether the drive went its whole way (a stall, on a robot in the way,
     or ``keep_going`` turning false ends it early). Stops early once an opening has been
     passed."""
+    felt = feel_openings(robot, run_m, expected_along_m, left, keep_going)
+    return felt.nearest(expected_along_m), felt.whole
+
+
+@dataclass(frozen=True)
+class Felt:
+    """What one run along a wall felt: the centres of the openings bounded by wall on both
+    sides, the stretch of wall the side sonar read (both measured along the drive from where
+    the robot started), and whether the drive went its whole way."""
+
+    openings: tuple[float, ...]
+    read_from: float
+    read_to: float
+    whole: bool
+
+    def nearest(self, along: float) -> float | None:
+        """The opening whose centre is nearest ``along``; None without one."""
+        return min(self.openings, key=lambda c: abs(c - along), default=None)
+
+    def read(self, lo: float, hi: float) -> bool:
+        """Whether the run read the whole stretch from ``lo`` to ``hi``."""
+        return self.read_from <= lo and hi <= self.read_to
+
+
+def feel_openings(
+    robot: Robot,
+    run_m: float,
+    expected_along_m: float,
+    left: bool,
+    keep_going: Callable[[], bool] | None = None,
+    read_to_m: float | None = None,
+) -> Felt:
+    """``feel_along_wall``'s run, with every opening it felt: it stops early once the opening
+    nearest ``expected_along_m`` has been passed (and, given ``read_to_m``, once the sonar has
+    read the wall that far)."""
     idx = side_sonar(robot, left)
     forward = robot.sonars[idx].x_m
     start = robot.odometry()
@@ -75,27 +111,31 @@ def feel_along_wall(
         rd = robot.sense()[idx]
         samples.append((along(), rd.range_m))
 
+    def felt(whole: bool) -> Felt:
+        return Felt(tuple(_openings(samples)), samples[0][0], samples[-1][0], whole)
+
     read()
     while along() - forward < run_m:
         if keep_going is not None and not keep_going():
-            return _opening(samples, expected_along_m), False
+            return felt(False)
         if robot.move(STEP_M).stalled:
-            return _opening(samples, expected_along_m), False
+            return felt(False)
         read()
-        centre = _opening(samples, expected_along_m)
-        if centre is not None and along() > centre + 0.5:
+        centre = felt(True).nearest(expected_along_m)
+        if (centre is not None and along() > centre + 0.5
+                and (read_to_m is None or along() >= read_to_m)):
             break  # the opening is behind us and closed by wall
-    return _opening(samples, expected_along_m), True
+    return felt(True)
 
 
-def _opening(samples: list[tuple[float, float | None]], expected: float) -> float | None:
-    """The centre of the bounded run of far readings nearest ``expected``."""
+def _openings(samples: list[tuple[float, float | None]]) -> list[float]:
+    """The centres of the runs of far readings bounded by near ones (the wall) on both sides."""
     near = [r for _, r in samples if r is not None and r < WALL_MAX_M]
     if not near:
-        return None
+        return []
     wall = sorted(near)[len(near) // 2]
     far = [r is None or r > wall + THROUGH_M for _, r in samples]
-    best: float | None = None
+    out: list[float] = []
     k = 0
     while k < len(samples):
         if not far[k]:
@@ -107,19 +147,19 @@ def _opening(samples: list[tuple[float, float | None]], expected: float) -> floa
         if k > 0 and j + 1 < len(samples) and j - k + 1 >= MIN_FAR:
             lo = (samples[k - 1][0] + samples[k][0]) / 2
             hi = (samples[j][0] + samples[j + 1][0]) / 2
-            mid = (lo + hi) / 2
-            if best is None or abs(mid - expected) < abs(best - expected):
-                best = mid
+            out.append((lo + hi) / 2)
         k = j + 1
-    return best
+    return out
 
 
-def feel_run(fits: Callable[[float], bool], forward_m: float, step_m: float
+def feel_run(fits: Callable[[float], bool], forward_m: float, step_m: float,
+             reach_before_m: float = FEEL_REACH_M, reach_beyond_m: float = FEEL_REACH_M,
              ) -> tuple[float, float] | None:
     """How far before and beyond a doorway the robot's run along its wall goes: as far as
     ``fits(t)`` (the robot's centre may stand ``t`` metres along the wall from square before
     the doorway, negative before it) holds, up to where the side sonar (``forward_m`` ahead
-    of the centre) reaches ``FEEL_REACH_M`` either side of the doorway; None when the robot
+    of the centre) reaches ``reach_before_m`` before and ``reach_beyond_m`` beyond the
+    doorway (``FEEL_REACH_M`` either side unless told); None when the robot
     cannot run ``FEEL_MIN_M`` both ways."""
 
     def extent(sign: float, most: float) -> float:
@@ -132,8 +172,8 @@ def feel_run(fits: Callable[[float], bool], forward_m: float, step_m: float
 
     if not fits(0.0):
         return None
-    before = extent(-1.0, FEEL_REACH_M + forward_m)
-    beyond = extent(1.0, FEEL_REACH_M - forward_m)
+    before = extent(-1.0, reach_before_m + forward_m)
+    beyond = extent(1.0, reach_beyond_m - forward_m)
     if before + 1e-9 < FEEL_MIN_M or beyond + 1e-9 < FEEL_MIN_M:
         return None
     return before, beyond

@@ -95,6 +95,7 @@ from pike_server.schemas import (
 )
 from pike_server.settings import Settings
 from shared import merge
+from shared.doorways import BESIDE_M, beside
 from shared.errors import (
     Conflict,
     Forbidden,
@@ -119,16 +120,6 @@ REVOKED_DETAIL = "the operator revoked this agent's token"
 #: how stale last_seen may get before an agent's request refreshes it (saves a write per
 #: request; well below any sensible agent timeout).
 TOUCH_INTERVAL_S = 5.0
-#: Doorways in one wall whose centres lie this near each other along it (in one place's
-#: frame) are reserved as one: a robot whose belief is that far off along a wall crosses the
-#: doorway beside the one it holds (seen: a false gateway 1.7 m from a corridor's door,
-#: another 1.9 m from a room's entry, each crossed at the real door), and there meets a robot
-#: that holds that one. In one wall: within ``SAME_WALL_M`` of each other across it (a wall's
-#: thickness and a doorway's mapped error); the walls pin a belief down across them, so a
-#: doorway across a corridor is not one beside. Gateways that say no direction: within
-#: ``BESIDE_M`` at all.
-BESIDE_M = 2.0
-SAME_WALL_M = 0.5
 #: agents a session poll's query asks about at once (well inside every backend's limit on a
 #: statement's parameters)
 POLL_BATCH = 500
@@ -1310,7 +1301,7 @@ class Pike:
     def _conflict(self, kind: LeaseKind, holder: LeasePublic | None, resource_id: int,
                   beside: int | None = None) -> Exception:
         """The refusal of a claim on ``resource_id`` that ``holder`` holds (or, ``beside``,
-        holds the gateway beside it: see ``BESIDE_M``)."""
+        holds the gateway beside it: see ``shared.doorways``)."""
         shown = holder.model_dump(mode="json") if holder else {}
         extra = {k: shown.get(k) for k in ("holder", "holder_name", "expires_at")}
         if kind == "place":
@@ -1380,9 +1371,11 @@ class Pike:
 
     def _reserved_beside(self, s: Session, gateway_id: int, agent_id: int, now: float
                          ) -> tuple[int, LeasePublic] | None:
-        """A gateway beside gateway ``gateway_id`` in one of its places' frames (in its wall,
-        within ``BESIDE_M`` along it), reserved by another agent, with the reservation; None
-        when there is none.
+        """A gateway beside gateway ``gateway_id`` in one of its places' frames
+        (``shared.doorways.beside``: in its wall, within 2 m along it), reserved by another
+        agent, with the reservation; None when there is none. Doorways beside each other are
+        reserved as one: a robot whose belief is a door's spacing off along the wall crosses
+        the doorway beside the one it holds, and there would meet a robot holding that one.
         The places' rows are locked first (in id order), so that of two claims on doorways
         beside each other one decides after the other has (SQLite: BEGIN IMMEDIATE)."""
         g = s.get(Gateway, gateway_id)
@@ -1405,14 +1398,7 @@ class Pike:
                       (h.x_b, h.y_b) if h.place_b == place else (None, None))
                 if at[0] is None or at[1] is None:
                     continue
-                dx, dy = at[0] - x, at[1] - y
-                if direction is None:
-                    beside = math.hypot(dx, dy) < BESIDE_M
-                else:
-                    ux, uy = math.cos(direction), math.sin(direction)
-                    beside = (abs(dx * ux + dy * uy) < SAME_WALL_M
-                              and abs(dx * uy - dy * ux) < BESIDE_M)
-                if beside:
+                if beside(at[0] - x, at[1] - y, direction):
                     near.append(h.id)
                     break
         if not near:

@@ -601,6 +601,76 @@ def test_a_doorway_is_found_with_the_belief_far_off_along_the_corridor(
             _close(agent)
 
 
+#: The office corridor's south wall (y = -0.1) has doors at x = 3.5 (0.9 m), 8.4 (1.0 m) and
+#: 11.0 (0.8 m): ``shared.rosmap.world_doors("office")``.
+SOUTH_DOORS = {3.5: 0.9, 8.4: 1.0, 11.0: 0.8}
+
+
+def _feel_in_the_corridor(
+    server: ServerThread, name: str, door: tuple[float, float], believed_off_m: float,
+    beside: list[tuple[int, float, float, float]], false_gap_x: float | None = None,
+) -> tuple[bool | str, SimRobot, float]:
+    """Feel for the south-wall doorway ``door`` on the office corridor's true map (with a gap
+    in the wall at ``false_gap_x``, as a sonar map can have one), the robot starting
+    ``FEEL_MIN_M`` before it by its belief and truly ``believed_off_m`` east of that. The
+    answer (or the refusal's message), the robot, and where it then believes it stands along
+    the corridor (x)."""
+    from aike_agent.agent import APPROACH_M, Here
+    from aike_agent.doorway import FEEL_MIN_M
+
+    world = load_world("office")
+    grid, occ = _world_grid(world)
+    if false_gap_x is not None:  # the wall's cells 0.45 m either side of it: free in the map
+        for x in np.arange(false_gap_x - 0.4, false_gap_x + 0.45, 0.1):
+            for y in (-0.2, -0.1, 0.0):
+                r, c = grid.world_to_cell(float(x), y)
+                grid.data[r, c] = FREE
+    believed = (door[0] - FEEL_MIN_M, door[1] + APPROACH_M)  # in the corridor
+    robot = SimRobot(world, (believed[0] + believed_off_m, believed[1]), seed=11, heading=0.0)
+    agent = _agent(server, name, robot, session=False)
+    try:
+        agent.here = Here(1, (-believed[0], -believed[1]))
+        answer: bool | str
+        try:
+            answer = agent._feel_for_door(grid, ~occ, door, (0.0, -1.0), beside=beside)  # noqa: SLF001
+        except ValueError as exc:
+            answer = str(exc)
+        return answer, robot, agent.pose_in_place()[0]
+    finally:
+        _close(agent)
+
+
+def test_a_look_alike_opening_beside_a_surer_doorway_is_not_taken_for_the_new_one(
+    server: ServerThread,
+) -> None:
+    # the look-alike doorway (issue 10): a gap in the sonar map of the corridor's south wall
+    # 1.7 m east of the door at x = 3.5, and a robot whose belief is off by just that along
+    # the corridor: believing itself before the gap, it stands before the real door. Alone,
+    # the felt opening fits the belief (the control: the robot would cross the real door
+    # taking it for the gap); with the real door (already crossed) beside it in the wall, the
+    # run also reads where that door must be, 1.7 m west of the opening felt, finds wall
+    # there, and refuses, the robot still in the corridor
+    gap = (5.2, -0.1)
+    alone, _, _ = _feel_in_the_corridor(server, "alone", gap, -1.7, [], false_gap_x=gap[0])
+    assert alone is True
+    refused, robot, _ = _feel_in_the_corridor(
+        server, "careful", gap, -1.7, [(1, 3.5, -0.1, SOUTH_DOORS[3.5])], false_gap_x=gap[0])
+    assert isinstance(refused, str) and "may be gateway 1's" in refused, refused
+    assert robot.true_pose.y > 0.0  # in the corridor (its south wall runs at y = -0.1)
+
+
+def test_a_doorway_beside_another_real_one_is_felt_with_it(server: ServerThread) -> None:
+    # both openings are where the map has them (the doors at x = 8.4 and 11.0, 2.6 m apart):
+    # the run reads both (driving west along the wall, the robot passed the other one), and
+    # the belief, 0.5 m off, is put right along the wall
+    felt, robot, x = _feel_in_the_corridor(
+        server, "both", (11.0, -0.1), 0.5, [(2, 8.4, -0.1, SOUTH_DOORS[8.4])])
+    assert felt is True
+    assert robot.true_pose.x < 8.4
+    assert x == pytest.approx(robot.true_pose.x, abs=0.1)
+    assert robot.true_pose.y > 0.0
+
+
 def test_the_run_along_a_doorways_wall_is_as_long_as_the_wall_leaves_room_for() -> None:
     from aike_agent.doorway import FEEL_MIN_M, FEEL_REACH_M, feel_run
 

@@ -269,7 +269,7 @@ def test_doorways_beside_each_other_are_reserved_as_one(client: TestClient,
     # own side or the side beyond a linked one), are reserved as one; a doorway across the
     # corridor, a farther one and the holder itself are not held back, and a holder lost to
     # the server holds nothing. Gateways that say no direction: within BESIDE_M at all
-    from pike_server.services import BESIDE_M, SAME_WALL_M
+    from shared.doorways import BESIDE_M, SAME_WALL_M
 
     a, b = register(client, "alpha"), register(client, "beta")
     hall, room = new_place(client, "hall"), new_place(client, "room")
