@@ -22,8 +22,13 @@ STEP_M = 0.06
 THROUGH_M = 0.5
 #: Readings nearer than this are the wall beside the robot.
 WALL_MAX_M = 1.5
-#: The run of far readings needs this many readings to be an opening.
-MIN_FAR = 2
+#: The narrowest run of far readings that is an opening. A sonar misses a square-on wall's echo
+#: now and then, one to three readings in a row (up to 0.18 m of run): with two readings
+#: enough, 6 of 60 runs of the realistic model along a plain wall of the office felt such an
+#: "opening", and a robot that took one for its doorway put its belief that far off (0.94 m,
+#: seen in the office fleet). A doorway of 0.6 m, felt from 0.65 m off its wall line, still
+#: reads far over 0.6 m less the 30 degree cone's spread on the wall (0.35 m): 0.25 m.
+MIN_OPENING_M = 0.24
 
 #: How far off along the wall the belief may be when feeling for a doorway up to
 #: ``DOOR_MAX_M`` wide and still find it, either way. Along a corridor, where only its ends pin
@@ -144,10 +149,11 @@ def _openings(samples: list[tuple[float, float | None]]) -> list[float]:
         j = k
         while j + 1 < len(samples) and far[j + 1]:
             j += 1
-        if k > 0 and j + 1 < len(samples) and j - k + 1 >= MIN_FAR:
+        if k > 0 and j + 1 < len(samples):
             lo = (samples[k - 1][0] + samples[k][0]) / 2
             hi = (samples[j][0] + samples[j + 1][0]) / 2
-            out.append((lo + hi) / 2)
+            if hi - lo >= MIN_OPENING_M - 1e-9:
+                out.append((lo + hi) / 2)
         k = j + 1
     return out
 

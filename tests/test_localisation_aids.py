@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import copy
 import math
 
+import numpy as np
 import pytest
 
-from aike_agent.doorway import STEP_M, feel_along_wall
+from aike_agent.doorway import STEP_M, feel_along_wall, feel_openings
 from aike_agent.mapping.wall_odometry import slip_between, wall_coordinates
 from aike_agent.robot.base import Pose, scan_full_turn
 from aike_agent.robot.corrected import CorrectedRobot
@@ -78,6 +80,28 @@ def test_no_opening_in_a_plain_wall() -> None:
     # the corridor's north wall between the first two doors has none
     robot = SimRobot(OFFICE, (3.3, 0.95), seed=0, heading=0.0)
     assert feel_along_wall(robot, 0.9, 0.5, left=True) == (None, True)
+
+
+def test_missed_echoes_along_a_plain_wall_are_no_opening() -> None:
+    # the realistic sonar misses a square-on wall's echo now and then, sometimes two or three
+    # readings in a row: along the corridor's north wall from x = 0.4 to 2.0 (no doorway:
+    # the first is at 2.6) those runs are not an opening, for any of 120 noise seeds (when
+    # two far readings made one, 6 of the first 60 seeds felt one, 0.12 m wide)
+    felt = [feel_openings(SimRobot(OFFICE, (0.4, 1.1), seed=s, heading=0.0), 1.6, 5.0, left=True)
+            for s in range(120)]
+    assert all(f.whole for f in felt)
+    assert [f.openings for f in felt if f.openings] == []
+    # and the narrowest doorway it must still find, 0.6 m, felt from 0.65 m off its wall line
+    # (a doorway cut into the same wall of a copy of the office)
+    world = copy.deepcopy(OFFICE)
+    for x in np.arange(1.0, 1.6, world.resolution_m / 2):
+        for y in np.arange(1.6, 1.85, world.resolution_m / 2):
+            r, c = world.cell_of(float(x), float(y))
+            world.occupied[r, c] = False
+    for s in range(20):
+        found, whole = feel_along_wall(SimRobot(world, (0.4, 1.05), seed=s, heading=0.0),
+                                       1.6, 0.9, left=True)
+        assert whole and found == pytest.approx(0.9, abs=0.1), s
 
 
 def _heading_error_after_exploring(seed: int, walls: bool) -> float:
