@@ -356,6 +356,39 @@ class Crossing(Localising):
             mask |= (across < DOORWAY_KEEP_OFF_M) & (along < half)
         return mask
 
+    def park_clear_of_doorways(self) -> bool:
+        """Before standing still (waiting for the others, done), drive out of any doorway of
+        the current place the robot stands in without holding it (``DOORWAY_KEEP_OFF_M``
+        about its wall line): one waiting there stands in the way of a robot crossing it (seen
+        in the office fleet: a robot that gave up a gateway idled 0.23 m from a door's line
+        while another crossed that door). True when it moved."""
+        if self.here is None or self.held_reservations:
+            return False
+        try:
+            grid = self._standing_room(self.client.map(self.here.place_id).grid)
+        except PikeError as exc:
+            log.info("%s: no map to park by: %s", self.name, exc)
+            return False
+        keep_out = self._doorways_mask(grid, but=-1)
+        x, y, _ = self.pose_in_place()
+        r, c = grid.world_to_cell(x, y)
+        if not grid.in_bounds(r, c) or not keep_out[r, c]:
+            return False
+        space = free_space(grid)
+        start = anchor_cell(space, (r, c), grid) or (r, c)
+        clear = reachable(space, start) & ~keep_out
+        if not clear.any():
+            log.warning("%s: stands in a doorway and sees no way out of it", self.name)
+            return False
+        rows, cols = np.nonzero(clear)
+        k = int(np.argmin((rows - r) ** 2 + (cols - c) ** 2))
+        try:
+            self._go_to(grid, space, grid.cell_to_world(int(rows[k]), int(cols[k])))
+        except ValueError as exc:
+            log.warning("%s: could not leave the doorway it stands in: %s", self.name, exc)
+            return False
+        return True
+
     def _standing_room(self, grid: OccupancyGrid) -> OccupancyGrid:
         """The map with the robot's own footprint free: where it stands is free, whatever
         the map says (another robot may have mapped it standing there, as an obstacle)."""

@@ -13,6 +13,7 @@ import pytest
 
 from aike_agent.agent import ROUTE_ATTEMPTS, FleetAgent, Here
 from aike_agent.client import PikeClient
+from aike_agent.crossing import DOORWAY_KEEP_OFF_M
 from aike_agent.localise import map_of_world
 from aike_agent.modes.explore import CROWDED_M, GATEWAY_TRIES
 from aike_agent.robot.base import Pose
@@ -104,6 +105,37 @@ def test_a_gateway_whose_way_fails_is_tried_again_then_left_to_the_others(
         assert len(recoveries) == ROUTE_ATTEMPTS
         assert agent.skipped == {7}
         assert agent.route_failures == {7: ROUTE_ATTEMPTS}
+    finally:
+        agent.client.close()
+
+
+@pytest.mark.parametrize(("start", "moves"), [((8.1, 0.13), True), ((6.0, 0.8), False)])
+def test_a_robot_with_nothing_to_do_waits_out_of_the_doorways(
+    server: ServerThread, start: tuple[float, float], moves: bool  # noqa: F811 - the fixture
+) -> None:
+    # the office corridor (the place map is the world's truth, in its frame) and its door at
+    # (8.4, -0.1), 1.0 m wide, in the south wall: a robot left standing 0.23 m from the door's
+    # line (where one that gave a gateway up idled while another crossed that door) drives out
+    # of its doorway band before it waits; one standing clear of every doorway stays put
+    world = load_world("office")
+    robot = TickingSim(world, start, seed=4)
+    agent = _agent(server, robot)
+    try:
+        pid = agent._create_place("corridor")  # noqa: SLF001
+        agent._lease(pid)  # noqa: SLF001
+        agent.client.post_map(pid, map_of_world(world), agent._fencing[pid])  # noqa: SLF001
+        agent._release_lease(pid)  # noqa: SLF001
+        agent.client.create_gateway(pid, 8.4, -0.1, 1.0, direction=-math.pi / 2)
+        agent.here = Here(pid, (-start[0], -start[1]))
+        assert agent.park_clear_of_doorways() is moves
+        p = robot.true_pose
+        if moves:
+            # out of the band the robots keep off (DOORWAY_KEEP_OFF_M about the line,
+            # DOORWAY_KEEP_ALONG_M past the jambs), and still in the corridor
+            assert abs(p.y + 0.1) >= DOORWAY_KEEP_OFF_M - 0.05 or abs(p.x - 8.4) >= 0.6, p
+            assert p.y > -0.1
+        else:
+            assert math.hypot(p.x - start[0], p.y - start[1]) < 1e-6
     finally:
         agent.client.close()
 

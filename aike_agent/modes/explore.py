@@ -70,6 +70,8 @@ class Exploring(Crossing):
             self.control.checkpoint()
             plan = self.next_unexplored()
             if plan is None:
+                # nothing to do now: wait, or end, out of the doorways the others may cross
+                self.park_clear_of_doorways()
                 if self._others_still_mapping():
                     self.control.sleep(0.5)  # what they find may leave work for us
                     continue
