@@ -42,6 +42,18 @@ def _agent(srv: ServerThread, robot: TickingSim) -> FleetAgent:
     return agent
 
 
+def _truth_place(agent: FleetAgent, world: Any, name: str) -> int:
+    """A place whose map is the world's truth, in the world's frame; the agent in it, where
+    its robot stands (its odometry starts at (0, 0) there, so the frame lies at -start)."""
+    pid = agent._create_place(name)  # noqa: SLF001
+    agent._lease(pid)  # noqa: SLF001
+    agent.client.post_map(pid, map_of_world(world), agent._fencing[pid])  # noqa: SLF001
+    agent._release_lease(pid)  # noqa: SLF001
+    start = agent.robot.true_pose
+    agent.here = Here(pid, (-start.x, -start.y))
+    return pid
+
+
 def _error(agent: FleetAgent, truth: Pose) -> float:
     x, y, _ = agent.pose_in_place()
     return math.hypot(x - truth.x, y - truth.y)
@@ -55,14 +67,7 @@ def test_a_belief_half_a_metre_off_is_recovered_against_the_place_map(
     robot = TickingSim(world, seed=seed)
     agent = _agent(server, robot)
     try:
-        # the place's map is the world's truth, in the world's frame: the robot's odometry
-        # starts at (0, 0) where it stands, so that frame lies at -start in odometry
-        pid = agent._create_place("truth")  # noqa: SLF001
-        agent._lease(pid)  # noqa: SLF001
-        agent.client.post_map(pid, map_of_world(world), agent._fencing[pid])  # noqa: SLF001
-        agent._release_lease(pid)  # noqa: SLF001
-        start = robot.true_pose
-        agent.here = Here(pid, (-start.x, -start.y))
+        _truth_place(agent, world, "truth")
         assert _error(agent, robot.true_pose) < 0.05
         robot_belief_off = (0.45, -0.3)
         agent.robot.correct(*robot_belief_off)
@@ -121,12 +126,8 @@ def test_a_robot_with_nothing_to_do_waits_out_of_the_doorways(
     robot = TickingSim(world, start, seed=4)
     agent = _agent(server, robot)
     try:
-        pid = agent._create_place("corridor")  # noqa: SLF001
-        agent._lease(pid)  # noqa: SLF001
-        agent.client.post_map(pid, map_of_world(world), agent._fencing[pid])  # noqa: SLF001
-        agent._release_lease(pid)  # noqa: SLF001
+        pid = _truth_place(agent, world, "corridor")
         agent.client.create_gateway(pid, 8.4, -0.1, 1.0, direction=-math.pi / 2)
-        agent.here = Here(pid, (-start[0], -start[1]))
         assert agent.park_clear_of_doorways() is moves
         p = robot.true_pose
         if moves:
