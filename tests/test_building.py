@@ -124,7 +124,7 @@ MIN_BUILDING_ACCURACY = 0.85
 #: link and doorway checks (not its accuracy) 30 passed 1 of 1, 40 0 of 1 (6 of 7 rooms); with
 #: doorways beside each other reserved as one (fd89fe4) 0 and 1 1 of 1, the script's 10 and
 #: 20 1 of 1. In that script before the look-alike check (5ce45be) 1 of 7 runs of seeds 0
-#: and 1 linked a look-alike; at 82835cb (that check, fewer false openings felt, robots
+#: and 1 linked a look-alike; at c069c09 (that check, fewer false openings felt, robots
 #: waiting out of doorways) 6 of 6 were whole, with no look-alike crossing; 40 still 6 of 7.
 SEEDS = (0, 1)
 
