@@ -66,18 +66,22 @@ class Exploring(Crossing):
         Figure 3). A gateway another agent holds is its work; one that cannot be crossed is
         skipped."""
         self.here = self.enter_start_place()
+        parked = False  # out of the doorways since the last move (a waiting robot stays put)
         while True:
             self.control.checkpoint()
             plan = self.next_unexplored()
             if plan is None:
                 # nothing to do now: wait, or end, out of the doorways the others may cross
-                self.park_clear_of_doorways()
+                if not parked:
+                    self.park_clear_of_doorways()
+                    parked = True
                 if self._others_still_mapping():
                     self.control.sleep(0.5)  # what they find may leave work for us
                     continue
                 log.info("%s: no unexplored gateway left", self.name)
                 return
             route, g = plan
+            parked = False
             try:
                 self.traverse(route)
             except ValueError as exc:
