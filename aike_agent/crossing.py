@@ -178,7 +178,8 @@ class Crossing(Localising):
         grid = self._standing_room(grid)
         # the way there keeps out of the place's other doorways; failing that (a doorway
         # misplaced across the only way), through them
-        keep_out = self._doorways_mask(grid, but=gid)
+        doorways = self._doorways_here()
+        keep_out = self._doorways_mask(grid, doorways, but=gid)
         found_way = None
         for space in (free_space(grid) & ~keep_out, free_space(grid)):
             found_way = self._approach(grid, space, (x, y), (gx, gy))
@@ -193,7 +194,7 @@ class Crossing(Localising):
         ux, uy = ux / norm, uy / norm
         # feel along the doorway's wall for the opening: it puts the robot square before the
         # doorway whatever dead reckoning says; failing that, match a scan against the map
-        surer = self._surer_beside(gid, (gx, gy)) if width is not None else []
+        surer = self._surer_beside(doorways, gid, (gx, gy)) if width is not None else []
         found = self._feel_for_door(grid, reach, (gx, gy), (ux, uy), known=known, beside=surer)
         if not found:
             try:
@@ -305,16 +306,23 @@ class Crossing(Localising):
                 best = (d, (ax, ay), (bx, by))
         return None if best is None else (reach, best[1], best[2])
 
-    def _surer_beside(self, gid: int, at: tuple[float, float]
+    def _doorways_here(self) -> list[dict[str, Any]]:
+        """The current place's gateways as the server lists them; none when it cannot be
+        asked (a crossing then goes by the map alone)."""
+        assert self.here is not None
+        try:
+            return self.client.gateways(self.here.place_id)
+        except PikeError as exc:
+            log.info("%s: no gateways of place %d: %s", self.name, self.here.place_id, exc)
+            return []
+
+    def _surer_beside(self, gateways: list[dict[str, Any]], gid: int, at: tuple[float, float]
                       ) -> list[tuple[int, float, float, float]]:
-        """The current place's gateways beside gateway ``gid`` (at ``at``) in its wall that are
-        surer doorways than it (linked, or seen with more confidence): (id, x, y, width)."""
+        """Of the current place's ``gateways``, those beside gateway ``gid`` (at ``at``) in
+        its wall that are surer doorways than it (linked, or seen with more confidence):
+        (id, x, y, width)."""
         assert self.here is not None
         here = self.here.place_id
-        try:
-            gateways = self.client.gateways(here)
-        except PikeError:
-            return []
         g = next((h for h in gateways if int(h["id"]) == gid), None)
         if g is None:
             return []
@@ -331,16 +339,14 @@ class Crossing(Localising):
                 out.append((int(h["id"]), hx, hy, float(h.get("width") or 1.0)))
         return out
 
-    def _doorways_mask(self, grid: OccupancyGrid, but: int) -> np.ndarray:
-        """The cells a robot's centre keeps out of: every doorway of the current place
-        (``DOORWAY_KEEP_OFF_M`` either side of its wall, ``DOORWAY_KEEP_ALONG_M`` past its
-        jambs) except gateway ``but``'s, the one it holds."""
+    def _doorways_mask(
+        self, grid: OccupancyGrid, gateways: list[dict[str, Any]], but: int
+    ) -> np.ndarray:
+        """The cells a robot's centre keeps out of: every doorway of the current place's
+        ``gateways`` (``DOORWAY_KEEP_OFF_M`` either side of its wall, ``DOORWAY_KEEP_ALONG_M``
+        past its jambs) except gateway ``but``'s, the one it holds."""
         assert self.here is not None
         mask = np.zeros(grid.data.shape, dtype=bool)
-        try:
-            gateways = self.client.gateways(self.here.place_id)
-        except PikeError:
-            return mask
         rows, cols = np.indices(grid.data.shape)
         for g in gateways:
             if int(g["id"]) == but:
@@ -369,7 +375,7 @@ class Crossing(Localising):
         except PikeError as exc:
             log.info("%s: no map to park by: %s", self.name, exc)
             return False
-        keep_out = self._doorways_mask(grid, but=-1)
+        keep_out = self._doorways_mask(grid, self._doorways_here(), but=-1)
         x, y, _ = self.pose_in_place()
         r, c = grid.world_to_cell(x, y)
         if not grid.in_bounds(r, c) or not keep_out[r, c]:

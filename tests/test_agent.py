@@ -778,7 +778,9 @@ def test_a_way_to_a_doorway_keeps_out_of_the_places_other_doorways(server: Serve
         agent.here = Here(pid, (0.0, 0.0))
         agent.client.create_gateway(pid, 1.5, 0.0, 0.9)
         second = agent.client.create_gateway(pid, 4.5, 0.0, 0.9)
-        keep_out = agent._doorways_mask(grid, but=int(second["id"]))  # noqa: SLF001
+        keep_out = agent._doorways_mask(  # noqa: SLF001
+            grid, agent._doorways_here(), but=int(second["id"])  # noqa: SLF001
+        )
         rows, cols = np.indices(grid.data.shape)
         xs, ys = grid.origin[0] + (cols + 0.5) * res, grid.origin[1] + (rows + 0.5) * res
         # the first doorway, its wall line ± DOORWAY_KEEP_OFF_M, its width + a margin
