@@ -74,6 +74,29 @@ def test_the_direction_across_leads_out_of_the_place() -> None:
     assert math.sin(g.direction) < -0.99
 
 
+@pytest.mark.parametrize("thick", [3, 6, 9])
+def test_a_door_in_a_thick_wall_leads_out_of_the_place(thick: int) -> None:
+    """Real walls are up to 0.9 m thick or more: the doorway is a narrow passage that long,
+    and what lies on each side of it is read where the passage ends. Read at 0.4 m from the
+    door's line, inside the passage of a 0.9 m wall, both sides were another place and the
+    door was dropped (the real plans lost doors so)."""
+    d = _grid(110, 56)
+    _room(d, 2, 2, 51, 53)
+    _room(d, 52 + thick, 2, 100, 53)
+    d[51 : 52 + thick + 1, 2:54] = np.where(d[51 : 52 + thick + 1, 2:54] == FREE, FREE, OCCUPIED)
+    d[2:51, 2:54] = FREE
+    d[52 + thick : 101, 2:54] = FREE
+    d[51 : 52 + thick, 20:29] = FREE  # a 0.9 m door through the wall
+    grid = OccupancyGrid(d, RES, (0.0, 0.0))
+    home = _at(grid, 20, 20)  # in the south room
+    found = place_gateways(grid, building_gateways(grid), home)
+    assert len(found) == 1, found
+    (g,) = found
+    assert 20 * RES <= g.x <= 29 * RES, g
+    assert 51 * RES <= g.y <= (52 + thick) * RES, g
+    assert math.sin(g.direction) > 0.99  # northwards: out of the south room
+
+
 def test_the_open_end_of_a_corridor_into_a_hall_is_a_gateway() -> None:
     """A corridor 1.6 m wide (rows 40-55) and 5 m long running west into a 6 x 6 m hall."""
     d = _grid(100, 120)

@@ -38,6 +38,9 @@ MIN_WALL_CELLS = 4
 #: wider by at least WIDER_M (a door's depth in a wall, and the wall's fringe in a sonar map).
 PROBE_M = 0.6
 WIDER_M = 0.4
+#: A doorway's passage, gap or narrow, runs on at most this far (m) past a gateway's probe:
+#: the side of a door in a thick wall is read where the passage ends.
+PASSAGE_M = 0.6
 
 
 @dataclass(frozen=True)
@@ -297,16 +300,7 @@ def place_gateways(
         return []
     out = []
     for g in gateways:
-        dx, dy = probe_m * math.cos(g.direction), probe_m * math.sin(g.direction)
-        sides: list[str] = []
-        for sgn in (-1, 1):
-            r, c = grid.world_to_cell(g.x + sgn * dx, g.y + sgn * dy)
-            if not grid.in_bounds(r, c) or grid.data[r, c] == UNKNOWN:
-                sides.append("unseen")
-            elif grid.data[r, c] == OCCUPIED:
-                sides.append("wall")
-            else:
-                sides.append("place" if place[r, c] else "beyond")
+        sides = [_side(grid, place, blocked, g, sgn, probe_m) for sgn in (-1, 1)]
         # the place on one side; on the other, space beyond or space not seen yet (a sonar
         # rarely sees far through a doorway it passes at an angle; an agent checks by
         # feeling for the opening before it crosses)
@@ -320,3 +314,32 @@ def place_gateways(
             g = replace(g, confidence=g.confidence * UNSEEN_CONFIDENCE)
         out.append(g)
     return out
+
+
+def _side(
+    grid: OccupancyGrid,
+    place: np.ndarray,
+    blocked: np.ndarray,
+    g: Gateway,
+    sgn: int,
+    probe_m: float,
+) -> str:
+    """What lies on one side of gateway ``g`` (``sgn``: along its direction or against it):
+    "place", "beyond" (free space of another place), "wall" or "unseen". Read ``probe_m``
+    from its line and, where that cell is part of the doorway's own passage (a gap or
+    narrow passage: a door in a thick wall is one for ``PASSAGE_M``), on past it to the
+    first cell outside it."""
+    ux, uy = math.cos(g.direction), math.sin(g.direction)
+    step = grid.resolution_m
+    t = probe_m
+    while True:
+        r, c = grid.world_to_cell(g.x + sgn * ux * t, g.y + sgn * uy * t)
+        if not grid.in_bounds(r, c) or grid.data[r, c] == UNKNOWN:
+            return "unseen"
+        if grid.data[r, c] == OCCUPIED:
+            return "wall"
+        if place[r, c]:
+            return "place"
+        if not blocked[r, c] or t >= probe_m + PASSAGE_M:
+            return "beyond"
+        t += step
