@@ -17,6 +17,7 @@ from aike_agent.mapping.cleanup import clean_map, crop_known
 from aike_agent.mapping.critical_points import building_gateways
 from aike_agent.mapping.direction import STEP_M, Direction
 from aike_agent.mapping.gateways import (
+    PASSAGE_M,
     Gateway,
     find_gateways,
     gateway_mask,
@@ -276,7 +277,9 @@ class Explorer:
             path.append((pose.x, pose.y))
             trace.append(self._record(steps, label))
         cleaned = crop_known(clean_map(self.grid))
-        gateways = place_gateways(cleaned, self._final_gateways(cleaned), home)
+        # the paper's rule reads a gap's sides at its probe alone, as it was measured
+        passage = 0.0 if self.strategy.paper_gateways else PASSAGE_M
+        gateways = place_gateways(cleaned, self._final_gateways(cleaned), home, passage_m=passage)
         return ExplorationResult(
             grid=cleaned,
             raw=self.grid,

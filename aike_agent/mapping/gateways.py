@@ -287,20 +287,26 @@ def separating(grid: OccupancyGrid, gateways: list[Gateway], probe_m: float = 0.
 
 
 def place_gateways(
-    grid: OccupancyGrid, gateways: list[Gateway], home: tuple[float, float], probe_m: float = 0.4
+    grid: OccupancyGrid,
+    gateways: list[Gateway],
+    home: tuple[float, float],
+    probe_m: float = 0.4,
+    passage_m: float = PASSAGE_M,
 ) -> list[Gateway]:
     """The gateways that lead out of the place around ``home``: one side of the gap lies in
     the place (free space connected to home without crossing a gap or a narrow passage) and
     the other does not (free space of another place, or space not seen yet). A gap with the
     place on both sides (between a free-standing obstacle and a wall, say) is not a way to
-    another place, nor is one with a wall behind it."""
+    another place, nor is one with a wall behind it. Each side is read ``probe_m`` off the
+    gap's line or, inside the doorway's passage, where the passage ends (``passage_m``
+    further at most: a door in a thick wall)."""
     blocked = gateway_mask(grid, gateways) | narrow_mask(grid)
     place = home_region((grid.data == FREE) & ~blocked, grid, home)
     if not place.any():
         return []
     out = []
     for g in gateways:
-        sides = [_side(grid, place, blocked, g, sgn, probe_m) for sgn in (-1, 1)]
+        sides = [_side(grid, place, blocked, g, sgn, probe_m, passage_m) for sgn in (-1, 1)]
         # the place on one side; on the other, space beyond or space not seen yet (a sonar
         # rarely sees far through a doorway it passes at an angle; an agent checks by
         # feeling for the opening before it crosses)
@@ -323,12 +329,13 @@ def _side(
     g: Gateway,
     sgn: int,
     probe_m: float,
+    passage_m: float,
 ) -> str:
     """What lies on one side of gateway ``g`` (``sgn``: along its direction or against it):
     "place", "beyond" (free space of another place), "wall" or "unseen". Read ``probe_m``
     from its line and, where that cell is part of the doorway's own passage (a gap or
-    narrow passage: a door in a thick wall is one for ``PASSAGE_M``), on past it to the
-    first cell outside it."""
+    narrow passage: a door in a thick wall is one), on past it to the first cell outside
+    it, ``passage_m`` at most."""
     ux, uy = math.cos(g.direction), math.sin(g.direction)
     step = grid.resolution_m
     t = probe_m
@@ -340,6 +347,6 @@ def _side(
             return "wall"
         if place[r, c]:
             return "place"
-        if not blocked[r, c] or t >= probe_m + PASSAGE_M:
+        if not blocked[r, c] or t >= probe_m + passage_m:
             return "beyond"
         t += step
