@@ -18,6 +18,7 @@ from aike_agent.mapping.critical_points import building_gateways
 from aike_agent.mapping.direction import STEP_M, Direction
 from aike_agent.mapping.gateways import (
     PASSAGE_M,
+    UNSEEN_CONFIDENCE,
     Gateway,
     find_gateways,
     gateway_mask,
@@ -27,7 +28,7 @@ from aike_agent.mapping.gateways import (
     separating,
 )
 from aike_agent.mapping.local_grid import apply_scan
-from aike_agent.mapping.planning import home_region
+from aike_agent.mapping.planning import astar, free_space, home_region, simplify
 from aike_agent.mapping.wall_odometry import shift_walls, slip_between, wall_coordinates
 from aike_agent.robot.base import (
     Pose,
@@ -38,7 +39,7 @@ from aike_agent.robot.base import (
     turn_rays,
 )
 from aike_agent.robot.corrected import CorrectedRobot
-from aike_agent.strategies.base import Context, Move, Path, Rescan, Strategy
+from aike_agent.strategies.base import Context, Move, Path, Rescan, Strategy, anchor_cell
 from shared.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 
 PLACE_MAP_M = 40.0
@@ -128,6 +129,16 @@ AUTO_MAX_STEPS = 1500
 #: in a corridor narrower than a door, or in a doorway): it does not bound the place.
 HOME_CLEAR_M = 0.3
 
+#: Issue 9: before a place is done, each gateway with nothing seen behind it (a doorway the
+#: sonar passed at an angle, or a stretch of wall whose echoes it missed: the sliding local
+#: grid maps a wall only from scans near it) is looked at with one more scan from LOOK_M in
+#: front of it, inside the place: near enough that the 2 m local grid reaches past the line
+#: to where its far side is read (0.4 m); at most MAX_LOOKS looks, none within LOOKED_M of
+#: another.
+LOOK_M = 0.45
+MAX_LOOKS = 12
+LOOKED_M = 0.5
+
 #: How much of a heading error one move shows is corrected at once (one move's estimate is
 #: noisy; the error it tracks builds up slowly).
 HEADING_GAIN = 0.5
@@ -149,6 +160,22 @@ def _holding(mask: np.ndarray, view: OccupancyGrid, home: tuple[float, float]) -
     near = labels[max(r - k, 0) : r + k + 1, max(c - k, 0) : c + k + 1]
     ids = np.unique(near[near > 0])
     return np.isin(labels, ids)
+
+
+def _way(
+    grid: OccupancyGrid, gates: np.ndarray, start: tuple[float, float], goal: tuple[float, float]
+) -> list[tuple[float, float]] | None:
+    """Waypoints from ``start`` to ``goal`` (x, y) through the free space where the body
+    fits, not across ``gates``; None when the goal is out of reach."""
+    space = free_space(grid, gates)
+    a = anchor_cell(space, grid.world_to_cell(*start), grid)
+    b = anchor_cell(space, grid.world_to_cell(*goal), grid)
+    if a is None or b is None:
+        return None
+    cells = astar(space, a, b)
+    if cells is None:
+        return None
+    return [grid.cell_to_world(r, c) for r, c in simplify(cells, space)[1:]]
 
 
 class Explorer:
@@ -276,6 +303,8 @@ class Explorer:
             visited.append((pose.x, pose.y))
             path.append((pose.x, pose.y))
             trace.append(self._record(steps, label))
+        if reason == "done" and not self.strategy.paper_gateways:
+            steps = self._look_at_doubtful(home, steps, path, trace)
         cleaned = crop_known(clean_map(self.grid))
         # the paper's rule reads a gap's sides at its probe alone, as it was measured
         passage = 0.0 if self.strategy.paper_gateways else PASSAGE_M
@@ -294,6 +323,50 @@ class Explorer:
         )
 
     # --- pieces --------------------------------------------------------------------------
+    def _look_at_doubtful(
+        self,
+        home: tuple[float, float],
+        steps: int,
+        path: list[tuple[float, float]],
+        trace: list[StepRecord],
+    ) -> int:
+        """Look at each doubtful gateway of the finished place (nothing seen behind it) with
+        one more scan from ``LOOK_M`` in front of it: a wall whose echoes were missed is
+        mapped and the gap closes; a doorway is seen through. Returns the steps taken in all
+        (each look is one, within the budget)."""
+        looked: list[tuple[float, float]] = []
+        for _ in range(MAX_LOOKS):
+            if self.should_stop is not None and self.should_stop():
+                break
+            if steps >= self.budget():
+                break
+            cleaned = crop_known(clean_map(self.grid))
+            gateways = place_gateways(cleaned, self._final_gateways(cleaned), home)
+            doubtful = [
+                g
+                for g in gateways
+                if g.confidence <= UNSEEN_CONFIDENCE
+                and all(math.hypot(g.x - x, g.y - y) > LOOKED_M for x, y in looked)
+            ]
+            if not doubtful:
+                break
+            pose = self.robot.odometry()
+            g = min(doubtful, key=lambda g: math.hypot(g.x - pose.x, g.y - pose.y))
+            looked.append((g.x, g.y))
+            spot = (g.x - LOOK_M * math.cos(g.direction), g.y - LOOK_M * math.sin(g.direction))
+            way = _way(cleaned, gateway_mask(cleaned, gateways), (pose.x, pose.y), spot)
+            if way is None:
+                continue
+            for wx, wy in way:
+                if not self._drive_to(wx, wy):
+                    break
+            steps += 1
+            self._map_here()
+            pose = self.robot.odometry()
+            path.append((pose.x, pose.y))
+            trace.append(self._record(steps, "look"))
+        return steps
+
     def _map_here(self) -> None:
         """A full turn in place (alternating direction, so the turn error cancels) and one
         MapPlace mapping pass with it."""
