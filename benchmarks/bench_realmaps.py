@@ -806,8 +806,13 @@ def write_report(
         "a wall's fringe; no way around shorter than twice the width plus 2 m. The gaps in "
         "walls along the grid are added under the same tests of both sides. Each gateway has "
         "its centre, width, the direction across it out of the place and a confidence (the "
-        "share of its line seen free), in `aike explore --json`. While exploring, the rule "
-        "keeps to the place by the gaps along the grid, as before.",
+        "share of its line seen free; half that with nothing seen behind it), in `aike explore "
+        "--json`. A gateway leads out of the place when the place lies on one side of it, read "
+        "0.4 m off its line or, inside a doorway's passage (a thick wall), where the passage "
+        "ends. Before the place is done, each gateway with nothing seen behind it is looked at "
+        "with one more scan from 0.45 m in front of it (a wall whose echoes were missed closes "
+        "the gap; a doorway is seen through). While exploring, the rule keeps to the place by "
+        "the gaps along the grid, as before.",
         "- `frontier`: the same gateways as `aike` (Yamauchi's moves: the nearest frontier by "
         "path).",
         "",
