@@ -20,12 +20,17 @@ from aike_agent.doorway import (
     feel_run,
     side_sonar,
 )
-from aike_agent.mapping.planning import CLEARANCE_M, astar, free_space, reachable, simplify
+from aike_agent.mapping.planning import (
+    CLEARANCE_M,
+    anchor_cell,
+    free_space,
+    reachable,
+    waypoints,
+)
 from aike_agent.place_graph import sides
 from aike_agent.pose import OTHER_ROBOT_M, RELOCALISE_WINDOW_M, Localising
 from aike_agent.robot.base import normalize_angle
 from aike_agent.session import Here
-from aike_agent.strategies.base import anchor_cell
 from shared.doorways import beside
 from shared.errors import (
     GatewayBusy,
@@ -413,16 +418,17 @@ class Crossing(Localising):
         ``target``; long legs go in pieces, the pose corrected against the map before each."""
         space = reach
         for detour in range(DETOURS + 1):
-            cells = self._plan(grid, space, target)
-            if cells is None and space is not reach:
+            x, y, _ = self.pose_in_place()
+            way = waypoints(grid, space, (x, y), target, loose_start=True)
+            if way is None and space is not reach:
                 self.control.sleep(1.0)  # no way round them now: give them time to move on
                 space = reach
-                cells = self._plan(grid, space, target)
-            if cells is None:
+                way = waypoints(grid, space, (x, y), target, loose_start=True)
+            if way is None:
                 raise ValueError(f"no path to ({target[0]:.2f}, {target[1]:.2f})")
             try:
-                for r, c in simplify(cells, space)[1:]:
-                    self._drive_leg(grid, grid.cell_to_world(r, c), last=detour == DETOURS)
+                for to in way:
+                    self._drive_leg(grid, to, last=detour == DETOURS)
                 return
             except Blocked:
                 if detour == DETOURS:
@@ -434,16 +440,6 @@ class Crossing(Localising):
                 log.info("%s: blocked on the way; looking around, planning again", self.name)
                 self.relocalise(grid)
                 space = reach & ~self._others_mask(grid)
-
-    def _plan(
-        self, grid: OccupancyGrid, space: np.ndarray, target: tuple[float, float]
-    ) -> list[tuple[int, int]] | None:
-        """Cells from the robot to ``target`` through ``space``; a target a little off the
-        body's free space (by the map) counts as its nearest cell there."""
-        x, y, _ = self.pose_in_place()
-        start = anchor_cell(space, grid.world_to_cell(x, y), grid) or grid.world_to_cell(x, y)
-        goal = anchor_cell(space, grid.world_to_cell(*target), grid)
-        return astar(space, start, goal) if goal is not None else None
 
     def _drive_leg(self, grid: OccupancyGrid, to: tuple[float, float], last: bool) -> None:
         """One straight leg, in pieces with the pose corrected before each; Blocked when it

@@ -28,7 +28,7 @@ from aike_agent.mapping.gateways import (
     separating,
 )
 from aike_agent.mapping.local_grid import apply_scan
-from aike_agent.mapping.planning import astar, free_space, home_region, simplify
+from aike_agent.mapping.planning import free_space, home_region, waypoints
 from aike_agent.mapping.wall_odometry import shift_walls, slip_between, wall_coordinates
 from aike_agent.robot.base import (
     Pose,
@@ -39,7 +39,7 @@ from aike_agent.robot.base import (
     turn_rays,
 )
 from aike_agent.robot.corrected import CorrectedRobot
-from aike_agent.strategies.base import Context, Move, Path, Rescan, Strategy, anchor_cell
+from aike_agent.strategies.base import Context, Move, Path, Rescan, Strategy
 from shared.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 
 PLACE_MAP_M = 40.0
@@ -160,22 +160,6 @@ def _holding(mask: np.ndarray, view: OccupancyGrid, home: tuple[float, float]) -
     near = labels[max(r - k, 0) : r + k + 1, max(c - k, 0) : c + k + 1]
     ids = np.unique(near[near > 0])
     return np.isin(labels, ids)
-
-
-def _way(
-    grid: OccupancyGrid, gates: np.ndarray, start: tuple[float, float], goal: tuple[float, float]
-) -> list[tuple[float, float]] | None:
-    """Waypoints from ``start`` to ``goal`` (x, y) through the free space where the body
-    fits, not across ``gates``; None when the goal is out of reach."""
-    space = free_space(grid, gates)
-    a = anchor_cell(space, grid.world_to_cell(*start), grid)
-    b = anchor_cell(space, grid.world_to_cell(*goal), grid)
-    if a is None or b is None:
-        return None
-    cells = astar(space, a, b)
-    if cells is None:
-        return None
-    return [grid.cell_to_world(r, c) for r, c in simplify(cells, space)[1:]]
 
 
 class Explorer:
@@ -354,7 +338,8 @@ class Explorer:
             g = min(doubtful, key=lambda g: math.hypot(g.x - pose.x, g.y - pose.y))
             looked.append((g.x, g.y))
             spot = (g.x - LOOK_M * math.cos(g.direction), g.y - LOOK_M * math.sin(g.direction))
-            way = _way(cleaned, gateway_mask(cleaned, gateways), (pose.x, pose.y), spot)
+            way = waypoints(cleaned, free_space(cleaned, gateway_mask(cleaned, gateways)),
+                            (pose.x, pose.y), spot)
             if way is None:
                 continue
             for wx, wy in way:

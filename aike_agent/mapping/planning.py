@@ -45,6 +45,21 @@ def reachable(space: np.ndarray, start: tuple[int, int]) -> np.ndarray:
     return labels == labels[r, c]
 
 
+def anchor_cell(
+    space: np.ndarray, cell: tuple[int, int], grid: OccupancyGrid
+) -> tuple[int, int] | None:
+    """``cell`` if the body fits there, else the nearest cell of ``space`` within 0.4 m."""
+    r, c = cell
+    if not (0 <= r < space.shape[0] and 0 <= c < space.shape[1]) or not space.any():
+        return None
+    if space[r, c]:
+        return (r, c)
+    dist, (ir, ic) = ndimage.distance_transform_edt(~space, return_indices=True)
+    if dist[r, c] * grid.resolution_m > 0.4:
+        return None
+    return (int(ir[r, c]), int(ic[r, c]))
+
+
 def astar(
     space: np.ndarray, start: tuple[int, int], goal: tuple[int, int]
 ) -> list[tuple[int, int]] | None:
@@ -98,6 +113,29 @@ def simplify(path: list[tuple[int, int]], space: np.ndarray) -> list[tuple[int, 
         out.append(path[j])
         i = j
     return out
+
+
+def waypoints(
+    grid: OccupancyGrid,
+    space: np.ndarray,
+    start: tuple[float, float],
+    goal: tuple[float, float],
+    loose_start: bool = False,
+) -> list[tuple[float, float]] | None:
+    """The turns (x, y) of an A* path through ``space`` from ``start`` to ``goal``, both
+    anchored in it (``anchor_cell``), simplified, the start left out; None when the goal is
+    out of reach. ``loose_start``: a start off ``space`` plans from its own cell (the robot
+    stands where it stands, whatever the map says)."""
+    a = anchor_cell(space, grid.world_to_cell(*start), grid)
+    if a is None and loose_start:
+        a = grid.world_to_cell(*start)
+    b = anchor_cell(space, grid.world_to_cell(*goal), grid)
+    if a is None or b is None:
+        return None
+    cells = astar(space, a, b)
+    if cells is None:
+        return None
+    return [grid.cell_to_world(r, c) for r, c in simplify(cells, space)[1:]]
 
 
 def _line_clear(space: np.ndarray, a: tuple[int, int], b: tuple[int, int]) -> bool:

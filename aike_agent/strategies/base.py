@@ -17,7 +17,14 @@ from aike_agent.mapping.direction import Direction
 from aike_agent.mapping.frontier import frontier_cells, frontier_clusters, spiral_search
 from aike_agent.mapping.gateways import MAX_WIDTH_M
 from aike_agent.mapping.local_grid import LOCAL_SIZE_M
-from aike_agent.mapping.planning import astar, free_space, home_region, reachable, simplify
+from aike_agent.mapping.planning import (
+    anchor_cell,
+    astar,
+    free_space,
+    home_region,
+    reachable,
+    simplify,
+)
 from shared.grid import FREE, OccupancyGrid
 
 #: A frontier counts as seen from a cell within this distance.
@@ -87,21 +94,6 @@ class Strategy(ABC):
     @abstractmethod
     def next_action(self, ctx: Context) -> Action:
         """The next thing to do at this pose."""
-
-
-def anchor_cell(
-    space: np.ndarray, cell: tuple[int, int], grid: OccupancyGrid
-) -> tuple[int, int] | None:
-    """``cell`` if the body fits there, else the nearest cell of ``space`` within 0.4 m."""
-    r, c = cell
-    if not (0 <= r < space.shape[0] and 0 <= c < space.shape[1]) or not space.any():
-        return None
-    if space[r, c]:
-        return (r, c)
-    dist, (ir, ic) = ndimage.distance_transform_edt(~space, return_indices=True)
-    if dist[r, c] * grid.resolution_m > 0.4:
-        return None
-    return (int(ir[r, c]), int(ic[r, c]))
 
 
 def place_region(ctx: Context) -> np.ndarray:
