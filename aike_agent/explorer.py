@@ -287,12 +287,18 @@ class Explorer:
             visited.append((pose.x, pose.y))
             path.append((pose.x, pose.y))
             trace.append(self._record(steps, label))
+        final = None
         if reason == "done" and not self.strategy.paper_gateways:
-            steps = self._look_at_doubtful(home, steps, path, trace)
-        cleaned = crop_known(clean_map(self.grid))
-        # the paper's rule reads a gap's sides at its probe alone, as it was measured
-        passage = 0.0 if self.strategy.paper_gateways else PASSAGE_M
-        gateways = place_gateways(cleaned, self._final_gateways(cleaned), home, passage_m=passage)
+            steps, final = self._look_at_doubtful(home, steps, path, trace)
+        if final is None:
+            cleaned = crop_known(clean_map(self.grid))
+            # the paper's rule reads a gap's sides at its probe alone, as it was measured
+            passage = 0.0 if self.strategy.paper_gateways else PASSAGE_M
+            gateways = place_gateways(
+                cleaned, self._final_gateways(cleaned), home, passage_m=passage
+            )
+        else:
+            cleaned, gateways = final
         return ExplorationResult(
             grid=cleaned,
             raw=self.grid,
@@ -313,11 +319,12 @@ class Explorer:
         steps: int,
         path: list[tuple[float, float]],
         trace: list[StepRecord],
-    ) -> int:
+    ) -> tuple[int, tuple[OccupancyGrid, list[Gateway]] | None]:
         """Look at each doubtful gateway of the finished place (nothing seen behind it) with
         one more scan from ``LOOK_M`` in front of it: a wall whose echoes were missed is
         mapped and the gap closes; a doorway is seen through. Returns the steps taken in all
-        (each look is one, within the budget)."""
+        (each look is one, within the budget) and, when it ended with none doubtful left,
+        the cleaned map and gateways that showed it (the place's final ones)."""
         looked: list[tuple[float, float]] = []
         for _ in range(MAX_LOOKS):
             if self.should_stop is not None and self.should_stop():
@@ -333,7 +340,7 @@ class Explorer:
                 and all(math.hypot(g.x - x, g.y - y) > LOOKED_M for x, y in looked)
             ]
             if not doubtful:
-                break
+                return steps, (cleaned, gateways)
             pose = self.robot.odometry()
             g = min(doubtful, key=lambda g: math.hypot(g.x - pose.x, g.y - pose.y))
             looked.append((g.x, g.y))
@@ -350,7 +357,7 @@ class Explorer:
             pose = self.robot.odometry()
             path.append((pose.x, pose.y))
             trace.append(self._record(steps, "look"))
-        return steps
+        return steps, None
 
     def _map_here(self) -> None:
         """A full turn in place (alternating direction, so the turn error cancels) and one
