@@ -74,9 +74,16 @@ def test_a_gap_where_the_wall_is_closes_after_a_look(seed: int) -> None:
     before = _gateways_at_gap(ex)
     assert before and all(g.confidence <= UNSEEN_CONFIDENCE for g in before), before  # doubtful
     trace: list = []
-    steps = ex._look_at_doubtful((0.0, 0.0), 0, [], trace)  # noqa: SLF001 - its own step
+    steps, final = ex._look_at_doubtful((0.0, 0.0), 0, [], trace)  # noqa: SLF001 - its own step
     assert steps >= 1 and [r.action for r in trace] == ["look"] * steps
     assert _gateways_at_gap(ex) == []  # the wall was mapped: no gateway is left there
+    # none doubtful left: the looks hand back the map and gateways the place ends with,
+    # the same as found again on the map they leave
+    assert final is not None
+    cleaned, gateways = final
+    again = crop_known(clean_map(ex.grid))
+    assert np.array_equal(cleaned.data, again.data) and cleaned.origin == again.origin
+    assert gateways == place_gateways(again, ex._final_gateways(again), (0.0, 0.0))  # noqa: SLF001
 
 
 @pytest.mark.parametrize("seed", range(4))
