@@ -199,8 +199,12 @@ class Crossing(Localising):
         ux, uy = ux / norm, uy / norm
         # feel along the doorway's wall for the opening: it puts the robot square before the
         # doorway whatever dead reckoning says; failing that, match a scan against the map
-        surer = self._surer_beside(doorways, gid, (gx, gy)) if width is not None else []
-        found = self._feel_for_door(grid, reach, (gx, gy), (ux, uy), known=known, beside=surer)
+        near = self._beside(doorways, gid, (gx, gy))
+        surer = [(h, hx, hy, w) for h, hx, hy, w, sure in near if sure] if width is not None else []
+        found = self._feel_for_door(
+            grid, reach, (gx, gy), (ux, uy), known=known, beside=surer,
+            neighbours=[(h, hx, hy) for h, hx, hy, _, _ in near],
+        )
         if not found:
             try:
                 self._go_to(grid, reach, (ax, ay))
@@ -321,11 +325,12 @@ class Crossing(Localising):
             log.info("%s: no gateways of place %d: %s", self.name, self.here.place_id, exc)
             return []
 
-    def _surer_beside(self, gateways: list[dict[str, Any]], gid: int, at: tuple[float, float]
-                      ) -> list[tuple[int, float, float, float]]:
+    def _beside(
+        self, gateways: list[dict[str, Any]], gid: int, at: tuple[float, float]
+    ) -> list[tuple[int, float, float, float, bool]]:
         """Of the current place's ``gateways``, those beside gateway ``gid`` (at ``at``) in
-        its wall that are surer doorways than it (linked, or seen with more confidence):
-        (id, x, y, width)."""
+        its wall: (id, x, y, width, whether it is a surer doorway than ``gid``: linked, or
+        seen with more confidence)."""
         assert self.here is not None
         here = self.here.place_id
         g = next((h for h in gateways if int(h["id"]) == gid), None)
@@ -336,12 +341,11 @@ class Crossing(Localising):
         for h in gateways:
             if int(h["id"]) == gid:
                 continue
-            if h.get("place_b") is None and float(h.get("confidence") or 0.0) <= sure:
-                continue
+            surer = h.get("place_b") is not None or float(h.get("confidence") or 0.0) > sure
             (hx, hy), _, _ = sides(h, here)
             direction = g.get("direction") if g.get("direction") is not None else h.get("direction")
             if beside(hx - at[0], hy - at[1], direction):
-                out.append((int(h["id"]), hx, hy, float(h.get("width") or 1.0)))
+                out.append((int(h["id"]), hx, hy, float(h.get("width") or 1.0), surer))
         return out
 
     def _doorways_mask(
@@ -474,6 +478,7 @@ class Crossing(Localising):
         axis: tuple[float, float],
         known: bool = False,
         beside: list[tuple[int, float, float, float]] | None = None,
+        neighbours: list[tuple[int, float, float]] | None = None,
     ) -> bool:
         """Drive along the doorway's wall, ``APPROACH_M`` off it, reading the side sonar
         (``aike_agent.doorway``), and correct the belief along the wall by where the opening
@@ -481,7 +486,9 @@ class Crossing(Localising):
         (or False for a ``known`` doorway, one crossed before). With ``beside`` (surer
         doorways beside it in its wall: id, x, y, width) the run reads their wall too, and
         one not felt where it must be makes this opening the look-alike: ValueError
-        (``BESIDE_READ_M``)."""
+        (``BESIDE_READ_M``). With ``neighbours`` (every doorway beside it in its wall: id, x,
+        y), an opening felt nearer one of them than this one is most likely that one's (the
+        belief off by less): ValueError, or False for a ``known`` doorway."""
         gx, gy = door
         ux, uy = axis
         ax, ay = gx - ux * APPROACH_M, gy - uy * APPROACH_M
@@ -538,6 +545,15 @@ class Crossing(Localising):
                 # the wall runs on where the map has an opening: a gap in the sonar map, not a
                 # doorway (a real doorway felt along its whole wall shows)
                 raise ValueError(f"no doorway felt at ({gx:.2f}, {gy:.2f})")
+            for hid, hx, hy in neighbours or []:
+                o = (hx - gx) * vx + (hy - gy) * vy
+                if abs(found - (expected + o)) < abs(found - expected):
+                    if known:
+                        return False  # the belief would be off by more than the map says
+                    raise ValueError(
+                        f"the opening felt for ({gx:.2f}, {gy:.2f}) lies nearer gateway "
+                        f"{hid}, {abs(o):.2f} m along the wall: most likely that one's"
+                    )
             for hid, o, half in others:
                 at = found + o
                 if felt.read(at - half, at + half) and all(

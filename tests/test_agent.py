@@ -609,6 +609,7 @@ SOUTH_DOORS = {3.5: 0.9, 8.4: 1.0, 11.0: 0.8}
 def _feel_in_the_corridor(
     server: ServerThread, name: str, door: tuple[float, float], believed_off_m: float,
     beside: list[tuple[int, float, float, float]], false_gap_x: float | None = None,
+    neighbours: list[tuple[int, float, float]] | None = None,
 ) -> tuple[bool | str, SimRobot, float]:
     """Feel for the south-wall doorway ``door`` on the office corridor's true map (with a gap
     in the wall at ``false_gap_x``, as a sonar map can have one), the robot starting
@@ -632,7 +633,9 @@ def _feel_in_the_corridor(
         agent.here = Here(1, (-believed[0], -believed[1]))
         answer: bool | str
         try:
-            answer = agent._feel_for_door(grid, ~occ, door, (0.0, -1.0), beside=beside)  # noqa: SLF001
+            answer = agent._feel_for_door(  # noqa: SLF001
+                grid, ~occ, door, (0.0, -1.0), beside=beside, neighbours=neighbours
+            )
         except ValueError as exc:
             answer = str(exc)
         return answer, robot, agent.pose_in_place()[0]
@@ -657,6 +660,33 @@ def test_a_look_alike_opening_beside_a_surer_doorway_is_not_taken_for_the_new_on
         server, "careful", gap, -1.7, [(1, 3.5, -0.1, SOUTH_DOORS[3.5])], false_gap_x=gap[0])
     assert isinstance(refused, str) and "may be gateway 1's" in refused, refused
     assert robot.true_pose.y > 0.0  # in the corridor (its south wall runs at y = -0.1)
+
+
+def test_an_opening_felt_nearer_a_doorway_beside_is_taken_for_that_one(
+    server: ServerThread,
+) -> None:
+    # the look-alike with no surer doorway beside (issue 10, seen in CI: a false gateway in
+    # the corridor's north wall 1.4 m from a door not yet crossed, the two as confident): a
+    # gap in the sonar map of the south wall 1.4 m east of the door at x = 3.5, the robot
+    # believing itself before the gap and truly 0.55 m west of that. The opening it feels,
+    # the real door, lies 0.85 m from the gap and 0.55 m from the door by its belief: alone,
+    # it fits the gap (the control: within FEEL_MAX_SLIP_M, the robot would cross the real
+    # door taking it for the gap); with the door beside it in the wall, the opening is most
+    # likely the door's (the belief off by less) and the gap is refused
+    gap = (4.9, -0.1)
+    door = (3, 3.5, -0.1)
+    alone, _, _ = _feel_in_the_corridor(server, "alone-2", gap, -0.55, [], false_gap_x=gap[0])
+    assert alone is True
+    refused, robot, _ = _feel_in_the_corridor(
+        server, "nearer", gap, -0.55, [], false_gap_x=gap[0], neighbours=[door])
+    assert isinstance(refused, str) and "nearer gateway 3" in refused, refused
+    assert robot.true_pose.y > 0.0  # in the corridor
+    # the real door with the false gap beside it, the belief 0.3 m off: the opening felt is
+    # nearer the door, which is felt and put right as before
+    felt, robot, x = _feel_in_the_corridor(
+        server, "real", (3.5, -0.1), 0.3, [], false_gap_x=gap[0], neighbours=[(4, *gap)])
+    assert felt is True
+    assert x == pytest.approx(robot.true_pose.x, abs=0.1)
 
 
 def test_a_doorway_beside_another_real_one_is_felt_with_it(server: ServerThread) -> None:
