@@ -17,6 +17,7 @@ import pytest
 from aike_agent.agent import Control, FleetAgent, HaltedError, plan_route
 from aike_agent.client import AgentSession, PikeClient
 from aike_agent.mapping.planning import free_space
+from aike_agent.modes.explore import MATE_SMEAR_M
 from aike_agent.robot.base import MoveResult, Pose, RobotError
 from aike_agent.robot.corrected import CorrectedRobot
 from aike_agent.robot.shared_world import SharedWorld
@@ -25,7 +26,7 @@ from aike_agent.session import SAME_GATEWAY_M, Here
 from pike_server.app import create_app
 from pike_server.demo import ServerThread
 from pike_server.settings import Settings
-from shared.grid import FREE, UNKNOWN, OccupancyGrid
+from shared.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 from shared.matching import match, transform_point
 from shared.rosmap import load_world, world_doors
 from tests.server.conftest import DEPENDENCY_WARNINGS
@@ -497,38 +498,49 @@ def test_a_bad_start_pose_or_step_budget_is_one_clear_line(tmp_path: Path) -> No
 
 
 def test_a_docked_agent_knows_where_it_stands_in_the_start_place(server: ServerThread) -> None:
-    # the first robot maps the start place; the second, set down 1.5 m east of the first
-    # (the dock's layout), takes its pose in that place from the layout, not from matching
+    # the first robot maps the start place; the second, set down 0.7 m east of the first
+    # (the dock's layout: the demo stands its robots 0.6 m apart and more), takes its pose in
+    # that place from the layout, not from matching
     world = load_world("gateway")
     shared = SharedWorld(world)
     first_at = world.default_start
     assert first_at is not None
-    second_at = (first_at[0] + 1.5, first_at[1])
+    second_at = (first_at[0] + 0.7, first_at[1])
     first = _agent(server, "dock-1", shared.add("dock-1", first_at, seed=1))
     first.start_pose = (0.0, 0.0)
     first.max_steps = 8
     second = _agent(server, "dock-2", shared.add("dock-2", second_at, seed=2))
-    second.start_pose = (1.5, 0.0)
+    second.start_pose = (0.7, 0.0)
     try:
         first.here = first.enter_start_place()
         second.here = second.enter_start_place()
         assert second.here.place_id == first.here.place_id
         x, y, _ = second.pose_in_place()
-        assert (x, y) == pytest.approx((1.5, 0.0), abs=1e-6)
+        assert (x, y) == pytest.approx((0.7, 0.0), abs=1e-6)
         assert not any("localised" in e for e in second.events)  # no matching was needed
         # before it leaves, the second looks around from the dock: its version of the
-        # place fills in what the first map did not know and changes nothing it did
+        # place fills in what the first map did not know and changes nothing it did, but
+        # for the wall the first robot's sonar drew on the second one (MATE_SMEAR_M)
         pid = first.here.place_id
         v1 = second.client.map(pid, 1)
         v2 = second.client.map(pid, 2)
         assert v2.author == "dock-2"
         known = np.argwhere(v1.grid.data != UNKNOWN)
         assert len(known) and (v2.grid.data != UNKNOWN).sum() > len(known)
+        mate_m = second.robot.radius_m + MATE_SMEAR_M
+        drawn_on_it = 0
         for r, c in known:
             px, py = v1.grid.cell_to_world(r, c)
             r2, c2 = v2.grid.world_to_cell(px, py)
-            assert v2.grid.data[r2, c2] == v1.grid.data[r, c]
-        r2, c2 = v2.grid.world_to_cell(1.5, 0.0)
+            if math.hypot(px - 0.7, py) <= mate_m and v1.grid.data[r, c] == OCCUPIED:
+                drawn_on_it += 1
+                # the first robot mapped the second as a wall: gone (the world's walls are
+                # 1 m from the dock here, 0.8 m from any cell this near the second)
+                assert v2.grid.data[r2, c2] == FREE, (px, py)
+            else:
+                assert v2.grid.data[r2, c2] == v1.grid.data[r, c]
+        assert drawn_on_it > 0  # the case this looks at: the first robot saw the second
+        r2, c2 = v2.grid.world_to_cell(0.7, 0.0)
         assert v2.grid.data[r2, c2] == FREE  # where it stands
         assert [e["cells"] for e in second.events if "surveyed" in e][0] > 0
         assert not second.held_leases  # the place's token goes back

@@ -11,6 +11,8 @@ import logging
 import math
 from typing import Any
 
+import numpy as np
+
 from aike_agent.crossing import (
     RESERVE_WAIT_S,
     Blocked,
@@ -28,11 +30,17 @@ from shared.errors import (
     PikeError,
     PlaceLeased,
 )
-from shared.grid import FREE, UNKNOWN
+from shared.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 from shared.merge import fill_unknown
 
 log = logging.getLogger(__name__)
 
+#: The first robot's sonar maps a robot docked beside it as a wall wider than its body (each
+#: reading's echo is drawn on its cone's axis, so the arc runs past the body's edge by up to
+#: the cone's half width at the distance between them, 0.2 m at 0.75 m): a docked robot's
+#: survey frees the wall the map holds within this much of its body, but where its own full
+#: turn echoes a wall (one that near, 0.1 m and more from a sonar, it hears).
+MATE_SMEAR_M = 0.2
 #: A new place mapped without a single step (the way in was blocked) is mapped again after
 #: a pause, this many times.
 EMPTY_MAP_RETRIES = 2
@@ -268,11 +276,30 @@ class Exploring(Crossing):
             seen.data[disc(seen, x, y, self.robot.radius_m)] = FREE  # where it stands
             survey = fill_unknown(stored, seen)
             gained = int((survey.data != UNKNOWN).sum() - (stored.data != UNKNOWN).sum())
-            if gained > 0:
+            freed = self._free_own_footprint(survey, seen, (x, y))
+            if gained > 0 or freed > 0:
                 self.client.post_map(place_id, crop_known(survey), self._fencing[place_id])
-            self.events.append({"surveyed": place_id, "cells": gained})
+            self.events.append({"surveyed": place_id, "cells": gained, "freed": freed})
         finally:
             self._release_lease(place_id)
+
+    def _free_own_footprint(
+        self, survey: OccupancyGrid, seen: OccupancyGrid, at: tuple[float, float]
+    ) -> int:
+        """Free the wall ``survey`` holds within ``MATE_SMEAR_M`` of the body of the robot
+        standing at ``at`` (the first robot mapped this one there), but where its own scan
+        ``seen`` echoes a wall too. Returns how many cells it freed."""
+        x, y = at
+        rows, cols = np.indices(survey.data.shape)
+        cx, cy = survey.cell_to_world(rows, cols)  # type: ignore[arg-type]
+        near = np.hypot(cx - x, cy - y) <= self.robot.radius_m + MATE_SMEAR_M
+        freed = 0
+        for r, c in zip(*np.nonzero(near & (survey.data == OCCUPIED)), strict=True):
+            sr, sc = seen.world_to_cell(*survey.cell_to_world(int(r), int(c)))
+            if not (seen.in_bounds(sr, sc) and seen.data[sr, sc] == OCCUPIED):
+                survey.data[r, c] = FREE
+                freed += 1
+        return freed
 
     def _localise_in(self, place_id: int) -> Here:
         """Wait for the place's first map, then map around and match against it."""
