@@ -126,6 +126,13 @@ MIN_BUILDING_ACCURACY = 0.85
 #: 20 1 of 1. In that script before the look-alike check (5ce45be) 1 of 7 runs of seeds 0
 #: and 1 linked a look-alike; at c069c09 (that check, fewer false openings felt, robots
 #: waiting out of doorways) 6 of 6 were whole, with no look-alike crossing; 40 still 6 of 7.
+#: CI at 31254e4 failed once on seed 0: a false gateway in the corridor's north wall 1.4 m
+#: from the door at x = 5.0, that door not yet crossed and as confident, was linked through
+#: it. Since the opening felt nearer a doorway beside is taken for that one's (dbddd5b) and
+#: the dock survey frees the walls the first robot drew on the others (45db40b), the
+#: script's runs of seeds 0 and 1 at these two were whole 8 of 8 times; at dbddd5b 10, 20
+#: and 30 2 of 2 each; 40 0 of 3 (its NE door: the corridor map has the wall east of it a
+#: cell south, and the sliver where the two pieces meet joins room and corridor round it).
 SEEDS = (0, 1)
 
 
