@@ -68,6 +68,32 @@ def test_nine_of_ten_seeded_trials_reach_the_named_place(tmp_path: Path) -> None
     assert {pid for _, pid in called} == {start_id}
 
 
+#: The held-out trials reached, at least: ``bench_navigation.HELD_OUT[0]`` (``held-out-a``: a
+#: library three agents mapped with robot seeds 10-12, trials drawn with seed 1), never used
+#: to choose a constant. Measured at 45db40b: 8 of 10 (docs/NAVIGATION.md), and 9, 10 and
+#: 10 of 10 in three more runs of that set; 6 at 1e9dc0a (the library's threads' timing
+#: shapes it, so a run varies). The development trials above reach 9.
+MIN_HELD_OUT_REACHED = 7
+
+
+@pytest.mark.timeout(3600)  # a hang bound for a long simulation, not a speed goal
+def test_held_out_trials_reach_the_named_place(tmp_path: Path) -> None:
+    bench = _bench()
+    held_out = bench.HELD_OUT[0]
+    settings = Settings(data_dir=tmp_path, operator_key=OP_KEY, fleet_key=FLEET_KEY, dev=True)
+    srv = ServerThread(create_app(settings)).start()
+    try:
+        origin = bench.build_library(
+            srv.url, FLEET_KEY, held_out.library_agents, held_out.library_seed
+        )
+        rows = bench.run_trials(
+            srv.url, OP_KEY, FLEET_KEY, 10, origin, trial_seed=held_out.trial_seed
+        )
+    finally:
+        srv.stop()
+    assert sum(1 for r in rows if r[4]) >= MIN_HELD_OUT_REACHED, rows
+
+
 def test_a_point_past_a_doorway_lies_in_the_place_beyond_it() -> None:
     # a room entered at its origin, a wall 0.7 m north of it with a doorway at x = 0: a
     # point north of the wall and near the doorway is past it; one inside is not, nor one
