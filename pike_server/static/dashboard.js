@@ -1397,10 +1397,12 @@
   });
   setInterval(schedulePanels, 1000);  // keep "seen" fresh
   // for tools and benchmarks: counters, and the event path the socket uses
-  // settled(): the building layer is drawn sharp at the current view and no frame is due
+  // settled(): the building layer is drawn sharp at the current view, no frame is due, and
+  // the hooks stand where that view puts them (they follow at most every HOOK_MS)
   const settled = () => !drawQueued && moving.timer === null && layer.k === view.k &&
     layer.tx === view.tx && layer.ty === view.ty &&
-    layer.content === `${screen.w},${screen.h},${staticVersion}`;
+    layer.content === `${screen.w},${screen.h},${staticVersion}` && hooksTimer === null &&
+    hooksBuilt === `${view.k},${view.tx},${view.ty},${screen.w},${screen.h},${staticVersion}`;
   window.pikeDashboard = { stats, view, fit, draw, apply, model, extents, settled };
   connect();
 })();
