@@ -56,6 +56,20 @@ OTHER_ROBOT_M = 0.55
 #: A library match within this of the best one, in another place, makes that place a
 #: look-alike: the match alone does not say which of them the robot is in.
 LOCALISE_MARGIN = 0.08
+#: So does one scoring at least this share of the best: a score is a share of agreement, and
+#: where the best fits poorly (the robot's map reaching through a doorway, a place mapped
+#: poorly) a place a little lower, though further than the margin, is no less likely. The
+#: share is the wider rule wherever the best scores over LOCALISE_MARGIN / (1 - share).
+#: Chosen on the development set of benchmarks/bench_navigation.py (its one wrong sure
+#: answer: 0.247 against 0.334, a share of 0.74; its right sure answers held the next place
+#: to at most 0.48 of theirs): between the two.
+LOCALISE_SHARE = 0.6
+
+
+def look_alike_floor(best: float) -> float:
+    """The library match score at or above which a place is a look-alike of the best one's
+    (``best``): ``LOCALISE_MARGIN`` below it, or ``LOCALISE_SHARE`` of it, whichever is lower."""
+    return min(best - LOCALISE_MARGIN, LOCALISE_SHARE * best)
 
 
 class Localising(PlaceMapping):
@@ -163,7 +177,7 @@ class Localising(PlaceMapping):
     ) -> Whereabouts:
         """Map the place around and match it against every place in the library (or only
         those ``among``). Places that fit about as well as the best (within
-        ``LOCALISE_MARGIN``) are look-alikes: all are kept as candidates, and the answer is
+        ``look_alike_floor``) are look-alikes: all are kept as candidates, and the answer is
         sure only when there is one."""
         probe = Here(-1, self._odom_xy())
         # the whole place: a corner of a room, or a stretch of a corridor, is too alike to
@@ -189,7 +203,7 @@ class Localising(PlaceMapping):
         score, pid = fits[0][:2]
         hx, hy = probe.home_odom
         candidates = tuple(
-            Here(p, (hx - mx, hy - my)) for s, p, mx, my in fits if s >= score - LOCALISE_MARGIN
+            Here(p, (hx - mx, hy - my)) for s, p, mx, my in fits if s >= look_alike_floor(score)
         )
         log.info("%s: library match %s", self.name,
                  ", ".join(f"{p}:{s:.3f}" for s, p, _, _ in fits))

@@ -39,6 +39,7 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 from aike_agent.localise import Localiser, SonarMap, map_of_world  # noqa: E402
 from aike_agent.pose import (  # noqa: E402  (what the agent's calls use, for the report)
     LOCALISE_MARGIN,
+    LOCALISE_SHARE,
     RECOVER_MAX_STD_M,
     RECOVER_PARTICLES,
     RECOVER_SIGMA_M,
@@ -275,9 +276,9 @@ def write(out: Path, tracks: list[Track], wakes: list[Wake], seeds: int, wall_s:
         "- **Navigation woken somewhere unknown** (`aike_agent/modes/navigate.py`, with",
         "  `localise` in `aike_agent/pose.py`): the place around the robot is mapped and",
         "  matched against every map of the library (`shared/matching.py`, not this",
-        f"  localiser's `start_global`); places within {LOCALISE_MARGIN:g} of the best fit are",
-        "  look-alikes, told apart by crossing a doorway towards the goal; it never acts on",
-        "  a guess.",
+        f"  localiser's `start_global`); places within {LOCALISE_MARGIN:g} of the best fit (or",
+        f"  holding {LOCALISE_SHARE:g} of its score) are look-alikes, told apart by crossing a",
+        "  doorway towards the goal; it never acts on a guess.",
         "",
         "## What this does not measure",
         "",

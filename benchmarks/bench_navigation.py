@@ -9,8 +9,9 @@ gateway. A trial succeeds when the robot's true pose ends inside the goal's room
 Tuning apart from judging (issue 16). ``DEV`` is the development set: the trials on which
 the agent's constants were chosen (the doorway feel's run lengths and slip in
 ``aike_agent/doorway.py``, the tries per gateway in ``aike_agent/modes/explore.py``, the
-margin within which another place is a look-alike, ``LOCALISE_MARGIN`` in
-``aike_agent/pose.py``): a library one agent mapped with seed 0, trials drawn with seed 0.
+margin and share within which another place is a look-alike, ``LOCALISE_MARGIN`` and
+``LOCALISE_SHARE`` in ``aike_agent/pose.py``): a library one agent mapped with seed 0,
+trials drawn with seed 0.
 ``HELD_OUT`` sets were never looked at while tuning: libraries mapped by three agents (robot
 seeds 10-12 and 20-22), trials drawn with other seeds (robots and agents seeded apart from
 the development set's). Change a constant on ``DEV`` only; judge it on ``HELD_OUT``.
@@ -219,10 +220,10 @@ def main() -> None:
         )
     lines += ["", "A trial that ends `done` in another room: the agent took a look-alike room "
               "for the one it believed it was in. The agent answers where it is only when one "
-              "place fits (every place within `LOCALISE_MARGIN` of the best match is a "
-              "look-alike); otherwise it crosses a look-alike's doorway and matches the place "
-              "entered against those the look-alikes lead to by the place graph "
-              "(`aike_agent/modes/navigate.py`)."]
+              "place fits (every place within `LOCALISE_MARGIN` of the best match, or holding "
+              "`LOCALISE_SHARE` of its score, is a look-alike); otherwise it crosses a "
+              "look-alike's doorway and matches the place entered against those the "
+              "look-alikes lead to by the place graph (`aike_agent/modes/navigate.py`)."]
     for ts, (rows, _) in results:
         lines += [
             "",

@@ -129,3 +129,23 @@ def test_look_alikes_are_told_apart_by_the_places_their_doorways_lead_to() -> No
     step = first_step(3, 3, gateways)
     assert step is not None and [(g["id"], into) for g, into in step] == [(2, 1)]
     assert first_step(4, 3, gateways) is None
+
+
+def test_a_place_fitting_nearly_as_well_as_the_best_is_a_look_alike() -> None:
+    # the look-alike rule (aike_agent.pose.look_alike_floor): another place whose library
+    # match lies within LOCALISE_MARGIN of the best, or scores LOCALISE_SHARE of it, is a
+    # look-alike, whichever admits more; one below both is not
+    from aike_agent.pose import LOCALISE_MARGIN, LOCALISE_SHARE, look_alike_floor
+
+    for best in (0.05, 0.15, 0.3, 0.5, 0.7, 0.9):
+        floor = look_alike_floor(best)
+        assert best - LOCALISE_MARGIN >= floor - 1e-12, best  # within the margin: alike
+        assert best * LOCALISE_SHARE >= floor - 1e-12, best  # at the share: alike
+        below = min(best - LOCALISE_MARGIN, best * LOCALISE_SHARE) - 0.01
+        assert below < floor, best  # below both: not
+    # a poor best (a robot's map reaching through a doorway): a place a quarter lower is
+    # alike, though further below it than the margin
+    poor = 0.4
+    assert poor - 0.75 * poor > LOCALISE_MARGIN and 0.75 * poor >= look_alike_floor(poor)
+    # a best at or below zero: the margin alone (a share of a negative score lies above it)
+    assert look_alike_floor(-0.1) == pytest.approx(-0.1 - LOCALISE_MARGIN)
