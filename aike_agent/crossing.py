@@ -113,6 +113,11 @@ class WayBlocked(Blocked):
     the way): nothing shows the doorway cannot be crossed."""
 
 
+class RunStalled(Blocked):
+    """The run along a new doorway's wall stalled before the opening showed: something stands
+    in the way there (another robot, or a wall where the belief has none)."""
+
+
 class DoorwayOccupied(Blocked):
     """Something stays in the doorway the robot is about to drive into: not the doorway's
     fault (it is not reported impassable); the robot stayed out."""
@@ -201,10 +206,15 @@ class Crossing(Localising):
         # doorway whatever dead reckoning says; failing that, match a scan against the map
         near = self._beside(doorways, gid, (gx, gy))
         surer = [(h, hx, hy, w) for h, hx, hy, w, sure in near if sure] if width is not None else []
-        found = self._feel_for_door(
-            grid, reach, (gx, gy), (ux, uy), known=known, beside=surer,
-            neighbours=[(h, hx, hy) for h, hx, hy, _, _ in near],
-        )
+        stalled = False  # the feel stalled on something: look before driving in
+        try:
+            found = self._feel_for_door(
+                grid, reach, (gx, gy), (ux, uy), known=known, beside=surer,
+                neighbours=[(h, hx, hy) for h, hx, hy, _, _ in near],
+            )
+        except RunStalled as exc:
+            log.info("%s: %s", self.name, exc)
+            found, stalled = False, True
         if not found:
             try:
                 self._go_to(grid, reach, (ax, ay))
@@ -223,7 +233,7 @@ class Crossing(Localising):
                 if not self._drive_place(ax + lx, ay + ly, give_up_on_stall=True):
                     continue
                 back = (ax + lx, ay + ly)
-                if found or self._other_by_doorway(grid, gx, gy):
+                if found or stalled or self._other_by_doorway(grid, gx, gy):
                     self._await_clear_doorway((ux, uy), gid)
                 if width is not None:
                     span = self._jamb_span((gx + lx, gy + ly), (ux, uy))
@@ -483,8 +493,10 @@ class Crossing(Localising):
         """Drive along the doorway's wall, ``APPROACH_M`` off it, reading the side sonar
         (``aike_agent.doorway``), and correct the belief along the wall by where the opening
         is. False when there is no room for the run; when no opening showed, ValueError
-        (or False for a ``known`` doorway, one crossed before). With ``beside`` (surer
-        doorways beside it in its wall: id, x, y, width) the run reads their wall too, and
+        (or False for a ``known`` doorway, one crossed before); RunStalled when something
+        in the way stalled the run before the opening showed (False for a ``known`` one).
+        With ``beside`` (surer doorways beside it in its wall: id, x, y, width) the run
+        reads their wall too, and
         one not felt where it must be makes this opening the look-alike: ValueError
         (``BESIDE_READ_M``). With ``neighbours`` (every doorway beside it in its wall: id, x,
         y), an opening felt nearer one of them than this one is most likely that one's (the
@@ -534,7 +546,13 @@ class Crossing(Localising):
             found = felt.nearest(expected)
             self.control.checkpoint()
             if not felt.whole and found is None:
-                return False  # cut short (a robot in the way?): no evidence either way
+                if felt.stalled and not known:
+                    # something stands along the doorway's wall (where a robot waits to cross
+                    # or has just come through; or a wall, the belief off): no evidence on the
+                    # doorway, but the crossing must look before it drives in
+                    raise RunStalled(f"gateway at ({gx:.2f}, {gy:.2f}): the run along its "
+                                     "wall stalled: something in the way")
+                return False  # cut short: no evidence either way
             if found is None or abs(found - expected) > FEEL_MAX_SLIP_M:
                 if known:
                     return False  # crossed before: the belief is off, not the doorway

@@ -75,12 +75,14 @@ def feel_along_wall(
 class Felt:
     """What one run along a wall felt: the centres of the openings bounded by wall on both
     sides, the stretch of wall the side sonar read (both measured along the drive from where
-    the robot started), and whether the drive went its whole way."""
+    the robot started), whether the drive went its whole way, and whether a stall ended it
+    (something in the way: a robot, or a wall where the belief has none)."""
 
     openings: tuple[float, ...]
     read_from: float
     read_to: float
     whole: bool
+    stalled: bool = False
 
     def nearest(self, along: float) -> float | None:
         """The opening whose centre is nearest ``along``; None without one."""
@@ -116,15 +118,15 @@ def feel_openings(
         rd = robot.sense()[idx]
         samples.append((along(), rd.range_m))
 
-    def felt(whole: bool) -> Felt:
-        return Felt(tuple(_openings(samples)), samples[0][0], samples[-1][0], whole)
+    def felt(whole: bool, stalled: bool = False) -> Felt:
+        return Felt(tuple(_openings(samples)), samples[0][0], samples[-1][0], whole, stalled)
 
     read()
     while along() - forward < run_m:
         if keep_going is not None and not keep_going():
             return felt(False)
         if robot.move(STEP_M).stalled:
-            return felt(False)
+            return felt(False, stalled=True)
         read()
         centre = felt(True).nearest(expected_along_m)
         if (centre is not None and along() > centre + 0.5

@@ -622,23 +622,29 @@ def _feel_in_the_corridor(
     server: ServerThread, name: str, door: tuple[float, float], believed_off_m: float,
     beside: list[tuple[int, float, float, float]], false_gap_x: float | None = None,
     neighbours: list[tuple[int, float, float]] | None = None,
+    box_x: float | None = None, start_east: bool = False,
 ) -> tuple[bool | str, SimRobot, float]:
     """Feel for the south-wall doorway ``door`` on the office corridor's true map (with a gap
     in the wall at ``false_gap_x``, as a sonar map can have one), the robot starting
     ``FEEL_MIN_M`` before it by its belief and truly ``believed_off_m`` east of that. The
     answer (or the refusal's message), the robot, and where it then believes it stands along
-    the corridor (x)."""
+    the corridor (x); ``start_east``: ``FEEL_MIN_M`` past it. With ``box_x``, a box the map
+    does not hold (as another robot) stands at that x on the robot's way along the wall."""
     from aike_agent.agent import APPROACH_M, Here
     from aike_agent.doorway import FEEL_MIN_M
 
     world = load_world("office")
     grid, occ = _world_grid(world)
+    if box_x is not None:  # 0.4 m square, on the line the run drives along
+        r0, c0 = world.cell_of(box_x - 0.2, door[1] + APPROACH_M - 0.2)
+        r1, c1 = world.cell_of(box_x + 0.2, door[1] + APPROACH_M + 0.2)
+        world.occupied[min(r0, r1):max(r0, r1) + 1, c0:c1 + 1] = True
     if false_gap_x is not None:  # the wall's cells 0.45 m either side of it: free in the map
         for x in np.arange(false_gap_x - 0.4, false_gap_x + 0.45, 0.1):
             for y in (-0.2, -0.1, 0.0):
                 r, c = grid.world_to_cell(float(x), y)
                 grid.data[r, c] = FREE
-    believed = (door[0] - FEEL_MIN_M, door[1] + APPROACH_M)  # in the corridor
+    believed = (door[0] + (FEEL_MIN_M if start_east else -FEEL_MIN_M), door[1] + APPROACH_M)
     robot = SimRobot(world, (believed[0] + believed_off_m, believed[1]), seed=11, heading=0.0)
     agent = _agent(server, name, robot, session=False)
     try:
@@ -699,6 +705,25 @@ def test_an_opening_felt_nearer_a_doorway_beside_is_taken_for_that_one(
         server, "real", (3.5, -0.1), 0.3, [], false_gap_x=gap[0], neighbours=[(4, *gap)])
     assert felt is True
     assert x == pytest.approx(robot.true_pose.x, abs=0.1)
+
+
+def test_a_run_along_the_wall_stalled_before_the_opening_is_told_from_no_opening(
+    server: ServerThread,
+) -> None:
+    # something the map does not hold (another robot, waiting to cross or just come through)
+    # stands on the run along the wall, by the door at x = 8.4 (the run drives west along
+    # the south wall, from east of the door): the run stalls on it before the opening shows.
+    # For a new doorway that is RunStalled (the crossing then looks ahead before it drives
+    # in, as beside a robot that says where it stands), not "no evidence" (which drove in
+    # blind), nor "no doorway felt"; the robot still in the corridor. The control: without
+    # the box the same run feels the door
+    door = (8.4, -0.1)
+    clear, _, _ = _feel_in_the_corridor(server, "clear", door, 0.0, [], start_east=True)
+    assert clear is True
+    stalled, robot, _ = _feel_in_the_corridor(
+        server, "stalled", door, 0.0, [], box_x=8.7, start_east=True)
+    assert isinstance(stalled, str) and "stalled" in stalled, stalled
+    assert robot.true_pose.y > 0.1  # in the corridor (its south wall runs at y = -0.1)
 
 
 def test_a_doorway_beside_another_real_one_is_felt_with_it(server: ServerThread) -> None:
