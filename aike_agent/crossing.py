@@ -95,11 +95,23 @@ BESIDE_FELT_M = 0.5
 #: waits for it to clear (``CLEAR_LOOKS`` looks, ``CLEAR_WAIT_S`` apart), whatever its belief
 #: says. Without a felt opening, and with no other agent reporting itself by the doorway, an
 #: echo ahead is most often the wall of a gap the sonar map only showed (false gateways in
-#: room walls): the jamb tries and their stalls decide. The
+#: room walls), or a jamb (the belief off across the doorway): one look, and the robot tries
+#: a little aside instead of driving into it; after every offset, "blocked" (a robot lost
+#: along the corridor stands in doorways it believes elsewhere, and reports itself there). The
 #: distance: a robot whose centre stands in the doorway's wall band (0.25 m either side)
 #: shows its near side within 0.25 m past the line; the margin is the reading's noise.
 AHEAD_RAD = math.radians(12.0)
 CLEAR_PAST_M = 0.35
+#: The sonars aside of straight ahead the look reads too (the Pioneer's at 15 and 30
+#: degrees), and how far in from a jamb an echo point must lie to be in the opening: the
+#: jamb's own echo, on a sonar's axis, lies up to 0.08 m in (its cone sees the corner off
+#: axis); the rest is the belief's error across the doorway.
+ASIDE_RAD = math.radians(35.0)
+JAMB_MARGIN_M = 0.15
+#: A doorway's width where none is known (a gateway crossed before, as stored).
+DOOR_WIDTH_M = 0.8
+#: A doorway for the look ahead: its centre, the direction across it, its half width.
+Opening = tuple[tuple[float, float], tuple[float, float], float]
 CLEAR_LOOKS = 40
 CLEAR_WAIT_S = 0.5
 
@@ -154,7 +166,8 @@ class Crossing(Localising):
                     self.control.sleep(RESERVE_WAIT_S)
             try:
                 stored = self.client.map(self.here.place_id)
-                self._cross(stored.grid, (gx, gy), gid, known=True)
+                self._cross(stored.grid, (gx, gy), gid, known=True,
+                            opening_m=float(g.get("width") or DOOR_WIDTH_M))
                 # re-anchor: where the robot stands relative to the doorway carries over
                 x_old, y_old, _ = self.pose_in_place()
                 px, py = ex + (x_old - gx), ey + (y_old - gy)
@@ -176,11 +189,14 @@ class Crossing(Localising):
         gid: int,
         known: bool = False,
         width: float | None = None,
+        opening_m: float | None = None,
     ) -> tuple[float, float]:
         """Drive to the near side of a reserved gateway, then through it. The side is the one
         the robot can reach; the direction is across the doorway, and is returned. A new
         gateway (``width`` given) is crossed only between jambs its side sonars read
-        (``JAMB_RATIO``, ``JAMB_SLACK_M``); else ValueError, with the robot back on its side."""
+        (``JAMB_RATIO``, ``JAMB_SLACK_M``); else ValueError, with the robot back on its side.
+        ``opening_m``: a known gateway's width, for the look ahead (``width`` serves a new
+        one)."""
         assert self.here is not None
         assert gid in self.held_reservations, "never cross without a reservation"
         x, y, _ = self.pose_in_place()
@@ -233,8 +249,11 @@ class Crossing(Localising):
                 if not self._drive_place(ax + lx, ay + ly, give_up_on_stall=True):
                     continue
                 back = (ax + lx, ay + ly)
+                opening = ((gx, gy), (ux, uy), (width or opening_m or DOOR_WIDTH_M) / 2)
                 if found or stalled or self._other_by_doorway(grid, gx, gy):
-                    self._await_clear_doorway((ux, uy), gid)
+                    self._await_clear_doorway(opening, gid)
+                elif not self._clear_ahead(opening):
+                    continue  # not driven into: a little aside (see ``AHEAD_RAD``)
                 if width is not None:
                     span = self._jamb_span((gx + lx, gy + ly), (ux, uy))
                     if span is None:  # stalled on a jamb: back out, try a little aside
@@ -261,27 +280,49 @@ class Crossing(Localising):
         doorway at (gx, gy) of this place."""
         return bool((self._others_mask(grid) & disc(grid, gx, gy, OTHER_ROBOT_M)).any())
 
-    def _await_clear_doorway(self, axis: tuple[float, float], gid: int) -> None:
+    def _await_clear_doorway(self, opening: Opening, gid: int) -> None:
         """Face across the doorway and look ahead until nothing stands in it (see
         ``CLEAR_PAST_M``); DoorwayOccupied when it never clears."""
-        ux, uy = axis
         for _ in range(CLEAR_LOOKS):
-            self.control.checkpoint()
-            _, _, th = self.pose_in_place()
-            turn = normalize_angle(math.atan2(uy, ux) - th)
-            if abs(turn) > 1e-3:
-                self.robot.rotate(turn)
-            # two readings each: a sonar misses an echo now and then
-            ahead = [
-                r.range_m + sp.x_m
-                for _ in range(2)
-                for sp, r in zip(self.robot.sonars, self.robot.sense(), strict=True)
-                if abs(normalize_angle(sp.heading_rad)) <= AHEAD_RAD and r.range_m is not None
-            ]
-            if not ahead or min(ahead) > APPROACH_M + CLEAR_PAST_M:
+            if self._clear_ahead(opening):
                 return
             self.control.sleep(CLEAR_WAIT_S)
         raise DoorwayOccupied(f"gateway {gid}: something stays in the doorway")
+
+    def _clear_ahead(self, opening: Opening) -> bool:
+        """One look across the doorway (``opening``: its centre, the direction across it,
+        its half width): whether the front sonars show nothing in it. Straight ahead
+        (``AHEAD_RAD``): no echo nearer than the doorway's wall line and ``CLEAR_PAST_M`` past
+        it. Aside (``ASIDE_RAD``): no echo whose point, on the sonar's axis, lies inside the
+        opening (``JAMB_MARGIN_M`` in from its jambs) short of ``CLEAR_PAST_M`` past the
+        line: a robot standing beside the doorway's middle, where the robot would drive
+        along it from a lateral offset."""
+        (gx, gy), (ux, uy), half = opening
+        self.control.checkpoint()
+        _, _, th = self.pose_in_place()
+        turn = normalize_angle(math.atan2(uy, ux) - th)
+        if abs(turn) > 1e-3:
+            self.robot.rotate(turn)
+        x, y, th = self.pose_in_place()
+        c, s = math.cos(th), math.sin(th)
+        for _ in range(2):  # two readings each: a sonar misses an echo now and then
+            for sp, r in zip(self.robot.sonars, self.robot.sense(), strict=True):
+                heading = abs(normalize_angle(sp.heading_rad))
+                if r.range_m is None or heading > ASIDE_RAD:
+                    continue
+                if heading <= AHEAD_RAD:
+                    if r.range_m + sp.x_m <= APPROACH_M + CLEAR_PAST_M:
+                        return False
+                    continue
+                # the echo's point on the sonar's axis, in the place's frame
+                ex = sp.x_m + r.range_m * math.cos(sp.heading_rad)
+                ey = sp.y_m + r.range_m * math.sin(sp.heading_rad)
+                px, py = x + ex * c - ey * s - gx, y + ex * s + ey * c - gy
+                past = px * ux + py * uy  # beyond the wall line, positive
+                aside = -px * uy + py * ux
+                if past <= CLEAR_PAST_M and abs(aside) < half - JAMB_MARGIN_M:
+                    return False
+        return True
 
     def _jamb_span(self, line: tuple[float, float], axis: tuple[float, float]) -> float | None:
         """Drive onto the doorway's wall line at ``line`` (``axis`` across it), reading both

@@ -910,7 +910,10 @@ def test_a_new_gateway_is_crossed_between_jambs_never_in_open_floor(
     wall to feel along, the robot drove across open floor and called it a crossing. Here, in
     the office (the place frame the world's, the map the world's walls, realistic noise): a
     0.9 m gateway 0.5 m north of the south-west room's south wall is refused, the robot back
-    on its side; the real 0.9 m doorway of that room is crossed from the corridor."""
+    on its side; the real 0.9 m doorway of that room is crossed from the corridor. (Where
+    the look ahead at an offset shows an echo inside the opening, the wall off to the side
+    with the belief off across the gateway, the robot does not drive in there: refused as
+    blocked at every offset before any jamb reading.)"""
     from aike_agent.crossing import JAMB_RATIO, JAMB_SLACK_M
 
     world = load_world("office")
@@ -935,11 +938,14 @@ def test_a_new_gateway_is_crossed_between_jambs_never_in_open_floor(
                 assert (ux, uy) == (0.0, -1.0)  # north to south, into the room
                 assert robot.true_pose.y < door.y - 0.4  # through the doorway, past its wall
             else:
-                with pytest.raises(ValueError, match="open floor, not a doorway") as exc:
+                with pytest.raises(
+                    ValueError, match="open floor, not a doorway|blocked at every offset"
+                ) as exc:
                     agent._cross(grid, (gx, gy), gid, width=door.width)  # noqa: SLF001
-                # the span read: the south wall's 0.5 m and the room's 3 m to the north
-                span = float(str(exc.value).split("(")[1].split(" m apart")[0])
-                assert span > JAMB_RATIO * door.width + JAMB_SLACK_M
+                if "open floor" in str(exc.value):
+                    # the span read: the south wall's 0.5 m and the room's 3 m to the north
+                    span = float(str(exc.value).split("(")[1].split(" m apart")[0])
+                    assert span > JAMB_RATIO * door.width + JAMB_SLACK_M
                 # back on its side of the line it would not cross (west of x = 3.4)
                 assert robot.true_pose.x < gx - 0.3
         finally:
@@ -1032,6 +1038,49 @@ def test_a_robot_stays_out_of_a_doorway_another_stands_in_and_crosses_once_it_cl
         finally:
             _close(agent)
             _close(stander)
+
+
+@pytest.mark.parametrize("aside", [0.0, 0.2])
+def test_a_robot_does_not_drive_into_a_doorway_it_sees_a_robot_in_that_says_nothing(
+    server: ServerThread, monkeypatch: pytest.MonkeyPatch, aside: float
+) -> None:
+    """A robot standing in a doorway that no agent reports there (a robot lost along the
+    corridor reports itself where it believes it is: CI saw two robots in one doorway so),
+    in the middle or ``aside`` of it. The robot crossing that doorway (crossed before: the
+    feel finds the opening beside the other robot, or none, and the crossing falls back on
+    the scan match) looks ahead at each offset and drives into none that shows something in
+    the doorway: it never runs into the other robot (which driving in blind at the first
+    offset did), and the crossing ends refused."""
+    world = load_world("office")
+    grid, _ = _world_grid(world)
+    door = next(d for d in world_doors("office") if (d.x, d.y) == (3.5, -0.1))
+    shared = SharedWorld(world)
+    start = (door.x, 0.8)
+    robot = shared.add("crosser", start, seed=51, heading=-math.pi / 2)
+    there = (door.x + aside, door.y)
+    shared.add("silent", there, seed=52, heading=-math.pi / 2)
+    nearest = [math.inf]  # the closest the two robots' centres came
+    advance = robot._advance  # noqa: SLF001 - our simulator's own step, watched
+
+    def watched(dt_s: float) -> None:
+        advance(dt_s)
+        p = robot.true_pose
+        nearest[0] = min(nearest[0], math.hypot(p.x - there[0], p.y - there[1]))
+
+    monkeypatch.setattr(robot, "_advance", watched)
+    agent = _agent(server, f"looker-{aside}", robot, session=False)
+    try:
+        pid = agent._create_place(f"silent-doorway-{aside}")  # noqa: SLF001
+        agent.here = Here(pid, (-start[0], -start[1]))  # odometry starts at the truth
+        gid = int(agent.client.create_gateway(pid, door.x, door.y, door.width)["id"])
+        agent._reserve(gid)  # noqa: SLF001
+        # refused: blocked at every offset, or the opening felt and something seen in it
+        with pytest.raises(ValueError, match="blocked at every offset|stays in the doorway"):
+            agent._cross(grid, (door.x, door.y), gid, known=True,  # noqa: SLF001
+                         opening_m=door.width)
+        assert nearest[0] > 2 * robot.radius_m + 0.05, nearest  # never touching
+    finally:
+        _close(agent)
 
 
 def test_a_scan_for_the_pose_leaves_out_the_echoes_off_other_robots(
