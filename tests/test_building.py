@@ -133,6 +133,11 @@ MIN_BUILDING_ACCURACY = 0.85
 #: script's runs of seeds 0 and 1 at these two were whole 8 of 8 times; at dbddd5b 10, 20
 #: and 30 2 of 2 each; 40 0 of 3 (its NE door: the corridor map has the wall east of it a
 #: cell south, and the sliver where the two pieces meet joins room and corridor round it).
+#: CI at b25077b failed once on seed 1 (two robots in one doorway); the script's runs at
+#: 31d1283 were whole 4 of 4 (seeds 0 and 1), at eac1f35 4 of 5 (seed 0 had two robots in
+#: one doorway: one lost a door's spacing along the corridor stood in the doorway another
+#: drove into without looking, its opening not felt); since the look before every doorway
+#: (274f375) 0 and 1 6 of 6, 10 and 20 1 of 1 each.
 SEEDS = (0, 1)
 
 
