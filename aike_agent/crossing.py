@@ -537,11 +537,11 @@ class Crossing(Localising):
         (or False for a ``known`` doorway, one crossed before); RunStalled when something
         in the way stalled the run before the opening showed (False for a ``known`` one).
         With ``beside`` (surer doorways beside it in its wall: id, x, y, width) the run
-        reads their wall too, and
-        one not felt where it must be makes this opening the look-alike: ValueError
-        (``BESIDE_READ_M``). With ``neighbours`` (every doorway beside it in its wall: id, x,
-        y), an opening felt nearer one of them than this one is most likely that one's (the
-        belief off by less): ValueError, or False for a ``known`` doorway."""
+        reads their wall too, and one not felt where it must be makes this opening the
+        look-alike: ValueError (``BESIDE_READ_M``). With ``neighbours`` (every doorway
+        beside it in its wall: id, x, y), an opening felt nearer one of them than this one
+        is most likely that one's (the belief off by less): ValueError, or False for a
+        ``known`` doorway."""
         gx, gy = door
         ux, uy = axis
         ax, ay = gx - ux * APPROACH_M, gy - uy * APPROACH_M
