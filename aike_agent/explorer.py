@@ -392,7 +392,10 @@ class Explorer:
         """The gateways of a cleaned map under the strategy's rule."""
         if self.strategy.paper_gateways:  # section 4.3: gaps of free cells, each one a gateway
             return find_gateways(
-                cleaned, max_width_m=self.strategy.gateway_max_m, max_unknown_share=0.0
+                cleaned,
+                max_width_m=self.strategy.gateway_max_m,
+                max_unknown_share=0.0,
+                stepped=self.strategy.stepped_jambs,
             )
         found = find_gateways(cleaned, max_width_m=self.strategy.gateway_max_m)
         # only where the free space narrows: a corridor's cross-section bounds no place

@@ -22,8 +22,9 @@ log = logging.getLogger(__name__)
 #: The fleet explores each place by the paper's rule: the wider gateways and the place
 #: bounds of issue 9's ``aike`` rule are not yet as good on buildings (held-out building
 #: runs found no gateway to follow; docs/REALMAPS.md, issue 16's note), and the fleet's
-#: doorway crossing was built for doorways of the paper's width.
-FLEET_STRATEGY = "paper"
+#: doorway crossing was built for doorways of the paper's width. The ``fleet`` rule is the
+#: paper's, and it also finds the door of a wall drawn a cell apart either side of it.
+FLEET_STRATEGY = "fleet"
 
 
 def scan_cells(resolution_m: float) -> int:

@@ -380,6 +380,49 @@ def test_a_gap_between_a_free_standing_block_and_a_wall_is_no_gateway(gap_cells:
     assert find_gateways(OccupancyGrid(data, RES)) == []
 
 
+def stepped_wall(gap_cells: int, vertical: bool = False) -> OccupancyGrid:
+    """Free space split by a wall drawn a cell apart either side of its gap: row 30 west of
+    the gap (columns 5 .. a-1), row 31 east of it (a+gap .. 54), the gap centred on cell 30
+    (as a robot's belief, drifted by a cell between the scans that drew the two pieces)."""
+    data = np.full((N_CELLS, N_CELLS), FREE, dtype=np.float32)
+    a = 30 - gap_cells // 2
+    data[30, 5:a] = OCCUPIED
+    data[31, a + gap_cells : 55] = OCCUPIED
+    return OccupancyGrid(data.T.copy() if vertical else data, RES, (0.0, 0.0))
+
+
+@pytest.mark.parametrize("vertical", [False, True])
+@pytest.mark.parametrize("gap_cells", [6, 8, 10])
+def test_a_door_in_a_wall_stepped_a_cell_is_a_gateway_with_stepped_jambs(
+    vertical: bool, gap_cells: int
+) -> None:
+    # no one row shows the gap between jambs: the row of the west piece runs on free east of
+    # the gap, the row of the east piece free west of it (the paper's rule finds nothing)
+    grid = stepped_wall(gap_cells, vertical)
+    assert find_gateways(grid) == []
+    gws = find_gateways(grid, stepped=True)
+    assert len(gws) == 1, gws
+    g = gws[0]
+    assert g.width == pytest.approx(gap_cells * RES, abs=1e-6)
+    along, across = (g.y, g.x) if vertical else (g.x, g.y)
+    assert along == pytest.approx(3.0, abs=RES / 2 + 1e-6)
+    assert 3.0 - 1e-6 <= across <= 3.2 + 1e-6  # between the two pieces' rows
+    assert g.axis == ("y" if vertical else "x")
+
+
+@pytest.mark.parametrize("vertical", [False, True])
+def test_stepped_jambs_leave_a_door_in_a_straight_wall_as_it_was(vertical: bool) -> None:
+    # the gap of a straight wall is read on its own row, with or without the step rule
+    for thick in (1, 2):
+        grid = room_with_wall(8, vertical, thick)
+        plain, stepped = find_gateways(grid), find_gateways(grid, stepped=True)
+        assert [(g.x, g.y, g.width, g.cells) for g in stepped] == [
+            (g.x, g.y, g.width, g.cells) for g in plain
+        ]
+    assert find_gateways(room_with_wall(SMOOTHING_CELLS, vertical), stepped=True) == []
+    assert find_gateways(room_with_wall(35, vertical), stepped=True) == []
+
+
 def test_narrow_mask_marks_the_doorway_but_not_the_open_room() -> None:
     grid = room_with_wall(8)
     mask = narrow_mask(grid)

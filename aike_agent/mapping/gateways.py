@@ -84,12 +84,26 @@ class Gateway:
 
 
 def _row_gaps(
-    data: np.ndarray, res: float, min_cells: int, max_cells: int, unknown_share: float
+    data: np.ndarray,
+    res: float,
+    min_cells: int,
+    max_cells: int,
+    unknown_share: float,
+    stepped: bool = False,
 ) -> list[tuple[int, int, int]]:
-    """(row, first col, last col) of qualifying gaps along rows."""
+    """(row, first col, last col) of qualifying gaps along rows. ``stepped``: the gap is
+    read on the row and the rows either side together (a wall cell in any of them closes
+    the row there), and its two jambs lie in line in two rows next to each other (each
+    ``JAMB_CELLS`` wall cells along one row): a door whose wall is drawn a cell apart either
+    side of it."""
     occ = data == OCCUPIED
     free = data == FREE
-    open_ = ~occ
+    bound = occ
+    if stepped:
+        bound = occ.copy()
+        bound[1:] |= occ[:-1]
+        bound[:-1] |= occ[1:]
+    open_ = ~bound
     rows, cols = data.shape
     out = []
     for r in range(rows):
@@ -114,7 +128,12 @@ def _row_gaps(
                 continue
             if start - JAMB_CELLS < 0 or end + JAMB_CELLS >= cols:
                 continue
-            if not (
+            if stepped:
+                west = _jamb_row(occ, r, start - JAMB_CELLS, start)
+                east = _jamb_row(occ, r, end + 1, end + 1 + JAMB_CELLS)
+                if west is None or east is None or abs(west - east) != 1:
+                    continue
+            elif not (
                 occ[r, start - JAMB_CELLS : start].all()
                 and occ[r, end + 1 : end + 1 + JAMB_CELLS].all()
             ):
@@ -131,6 +150,13 @@ def _row_gaps(
     return out
 
 
+def _jamb_row(occ: np.ndarray, r: int, c0: int, c1: int) -> int | None:
+    """The one row of ``r - 1 .. r + 1`` whose cells ``c0 .. c1 - 1`` are all wall (a jamb
+    in line), or None when none or more than one is."""
+    rows = [rr for rr in (r - 1, r, r + 1) if 0 <= rr < occ.shape[0] and occ[rr, c0:c1].all()]
+    return rows[0] if len(rows) == 1 else None
+
+
 def _merge(gaps: list[tuple[int, int, int]]) -> list[list[tuple[int, int, int]]]:
     """Group gaps in adjacent rows that overlap (one doorway seen in a thick wall)."""
     groups: list[list[tuple[int, int, int]]] = []
@@ -145,21 +171,40 @@ def _merge(gaps: list[tuple[int, int, int]]) -> list[list[tuple[int, int, int]]]
     return groups
 
 
+def _stepped_gaps(
+    data: np.ndarray, res: float, min_cells: int, max_cells: int, unknown_share: float
+) -> list[tuple[int, int, int]]:
+    """The gaps along rows, and those of a wall stepped a cell at its door
+    (``_row_gaps(stepped=True)``) that no gap of its own row or the rows beside overlaps (a
+    door in a straight wall is read on its row, as without the step)."""
+    plain = _row_gaps(data, res, min_cells, max_cells, unknown_share)
+    extra = [
+        g
+        for g in _row_gaps(data, res, min_cells, max_cells, unknown_share, stepped=True)
+        if not any(abs(g[0] - p[0]) <= 1 and g[1] <= p[2] and p[1] <= g[2] for p in plain)
+    ]
+    return plain + extra
+
+
 def find_gateways(
     grid: OccupancyGrid,
     smoothing_cells: int = SMOOTHING_CELLS,
     max_width_m: float = MAX_WIDTH_M,
     max_unknown_share: float = MAX_UNKNOWN_SHARE,
+    stepped: bool = False,
 ) -> list[Gateway]:
     """All gateways of a (cleaned) place map, from the smallest a body passes to
     ``max_width_m``, with at most ``max_unknown_share`` of a gap's cells unknown (the paper:
-    none)."""
+    none). ``stepped``: also the doors of walls drawn a cell apart either side of them (the
+    belief drifted by a cell between the scans that drew the two pieces), whose jambs lie
+    in rows beside each other, so that no one row shows the gap between them."""
     res = grid.resolution_m
     min_cells = max(smoothing_cells + 1, int(np.ceil(MIN_WIDTH_M / res - 1e-9)))
     max_cells = int(np.floor(max_width_m / res - 1e-9))
+    gaps = _stepped_gaps if stepped else _row_gaps
     found: list[Gateway] = []
     for axis, data in (("x", grid.data), ("y", grid.data.T)):
-        for grp in _merge(_row_gaps(data, res, min_cells, max_cells, max_unknown_share)):
+        for grp in _merge(gaps(data, res, min_cells, max_cells, max_unknown_share)):
             cells = tuple((r, c) for r, a, b in grp for c in range(a, b + 1))
             r_mid = sum(g[0] for g in grp) / len(grp)
             a = min(g[1] for g in grp)

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-from aike_agent.strategies.aike import AikeStrategy, PaperStrategy
+from aike_agent.strategies.aike import AikeStrategy, FleetStrategy, PaperStrategy
 from aike_agent.strategies.base import Strategy
 from aike_agent.strategies.frontier import FrontierStrategy
 from aike_agent.strategies.random_walk import RandomStrategy
 
 STRATEGIES: dict[str, type[Strategy]] = {
-    s.name: s for s in (AikeStrategy, PaperStrategy, RandomStrategy, FrontierStrategy)
+    s.name: s
+    for s in (AikeStrategy, PaperStrategy, FleetStrategy, RandomStrategy, FrontierStrategy)
 }
 
 

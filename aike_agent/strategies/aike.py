@@ -83,3 +83,12 @@ class PaperStrategy(AikeStrategy):
     paper_gateways = True
     local_grid_m = LOCAL_SIZE_M
     wall_within_m = None
+
+
+class FleetStrategy(PaperStrategy):
+    """The fleet's rule (``aike_agent.place_map``): the paper's, and the doors of walls drawn
+    a cell apart either side of them (the belief drifted a cell between the scans that drew
+    the two pieces: a door of the office's corridor, fleet seed 40, was never a gateway)."""
+
+    name = "fleet"
+    stepped_jambs = True

@@ -83,6 +83,9 @@ class Strategy(ABC):
     #: does not look through one. Otherwise (issue 9) a gap with the place on both sides is
     #: none, and the robot looks once through each gateway (record it, leave it for later).
     paper_gateways: bool = False
+    #: Also the doors of a wall drawn a cell apart either side of them (``find_gateways``'s
+    #: ``stepped``): no one grid row shows such a gap between its jambs.
+    stepped_jambs: bool = False
     #: The side of the local grid a scan is mapped into (the paper's: 2 m).
     local_grid_m: float = LOCAL_SIZE_M
     #: Walls only from echoes this near (None: any echo in the local grid, as the paper).
