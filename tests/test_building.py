@@ -106,7 +106,9 @@ def server(tmp_path: Path) -> Iterator[ServerThread]:
 #: has 0.895 for development seed 0 and 0.890 for held-out seed 10, at fd89fe4).
 MIN_BUILDING_ACCURACY = 0.85
 #: The robots' noise seeds this test runs: development seeds 0 and 1 of bench_building.py
-#: (DEV_SEEDS). Held-out seeds are not run here yet. Seeds 10 and 20 once showed two robots
+#: (DEV_SEEDS) and its first held-out seed, 10 (HELD_OUT_SEEDS[0], the one its standard
+#: command runs): a seed no constant of the fleet was chosen on. Until 7930a8c held-out
+#: seeds were not run here, because seed 40 failed (below). Seeds 10 and 20 once showed two robots
 #: in one doorway under load (a robot lost along the corridor crossing the look-alike door
 #: beside the one it held); since the look ahead before a doorway (a174de7) no run has, but
 #: in the runs of this test at 4e30775..cb3dfef seed 10 passed 2 of 2, seed 20 3 of 4, seed
@@ -137,8 +139,14 @@ MIN_BUILDING_ACCURACY = 0.85
 #: 31d1283 were whole 4 of 4 (seeds 0 and 1), at eac1f35 4 of 5 (seed 0 had two robots in
 #: one doorway: one lost a door's spacing along the corridor stood in the doorway another
 #: drove into without looking, its opening not felt); since the look before every doorway
-#: (274f375) 0 and 1 6 of 6, 10 and 20 1 of 1 each.
-SEEDS = (0, 1)
+#: (274f375) 0 and 1 6 of 6, 10 and 20 1 of 1 each. Seed 40's NE door: the corridor map
+#: had the wall east of it a cell south of the wall west of it, so no grid row showed the
+#: gap between its jambs; since the fleet's rule reads such a stepped door (7930a8c: jambs
+#: in line, in rows next to each other) 0, 1, 10, 20, 30 and 40 were whole 1 of 1 each
+#: (and 40 twice more with a looser first version of the rule, which also cut the
+#: corridor's west end at a false gap and so failed seed 30 once: two robots in one
+#: doorway, one of them in the false place).
+SEEDS = (0, 1, 10)
 
 
 @pytest.mark.timeout(3600)  # a hang bound for a long simulation, not a speed goal
