@@ -17,9 +17,9 @@ development set, the runs the agent's constants were chosen on (the doorway feel
 ``aike_agent/doorway.py``, the exploration and crossing constants in
 ``aike_agent/modes/explore.py``, ``aike_agent/crossing.py`` and ``aike_agent/pose.py``);
 ``HELD_OUT_SEEDS`` were never looked at while tuning. A run's seed is the first robot's (robot k
-has seed + k). ``tests/test_building.py`` runs three agents on development seeds 0 and 1.
-Reported: places and linked gateways, and the merged map's accuracy over the whole building
-(the paper's metric, every place connected to the start).
+has seed + k). ``tests/test_building.py`` runs three agents on development seeds 0 and 1
+and held-out seed 10. Reported: places and linked gateways, and the merged map's accuracy
+over the whole building (the paper's metric, every place connected to the start).
 
 **Real plans**: the IPA room-segmentation maps (``../shared/maps/ipa`` or ``$AIKE_IPA_DIR``), read
 with their ground truth by ``benchmarks/bench_realmaps.py`` (a room: a region white in both the
