@@ -747,7 +747,10 @@ def own_part(grid: OccupancyGrid) -> OccupancyGrid:
 #: scores a few hundredths better than the truth. Re-merging six saved office runs (a
 #: diagnostic, not a committed benchmark), a margin of 0.05 cost 0.005 to 0.02 of building
 #: accuracy against the gateways' own estimates, 0.2 nothing; it still catches a link that
-#: is off by much more (a robot that crossed lost).
+#: is off by much more (a robot that crossed lost). Judged apart from those runs by
+#: ``benchmarks/bench_merge_margin.py`` (``docs/MERGE_MARGIN.md``): on office runs of the
+#: held-out seeds 0.2 scored at least as well as no refinement and as 0, 0.05, 0.1 and 0.4 in
+#: every run (mean 0.892; 0.05: 0.871).
 REFINE_MARGIN = 0.2
 
 
