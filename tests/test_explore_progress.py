@@ -21,6 +21,7 @@ import pytest
 from aike_agent import explore_cli
 from aike_agent.cli import main
 from aike_agent.explorer import AUTO_MAX_STEPS
+from tests.pioneer_sim import pioneer_sim
 
 PREFIX = "aike explore: "
 HMS = r"(\d+):(\d\d):(\d\d)"
@@ -209,35 +210,13 @@ def test_a_log_file_of_a_real_process_shows_progress(tmp_path: Path) -> None:
 def test_through_the_pioneer_emulator_the_progress_is_the_same(tmp_path: Path) -> None:
     """``--robot pioneer:...``: the emulator (``aike pioneer-sim``) in a subprocess, the
     explore with --json and the progress asked for: stdout one JSON object, stderr the lines."""
-    sim = subprocess.Popen(
-        _aike("pioneer-sim", "--world", "gateway", "--port", "0", "--time-scale", "20",
-              "--noise", "none"),
-        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-    )  # fmt: skip
-    try:
-        assert sim.stdout is not None
-        url = None
-        killer = threading.Timer(30.0, sim.kill)  # a hung start fails the test
-        killer.start()
-        try:
-            for line in sim.stdout:
-                if line.startswith("listening "):
-                    url = line.split()[1]
-                    break
-        finally:
-            killer.cancel()
-        assert url is not None, "pioneer-sim did not start"
+    with pioneer_sim("gateway") as url:
         done = subprocess.run(
             _aike("explore", "--world", "gateway", "--robot", f"pioneer:{url}", "--max-steps",
                   "2", "--json", "--progress", "lines", "--progress-every", "0",
                   "--out", str(tmp_path)),
             capture_output=True, text=True, timeout=300, check=False,
         )  # fmt: skip
-    finally:
-        sim.terminate()
-        sim.wait(timeout=10)
-        if sim.stdout is not None:
-            sim.stdout.close()
     assert done.returncode == 0, done.stderr
     summary = json.loads(done.stdout)
     assert summary["steps"] == 2 and len(done.stdout.strip().splitlines()) == 1

@@ -8,8 +8,6 @@ the driver (two steps), uploads the map and ends ``done``. Checked on the server
 from __future__ import annotations
 
 import subprocess
-import sys
-import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -21,10 +19,10 @@ from pike_server.app import create_app
 from pike_server.demo import ServerThread
 from pike_server.settings import Settings
 from shared.grid import FREE, OCCUPIED
+from tests.pioneer_sim import AIKE, pioneer_sim
 
 OP_KEY = "op-key-for-the-run-pioneer-test-0123456"
 FLEET_KEY = "fleet-key-for-the-run-pioneer-test-0123"
-AIKE = [sys.executable, "-m", "aike_agent.cli"]
 
 
 @pytest.fixture
@@ -39,30 +37,8 @@ def server(tmp_path: Path) -> Iterator[ServerThread]:
 @pytest.fixture
 def emulator() -> Iterator[str]:
     """``aike pioneer-sim`` serving the gateway place: its URL."""
-    sim = subprocess.Popen(
-        [*AIKE, "pioneer-sim", "--world", "gateway", "--port", "0", "--time-scale", "20",
-         "--noise", "none"],
-        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-    )  # fmt: skip
-    try:
-        assert sim.stdout is not None
-        url = None
-        killer = threading.Timer(30.0, sim.kill)  # a hung start fails the test
-        killer.start()
-        try:
-            for line in sim.stdout:
-                if line.startswith("listening "):
-                    url = line.split()[1]
-                    break
-        finally:
-            killer.cancel()
-        assert url is not None, "pioneer-sim did not start"
+    with pioneer_sim("gateway") as url:
         yield url
-    finally:
-        sim.terminate()
-        sim.wait(timeout=10)
-        if sim.stdout is not None:
-            sim.stdout.close()
 
 
 def test_aike_run_explores_through_the_pioneer_driver(
