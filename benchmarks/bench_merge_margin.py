@@ -26,7 +26,6 @@ import argparse
 import datetime as dt
 import json
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -39,7 +38,14 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_building import DEV_SEEDS, FLEET, HELD_OUT_SEEDS, OP  # noqa: E402
+from bench_building import (  # noqa: E402
+    DEV_SEEDS,
+    FLEET,
+    HELD_OUT_SEEDS,
+    OP,
+    _commit,
+    _seeds,
+)
 
 from aike_agent.client import PikeClient  # noqa: E402
 from pike_server.app import create_app  # noqa: E402
@@ -113,26 +119,12 @@ def one_run(seed: int) -> dict[str, Any]:
             "served": served_acc, "scores": scores}
 
 
-def _seeds(text: str) -> tuple[int, ...]:
-    return tuple(int(s) for s in text.split(",") if s.strip())
-
-
-def _commit() -> str:
-    def git(*a: str) -> str:
-        return subprocess.run(["git", *a], cwd=REPO, capture_output=True, text=True,
-                              check=False).stdout.strip()
-    head = git("rev-parse", "--short", "HEAD") or "an unknown commit"
-    dirty = git("status", "--porcelain", "--", "shared", "aike_agent", "pike_server",
-                "benchmarks")
-    return f"commit {head}" + (" with uncommitted changes" if dirty else "")
-
-
 def report(runs: Sequence[dict[str, Any]], dev: Sequence[int], held: Sequence[int],
            command: str, started: str, minutes: float) -> str:
     cols = list(runs[0]["scores"]) if runs else []
     out = [
         "# The building map's refinement margin, judged on held-out runs (issue 16)", "",
-        f"Measured by `{command}` on: {machine()}; {started}, at {_commit()}; "
+        f"Measured by `{command}` on: {machine()}; {started}, at commit {_commit()}; "
         f"{minutes:.0f} min in all.", "",
         "`shared.merge.REFINE_MARGIN` "
         f"({merge.REFINE_MARGIN:g}): how much better a placement found by matching must score "
