@@ -64,3 +64,12 @@ def test_a_passage_the_robot_starts_in_is_not_blocked() -> None:
     far = two_rooms(9)
     door = narrow_mask(far, pinch=True)
     assert not _holding(door, far, far.cell_to_world(20, 30)).any()  # 2 m from the door
+
+
+def test_a_pinch_wider_than_a_single_door_is_not_kept_out_of_while_exploring() -> None:
+    # a 1.0 m pinch between rooms: in a sonar map as often a passage between furniture or
+    # wall fragments of the room's own walls as a doorway (gateways.PINCH_NARROW_MAX_M)
+    wide = two_rooms(10)
+    assert not narrow_mask(wide, pinch=True).any()
+    assert narrow_mask(wide)[40:43, 25:35].any()  # the paper's rule still keeps out of it
+    assert narrow_mask(two_rooms(9), pinch=True)[40:43, 26:35].any()  # a single door: kept

@@ -27,6 +27,13 @@ MAX_WIDTH_M = 3.0
 PAPER_MAX_WIDTH_M = 1.1
 #: Passages narrower than this are kept out of even before their walls show a doorway.
 NARROW_MAX_M = 1.1
+#: ...and, under issue 9's rule (a passage that is a pinch), narrower than this: a single door
+#: (0.8-0.9 m clear, drawn a cell or two narrower by the sonar's fringe at its jambs). A wider
+#: pinch in a sonar map is as often a passage between furniture or between wall fragments of
+#: the place's own walls, and keeping out of it left parts of rooms unexplored. Chosen on the
+#: development half of the real plans (``benchmarks/bench_realmaps.py``, two seeds: 0.8, 0.9,
+#: 1.0, 1.1), judged on the held-out half (docs/REALMAPS.md).
+PINCH_NARROW_MAX_M = 1.0
 #: At most this share of a gap's cells may be unknown (not yet seen free).
 MAX_UNKNOWN_SHARE = 0.25
 #: A gateway with nothing seen behind it is this much less sure.
@@ -259,9 +266,11 @@ def _narrow_rows(
     data: np.ndarray, occ: np.ndarray, res: float, min_cells: int, pinch: bool
 ) -> np.ndarray:
     """Free cells lying in a row run between two ``occ`` cells narrower than NARROW_MAX_M
-    (``pinch``: only runs that are a pinch at their middle, ``_pinched_rows``)."""
+    (``pinch``: narrower than PINCH_NARROW_MAX_M, and only runs that are a pinch at their
+    middle, ``_pinched_rows``)."""
     run, prev, nxt = _run_widths(occ)
-    narrow = (data == FREE) & (run >= min_cells) & (run * res < NARROW_MAX_M)
+    max_m = PINCH_NARROW_MAX_M if pinch else NARROW_MAX_M
+    narrow = (data == FREE) & (run >= min_cells) & (run * res < max_m)
     if not pinch:
         return narrow
     mid = np.clip((prev + nxt) // 2, 0, occ.shape[1] - 1)
@@ -276,7 +285,8 @@ def narrow_mask(
     between walls: where a doorway may be. The explorer does not cross them, so it stays in its
     place even before the doorway's walls are mapped well enough to find the gateway itself.
     ``pinch`` (issue 9): only where the passage is narrower than on both sides of it, so a
-    corridor narrower than a door is not cut along its length."""
+    corridor narrower than a door is not cut along its length, and only passages of a single
+    door's width (``PINCH_NARROW_MAX_M``)."""
     res = grid.resolution_m
     m = smoothing_cells + 1
     # only walls bound a passage: lone occupied cells (sensor speckle, a bump) do not
