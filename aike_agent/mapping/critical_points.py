@@ -198,13 +198,18 @@ def critical_gateways(
     out = []
     for lab in range(1, k + 1):
         pts = np.argwhere(clusters == lab)
-        j = int(np.argmax(near[pts[:, 0], pts[:, 1]] - 1e-3 * dist[pts[:, 0], pts[:, 1]]))
-        r, c = int(pts[j][0]), int(pts[j][1])
-        a = (float(b1[0][r, c]), float(b1[1][r, c]))
-        b = (float(b2[0][r, c]), float(b2[1][r, c]))
-        gw = _gateway(grid, free, occ, a, b, float(width[r, c]))
-        if gw is not None:
-            out.append(gw)
+        # the cells in that order until one's gap passes the tests (the first may take its
+        # basis points from another branch, past a wall's corner)
+        order = np.argsort(-(near[pts[:, 0], pts[:, 1]] - 1e-3 * dist[pts[:, 0], pts[:, 1]]),
+                           kind="stable")
+        for j in order:
+            r, c = int(pts[j][0]), int(pts[j][1])
+            a = (float(b1[0][r, c]), float(b1[1][r, c]))
+            b = (float(b2[0][r, c]), float(b2[1][r, c]))
+            gw = _gateway(grid, free, occ, a, b, float(width[r, c]))
+            if gw is not None:
+                out.append(gw)
+                break
     return _dedupe(out)
 
 
