@@ -228,6 +228,7 @@ class Explorer:
         trace: list[StepRecord] = []
         path: list[tuple[float, float]] = []
         visited: list[tuple[float, float]] = []
+        unreached: list[tuple[float, float]] = []
         previous: Direction | None = None
         steps = 0
         reason = "done"
@@ -260,6 +261,7 @@ class Explorer:
                 trail=path,
                 rng=self.rng,
                 gates=gates,
+                unreached=unreached,
             )
             action = self.strategy.next_action(ctx)
             if action is None:
@@ -276,6 +278,7 @@ class Explorer:
             elif isinstance(action, Path):
                 for wx, wy in action.waypoints:
                     if not self._drive_to(wx, wy):
+                        unreached.append(action.waypoints[-1])
                         break
                 # the goal counts as tried even when a stall stopped the robot short of it
                 visited.append(action.waypoints[-1])

@@ -7,6 +7,7 @@ one module with a ``Strategy`` subclass registered in ``aike_agent.strategies``.
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
@@ -49,6 +50,9 @@ class Context:
     #: Cells of ``blocked`` that are gateways to look through (their unknown side counts as
     #: a frontier to see from this side); None: none.
     gates: np.ndarray | None = None
+    #: Ends of planned paths the robot did not reach (a stall on the way): a way back into
+    #: the place is not retraced to them again.
+    unreached: list[tuple[float, float]] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -134,6 +138,8 @@ def back_into_place(ctx: Context) -> Path | None:
     back: list[tuple[float, float]] = []
     for x, y in reversed(ctx.trail):
         back.append((x, y))
+        if any(math.hypot(x - ux, y - uy) < VISITED_M for ux, uy in ctx.unreached):
+            continue  # retraced to before and stalled on the way: further back
         r, c = ctx.grid.world_to_cell(x, y)
         if ctx.grid.in_bounds(r, c) and region[max(r - 2, 0) : r + 3, max(c - 2, 0) : c + 3].any():
             return Path(tuple(back))
