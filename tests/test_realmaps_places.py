@@ -20,13 +20,15 @@ from tests.bench_module import load_benchmark
 MARGIN = 0.03
 
 #: place -> (kind the benchmark gives it, accuracy at seed 0, true doorways found at seed 0),
-#: as measured with `aike` on a 2-core machine (the corridor falls far short of the issue's
-#: 0.85: it is kept, with its own bound, so that the suite shows where exploration stands)
+#: as measured with `aike` (`benchmarks/bench_realmaps.py`'s explore_place, the place and seed
+#: alone) at the commit that last changed exploration; lab_f_scan#14 is not in the benchmark's
+#: sample: it is the corridor the suite keeps to show where exploration stands (0.502 until
+#: the way back into a place passed over poses it had stalled short of)
 PLACES = {
-    "lab_f_scan#14": ("corridor", 0.502, 0),
-    "office_c#29": ("large room", 0.966, 1),
-    "lab_f_scan#21": ("round", 0.964, 0),
-    "office_c_furnitures#5": ("furnished", 0.845, 0),
+    "lab_f_scan#14": ("corridor", 0.879, 3),
+    "office_c#29": ("large room", 0.963, 1),
+    "lab_f_scan#21": ("round", 0.976, 1),
+    "office_c_furnitures#5": ("furnished", 0.836, 0),
 }
 
 
