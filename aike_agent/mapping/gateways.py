@@ -31,8 +31,8 @@ NARROW_MAX_M = 1.1
 #: (0.8-0.9 m clear, drawn a cell or two narrower by the sonar's fringe at its jambs). A wider
 #: pinch in a sonar map is as often a passage between furniture or between wall fragments of
 #: the place's own walls, and keeping out of it left parts of rooms unexplored. Chosen on the
-#: development half of the real plans (``benchmarks/bench_realmaps.py``, two seeds: 0.8, 0.9,
-#: 1.0, 1.1), judged on the held-out half (docs/REALMAPS.md).
+#: development half of the real plans, judged on the held-out half
+#: (``benchmarks/bench_pinch_narrow.py`` -> docs/PINCH_NARROW.md: 0.8 to 1.1 m, two seeds).
 PINCH_NARROW_MAX_M = 1.0
 #: At most this share of a gap's cells may be unknown (not yet seen free).
 MAX_UNKNOWN_SHARE = 0.25
