@@ -36,27 +36,16 @@ from aike_agent.mapping import gateways  # noqa: E402
 from shared.machine import describe as machine  # noqa: E402
 
 
-def _run(task: tuple[rm.Place, int]) -> rm.RunResult:
-    place, seed = task
-    return rm.explore_place(rm._PLANS[place.building], place, "aike", seed)
-
-
-def _places() -> list[rm.Place]:
-    """The sample ``bench_realmaps.py`` explores, both halves."""
-    chosen: list[rm.Place] = []
-    for half, names in (("dev", rm.DEV_BUILDINGS), ("held-out", rm.HELD_OUT_BUILDINGS)):
-        pool: list[rm.Place] = []
-        for name in names:
-            rm._PLANS[name] = rm.load_plan(name)
-            pool += rm.places_of(rm._PLANS[name], half)
-        chosen += rm.sample(pool, rm.PER_KIND)
-    return chosen
+def _run(task: tuple[rm.Place, str, int]) -> rm.RunResult:
+    return rm._run_task(task, None)  # the explorer's own budget, as bench_realmaps runs it
 
 
 def sweep(widths: Sequence[float], seeds: int, jobs: int) -> dict[float, list[rm.RunResult]]:
-    """Every place and seed explored at each width (the constant set in the workers, which
-    fork after it is set)."""
-    tasks = [(p, s) for p in _places() for s in range(seeds)]
+    """Every place of ``bench_realmaps.py``'s sample and seed explored at each width (the
+    constant set in the workers, which fork after it is set)."""
+    plans, chosen, _ = rm.choose_places(rm.PER_KIND)
+    rm._PLANS.update(plans)
+    tasks = [(p, "aike", s) for p in chosen for s in range(seeds)]
     out: dict[float, list[rm.RunResult]] = {}
     for w in widths:
         gateways.PINCH_NARROW_MAX_M = w

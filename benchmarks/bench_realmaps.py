@@ -853,6 +853,25 @@ _META: dict[str, float | str] = {}
 _PLANS: dict[str, Plan] = {}
 
 
+def choose_places(
+    per_kind: dict[str, int], only: Sequence[str] = (), root: Path | None = None
+) -> tuple[dict[str, Plan], list[Place], dict[str, int]]:
+    """The plans of both halves, the places explored (``only`` these NAME#ROOM, else the
+    sample of ``per_kind``; development first), and how many places of each kind there are."""
+    plans: dict[str, Plan] = {}
+    chosen: list[Place] = []
+    every: dict[str, int] = {}
+    for half, names in (("dev", DEV_BUILDINGS), ("held-out", HELD_OUT_BUILDINGS)):
+        pool: list[Place] = []
+        for name in names:
+            plans[name] = load_plan(name, root)
+            pool += places_of(plans[name], half)
+        for p in pool:
+            every[p.kind] = every.get(p.kind, 0) + 1
+        chosen += [p for p in pool if p.name in only] if only else sample(pool, per_kind)
+    return plans, chosen, every
+
+
 def _run_task(task: tuple[Place, str, int], max_steps: int | None) -> RunResult:
     """One exploration of the run's list: (place, strategy, seed)."""
     place, strategy, seed = task
@@ -891,20 +910,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     strategies = [s for s in args.strategies.split(",") if s]
     per_kind = QUICK_PER_KIND if args.quick else PER_KIND
     seeds = range(1 if args.quick else args.seeds)
-    plans: dict[str, Plan] = {}
-    chosen: list[Place] = []
-    every: dict[str, int] = {}
-    for half, names in (("dev", DEV_BUILDINGS), ("held-out", HELD_OUT_BUILDINGS)):
-        pool: list[Place] = []
-        for name in names:
-            plans[name] = load_plan(name, root)
-            pool += places_of(plans[name], half)
-        for p in pool:
-            every[p.kind] = every.get(p.kind, 0) + 1
-        if args.places:
-            chosen += [p for p in pool if p.name in args.places.split(",")]
-        else:
-            chosen += sample(pool, per_kind)
+    only = [n for n in args.places.split(",") if n]
+    plans, chosen, every = choose_places(per_kind, only, root)
     # dev and held-out places alternate, so a run cut short still reports both halves
     dev = [p for p in chosen if p.half == "dev"]
     held = [p for p in chosen if p.half != "dev"]
