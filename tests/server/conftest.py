@@ -8,6 +8,7 @@ Postgres comes from ``PIKE_TEST_POSTGRES_URL`` (an SQLAlchemy URL, e.g.
 from __future__ import annotations
 
 import os
+import queue
 import secrets
 import socket
 import threading
@@ -17,6 +18,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pytest
 import uvicorn
@@ -135,6 +137,37 @@ def app(settings: Settings, clock: FakeClock) -> Iterator[FastAPI]:
     app = create_app(settings, clock=clock)
     yield app
     app.state.pike.engine.dispose()
+
+
+def receive_json(ws: Any) -> Any:
+    """``ws.receive_json()`` of a TestClient websocket, bounded by ``HANG_S``: its own receive
+    waits forever, so a message that never comes would hang the suite; here it fails the test.
+    An error the receive raises (a close, ``WebSocketDisconnect``) is raised here as it was."""
+    box: queue.Queue[tuple[bool, Any]] = queue.Queue(1)
+
+    def read() -> None:
+        try:
+            box.put((True, ws.receive_json()))
+        except BaseException as exc:  # handed to the test's thread, raised there
+            box.put((False, exc))
+
+    threading.Thread(target=read, daemon=True).start()
+    try:
+        ok, got = box.get(timeout=HANG_S)
+    except queue.Empty:
+        raise AssertionError(f"no websocket message in {HANG_S:g} s (a hang bound)") from None
+    if not ok:
+        raise got
+    return got
+
+
+def next_message(ws: Any, kind: str, limit: int = 20) -> dict[str, Any]:
+    """The next message of type ``kind`` on ``ws``, passing over up to ``limit`` others."""
+    for _ in range(limit):
+        msg = receive_json(ws)
+        if msg.get("type") == kind:
+            return dict(msg)
+    raise AssertionError(f"no {kind} message in {limit}")
 
 
 @pytest.fixture

@@ -37,6 +37,8 @@ from tests.server.conftest import (
     free_port,
     make_settings,
     new_place,
+    next_message,
+    receive_json,
     register,
 )
 
@@ -251,7 +253,7 @@ def _until_closed(ws: Any) -> tuple[list[dict[str, Any]], int]:
     got: list[dict[str, Any]] = []
     while True:
         try:
-            got.append(ws.receive_json())
+            got.append(receive_json(ws))
         except WebSocketDisconnect as exc:
             return got, exc.code
 
@@ -266,7 +268,7 @@ def test_a_revoked_agents_open_sessions_are_closed_on_every_server(
                 client.websocket_connect(f"/api/v1/agents/{b.id}/session",
                                          headers=b.headers) as bystander:
             for ws in (here, there, bystander):
-                assert ws.receive_json()["type"] == "command"
+                assert receive_json(ws)["type"] == "command"
             assert client.post(f"/api/v1/agents/{a.id}/revoke", headers=OP).status_code == 200
             # through the server that revoked it at once; through the other at its next poll
             for ws in (here, there):
@@ -276,8 +278,7 @@ def test_a_revoked_agents_open_sessions_are_closed_on_every_server(
                                    "detail": "the operator revoked this agent's token"}
             # the rest of the fleet keeps its session
             bystander.send_json({"type": "state", "mode": "idle", "seq": 1})
-            acks = (m for m in iter(bystander.receive_json, None) if m.get("type") == "ack")
-            assert next(acks)["seq"] == 1
+            assert next_message(bystander, "ack")["seq"] == 1
         # and it cannot open a new one
         with pytest.raises(WebSocketDisconnect) as refused, \
                 client.websocket_connect(url, headers=a.headers):
@@ -308,10 +309,9 @@ def test_what_a_revoked_session_still_sends_is_not_taken(client: TestClient) -> 
     # (4401) and the state is not recorded, nor acknowledged (issue 14: 401 everywhere after)
     a = register(client, "alpha")
     with client.websocket_connect(f"/api/v1/agents/{a.id}/session", headers=a.headers) as ws:
-        assert ws.receive_json()["type"] == "command"
+        assert receive_json(ws)["type"] == "command"
         ws.send_json({"type": "state", "mode": "exploring", "seq": 1})
-        acks = (m for m in iter(ws.receive_json, None) if m.get("type") == "ack")
-        assert next(acks)["seq"] == 1
+        assert next_message(ws, "ack")["seq"] == 1
         assert client.post(f"/api/v1/agents/{a.id}/revoke", headers=OP).status_code == 200
         ws.send_json({"type": "state", "mode": "refining", "seq": 2})
         got, code = _until_closed(ws)
@@ -327,7 +327,7 @@ def test_a_session_whose_token_expired_is_closed(tmp_path: Path, clock: FakeCloc
     with TestClient(create_app(settings, clock=clock)) as c:
         a = register(c, "alpha")
         with c.websocket_connect(f"/api/v1/agents/{a.id}/session", headers=a.headers) as ws:
-            assert ws.receive_json()["type"] == "command"
+            assert receive_json(ws)["type"] == "command"
             clock.advance(3601.0)
             got, code = _until_closed(ws)
         assert code == 4401 and got[-1]["type"] == "revoked"

@@ -18,7 +18,7 @@ from pike_server.routes import router
 from pike_server.settings import Settings
 from pike_server.ws import ws_router
 from shared.grid import OccupancyGrid
-from tests.server.conftest import FLEET, OP, make_settings, register
+from tests.server.conftest import FLEET, OP, make_settings, receive_json, register
 
 WHO = ("none", "wrong", "fleet", "other", "op", "self")  # self last: its writes stick
 _n = itertools.count()
@@ -171,7 +171,7 @@ def test_every_websocket_route_checks_its_caller(client: TestClient) -> None:
                 with client.websocket_connect(url, headers=headers[who]) as ws:
                     if not headers[who]:
                         ws.send_json({"type": "hello"})
-                    got: int | str = str(ws.receive_json().get("type"))
+                    got: int | str = str(receive_json(ws).get("type"))
             except WebSocketDisconnect as exc:
                 got = int(exc.code)
             if got != expect[who]:

@@ -23,6 +23,8 @@ from tests.server.conftest import (
     AgentCred,
     FakeClock,
     new_place,
+    next_message,
+    receive_json,
     register,
 )
 
@@ -252,26 +254,18 @@ def test_operator_feed_hears_of_failures_and_clears(client: TestClient) -> None:
     gid = _gateway(client, alpha, new_place(client, "hall"))
     _fail(client, alpha, gid, "blocked before the feed opened")
     with client.websocket_connect(f"{API}/events", headers=OP) as ws:
-        snap = ws.receive_json()
+        snap = receive_json(ws)
         assert snap["type"] == "snapshot"
         [g] = snap["gateways"]
         assert g["impassable"] is True and g["failures"][0]["agent"] == "alpha"
         client.delete(f"{API}/gateways/{gid}/failures", headers=OP)
-        msg = _next_gateway(ws)
+        msg = next_message(ws, "gateway")
         assert msg["event"] == "cleared" and msg["gateway"]["impassable"] is False
         _fail(client, alpha, gid, "blocked by a trolley")
-        msg = _next_gateway(ws)
+        msg = next_message(ws, "gateway")
         assert msg["event"] == "failed" and msg["agent_id"] == alpha.id
         assert msg["reason"] == "blocked by a trolley"
         assert msg["gateway"]["impassable_reason"] == "blocked by a trolley"
-
-
-def _next_gateway(ws: Any, limit: int = 20) -> dict[str, Any]:
-    for _ in range(limit):
-        msg = ws.receive_json()
-        if msg.get("type") == "gateway":
-            return dict(msg)
-    raise AssertionError(f"no gateway message in {limit}")
 
 
 def test_concurrent_reports_by_one_agent_keep_one_row_and_count_each(

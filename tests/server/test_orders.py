@@ -7,8 +7,7 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
-from tests.server.conftest import OP, new_place, register
-from tests.server.test_ws import _next
+from tests.server.conftest import OP, new_place, next_message, receive_json, register
 
 
 def _order(client: TestClient, agent_id: int, body: dict[str, Any],
@@ -79,12 +78,28 @@ def test_an_order_lifts_a_halt_and_reaches_the_session_now_and_on_reconnect(
     url = f"/api/v1/agents/{a.id}/session"
     client.post(f"/api/v1/agents/{a.id}/commands", json={"command": "halt"}, headers=OP)
     with client.websocket_connect(url, headers=a.headers) as ws:
-        assert _next(ws, "command")["state"] == "halted"
+        assert next_message(ws, "command")["state"] == "halted"
         assert _order(client, a.id, {"mode": "refine", "goal": "hall"}).status_code == 202
-        assert _next(ws, "command")["state"] == "running"
-        order = _next(ws, "order")
+        # the order and the lifted halt, in either order: posted while the session was still
+        # reading the latest order on connect, the order comes first (CI once hung here)
+        got = _command_and_order(ws)
+        assert got["command"]["state"] == "running"
+        order = got["order"]
         assert (order["mode"], order["goal"], order["goal_name"], order["version"]) == (
             "refine", hall, "hall", 1)
     with client.websocket_connect(url, headers=a.headers) as ws:  # the latest order again
-        assert _next(ws, "command")["state"] == "running"
-        assert _next(ws, "order")["version"] == 1
+        got = _command_and_order(ws)
+        assert got["command"]["state"] == "running" and got["order"]["version"] == 1
+
+
+def _command_and_order(ws: Any) -> dict[str, dict[str, Any]]:
+    """The session's next ``command`` and ``order`` messages, whichever comes first; a second
+    command before the order (a state already sent) is kept over the first."""
+    got: dict[str, dict[str, Any]] = {}
+    for _ in range(20):
+        msg = receive_json(ws)
+        if msg.get("type") in ("command", "order"):
+            got[msg["type"]] = msg
+            if len(got) == 2:
+                return got
+    raise AssertionError(f"not both a command and an order in 20 messages: {got}")

@@ -20,7 +20,14 @@ from pike_server.app import create_app
 from pike_server.live import StateStore
 from pike_server.overload import InFlightLimit
 from shared.errors import ServerUnavailable
-from tests.server.conftest import OP, FakeClock, make_settings, new_place, register
+from tests.server.conftest import (
+    OP,
+    FakeClock,
+    make_settings,
+    new_place,
+    receive_json,
+    register,
+)
 
 
 def _agents(client: TestClient) -> dict[int, dict[str, Any]]:
@@ -38,7 +45,7 @@ def test_acknowledged_states_are_what_every_read_returns(client: TestClient) -> 
     acked: dict[int, tuple[Any, ...]] = {}
     pike = client.app.state.pike  # type: ignore[attr-defined]
     with client.websocket_connect("/api/v1/events", headers=OP) as feed:
-        assert feed.receive_json()["type"] == "snapshot"
+        assert receive_json(feed)["type"] == "snapshot"
         for turn in range(60):
             a = rng.choice(agents)
             body = {"mode": rng.choice(["exploring", "idle", "refining"]),
@@ -55,7 +62,7 @@ def test_acknowledged_states_are_what_every_read_returns(client: TestClient) -> 
             acked[a.id] = shown
             # the operator's feed tells this very update
             while True:
-                msg = feed.receive_json()
+                msg = receive_json(feed)
                 if msg["type"] == "agent" and msg["agent"]["id"] == a.id:
                     break
             assert _pose(msg["agent"]) == shown

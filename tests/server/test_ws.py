@@ -16,58 +16,57 @@ from aike_agent.client import AgentSession, PikeClient
 from pike_server import ws as ws_module
 from pike_server.domain import to_datetime
 from shared.grid import OccupancyGrid
-from tests.server.conftest import OP, OPERATOR_KEY, FakeClock, ThreadServer, new_place, register
-
-#: How long a wait for an event may last before the test counts it as hung (not a timing).
-HANG_S = 60.0
-
-
-def _next(ws: Any, kind: str, limit: int = 20) -> dict[str, Any]:
-    for _ in range(limit):
-        msg = ws.receive_json()
-        if msg.get("type") == kind:
-            return dict(msg)
-    raise AssertionError(f"no {kind} message in {limit}")
+from tests.server.conftest import (
+    HANG_S,
+    OP,
+    OPERATOR_KEY,
+    FakeClock,
+    ThreadServer,
+    new_place,
+    next_message,
+    receive_json,
+    register,
+)
 
 
 def test_session_gets_current_command_then_new_ones(client: TestClient) -> None:
     a = register(client, "alpha")
     url = f"/api/v1/agents/{a.id}/session"
     with client.websocket_connect(url, headers=a.headers) as ws:
-        first = ws.receive_json()
+        first = receive_json(ws)
         assert first == {"type": "command", "command": "resume", "state": "running",
                          "version": 0}
         client.post(f"/api/v1/agents/{a.id}/commands", json={"command": "pause"}, headers=OP)
-        msg = _next(ws, "command")
+        msg = next_message(ws, "command")
         assert (msg["command"], msg["state"], msg["version"]) == ("pause", "paused", 1)
         client.post("/api/v1/commands", json={"command": "halt"}, headers=OP)
-        assert _next(ws, "command")["command"] == "halt"
+        assert next_message(ws, "command")["command"] == "halt"
 
 
 def test_commanded_state_survives_a_reconnect(client: TestClient) -> None:
     a = register(client, "alpha")
     url = f"/api/v1/agents/{a.id}/session"
     with client.websocket_connect(url, headers=a.headers) as ws:
-        assert ws.receive_json()["state"] == "running"
+        assert receive_json(ws)["state"] == "running"
     client.post(f"/api/v1/agents/{a.id}/commands", json={"command": "pause"}, headers=OP)
     with client.websocket_connect(url) as ws:  # this time by first message
         ws.send_json({"type": "auth", "token": a.token})
-        msg = ws.receive_json()
+        msg = receive_json(ws)
         assert (msg["type"], msg["command"], msg["version"]) == ("command", "pause", 1)
 
 
 def test_state_messages_update_the_agent_and_are_acked(client: TestClient) -> None:
     a = register(client, "alpha")
     with client.websocket_connect(f"/api/v1/agents/{a.id}/session", headers=a.headers) as ws:
-        ws.receive_json()
+        receive_json(ws)
         ws.send_json({"type": "state", "mode": "exploring", "x": 1.0, "y": 2.0, "theta": 0.5,
                       "seq": 7})
-        assert _next(ws, "ack")["seq"] == 7
+        assert next_message(ws, "ack")["seq"] == 7
         ws.send_json({"type": "state", "mode": "flying"})
-        err = _next(ws, "error")
+        err = next_message(ws, "error")
         assert err["code"] == "invalid" and "mode" in err["detail"]
         ws.send_text("not json")
-        assert _next(ws, "error")["code"] == "invalid"
+        assert next_message(ws, "error")["code"] == "invalid"
     got = client.get(f"/api/v1/agents/{a.id}", headers=OP).json()
     assert (got["mode"], got["x"], got["y"]) == ("exploring", 1.0, 2.0)
 
@@ -79,11 +78,11 @@ def test_session_refuses_missing_wrong_and_other_agents_tokens(client: TestClien
                           (b.headers, 4403), (OP, 4403)):
         with pytest.raises(WebSocketDisconnect) as exc, client.websocket_connect(
                 url, headers=headers) as ws:
-            ws.receive_json()
+            receive_json(ws)
         assert exc.value.code == code
     with pytest.raises(WebSocketDisconnect) as exc, client.websocket_connect(
             "/api/v1/events", headers=a.headers) as ws:
-        ws.receive_json()
+        receive_json(ws)
     assert exc.value.code == 4403
 
 
@@ -95,7 +94,7 @@ def _closed_with(client: TestClient, url: str, first: Any = None,
         if first is not None:
             ws.send_text(first if isinstance(first, str) else json.dumps(first))
         for _ in range(5):
-            ws.receive_json()
+            receive_json(ws)
     return int(exc.value.code)
 
 
@@ -103,12 +102,12 @@ def test_first_message_authenticates_both_feeds(client: TestClient) -> None:
     a = register(client, "alpha")
     with client.websocket_connect(f"/api/v1/agents/{a.id}/session") as ws:
         ws.send_json({"type": "auth", "token": a.token})
-        assert ws.receive_json()["type"] == "command"
+        assert receive_json(ws)["type"] == "command"
         ws.send_json({"type": "state", "mode": "idle", "x": 3.0, "seq": 1})
-        assert _next(ws, "ack")["seq"] == 1
+        assert next_message(ws, "ack")["seq"] == 1
     with client.websocket_connect("/api/v1/events") as ws:
         ws.send_json({"type": "auth", "token": OPERATOR_KEY})
-        snap = ws.receive_json()
+        snap = receive_json(ws)
         assert snap["type"] == "snapshot" and snap["agents"][0]["x"] == 3.0
 
 
@@ -150,17 +149,17 @@ def test_agents_that_fetched_a_place_hear_of_new_versions(client: TestClient) ->
                       ).status_code == 200
     with client.websocket_connect(f"/api/v1/agents/{reader.id}/session",
                                   headers=reader.headers) as ws:
-        ws.receive_json()
+        receive_json(ws)
         client.post(f"/api/v1/places/{pid}/maps", json={**grid, "fencing": f},
                     headers=writer.headers)
-        assert _next(ws, "map_updated") == {"type": "map_updated", "place_id": pid,
+        assert next_message(ws, "map_updated") == {"type": "map_updated", "place_id": pid,
                                             "version": 2}
     # Offline when version 3 lands: told on the next connect.
     client.post(f"/api/v1/places/{pid}/maps", json={**grid, "fencing": f}, headers=writer.headers)
     with client.websocket_connect(f"/api/v1/agents/{reader.id}/session",
                                   headers=reader.headers) as ws:
-        ws.receive_json()
-        assert _next(ws, "map_updated")["version"] == 3
+        receive_json(ws)
+        assert next_message(ws, "map_updated")["version"] == 3
 
 
 def test_one_batch_poll_answers_every_session_as_its_own_poll_would(app: FastAPI,
@@ -194,19 +193,19 @@ def test_one_batch_poll_answers_every_session_as_its_own_poll_would(app: FastAPI
 def test_operator_events_start_with_a_snapshot_then_changes(client: TestClient) -> None:
     a = register(client, "alpha")
     with client.websocket_connect("/api/v1/events", headers=OP) as ws:
-        snap = ws.receive_json()
+        snap = receive_json(ws)
         assert snap["type"] == "snapshot" and [x["name"] for x in snap["agents"]] == ["alpha"]
         client.put(f"/api/v1/agents/{a.id}/state", json={"mode": "navigating"},
                    headers=a.headers)
-        msg = _next(ws, "agent")
+        msg = next_message(ws, "agent")
         assert msg["agent"]["mode"] == "navigating"
         pid = new_place(client, "hall")
-        assert _next(ws, "place")["place"]["id"] == pid
+        assert next_message(ws, "place")["place"]["id"] == pid
         client.post(f"/api/v1/places/{pid}/lease", headers=a.headers)
-        lease = _next(ws, "lease")
+        lease = next_message(ws, "lease")
         assert lease["event"] == "granted" and lease["holder"] == a.id
         client.post(f"/api/v1/agents/{a.id}/commands", json={"command": "pause"}, headers=OP)
-        assert _next(ws, "command")["agent_id"] == a.id
+        assert next_message(ws, "command")["agent_id"] == a.id
 
 
 def test_client_session_reconnects_and_sees_commands_across_restarts(app: FastAPI) -> None:
@@ -245,9 +244,9 @@ def test_client_session_reconnects_and_sees_commands_across_restarts(app: FastAP
 def test_idle_event_feed_gets_a_fresh_snapshot(client: TestClient) -> None:
     client.app.state.pike.settings.events_resync_s = 0.2  # type: ignore[attr-defined]
     with client.websocket_connect("/api/v1/events", headers=OP) as ws:
-        assert ws.receive_json()["type"] == "snapshot"
+        assert receive_json(ws)["type"] == "snapshot"
         register(client, "late")  # made "elsewhere": here it also arrives as an event
-        assert _next(ws, "snapshot")["agents"][0]["name"] == "late"
+        assert next_message(ws, "snapshot")["agents"][0]["name"] == "late"
 
 
 def test_quiet_client_session_heartbeats_keep_the_agent_alive(app: FastAPI,
