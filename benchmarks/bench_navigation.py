@@ -1,6 +1,7 @@
-"""Navigation to a named place (issue 5): seeded trials on the built-in office.
+"""Navigation to a named place (issues 5 and 10): seeded trials on the built-in office and
+on real floor plans.
 
-Agents explore the office first (the library: places, maps, linked gateways). Each trial
+Agents explore the building first (the library: places, maps, linked gateways). Each trial
 then puts a new simulated robot at a random pose in a mapped place, facing north, and runs
 ``navigate --goal PLACE`` for a random other mapped place: it localises by matching what it
 maps around itself against the library, plans over the place graph and crosses gateway by
@@ -17,8 +18,13 @@ seeds 10-12 and 20-22), trials drawn with other seeds (robots and agents seeded 
 the development set's). Change a constant on ``DEV`` only; judge it on ``HELD_OUT``.
 ``tests/test_navigation.py`` runs ``DEV`` (``build_library`` and ``run_trials`` with their
 default seeds).
+``REAL`` runs the same trials in real buildings (issue 10): the library one agent maps of a
+real plan (``../shared/maps/ipa``, ``$AIKE_IPA_DIR``), the rooms from its ground truth as
+``bench_realmaps.py`` reads it; ``real-dev`` a building of ``bench_realmaps.DEV_BUILDINGS``,
+``real-held-out`` one of ``HELD_OUT_BUILDINGS``, set down at its hub (``bench_building.py``'s
+``hub_dock``). Nothing was tuned on either.
 
-Usage: python benchmarks/bench_navigation.py [--trials 10] [--sets dev,held-out-a,...]
+Usage: python benchmarks/bench_navigation.py [--trials 10] [--sets dev,held-out-a,...,real-dev]
                                              [--jobs 1] [--out docs/NAVIGATION.md]
 (``--jobs N`` runs up to N sets at once, each in its own process with its own server.)
 """
@@ -34,11 +40,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import date
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from scipy import ndimage
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from aike_agent.agent import FleetAgent  # noqa: E402
 from aike_agent.client import PikeClient  # noqa: E402
@@ -66,6 +74,10 @@ class TrialSet:
     library_agents: int
     library_seed: int
     trial_seed: int
+    #: "office", or a real plan of the IPA maps by name
+    world: str = "office"
+    #: where the library's fleet is set down: None for ``pike demo``'s own pick, "hub"
+    dock: str | None = None
 
 
 #: The development set: the constants were tuned on these trials.
@@ -75,15 +87,70 @@ HELD_OUT = (
     TrialSet("held-out-a", library_agents=3, library_seed=10, trial_seed=1),
     TrialSet("held-out-b", library_agents=3, library_seed=20, trial_seed=2),
 )
-SETS = {s.name: s for s in (DEV, *HELD_OUT)}
+#: Real buildings (issue 10), never used for tuning: one agent maps the library.
+REAL = (
+    TrialSet("real-dev", library_agents=1, library_seed=0, trial_seed=3,
+             world="Freiburg101_scan"),
+    TrialSet("real-held-out", library_agents=1, library_seed=0, trial_seed=4,
+             world="lab_b_scan", dock="hub"),
+)
+SETS = {s.name: s for s in (DEV, *HELD_OUT, *REAL)}
+
+
+@dataclass
+class Rooms:
+    """A building's true rooms on a grid whose row 0 is the bottom row: a label per cell (0:
+    none, a wall or a doorway) and each free cell's distance to the nearest wall."""
+
+    labels: np.ndarray
+    clear_m: np.ndarray
+    origin: tuple[float, float]
+    resolution_m: float
+    count: int
+
+    def room(self, x: float, y: float) -> int:
+        r = int(np.floor((y - self.origin[1]) / self.resolution_m))
+        c = int(np.floor((x - self.origin[0]) / self.resolution_m))
+        rows, cols = self.labels.shape
+        return int(self.labels[r, c]) if 0 <= r < rows and 0 <= c < cols else 0
+
+    def starts(self, label: int) -> np.ndarray:
+        """The cells (row, col) of room ``label`` at least 0.5 m from its walls."""
+        return np.argwhere((self.labels == label) & (self.clear_m >= 0.5)) if label else \
+            np.zeros((0, 2), dtype=int)
+
+
+def building_truth(world_name: str) -> tuple[Any, Rooms, str]:
+    """The simulated world, its true rooms, and what ``DemoFleet`` is given for it."""
+    if world_name == "office":
+        world = load_world("office")
+        labels = room_labels(world, world_doors("office"))
+        clear = ndimage.distance_transform_edt(~world.occupied) * world.resolution_m
+        rooms = Rooms(labels, clear, world.origin, world.resolution_m, int(labels.max()))
+        return world, rooms, "office"
+    from bench_realmaps import data_dir, load_plan
+
+    plan = load_plan(world_name)
+    gt = plan.truth
+    clear = ndimage.distance_transform_edt(gt.free) * gt.resolution_m
+    rooms = Rooms(gt.rooms, clear, gt.origin, gt.resolution_m, len(gt.room_ids))
+    return plan.world, rooms, str(data_dir() / f"{world_name}.yaml")
 
 
 def build_library(
-    url: str, fleet_key: str, agents: int = 1, seed: int = 0
+    url: str, fleet_key: str, agents: int = 1, seed: int = 0, world: str = "office",
+    dock: str | None = None,
 ) -> tuple[float, float]:
-    """``agents`` agents (robot seeds ``seed``, ``seed + 1``, ...) explore the office through
+    """``agents`` agents (robot seeds ``seed``, ``seed + 1``, ...) explore ``world`` through
     the server at ``url``; returns where the start place's frame lies in the world."""
-    fleet = DemoFleet(url, fleet_key, "office", agents, seed=seed).start()
+    where = building_truth(world)[2]
+    at = None
+    if dock == "hub":
+        from bench_building import hub_dock
+        from bench_realmaps import load_plan
+
+        at = hub_dock(load_plan(world))
+    fleet = DemoFleet(url, fleet_key, where, agents, seed=seed, dock=at).start()
     fleet.join(600.0)
     fleet.stop()
     for a in fleet.agents:
@@ -107,17 +174,13 @@ def run_trials(
     frame_origin: tuple[float, float],
     handlers: dict[str, Callable[[FleetAgent, int], None]] | None = None,
     trial_seed: int = 0,
+    world_name: str = "office",
 ) -> list[Row]:
     """Seeded trials: each puts a new robot at a random pose in a random mapped place and
     navigates to another; reached when the true pose ends in the goal's room. The trials of
     ``trial_seed`` 0 are the development set's."""
-    world = load_world("office")
-    labels = room_labels(world, world_doors("office"))
-
-    def room(x: float, y: float) -> int:
-        r, c = world.cell_of(x, y)
-        return int(labels[r, c])
-
+    world, rooms, _ = building_truth(world_name)
+    room = rooms.room
     op = PikeClient(url, op_key)
     try:
         building = op._json("GET", "/map")  # noqa: SLF001
@@ -130,17 +193,17 @@ def run_trials(
     rng = np.random.default_rng(trial_seed)
     seeds = 1000 * trial_seed  # the robots' and agents' seeds: apart for each trial seed
     rows: list[Row] = []
-    clear = ndimage.distance_transform_edt(~world.occupied) * world.resolution_m
-    pids = sorted(place_room)
+    # a place whose frame origin lies in no true room (a doorway) has no room to start in
+    pids = sorted(p for p, lab in place_room.items() if len(rooms.starts(lab)))
     if len(pids) < 2:  # the library's exploration failed: every trial fails, none can start
-        why = f"no trial: the library holds {len(pids)} place(s)"
+        why = f"no trial: the library holds {len(pids)} place(s) in a true room"
         return [(k, "-", "-", why, False) for k in range(trials)]
     for k in range(trials):
         here, goal = rng.choice(pids, size=2, replace=False)
-        cand = np.argwhere((labels == place_room[here]) & (clear >= 0.5))
+        cand = rooms.starts(place_room[here])
         r, c = cand[rng.integers(len(cand))]
-        start = (world.origin[0] + (c + 0.5) * world.resolution_m,
-                 world.origin[1] + (r + 0.5) * world.resolution_m)
+        start = (rooms.origin[0] + (c + 0.5) * rooms.resolution_m,
+                 rooms.origin[1] + (r + 0.5) * rooms.resolution_m)
         robot = SimRobot(world, start, seed=seeds + 100 + k)
         client = PikeClient(url)
         reg = client.register(f"nav-{k}", fleet_key)
@@ -168,14 +231,16 @@ def run_set(ts: TrialSet, trials: int) -> tuple[list[Row], int]:
         settings = Settings(data_dir=Path(d), operator_key=OP, fleet_key=FLEET, dev=True)
         srv = ServerThread(create_app(settings)).start()
         try:
-            origin = build_library(srv.url, FLEET, ts.library_agents, ts.library_seed)
+            origin = build_library(srv.url, FLEET, ts.library_agents, ts.library_seed,
+                                   ts.world, ts.dock)
             op = PikeClient(srv.url, OP)
             try:
                 places = len(op.places())
             finally:
                 op.close()
             print(ts.name, "library:", places, "places")
-            rows = run_trials(srv.url, OP, FLEET, trials, origin, trial_seed=ts.trial_seed)
+            rows = run_trials(srv.url, OP, FLEET, trials, origin, trial_seed=ts.trial_seed,
+                              world_name=ts.world)
             return rows, places
         finally:
             srv.stop()
@@ -196,27 +261,37 @@ def main() -> None:
     else:
         outs = [run_set(ts, args.trials) for ts in chosen]
     results = list(zip(chosen, outs, strict=True))
+    from bench_realmaps import _commit
+
     lines = [
         "# Navigation to a named place",
         "",
         f"Measured by `python benchmarks/bench_navigation.py --trials {args.trials} "
-        f"--sets {args.sets} --jobs {args.jobs}` on: {describe()}, {date.today()}.",
-        "The office explored first (the library); then each trial starts a new robot at a "
+        f"--sets {args.sets} --jobs {args.jobs}` at commit {_commit()} on: {describe()}, "
+        f"{date.today()}.",
+        "The building explored first (the library); then each trial starts a new robot at a "
         "random pose in a mapped place and navigates to another. Success: the true pose ends "
         "in the goal's room. `dev` is the development set the agent's constants were tuned on "
-        "(a library one agent mapped with seed 0); the `held-out` sets were never used for "
-        "tuning (libraries mapped by three agents, robot seeds 10-12 and 20-22, trials drawn "
-        "with other seeds). The sets are named in `benchmarks/bench_navigation.py`.",
+        "(a library one agent mapped of the office with seed 0); the `held-out` sets were "
+        "never used for tuning (libraries of the office mapped by three agents, robot seeds "
+        "10-12 and 20-22, trials drawn with other seeds). The `real` sets are real floor "
+        "plans (issue 10; the rooms from the plan's ground truth, as `bench_realmaps.py` "
+        "reads it), never used for tuning either: `real-dev` a building of the development "
+        "half, `real-held-out` one of the held-out half, each mapped by one agent. The sets "
+        "are named in `benchmarks/bench_navigation.py`.",
         "",
-        "| set | library | places in library | reached | ended `done` elsewhere |",
-        "|---|---|---|---|---|",
+        "| set | building | library | places in library (true rooms) | reached | "
+        "ended `done` elsewhere |",
+        "|---|---|---|---|---|---|",
     ]
     for ts, (rows, places) in results:
         wins = sum(1 for r in rows if r[4])
         false_arrivals = sum(1 for r in rows if r[3] == "done" and not r[4])
+        dock = f", {ts.dock} dock" if ts.dock else ""
         lines.append(
-            f"| {ts.name} | {ts.library_agents} agent(s), seed {ts.library_seed} | "
-            f"{places} of 7 | **{wins} of {len(rows)}** | {false_arrivals} |"
+            f"| {ts.name} | {ts.world} | {ts.library_agents} agent(s), seed {ts.library_seed}"
+            f"{dock} | {places} ({building_truth(ts.world)[1].count}) | "
+            f"**{wins} of {len(rows)}** | {false_arrivals} |"
         )
     lines += ["", "A trial that ends `done` in another room: the agent took a look-alike room "
               "for the one it believed it was in. The agent answers where it is only when one "
