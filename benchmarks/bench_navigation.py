@@ -114,6 +114,25 @@ class Rooms:
         rows, cols = self.labels.shape
         return int(self.labels[r, c]) if 0 <= r < rows and 0 <= c < cols else 0
 
+    def room_near(self, x: float, y: float, within_m: float = 1.0) -> int:
+        """The room at (x, y); on no room's cell (a place's frame origin in its doorway, where
+        the robot stood as it began mapping the place), the room holding most of the cells
+        within ``within_m`` (0: none)."""
+        here = self.room(x, y)
+        if here:
+            return here
+        r = int(np.floor((y - self.origin[1]) / self.resolution_m))
+        c = int(np.floor((x - self.origin[0]) / self.resolution_m))
+        k = int(round(within_m / self.resolution_m))
+        rows, cols = self.labels.shape
+        r0, r1, c0, c1 = max(r - k, 0), min(r + k + 1, rows), max(c - k, 0), min(c + k + 1, cols)
+        if r0 >= r1 or c0 >= c1:
+            return 0
+        yy, xx = np.mgrid[r0:r1, c0:c1]
+        near = self.labels[r0:r1, c0:c1][(yy - r) ** 2 + (xx - c) ** 2 <= k * k]
+        near = near[near > 0]
+        return int(np.bincount(near).argmax()) if len(near) else 0
+
     def starts(self, label: int) -> np.ndarray:
         """The cells (row, col) of room ``label`` at least 0.5 m from its walls."""
         return np.argwhere((self.labels == label) & (self.clear_m >= 0.5)) if label else \
@@ -186,7 +205,8 @@ def run_trials(
         building = op._json("GET", "/map")  # noqa: SLF001
         sx, sy = frame_origin
         # where each place's frame origin lies in the world: its room
-        place_room = {p["place_id"]: room(p["x"] + sx, p["y"] + sy) for p in building["places"]}
+        place_room = {p["place_id"]: rooms.room_near(p["x"] + sx, p["y"] + sy)
+                      for p in building["places"]}
         names = {p["id"]: p["name"] for p in op.places()}
     finally:
         op.close()
