@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from aike_agent.client import PikeClient
@@ -149,3 +150,25 @@ def test_a_place_fitting_nearly_as_well_as_the_best_is_a_look_alike() -> None:
     assert poor - 0.75 * poor > LOCALISE_MARGIN and 0.75 * poor >= look_alike_floor(poor)
     # a best at or below zero: the margin alone (a share of a negative score lies above it)
     assert look_alike_floor(-0.1) == pytest.approx(-0.1 - LOCALISE_MARGIN)
+
+
+def test_a_place_whose_origin_lies_in_a_doorway_counts_in_the_room_it_opens_into() -> None:
+    # bench_navigation.Rooms: two rooms (1 west, 2 east) cut by a wall at x = 2 m with a
+    # doorway (label 0) at y = 1 m; 0.1 m cells, row 0 the bottom row
+    bench = _bench()
+    labels = np.zeros((20, 40), dtype=int)
+    labels[:, :20], labels[:, 21:] = 1, 2
+    labels[:, 20] = 0  # the wall, and the doorway in it
+    labels[8:12, 19:21] = 0  # the doorway's cells, none a room's
+    clear = np.full(labels.shape, 1.0)
+    rooms = bench.Rooms(labels, clear, (0.0, 0.0), 0.1, 2)
+    assert rooms.room(0.5, 0.5) == 1 and rooms.room(3.5, 1.0) == 2
+    assert rooms.room(2.0, 1.0) == 0  # in the doorway
+    # the origin in the doorway, the place's cells east of it: the room holding most cells
+    # within the radius (here the east room: the doorway's cells reach one column into the west)
+    assert rooms.room_near(2.0, 1.0) == 2
+    assert rooms.room_near(0.5, 0.5) == 1  # in a room: that room
+    assert rooms.room_near(-5.0, -5.0) == 0  # far outside: none
+    assert len(rooms.starts(1)) == 20 * 20 - 4 and len(rooms.starts(0)) == 0  # 0: no room
+    near_walls = bench.Rooms(labels, np.full(labels.shape, 0.4), (0.0, 0.0), 0.1, 2)
+    assert len(near_walls.starts(1)) == 0  # a start keeps 0.5 m off the walls
