@@ -32,6 +32,7 @@ Usage: python benchmarks/bench_navigation.py [--trials 10] [--sets dev,held-out-
 from __future__ import annotations
 
 import argparse
+import functools
 import logging
 import multiprocessing
 import sys
@@ -139,17 +140,27 @@ class Rooms:
             np.zeros((0, 2), dtype=int)
 
 
+@functools.cache
+def _plan(world_name: str) -> Any:
+    """A real plan, read once per process."""
+    from bench_realmaps import load_plan
+
+    return load_plan(world_name)
+
+
+@functools.cache
 def building_truth(world_name: str) -> tuple[Any, Rooms, str]:
-    """The simulated world, its true rooms, and what ``DemoFleet`` is given for it."""
+    """The simulated world, its true rooms, and what ``DemoFleet`` is given for it (worked
+    out once per process: the library, the trials and the report share it)."""
     if world_name == "office":
         world = load_world("office")
         labels = room_labels(world, world_doors("office"))
         clear = ndimage.distance_transform_edt(~world.occupied) * world.resolution_m
         rooms = Rooms(labels, clear, world.origin, world.resolution_m, int(labels.max()))
         return world, rooms, "office"
-    from bench_realmaps import data_dir, load_plan
+    from bench_realmaps import data_dir
 
-    plan = load_plan(world_name)
+    plan = _plan(world_name)
     gt = plan.truth
     clear = ndimage.distance_transform_edt(gt.free) * gt.resolution_m
     rooms = Rooms(gt.rooms, clear, gt.origin, gt.resolution_m, len(gt.room_ids))
@@ -166,9 +177,8 @@ def build_library(
     at = None
     if dock == "hub":
         from bench_building import hub_dock
-        from bench_realmaps import load_plan
 
-        at = hub_dock(load_plan(world))
+        at = hub_dock(_plan(world))
     fleet = DemoFleet(url, fleet_key, where, agents, seed=seed, dock=at).start()
     fleet.join(600.0)
     fleet.stop()
@@ -244,9 +254,9 @@ def run_trials(
     return rows
 
 
-def run_set(ts: TrialSet, trials: int) -> tuple[list[Row], int]:
-    """Build ``ts``'s library on a fresh server and run its trials; the rows and how many
-    places the library holds."""
+def run_set(ts: TrialSet, trials: int) -> tuple[list[Row], int, int]:
+    """Build ``ts``'s library on a fresh server and run its trials; the rows, how many
+    places the library holds, and how many true rooms the building has."""
     with tempfile.TemporaryDirectory() as d:
         settings = Settings(data_dir=Path(d), operator_key=OP, fleet_key=FLEET, dev=True)
         srv = ServerThread(create_app(settings)).start()
@@ -261,7 +271,7 @@ def run_set(ts: TrialSet, trials: int) -> tuple[list[Row], int]:
             print(ts.name, "library:", places, "places")
             rows = run_trials(srv.url, OP, FLEET, trials, origin, trial_seed=ts.trial_seed,
                               world_name=ts.world)
-            return rows, places
+            return rows, places, building_truth(ts.world)[1].count
         finally:
             srv.stop()
 
@@ -304,13 +314,13 @@ def main() -> None:
         "ended `done` elsewhere |",
         "|---|---|---|---|---|---|",
     ]
-    for ts, (rows, places) in results:
+    for ts, (rows, places, true_rooms) in results:
         wins = sum(1 for r in rows if r[4])
         false_arrivals = sum(1 for r in rows if r[3] == "done" and not r[4])
         dock = f", {ts.dock} dock" if ts.dock else ""
         lines.append(
             f"| {ts.name} | {ts.world} | {ts.library_agents} agent(s), seed {ts.library_seed}"
-            f"{dock} | {places} ({building_truth(ts.world)[1].count}) | "
+            f"{dock} | {places} ({true_rooms}) | "
             f"**{wins} of {len(rows)}** | {false_arrivals} |"
         )
     lines += ["", "A trial that ends `done` in another room: the agent took a look-alike room "
@@ -319,7 +329,7 @@ def main() -> None:
               "`LOCALISE_SHARE` of its score, is a look-alike); otherwise it crosses a "
               "look-alike's doorway and matches the place entered against those the "
               "look-alikes lead to by the place graph (`aike_agent/modes/navigate.py`)."]
-    for ts, (rows, _) in results:
+    for ts, (rows, _, _) in results:
         lines += [
             "",
             f"## {ts.name}",

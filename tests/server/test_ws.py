@@ -153,7 +153,7 @@ def test_agents_that_fetched_a_place_hear_of_new_versions(client: TestClient) ->
         client.post(f"/api/v1/places/{pid}/maps", json={**grid, "fencing": f},
                     headers=writer.headers)
         assert next_message(ws, "map_updated") == {"type": "map_updated", "place_id": pid,
-                                            "version": 2}
+                                                   "version": 2}
     # Offline when version 3 lands: told on the next connect.
     client.post(f"/api/v1/places/{pid}/maps", json={**grid, "fencing": f}, headers=writer.headers)
     with client.websocket_connect(f"/api/v1/agents/{reader.id}/session",
