@@ -1,6 +1,7 @@
 """The localiser and the fleet's hand-out as the agent uses them: a belief gone wrong in a known
 place recovered by Monte Carlo localisation against the place's map (from the simulator's
-truth), and a gateway whose way there fails tried again before it is left to the others.
+truth), and a gateway whose way there fails tried again before it is reported and left to the
+others.
 Simulated time only: the heartbeat runs on the robot's clock; no wall-clock bound is asserted.
 """
 
@@ -26,10 +27,10 @@ from tests.test_agent import FLEET_KEY, OP_KEY, server  # noqa: F401, F811 - the
 BEAT_S = 0.5  # simulated seconds between heartbeats
 
 
-def _agent(srv: ServerThread, robot: TickingSim) -> FleetAgent:
+def _agent(srv: ServerThread, robot: TickingSim, name: str = "recoverer") -> FleetAgent:
     client = PikeClient(srv.url)
-    reg = client.register("recoverer", FLEET_KEY)
-    agent = FleetAgent(client, reg.id, "recoverer", robot, clock=lambda: robot.clock_s)
+    reg = client.register(name, FLEET_KEY)
+    agent = FleetAgent(client, reg.id, name, robot, clock=lambda: robot.clock_s)
     last = [-math.inf]
 
     def tick(now: float) -> None:  # the heartbeat on simulated time
@@ -79,38 +80,49 @@ def test_a_belief_half_a_metre_off_is_recovered_against_the_place_map(
         agent.client.close()
 
 
-def test_a_gateway_whose_way_fails_is_tried_again_then_left_to_the_others(
+def test_a_gateway_whose_way_fails_is_tried_again_then_reported_and_left_to_the_others(
     server: ServerThread, monkeypatch: pytest.MonkeyPatch  # noqa: F811 - the fixture
 ) -> None:
     # the way to a gateway fails (the belief off in the place the agent is in): the agent
     # recovers its pose and tries again; only after ROUTE_ATTEMPTS failures does it leave the
     # gateway to the others (before, the first failure dropped it: three agents each failing
-    # once left a room unexplored)
+    # once left a room unexplored), and it tells PIKE why: a fleet whose agents each gave a
+    # way up in silence called the building done with the gateway neither explored nor shown
+    # impassable (bench_building, office_c: two gateways left so)
     robot = TickingSim(load_world("gateway"), seed=3)
     agent = _agent(server, robot)
-    gateway: dict[str, Any] = {"id": 7, "place_a": 1, "place_b": None, "x": 1.0, "y": 0.0}
+    other = _agent(server, TickingSim(load_world("gateway"), seed=4), "other")
+    op = PikeClient(server.url, OP_KEY)
     tries: list[int] = []
     recoveries: list[int] = []
-
-    def next_unexplored() -> tuple[list[Any], dict[str, Any]] | None:
-        return None if 7 in agent.skipped else ([({"id": 3}, 2)], gateway)
 
     def traverse(route: list[Any], places: Any = None) -> None:
         tries.append(len(route))
         raise ValueError("gateway 3: blocked at every offset")
 
-    monkeypatch.setattr(agent, "enter_start_place", lambda: Here(1, (0.0, 0.0)))
-    monkeypatch.setattr(agent, "next_unexplored", next_unexplored)
-    monkeypatch.setattr(agent, "_others_still_mapping", lambda: False)
-    monkeypatch.setattr(agent, "traverse", traverse)
-    monkeypatch.setattr(agent, "recover", lambda: recoveries.append(1) or True)
     try:
-        agent.explore_building()
+        pid = agent._create_place("room")  # noqa: SLF001
+        gid = int(agent.client.create_gateway(pid, 1.0, 0.0, 0.9)["id"])
+        monkeypatch.setattr(agent, "enter_start_place", lambda: Here(pid, (0.0, 0.0)))
+        monkeypatch.setattr(agent, "_others_still_mapping", lambda: False)
+        monkeypatch.setattr(agent, "traverse", traverse)
+        monkeypatch.setattr(agent, "recover", lambda: recoveries.append(1) or True)
+        agent.explore_building()  # ends: the one gateway is left
         assert len(tries) == ROUTE_ATTEMPTS
         assert len(recoveries) == ROUTE_ATTEMPTS
-        assert agent.skipped == {7}
-        assert agent.route_failures == {7: ROUTE_ATTEMPTS}
+        assert agent.route_failures == {gid: ROUTE_ATTEMPTS}
+        (g,) = op.gateways(pid)
+        assert g["place_b"] is None and g["impassable"]
+        assert g["impassable_reason"] == "could not get to it: gateway 3: blocked at every offset"
+        assert [(f["agent_id"], f["count"]) for f in g["failures"]] == [(agent.agent_id, 1)]
+        assert agent.next_unexplored() is None
+        # another agent has not failed at it: it is still work for that one
+        other.here = Here(pid, (0.0, 0.0))
+        plan = other.next_unexplored()
+        assert plan is not None and int(plan[1]["id"]) == gid
     finally:
+        other.client.close()
+        op.close()
         agent.client.close()
 
 

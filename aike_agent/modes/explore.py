@@ -45,8 +45,9 @@ MATE_SMEAR_M = 0.2
 #: a pause, this many times.
 EMPTY_MAP_RETRIES = 2
 EMPTY_MAP_WAIT_S = 1.0
-#: A gateway whose way there (through known places) failed this often is left to the others:
-#: one failure says more about the agent's belief than about the gateway.
+#: A gateway whose way there (through known places) failed this often is reported as one this
+#: agent could not reach (the reason on the server) and left to the others: one failure says
+#: more about the agent's belief than about the gateway.
 ROUTE_ATTEMPTS = 3
 #: Exploration steps mapped around the robot before matching it against a place's map: a
 #: corridor's end looks like much else until enough of it is seen.
@@ -101,7 +102,10 @@ class Exploring(Crossing):
                 log.warning("%s: cannot get to gateway %s (%d of %d): %s", self.name, gid,
                             self.route_failures[gid], ROUTE_ATTEMPTS, exc)
                 if self.route_failures[gid] >= ROUTE_ATTEMPTS:
-                    self.skipped.add(gid)
+                    # reported, so that the building is not called done with it unexplored
+                    # and unexplained: the others still try it, this agent once more later
+                    # where another robot stood by (GATEWAY_TRIES)
+                    self._report_impassable(g, f"could not get to it: {exc}")
                 self.recover()
                 continue
             fresh = self.claim(g)
