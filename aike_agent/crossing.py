@@ -132,7 +132,8 @@ class RunStalled(Blocked):
 
 class DoorwayOccupied(Blocked):
     """Something stays in the doorway the robot is about to drive into: not the doorway's
-    fault (it is not reported impassable); the robot stayed out."""
+    fault (reported, with this reason, only when it stays so ``ROUTE_ATTEMPTS`` times, so that
+    the fleet does not end with the doorway unexplained); the robot stayed out."""
 
 
 class Crossing(Localising):

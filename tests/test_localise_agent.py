@@ -14,7 +14,7 @@ import pytest
 
 from aike_agent.agent import ROUTE_ATTEMPTS, FleetAgent, Here
 from aike_agent.client import PikeClient
-from aike_agent.crossing import DOORWAY_KEEP_OFF_M
+from aike_agent.crossing import DOORWAY_KEEP_OFF_M, DoorwayOccupied
 from aike_agent.localise import map_of_world
 from aike_agent.modes.explore import CROWDED_M, GATEWAY_TRIES
 from aike_agent.robot.base import Pose
@@ -122,6 +122,41 @@ def test_a_gateway_whose_way_fails_is_tried_again_then_reported_and_left_to_the_
         assert plan is not None and int(plan[1]["id"]) == gid
     finally:
         other.client.close()
+        op.close()
+        agent.client.close()
+
+
+def test_a_doorway_that_stays_occupied_is_reported_with_why_after_route_attempts(
+    server: ServerThread, monkeypatch: pytest.MonkeyPatch  # noqa: F811 - the fixture
+) -> None:
+    # something stands in the doorway each time the agent comes to cross it: not the
+    # doorway's fault, so it is tried again; after ROUTE_ATTEMPTS it is left to the others
+    # with the reason on the server (before: left in the agent's memory alone, and a fleet
+    # could end with the doorway neither explored nor explained)
+    robot = TickingSim(load_world("gateway"), seed=3)
+    agent = _agent(server, robot)
+    op = PikeClient(server.url, OP_KEY)
+    tries: list[int] = []
+
+    def cross(g: dict[str, Any]) -> None:
+        tries.append(int(g["id"]))
+        raise DoorwayOccupied(f"gateway {g['id']}: something stays in the doorway")
+
+    try:
+        pid = agent._create_place("room")  # noqa: SLF001
+        gid = int(agent.client.create_gateway(pid, 1.0, 0.0, 0.9)["id"])
+        monkeypatch.setattr(agent, "enter_start_place", lambda: Here(pid, (0.0, 0.0)))
+        monkeypatch.setattr(agent, "_others_still_mapping", lambda: False)
+        monkeypatch.setattr(agent, "traverse", lambda route, places=None: None)
+        monkeypatch.setattr(agent, "cross_into_new_place", cross)
+        agent.explore_building()  # ends: the one gateway is left
+        assert tries == [gid] * ROUTE_ATTEMPTS
+        (g,) = op.gateways(pid)
+        assert g["impassable"]
+        assert g["impassable_reason"] == f"gateway {gid}: something stays in the doorway"
+        assert g["reservation"] is None and agent.held_reservations == set()
+        assert agent.skipped == set()
+    finally:
         op.close()
         agent.client.close()
 

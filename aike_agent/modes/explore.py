@@ -117,16 +117,14 @@ class Exploring(Crossing):
                 # the way to the doorway, or its opening, is blocked now (a robot standing
                 # there, a belief gone off on the way): nothing shows the doorway cannot be
                 # crossed. Tried again later (the pose corrected first); after ROUTE_ATTEMPTS
-                # a way that stays blocked is reported with its reason, a doorway that stays
-                # occupied is left to the others
+                # a way that stays blocked, or a doorway that stays occupied, is reported with
+                # its reason and left to the others (who have not failed at it)
                 gid = int(g["id"])
                 n = self.route_failures[gid] = self.route_failures.get(gid, 0) + 1
                 log.warning("%s: gateway %d (%d of %d): %s", self.name, gid, n,
                             ROUTE_ATTEMPTS, exc)
                 occupied = isinstance(exc, DoorwayOccupied)
-                if n >= ROUTE_ATTEMPTS and occupied:
-                    self.skipped.add(gid)
-                elif n >= ROUTE_ATTEMPTS:
+                if n >= ROUTE_ATTEMPTS:
                     self._report_impassable(g, str(exc))
                 self._release_gateway(gid)
                 if not occupied and n < ROUTE_ATTEMPTS:
