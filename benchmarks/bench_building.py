@@ -191,6 +191,13 @@ def _watch_creation() -> None:
     FleetAgent._create_place = watched  # type: ignore[method-assign]  # noqa: SLF001
 
 
+def dropped_gateways(gateways: list[dict[str, Any]], skipped: set[int]) -> int:
+    """How many gateways (``GET /gateways``) the fleet gave up on: unlinked, and reported
+    impassable (PIKE keeps why) or skipped by an agent that could not tell PIKE."""
+    return sum(1 for g in gateways if g["place_b"] is None
+               and (bool(g.get("impassable")) or int(g["id"]) in skipped))
+
+
 def frame_origins(created: dict[int, tuple[str, tuple[float, float]]],
                   dock: tuple[float, float]) -> dict[int, tuple[float, float]]:
     """Each place's frame origin in the world from ``_ORIGINS``' records: the dock for the
@@ -414,7 +421,7 @@ def one_run(world_name: str, agents: int, seed: int,
             places = op.places()
             gateways = op.gateways()
             linked = sum(1 for g in gateways if g["place_b"] is not None)
-            dropped = sum(1 for g in gateways if g["place_b"] is None and int(g["id"]) in skipped)
+            dropped = dropped_gateways(gateways, skipped)
             start = fleet.frame_origin
             try:
                 building = op._json("GET", "/map")  # noqa: SLF001
@@ -696,16 +703,14 @@ def report(saved: dict[str, Any]) -> str:
     measured = [r for r in runs if "pose_error" in r]
     if measured:
         lines += _pose_section(measured)
-    lines += [
-        "## Not measured here",
-        "",
-        *([] if measured else [
+    if not measured:
+        lines += [
+            "## Not measured here",
+            "",
             "- The pose error against the simulator's truth over a building run, and how far "
-            "each place lies off in the merged map (issue 10 asks for both)."]),
-        "- Gateways shown impassable with a reason: the server stores none (a gateway is linked "
-        "or not); `dropped` counts the unlinked ones some agent gave up on in this run.",
-        "",
-    ]
+            "each place lies off in the merged map (issue 10 asks for both).",
+            "",
+        ]
     return "\n".join(lines)
 
 
@@ -774,8 +779,9 @@ def _plan_section(saved: dict[str, Any], plan_runs: list[dict[str, Any]]) -> lis
         f"the merged map shows at least {REACHED_FRACTION:.0%} of its cells free. Accuracy: "
         "the paper's metric over every true room (with the ring of wall cells around it), "
         "and over the reached rooms only (`-`: none reached). Gateways: registered on the "
-        "server / linked (crossed, the place beyond known) / left unlinked after some agent "
-        "dropped them.",
+        "server / linked (crossed, the place beyond known) / dropped: left unlinked, shown "
+        "impassable in `GET /gateways` (an agent reported why it could not cross it or get to "
+        "it; the others may still try it).",
         "",
         f"Step budget: `{steps_of.get(saved['demo_steps'], saved['demo_steps'])}` is `pike "
         "demo`'s (`DemoFleet.max_steps`; `auto`: the explorer's own, `max_steps=None`, a "
@@ -852,10 +858,9 @@ def _failures(plan_runs: list[dict[str, Any]]) -> list[str]:
         f"- **How runs ended.** {len(by_itself)} of {n} runs ended by themselves before the "
         f"wall limit (each agent's outcome in the table), {len(one_place)} of them with at most "
         f"one place mapped; {len(no_gateway)} runs registered no gateway at all. An agent ends "
-        "`done` when no unexplored gateway is left that nobody holds "
+        "`done` when no unexplored gateway is left that nobody holds and it has not failed at "
         "(`aike_agent/modes/explore.py`): a place whose exploration saw no doorway, and "
-        "gateways dropped as not passable, leave it nothing to do, and nobody tries a dropped "
-        "gateway again.",
+        "gateways every agent gave up on, leave it nothing to do.",
         "- **The step budget cuts places short.** Place explorations that ended at the step "
         "budget: " + "; ".join(f"{cut[k]} of {total[k]} with budget {k}" for k in sorted(total))
         + ". In a long corridor or hall the explorer then stops with the far side unseen, "

@@ -119,3 +119,17 @@ def test_report_has_the_pose_section_and_drops_the_not_measured_line() -> None:
     assert ("| office | 3 | 0 | 0.050 | 0.120 | 0.300 | 400 | 0.040 / 0.100, 50 | 7 (0) "
             "| 0.200, place 3 | p95 |") in lines
     assert "(root place 1) 1: 0.000, 3: 0.200; pose error p95 by place 1: 0.120 (400)" in lines
+
+
+def test_dropped_gateways_are_the_unlinked_ones_reported_impassable_or_skipped() -> None:
+    # an agent that gives a gateway up reports it (PIKE shows it impassable, with why); one
+    # that could not tell PIKE keeps it in its own ``skipped``: both count, a linked one never
+    gateways = [
+        {"id": 1, "place_b": None, "impassable": True},  # reported
+        {"id": 2, "place_b": None, "impassable": False},  # still to explore
+        {"id": 3, "place_b": None, "impassable": False},  # skipped, PIKE not told
+        {"id": 4, "place_b": 7, "impassable": False},  # crossed
+        {"id": 5, "place_b": 8, "impassable": False},  # crossed after another gave it up
+    ]
+    assert bb.dropped_gateways(gateways, {3, 5}) == 2
+    assert bb.dropped_gateways(gateways, set()) == 1
