@@ -105,8 +105,8 @@ class AgentBase:
         self.held_leases: set[int] = set()
         self.held_reservations: set[int] = set()
         self._fencing: dict[int, int] = {}
-        #: gateways this agent failed at whose failure the server could not be told: left
-        #: by this agent on its own memory
+        #: gateways this agent gave up on without telling the server (it could not be
+        #: reached): this agent leaves them on its own
         self.skipped: set[int] = set()
         #: gateways whose way there failed, and how often (see ``ROUTE_ATTEMPTS``).
         self.route_failures: dict[int, int] = {}
