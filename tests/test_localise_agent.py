@@ -43,6 +43,23 @@ def _agent(srv: ServerThread, robot: TickingSim, name: str = "recoverer") -> Fle
     return agent
 
 
+def _room_with_one_gateway(
+    agent: FleetAgent, monkeypatch: pytest.MonkeyPatch, traverse: Any = None, cross: Any = None
+) -> tuple[int, int]:
+    """A place "room" on the server with one unexplored gateway, the agent started in it with
+    nobody else mapping (``explore_building`` then ends when that gateway is left); the way
+    there (``traverse``) and the crossing (``cross``) replaced where given. Returns (place
+    id, gateway id)."""
+    pid = agent._create_place("room")  # noqa: SLF001
+    gid = int(agent.client.create_gateway(pid, 1.0, 0.0, 0.9)["id"])
+    monkeypatch.setattr(agent, "enter_start_place", lambda: Here(pid, (0.0, 0.0)))
+    monkeypatch.setattr(agent, "_others_still_mapping", lambda: False)
+    monkeypatch.setattr(agent, "traverse", traverse or (lambda route, places=None: None))
+    if cross is not None:
+        monkeypatch.setattr(agent, "cross_into_new_place", cross)
+    return pid, gid
+
+
 def _truth_place(agent: FleetAgent, world: Any, name: str) -> int:
     """A place whose map is the world's truth, in the world's frame; the agent in it, where
     its robot stands (its odometry starts at (0, 0) there, so the frame lies at -start)."""
@@ -101,11 +118,7 @@ def test_a_gateway_whose_way_fails_is_tried_again_then_reported_and_left_to_the_
         raise ValueError("gateway 3: blocked at every offset")
 
     try:
-        pid = agent._create_place("room")  # noqa: SLF001
-        gid = int(agent.client.create_gateway(pid, 1.0, 0.0, 0.9)["id"])
-        monkeypatch.setattr(agent, "enter_start_place", lambda: Here(pid, (0.0, 0.0)))
-        monkeypatch.setattr(agent, "_others_still_mapping", lambda: False)
-        monkeypatch.setattr(agent, "traverse", traverse)
+        pid, gid = _room_with_one_gateway(agent, monkeypatch, traverse=traverse)
         monkeypatch.setattr(agent, "recover", lambda: recoveries.append(1) or True)
         agent.explore_building()  # ends: the one gateway is left
         assert len(tries) == ROUTE_ATTEMPTS
@@ -143,12 +156,7 @@ def test_a_doorway_that_stays_occupied_is_reported_with_why_after_route_attempts
         raise DoorwayOccupied(f"gateway {g['id']}: something stays in the doorway")
 
     try:
-        pid = agent._create_place("room")  # noqa: SLF001
-        gid = int(agent.client.create_gateway(pid, 1.0, 0.0, 0.9)["id"])
-        monkeypatch.setattr(agent, "enter_start_place", lambda: Here(pid, (0.0, 0.0)))
-        monkeypatch.setattr(agent, "_others_still_mapping", lambda: False)
-        monkeypatch.setattr(agent, "traverse", lambda route, places=None: None)
-        monkeypatch.setattr(agent, "cross_into_new_place", cross)
+        pid, gid = _room_with_one_gateway(agent, monkeypatch, cross=cross)
         agent.explore_building()  # ends: the one gateway is left
         assert tries == [gid] * ROUTE_ATTEMPTS
         (g,) = op.gateways(pid)
@@ -201,8 +209,6 @@ def test_a_gateway_that_cannot_be_crossed_is_reported_to_pike_and_left_until_cle
     op = PikeClient(server.url, OP_KEY)
     held_when_reported: list[set[int]] = []
     try:
-        pid = agent._create_place("room")  # noqa: SLF001
-        gid = int(agent.client.create_gateway(pid, 1.0, 0.0, 0.9)["id"])
         report = agent.client.report_gateway_failure
 
         def reported(g: int, why: str) -> dict[str, Any]:
@@ -212,10 +218,7 @@ def test_a_gateway_that_cannot_be_crossed_is_reported_to_pike_and_left_until_cle
         def cross(g: dict[str, Any]) -> None:
             raise ValueError("no doorway felt at (1.00, 0.00)")
 
-        monkeypatch.setattr(agent, "enter_start_place", lambda: Here(pid, (0.0, 0.0)))
-        monkeypatch.setattr(agent, "_others_still_mapping", lambda: False)
-        monkeypatch.setattr(agent, "traverse", lambda route, places=None: None)
-        monkeypatch.setattr(agent, "cross_into_new_place", cross)
+        pid, gid = _room_with_one_gateway(agent, monkeypatch, cross=cross)
         monkeypatch.setattr(agent.client, "report_gateway_failure", reported)
         agent.explore_building()  # ends: the one gateway is left
         assert held_when_reported == [{gid}]
