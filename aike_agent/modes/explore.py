@@ -135,8 +135,9 @@ class Exploring(Crossing):
                 self._release_gateway(int(g["id"]))
 
     def _report_impassable(self, g: dict[str, Any], why: str) -> None:
-        """Tell PIKE that this agent could not cross the gateway, and why, while it still
-        holds the doorway: the dashboard shows it, and this agent leaves it (until the
+        """Tell PIKE that this agent could not cross the gateway (or get to it), and why,
+        while it still holds the doorway where it got that far: the dashboard shows it, and
+        this agent leaves it (until the
         operator clears it: the door was opened), or tries it once more later where another
         robot stood by (``GATEWAY_TRIES``). Unreported (the server out of reach), the agent
         leaves it itself (``skipped``)."""
