@@ -59,6 +59,10 @@ MIN_ROOM_M2 = 1.0
 #: A non-white group shorter than this is a speck of the drawing, not a doorway line.
 MIN_DOOR_M = 0.3
 MATCH_M = 0.5
+#: A scan is taken outside its place when the robot truly stands farther than this from the
+#: true room: more than half its body past a doorway's line (issue 9: the explorer stays on
+#: its side of a gateway).
+OUTSIDE_M = 0.3
 #: Gateways at least this confident have free space seen behind them (the rest: nothing seen
 #: behind yet, a doorway or a gap between wall fragments).
 SURE = 0.75
@@ -377,6 +381,27 @@ class RunResult:
     doors_mapped: tuple[int, int, int] = (0, 0, 0)
     #: The gateways against the true doorways the map shows open only.
     gateways_open: GatewayScore | None = None
+    #: The share of its scans the robot took outside the true place (``outside_share``).
+    outside: float = 0.0
+
+
+def outside_share(truth: GroundTruth, room: int, positions: Sequence[tuple[float, float]]) -> float:
+    """The share of ``positions`` (world x, y: the robot's true ones at its scans) farther
+    than OUTSIDE_M from the true room ``room``: scans taken in another place."""
+    if not positions:
+        return 0.0
+    res = truth.resolution_m
+    sl = ndimage.find_objects((truth.rooms == room).astype(np.int32))[0]
+    pad = int(math.ceil(OUTSIDE_M / res)) + 1
+    r0, c0 = max(sl[0].start - pad, 0), max(sl[1].start - pad, 0)
+    box = truth.rooms[r0 : sl[0].stop + pad, c0 : sl[1].stop + pad] != room
+    far = ndimage.distance_transform_edt(box) * res > OUTSIDE_M
+    out = 0
+    for x, y in positions:
+        r = int(math.floor((y - truth.origin[1]) / res)) - r0
+        c = int(math.floor((x - truth.origin[0]) / res)) - c0
+        out += not (0 <= r < far.shape[0] and 0 <= c < far.shape[1]) or bool(far[r, c])
+    return out / len(positions)
 
 
 def match_gateways(
@@ -432,8 +457,18 @@ def explore_place(
     res, origin, shape = Explorer.lattice()
     scorer = place_scorer(plan, place.room, res, origin, shape, place.start)
     # the budget as ``aike explore`` sets it: None lets the explorer scale it with the place
-    explorer = Explorer(robot, make_strategy(strategy), max_steps=max_steps, seed=seed)
+    explorer = Explorer(
+        robot,
+        make_strategy(strategy),
+        max_steps=max_steps,
+        seed=seed,
+        truth_pose=lambda: robot.true_pose,
+    )
     result = explorer.run()
+    truly = [
+        (t.true_x, t.true_y) for t in result.trace if t.true_x is not None and t.true_y is not None
+    ]
+    outside = outside_share(plan.truth, place.room, truly)
     full = explorer.grid.copy()
     full.data[:] = 0.5
     r0, c0 = full.world_to_cell(result.grid.origin[0] + 1e-6, result.grid.origin[1] + 1e-6)
@@ -472,6 +507,7 @@ def explore_place(
         shift,
         (states.count("open"), states.count("unseen"), states.count("closed")),
         gws_open,
+        outside,
     )
 
 
@@ -505,8 +541,8 @@ def summary_rows(runs: Sequence[RunResult], strategies: Sequence[str]) -> list[s
     lines = [
         "| half | strategy | runs | mean accuracy | lowest | coverage | steps | distance m "
         "| path to 95 % m | sim min | wall s | budget stops | gateway P / R / F1 | R > 1.5 m "
-        "| seen-through P / R / F1 |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| seen-through P / R / F1 | scans outside |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for half, s, rs in by_half(runs, strategies):
         p, rc, f, w = f1([r.gateways for r in rs])
@@ -521,7 +557,8 @@ def summary_rows(runs: Sequence[RunResult], strategies: Sequence[str]) -> list[s
             f"{statistics.mean(r.sim_time_s for r in rs) / 60:.1f} | "
             f"{statistics.mean(r.wall_time_s for r in rs):.1f} | "
             f"{sum(r.stop_reason == 'max_steps' for r in rs)} | "
-            f"{p:.2f} / {rc:.2f} / {f:.2f} | {w:.2f} | {sp:.2f} / {sr:.2f} / {sf:.2f} |"
+            f"{p:.2f} / {rc:.2f} / {f:.2f} | {w:.2f} | {sp:.2f} / {sr:.2f} / {sf:.2f} | "
+            f"{100 * statistics.mean(r.outside for r in rs):.0f} % |"
         )
     return lines
 
@@ -616,8 +653,10 @@ def kind_rows(runs: Sequence[RunResult], strategies: Sequence[str]) -> list[str]
 def place_rows(runs: Sequence[RunResult], strategies: Sequence[str]) -> list[str]:
     """One row per place: its kind and size, and per strategy the mean over seeds."""
     head = "| place | half | kind | area m² | length m | doorways |"
-    head += "".join(f" {s} acc | {s} steps | {s} gw found / detected |" for s in strategies)
-    lines = [head, "|" + "---|" * (6 + 3 * len(strategies))]
+    head += "".join(
+        f" {s} acc | {s} steps | {s} out | {s} gw found / detected |" for s in strategies
+    )
+    lines = [head, "|" + "---|" * (6 + 4 * len(strategies))]
     names = sorted(
         {r.place.name for r in runs}, key=lambda n: (n.split("#")[0], int(n.split("#")[1]))
     )
@@ -631,11 +670,12 @@ def place_rows(runs: Sequence[RunResult], strategies: Sequence[str]) -> list[str
         for s in strategies:
             ss = [r for r in rs if r.strategy == s]
             if not ss:
-                row += " - | - | - |"
+                row += " - | - | - | - |"
                 continue
             row += (
                 f" {statistics.mean(r.accuracy for r in ss):.3f} |"
                 f" {statistics.mean(r.steps for r in ss):.0f} |"
+                f" {100 * statistics.mean(r.outside for r in ss):.0f} % |"
                 f" {sum(r.gateways.matched for r in ss)} / {sum(r.gateways.detected for r in ss)} |"
             )
         lines.append(row)
@@ -775,7 +815,10 @@ def write_report(
         "ground truth). Each place is explored from its most open point, facing north, realistic "
         "noise, the explorer's default budget; accuracy is the paper's metric over the true room "
         "and its wall ring. A gateway is right when its centre lies within 0.5 m of a true "
-        "doorway's line of that room, one to one.",
+        "doorway's line of that room, one to one. *Scans outside*: the share of the robot's "
+        f"scans taken with its true position more than {OUTSIDE_M:g} m outside the true room "
+        "(through a doorway, in another place: issue 9 asks the explorer to stay on its side "
+        "of a gateway's line).",
         "",
         f"Development buildings: {', '.join(DEV_BUILDINGS)}. Held out (never tuned on): "
         f"{', '.join(HELD_OUT_BUILDINGS)}.",

@@ -107,3 +107,20 @@ def test_a_maps_doorway_is_open_unseen_or_closed_as_its_line_shows(
     assert bench.door_state(grid, door, offset) == state
     if state != "open":  # the same line in a map shifted away from it reads free: open
         assert bench.door_state(grid, door, (offset[0] + 1.0, offset[1])) == "open"
+
+
+def test_scans_outside_the_place_are_those_past_a_doorway_into_another_room() -> None:
+    bench = _bench()
+    grey, gt = _plan()
+    truth = bench.read_ground_truth(grey, gt, RES)
+    x_line, y_door = truth.doorways[0].centre
+    west = int(truth.rooms[int(y_door / RES), int((x_line - 1.0) / RES)])
+    assert west in truth.room_ids
+    inside = [(2.0, 3.0), (4.0, 1.0)]  # in the west room
+    in_door = [(x_line, y_door)]  # on the doorway's line: less than 0.3 m past the room
+    beyond = [(x_line + 0.5, y_door), (7.5, 3.0)]  # in the east room
+    off_plan = [(-5.0, 3.0)]
+    assert bench.outside_share(truth, west, inside + in_door) == 0.0
+    assert bench.outside_share(truth, west, inside + beyond) == pytest.approx(0.5)
+    assert bench.outside_share(truth, west, off_plan) == 1.0
+    assert bench.outside_share(truth, west, []) == 0.0
