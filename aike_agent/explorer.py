@@ -246,7 +246,7 @@ class Explorer:
             # decide on the known part of the place map (plus a margin): the work per step
             # then grows with the place, not with the map's allocation
             view = crop_known(self.grid, margin=VIEW_MARGIN_CELLS)
-            blocked, gates = self._blocked(view, home)
+            blocked, gates = self.keep_out(view, home)
             if steps >= self.budget(_place_cells(view, blocked, home)):
                 reason = "max_steps"
                 break
@@ -348,8 +348,12 @@ class Explorer:
             g = min(doubtful, key=lambda g: math.hypot(g.x - pose.x, g.y - pose.y))
             looked.append((g.x, g.y))
             spot = (g.x - LOOK_M * math.cos(g.direction), g.y - LOOK_M * math.sin(g.direction))
-            way = waypoints(cleaned, free_space(cleaned, gateway_mask(cleaned, gateways)),
-                            (pose.x, pose.y), spot)
+            way = waypoints(
+                cleaned,
+                free_space(cleaned, gateway_mask(cleaned, gateways)),
+                (pose.x, pose.y),
+                spot,
+            )
             if way is None:
                 continue
             for wx, wy in way:
@@ -411,7 +415,7 @@ class Explorer:
             return self._gateways(cleaned)
         return building_gateways(cleaned, self.strategy.gateway_max_m)
 
-    def _blocked(
+    def keep_out(
         self, view: OccupancyGrid, home: tuple[float, float]
     ) -> tuple[np.ndarray, np.ndarray | None]:
         """The gateways and narrow passages found so far, and the doorways closed from the

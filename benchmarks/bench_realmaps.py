@@ -44,7 +44,9 @@ from scipy.spatial import ConvexHull, QhullError
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from aike_agent.explorer import ExplorationResult, Explorer  # noqa: E402
+from aike_agent.explorer import VIEW_MARGIN_CELLS, ExplorationResult, Explorer  # noqa: E402
+from aike_agent.mapping.cleanup import clean_map, crop_known  # noqa: E402
+from aike_agent.mapping.gateways import find_gateways, narrow_mask  # noqa: E402
 from aike_agent.robot.sim import SimRobot  # noqa: E402
 from aike_agent.strategies import make_strategy  # noqa: E402
 from shared.accuracy import EIGHT, Scorer  # noqa: E402
@@ -383,6 +385,8 @@ class RunResult:
     gateways_open: GatewayScore | None = None
     #: The share of its scans the robot took outside the true place (``outside_share``).
     outside: float = 0.0
+    #: Each time it left the place: why (``CAUSES``) and the doorway's width.
+    crossings: list[tuple[str, float]] = field(default_factory=list)
 
 
 def outside_share(truth: GroundTruth, room: int, positions: Sequence[tuple[float, float]]) -> float:
@@ -428,19 +432,79 @@ def match_gateways(
     )
 
 
+def line_cells(
+    grid: OccupancyGrid, door: Doorway, offset: tuple[float, float]
+) -> list[tuple[int, int]]:
+    """The cells (row, col) of a map (robot frame; ``offset``: the world position of its
+    origin) along a true doorway's line, every half cell, its ends left out."""
+    ox, oy = offset
+    n = max(2, int(door.width_m / (grid.resolution_m / 2)))
+    return [
+        grid.world_to_cell(
+            door.a[0] + (door.b[0] - door.a[0]) * t - ox,
+            door.a[1] + (door.b[1] - door.a[1]) * t - oy,
+        )
+        for t in np.linspace(0.05, 0.95, n)
+    ]
+
+
+#: Why the explorer left its place through a doorway, read on its map at the scan before:
+#: the doorway's line was kept out of (and crossed all the same), a gap in a wall was found
+#: there but dropped, a passage there is narrow but no pinch, or nothing narrows there.
+CAUSES = ("kept out", "gap dropped", "narrow, no pinch", "no narrowing")
+
+
+def crossing_causes(
+    explorer: Explorer,
+    result: ExplorationResult,
+    truth: GroundTruth,
+    place: Place,
+    offset: tuple[float, float],
+) -> list[tuple[str, float]]:
+    """Each time the robot truly left the place (``outside_share``), the cause (``CAUSES``)
+    and the width of the true doorway of the place nearest to where it went out."""
+    doors = [d for d in truth.doorways if place.room in d.rooms]
+    out = []
+    inside = True
+    for i, rec in enumerate(result.trace):
+        if rec.true_x is None or rec.true_y is None:
+            continue
+        now = outside_share(truth, place.room, [(rec.true_x, rec.true_y)]) == 0.0
+        if inside and not now and i > 0 and doors:
+            tx, ty = rec.true_x, rec.true_y
+            door = min(doors, key=lambda d: d.distance_m(tx, ty))
+            grid = OccupancyGrid(
+                explorer.snapshots[i - 1], explorer.grid.resolution_m, explorer.grid.origin
+            )
+            view = crop_known(grid, margin=VIEW_MARGIN_CELLS)
+            cells = [rc for rc in line_cells(view, door, offset) if view.in_bounds(*rc)]
+            kept, _ = explorer.keep_out(view, result.home)
+            cleaned = clean_map(view)
+            gaps = find_gateways(cleaned, max_width_m=explorer.strategy.gateway_max_m)
+            cx, cy = door.centre[0] - offset[0], door.centre[1] - offset[1]
+            if any(kept[rc] for rc in cells):
+                cause = CAUSES[0]
+            elif any(math.hypot(g.x - cx, g.y - cy) <= MATCH_M for g in gaps):
+                cause = CAUSES[1]
+            elif any(narrow_mask(cleaned)[rc] for rc in cells):
+                cause = CAUSES[2]
+            else:
+                cause = CAUSES[3]
+            out.append((cause, door.width_m))
+        inside = now
+    return out
+
+
 def door_state(grid: OccupancyGrid, door: Doorway, offset: tuple[float, float]) -> str:
     """How a map (robot frame; ``offset`` is the world position of its origin) shows a true
     doorway's line: "open" (half or more of it free), "closed" (a third or more of it wall:
     a doorway the sonar's echoes at its jambs closed), else "unseen"."""
-    ox, oy = offset
-    n = max(2, int(door.width_m / (grid.resolution_m / 2)))
-    cls = []
-    for t in np.linspace(0.05, 0.95, n):
-        x = door.a[0] + (door.b[0] - door.a[0]) * t - ox
-        y = door.a[1] + (door.b[1] - door.a[1]) * t - oy
-        r, c = grid.world_to_cell(x, y)
-        cls.append(float(grid.data[r, c]) if grid.in_bounds(r, c) else 0.5)
-    v = np.array(cls)
+    v = np.array(
+        [
+            float(grid.data[rc]) if grid.in_bounds(*rc) else 0.5
+            for rc in line_cells(grid, door, offset)
+        ]
+    )
     if (v == FREE).mean() >= 0.5:
         return "open"
     if (v == OCCUPIED).mean() >= 0.3:
@@ -487,6 +551,7 @@ def explore_place(
     sure = [g for g in result.gateways if g.confidence >= SURE]
     seen = match_gateways(((g.x + sx + dx, g.y + sy + dy) for g in sure), doors)
     states = [door_state(result.grid, d, (sx + dx, sy + dy)) for d in doors]
+    crossings = crossing_causes(explorer, result, plan.truth, place, (sx + dx, sy + dy))
     open_doors = [d for d, st in zip(doors, states, strict=True) if st == "open"]
     gws_open = match_gateways(((g.x + sx + dx, g.y + sy + dy) for g in result.gateways), open_doors)
     return RunResult(
@@ -508,6 +573,7 @@ def explore_place(
         (states.count("open"), states.count("unseen"), states.count("closed")),
         gws_open,
         outside,
+        crossings,
     )
 
 
@@ -634,6 +700,27 @@ def door_rows(runs: Sequence[RunResult], strategies: Sequence[str]) -> list[str]
             f"| {half} | {s} | {o + u + c} | {o} | {u} | {c} | "
             f"{hit / o if o else float('nan'):.2f} | {rc:.2f} |"
         )
+    return lines
+
+
+def crossing_rows(runs: Sequence[RunResult], strategies: Sequence[str]) -> list[str]:
+    """Per half and strategy: how often the robot left its place, by cause and by the
+    doorway's width."""
+    bands = (("< 1.0 m", 0.0, 1.0), ("1.0-1.5 m", 1.0, 1.5), ("≥ 1.5 m", 1.5, math.inf))
+    lines = [
+        "| half | strategy | runs | times left | "
+        + " | ".join(CAUSES)
+        + " | "
+        + " | ".join(b[0] for b in bands)
+        + " |",
+        "|---|---|---|---|" + "---|" * (len(CAUSES) + len(bands)),
+    ]
+    for half, s, rs in by_half(runs, strategies):
+        xs = [x for r in rs for x in r.crossings]
+        row = f"| {half} | {s} | {len(rs)} | {len(xs)} | "
+        row += " | ".join(str(sum(c == cause for c, _ in xs)) for cause in CAUSES)
+        row += " | " + " | ".join(str(sum(lo <= w < hi for _, w in xs)) for _, lo, hi in bands)
+        lines.append(row + " |")
     return lines
 
 
@@ -867,6 +954,19 @@ def write_report(
         "only the open ones.",
         "",
         *door_rows(runs, strategies),
+        "",
+        "## Where the explorer left its place",
+        "",
+        "Each time the robot truly went from the place into another, read on its map at the "
+        "scan before: the doorway's line was kept out of (*kept out*, and crossed all the "
+        "same: where its map lies off the truth, or by a stall's back-off), a gap in a wall "
+        "was found there but dropped (*gap dropped*: the free space does not narrow on both "
+        "sides, or the room lies on both), a passage there is narrow but no pinch (*narrow, "
+        "no pinch*), or nothing narrows there in the map (*no narrowing*: a doorway wider "
+        "than the 1.0 m the explorer keeps out of, or a line the ground truth draws where the "
+        "walls run on). By the true doorway's width on the right.",
+        "",
+        *crossing_rows(runs, strategies),
         "",
         "## By kind",
         "",

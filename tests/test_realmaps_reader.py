@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from shared.grid import FREE, OccupancyGrid
+from shared.grid import FREE, OCCUPIED, OccupancyGrid
 from tests.bench_module import load_benchmark
 
 RES = 0.05
@@ -124,3 +124,62 @@ def test_scans_outside_the_place_are_those_past_a_doorway_into_another_room() ->
     assert bench.outside_share(truth, west, inside + beyond) == pytest.approx(0.5)
     assert bench.outside_share(truth, west, off_plan) == 1.0
     assert bench.outside_share(truth, west, []) == 0.0
+
+
+def _left_through_the_door(map_of_west_room: Any) -> list[tuple[str, float]]:
+    """``crossing_causes`` for a robot that scanned in the hand-made plan's west room, its
+    map then ``map_of_west_room(grid, cell)`` (``cell``: world x, y -> row, col), and next
+    stood in the east room."""
+    from aike_agent.explorer import ExplorationResult, Explorer, StepRecord
+    from aike_agent.robot.sim import SimRobot
+    from aike_agent.strategies import make_strategy
+    from shared.world import World
+
+    bench = _bench()
+    grey, gt = _plan()
+    truth = bench.read_ground_truth(grey, gt, RES)
+    world = World(np.flipud(grey <= 250), RES)
+    start = (3.0, 3.0)
+    x_line, y_door = truth.doorways[0].centre
+    west = int(truth.rooms[int(y_door / RES), int((x_line - 1.0) / RES)])
+    explorer = Explorer(SimRobot(world, start, noise="none"), make_strategy("aike"))
+    data = explorer.grid.data.copy()
+
+    def cell(x: float, y: float) -> tuple[int, int]:
+        return explorer.grid.world_to_cell(x - start[0], y - start[1])
+
+    map_of_west_room(data, cell)
+    place = bench.Place("hand", west, "room", 21.0, 5.0, start, "dev")
+    trace = []
+    for i, (x, y) in enumerate([start, (x_line + 0.8, y_door)]):
+        trace.append(StepRecord(i, x - start[0], y - start[1], 0.0, x, y, None, None, 0.0, "t"))
+        explorer.snapshots.append(data)
+    grid = explorer.grid
+    result = ExplorationResult(grid, grid, np.zeros((2, 2)), 1, 1.0, 1.0, [], trace)
+    return bench.crossing_causes(explorer, result, truth, place, start)
+
+
+def test_leaving_the_place_is_told_apart_by_what_its_map_showed_at_the_doorway() -> None:
+    def open_floor(data: np.ndarray, cell: Any) -> None:
+        (r0, c0), (r1, c1) = cell(0.6, 0.6), cell(7.0, 5.4)
+        data[r0:r1, c0:c1] = FREE  # free all round: no wall, no gap
+
+    def wall_with_door(data: np.ndarray, cell: Any) -> None:
+        open_floor(data, cell)
+        (r0, c), (r1, _) = cell(4.875, 0.6), cell(4.875, 5.4)
+        data[r0:r1, c - 1 : c + 2] = OCCUPIED  # the wall between the rooms, 0.3 m thick
+        (d0, _), (d1, _) = cell(4.875, 2.6), cell(4.875, 3.4)
+        data[d0:d1, c - 1 : c + 2] = FREE  # and a 0.8 m door in it
+
+    def door_into_a_corridor(data: np.ndarray, cell: Any) -> None:
+        wall_with_door(data, cell)
+        (r0, c0), (r1, c1) = cell(4.875, 2.5), cell(6.5, 3.5)
+        data[r0:r1, c0:c1] = OCCUPIED  # east of the door, a passage as narrow as it
+        (r0, c0), (r1, c1) = cell(4.875, 2.6), cell(6.5, 3.4)
+        data[r0:r1, c0:c1] = FREE
+
+    assert _left_through_the_door(open_floor) == [("no narrowing", pytest.approx(1.0, abs=RES))]
+    # the gap in the wall is found, but the free space beyond it does not widen: no pinch
+    assert [c for c, _ in _left_through_the_door(door_into_a_corridor)] == ["gap dropped"]
+    ((cause, width),) = _left_through_the_door(wall_with_door)
+    assert cause == "kept out" and width == pytest.approx(1.0, abs=RES)
