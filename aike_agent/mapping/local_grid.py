@@ -19,13 +19,6 @@ from aike_agent.robot.base import SONAR_CONE_RAD, ScanRay
 from shared.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 
 LOCAL_SIZE_M = 2.0
-#: The local grid of the default explorer (issue 9): 3 m each way, well inside the sonar's
-#: 5 m. With the paper's 2 m a 10 x 10 m room needs some 400 steps to be seen at all; with
-#: this one about 100 (docs/REALMAPS.md), at the same accuracy on the rooms measured.
-WIDE_LOCAL_SIZE_M = 6.0
-#: In the wide local grid, walls come only from echoes this near (the paper's local grid
-#: reaches 1 m each way); farther echoes mapped phantom walls across open corridors.
-WIDE_WALL_WITHIN_M = 1.5
 #: The echo's arc covers cells whose centre lies from ``ARC_NEAR_M`` short of the range to
 #: ``ARC_FAR_M`` beyond it: the cell holding the wall's face. The band leans outward because
 #: the lowest of several noisy readings falls a little short of the true range.
