@@ -33,7 +33,7 @@ import pickle
 import statistics
 import sys
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -389,23 +389,30 @@ class RunResult:
     crossings: list[tuple[str, float]] = field(default_factory=list)
 
 
-def outside_share(truth: GroundTruth, room: int, positions: Sequence[tuple[float, float]]) -> float:
-    """The share of ``positions`` (world x, y: the robot's true ones at its scans) farther
-    than OUTSIDE_M from the true room ``room``: scans taken in another place."""
-    if not positions:
-        return 0.0
+def outside_of(truth: GroundTruth, room: int) -> Callable[[float, float], bool]:
+    """Whether a world point lies farther than OUTSIDE_M from the true room ``room``."""
     res = truth.resolution_m
     sl = ndimage.find_objects((truth.rooms == room).astype(np.int32))[0]
     pad = int(math.ceil(OUTSIDE_M / res)) + 1
     r0, c0 = max(sl[0].start - pad, 0), max(sl[1].start - pad, 0)
     box = truth.rooms[r0 : sl[0].stop + pad, c0 : sl[1].stop + pad] != room
     far = ndimage.distance_transform_edt(box) * res > OUTSIDE_M
-    out = 0
-    for x, y in positions:
+
+    def outside(x: float, y: float) -> bool:
         r = int(math.floor((y - truth.origin[1]) / res)) - r0
         c = int(math.floor((x - truth.origin[0]) / res)) - c0
-        out += not (0 <= r < far.shape[0] and 0 <= c < far.shape[1]) or bool(far[r, c])
-    return out / len(positions)
+        return not (0 <= r < far.shape[0] and 0 <= c < far.shape[1]) or bool(far[r, c])
+
+    return outside
+
+
+def outside_share(truth: GroundTruth, room: int, positions: Sequence[tuple[float, float]]) -> float:
+    """The share of ``positions`` (world x, y: the robot's true ones at its scans) farther
+    than OUTSIDE_M from the true room ``room``: scans taken in another place."""
+    if not positions:
+        return 0.0
+    outside = outside_of(truth, room)
+    return sum(outside(x, y) for x, y in positions) / len(positions)
 
 
 def match_gateways(
@@ -464,12 +471,13 @@ def crossing_causes(
     """Each time the robot truly left the place (``outside_share``), the cause (``CAUSES``)
     and the width of the true doorway of the place nearest to where it went out."""
     doors = [d for d in truth.doorways if place.room in d.rooms]
+    outside = outside_of(truth, place.room)
     out = []
     inside = True
     for i, rec in enumerate(result.trace):
         if rec.true_x is None or rec.true_y is None:
             continue
-        now = outside_share(truth, place.room, [(rec.true_x, rec.true_y)]) == 0.0
+        now = not outside(rec.true_x, rec.true_y)
         if inside and not now and i > 0 and doors:
             tx, ty = rec.true_x, rec.true_y
             door = min(doors, key=lambda d: d.distance_m(tx, ty))
@@ -551,9 +559,10 @@ def explore_place(
     sure = [g for g in result.gateways if g.confidence >= SURE]
     seen = match_gateways(((g.x + sx + dx, g.y + sy + dy) for g in sure), doors)
     states = [door_state(result.grid, d, (sx + dx, sy + dy)) for d in doors]
-    crossings = crossing_causes(explorer, result, plan.truth, place, (sx + dx, sy + dy))
     open_doors = [d for d, st in zip(doors, states, strict=True) if st == "open"]
     gws_open = match_gateways(((g.x + sx + dx, g.y + sy + dy) for g in result.gateways), open_doors)
+    wall_s = time.perf_counter() - t0  # the diagnosis of the crossings below not counted
+    crossings = crossing_causes(explorer, result, plan.truth, place, (sx + dx, sy + dy))
     return RunResult(
         place,
         strategy,
@@ -563,7 +572,7 @@ def explore_place(
         result.steps,
         result.distance_m,
         result.sim_time_s,
-        time.perf_counter() - t0,
+        wall_s,
         path95,
         result.stop_reason,
         gws,
