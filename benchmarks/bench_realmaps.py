@@ -494,7 +494,7 @@ def crossing_causes(
                 cause = CAUSES[0]
             elif any(math.hypot(g.x - cx, g.y - cy) <= MATCH_M for g in gaps):
                 cause = CAUSES[1]
-            elif any(narrow_mask(cleaned)[rc] for rc in cells):
+            elif narrow_mask(cleaned)[tuple(np.array(cells).T)].any() if cells else False:
                 cause = CAUSES[2]
             else:
                 cause = CAUSES[3]
