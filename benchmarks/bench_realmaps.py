@@ -44,7 +44,12 @@ from scipy.spatial import ConvexHull, QhullError
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from aike_agent.explorer import VIEW_MARGIN_CELLS, ExplorationResult, Explorer  # noqa: E402
+from aike_agent.explorer import (  # noqa: E402
+    VIEW_MARGIN_CELLS,
+    ExplorationResult,
+    Explorer,
+    StepRecord,
+)
 from aike_agent.mapping.cleanup import clean_map, crop_known  # noqa: E402
 from aike_agent.mapping.gateways import find_gateways, narrow_mask  # noqa: E402
 from aike_agent.robot.sim import SimRobot  # noqa: E402
@@ -65,6 +70,9 @@ MATCH_M = 0.5
 #: true room: more than half its body past a doorway's line (issue 9: the explorer stays on
 #: its side of a gateway).
 OUTSIDE_M = 0.3
+#: A drift of the belief past this (m) is more than the explorer's half step: a place map
+#: drawn with it has walls where they are not.
+DRIFT_BAD_M = 0.5
 #: Gateways at least this confident have free space seen behind them (the rest: nothing seen
 #: behind yet, a doorway or a gap between wall fragments).
 SURE = 0.75
@@ -387,6 +395,9 @@ class RunResult:
     outside: float = 0.0
     #: Each time it left the place: why (``CAUSES``) and the doorway's width.
     crossings: list[tuple[str, float]] = field(default_factory=list)
+    #: How far the belief drifted from the truth (``drift_of``): the largest, and at the end.
+    drift_m: float = 0.0
+    drift_end_m: float = 0.0
 
 
 def outside_of(truth: GroundTruth, room: int) -> Callable[[float, float], bool]:
@@ -413,6 +424,25 @@ def outside_share(truth: GroundTruth, room: int, positions: Sequence[tuple[float
         return 0.0
     outside = outside_of(truth, room)
     return sum(outside(x, y) for x, y in positions) / len(positions)
+
+
+def drift_of(trace: Sequence[StepRecord]) -> list[float]:
+    """At each scan of a run: how far the belief's way since the first scan lies from the
+    true way (the distance between the two displacements). The odometry frame starts on the
+    world's axes (the robot set down facing north, as both believe), so no rotation is
+    taken out: a heading error the dead reckoning picked up shows as the drift it causes."""
+    known = [t for t in trace if t.true_x is not None and t.true_y is not None]
+    if not known:
+        return []
+    t0 = known[0]
+    assert t0.true_x is not None and t0.true_y is not None
+    out = []
+    for t in known:
+        assert t.true_x is not None and t.true_y is not None
+        ex = (t.x - t0.x) - (t.true_x - t0.true_x)
+        ey = (t.y - t0.y) - (t.true_y - t0.true_y)
+        out.append(math.hypot(ex, ey))
+    return out
 
 
 def match_gateways(
@@ -541,6 +571,7 @@ def explore_place(
         (t.true_x, t.true_y) for t in result.trace if t.true_x is not None and t.true_y is not None
     ]
     outside = outside_share(plan.truth, place.room, truly)
+    drift = drift_of(result.trace) or [0.0]
     full = explorer.grid.copy()
     full.data[:] = 0.5
     r0, c0 = full.world_to_cell(result.grid.origin[0] + 1e-6, result.grid.origin[1] + 1e-6)
@@ -583,6 +614,8 @@ def explore_place(
         gws_open,
         outside,
         crossings,
+        max(drift),
+        drift[-1],
     )
 
 
@@ -733,6 +766,28 @@ def crossing_rows(runs: Sequence[RunResult], strategies: Sequence[str]) -> list[
     return lines
 
 
+def drift_rows(runs: Sequence[RunResult], strategies: Sequence[str]) -> list[str]:
+    """Per half and strategy: each run's largest drift of the belief (``drift_of``), as
+    median, 90th percentile and largest over the runs, how many runs drifted over
+    ``DRIFT_BAD_M``, and the accuracy of those against the others."""
+    lines = [
+        "| half | strategy | runs | largest drift, median (m) | p90 (m) | max (m) | runs over "
+        f"{DRIFT_BAD_M:g} m | their mean accuracy | the others' |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for half, s, rs in by_half(runs, strategies):
+        d = sorted(r.drift_m for r in rs)
+        bad = [r.accuracy for r in rs if r.drift_m > DRIFT_BAD_M]
+        good = [r.accuracy for r in rs if r.drift_m <= DRIFT_BAD_M]
+        lines.append(
+            f"| {half} | {s} | {len(rs)} | {statistics.median(d):.2f} | "
+            f"{d[min(len(d) - 1, int(0.9 * len(d)))]:.2f} | {d[-1]:.2f} | {len(bad)} | "
+            f"{statistics.mean(bad) if bad else float('nan'):.3f} | "
+            f"{statistics.mean(good) if good else float('nan'):.3f} |"
+        )
+    return lines
+
+
 def kind_rows(runs: Sequence[RunResult], strategies: Sequence[str]) -> list[str]:
     """Mean and lowest accuracy per kind of place and strategy (both halves)."""
     lines = ["| kind | " + " | ".join(strategies) + " |", "|---|" + "---|" * len(strategies)]
@@ -750,9 +805,10 @@ def place_rows(runs: Sequence[RunResult], strategies: Sequence[str]) -> list[str
     """One row per place: its kind and size, and per strategy the mean over seeds."""
     head = "| place | half | kind | area m² | length m | doorways |"
     head += "".join(
-        f" {s} acc | {s} steps | {s} out | {s} gw found / detected |" for s in strategies
+        f" {s} acc | {s} steps | {s} out | {s} drift m | {s} gw found / detected |"
+        for s in strategies
     )
-    lines = [head, "|" + "---|" * (6 + 4 * len(strategies))]
+    lines = [head, "|" + "---|" * (6 + 5 * len(strategies))]
     names = sorted(
         {r.place.name for r in runs}, key=lambda n: (n.split("#")[0], int(n.split("#")[1]))
     )
@@ -766,12 +822,13 @@ def place_rows(runs: Sequence[RunResult], strategies: Sequence[str]) -> list[str
         for s in strategies:
             ss = [r for r in rs if r.strategy == s]
             if not ss:
-                row += " - | - | - | - |"
+                row += " - | - | - | - | - |"
                 continue
             row += (
                 f" {statistics.mean(r.accuracy for r in ss):.3f} |"
                 f" {statistics.mean(r.steps for r in ss):.0f} |"
                 f" {100 * statistics.mean(r.outside for r in ss):.0f} % |"
+                f" {statistics.mean(r.drift_m for r in ss):.2f} |"
                 f" {sum(r.gateways.matched for r in ss)} / {sum(r.gateways.detected for r in ss)} |"
             )
         lines.append(row)
@@ -976,6 +1033,15 @@ def write_report(
         "walls run on). By the true doorway's width on the right.",
         "",
         *crossing_rows(runs, strategies),
+        "",
+        "## How far the belief drifted",
+        "",
+        "The place map is drawn where the robot believes it is: dead reckoning with the "
+        "explorer's wall odometry (the slip the walls seen square-on show between two scans). "
+        "The drift at a scan: how far the belief's way since the first scan lies from the true "
+        "way. Per run its largest; by place in the table below (*drift*).",
+        "",
+        *drift_rows(runs, strategies),
         "",
         "## By kind",
         "",

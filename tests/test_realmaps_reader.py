@@ -183,3 +183,27 @@ def test_leaving_the_place_is_told_apart_by_what_its_map_showed_at_the_doorway()
     assert [c for c, _ in _left_through_the_door(door_into_a_corridor)] == ["gap dropped"]
     ((cause, width),) = _left_through_the_door(wall_with_door)
     assert cause == "kept out" and width == pytest.approx(1.0, abs=RES)
+
+
+def test_the_drift_is_how_far_the_believed_way_lies_from_the_true_one() -> None:
+    # the belief's frame starts at (0, 0), the world's at (3, 3): the offset is no drift; a
+    # belief that says 1.0 m east where the robot went 1.2 m east and 0.5 m north drifted
+    # by 0.54 m; a scan with no truth (a real robot) is left out
+    from aike_agent.explorer import StepRecord
+
+    bench = _bench()
+
+    def rec(i: int, x: float, y: float, tx: float | None, ty: float | None) -> StepRecord:
+        return StepRecord(i, x, y, 0.0, tx, ty, None, None, 0.0, "t")
+
+    trace = [
+        rec(0, 0.0, 0.0, 3.0, 3.0),
+        rec(1, 0.5, 0.0, 3.5, 3.0),
+        rec(2, 9.0, 9.0, None, None),
+        rec(3, 1.0, 0.0, 4.2, 3.5),
+    ]
+    drift = bench.drift_of(trace)
+    assert drift[:2] == [0.0, 0.0]
+    assert drift[2] == pytest.approx(((0.2**2) + (0.5**2)) ** 0.5)
+    assert len(drift) == 3
+    assert bench.drift_of([rec(0, 0.0, 0.0, None, None)]) == []
