@@ -46,11 +46,6 @@ PLACE_MAP_M = 40.0
 RESOLUTION_M = 0.1
 VIEW_MARGIN_CELLS = 12
 BACK_OFF_M = 0.1
-#: A target this near is where the robot stands (half a map cell): turning toward it, any
-#: way round, would only add the turn's error to the heading. A way retraced over scan poses
-#: taken where the robot stood stuck is such targets one after another: it turned through
-#: full circles without moving, its heading error growing where no move showed it.
-ARRIVED_M = 0.05
 
 
 @dataclass
@@ -383,19 +378,15 @@ class Explorer:
         )
 
     def _track(self, rays: list[ScanRay]) -> list[ScanRay]:
-        """Wall odometry: correct the belief by the slip the walls show since the last scan
-        (and calibrate the odometry's distance scale by it: ``CorrectedRobot.calibrate``),
+        """Wall odometry: correct the belief by the slip the walls show since the last scan,
         and return the scan under the corrected belief."""
         assert isinstance(self.robot, CorrectedRobot)
         walls = wall_coordinates(rays)
         pose = self.robot.odometry()
         if self._walls is not None:
             before, (bx, by) = self._walls
-            moved = (pose.x - bx, pose.y - by)
-            slip = slip_between(before, walls, moved)
+            slip = slip_between(before, walls, (pose.x - bx, pose.y - by))
             if slip is not None:
-                self.robot.calibrate(moved, (slip.dx if slip.seen[0] else None,
-                                             slip.dy if slip.seen[1] else None))
                 dth = -HEADING_GAIN * slip.dtheta if slip.dtheta is not None else 0.0
                 self.robot.correct(-slip.dx, -slip.dy, dth)
                 rays = turn_rays(rays, 0.0, 0.0, 0.0, -slip.dx, -slip.dy)
@@ -449,7 +440,7 @@ class Explorer:
         ran into is marked in the map, the robot backs off a little, and this returns False."""
         pose = self.robot.odometry()
         dist = math.hypot(tx - pose.x, ty - pose.y)
-        if dist < ARRIVED_M:
+        if dist < 1e-3:
             return True
         turn = normalize_angle(math.atan2(ty - pose.y, tx - pose.x) - pose.theta)
         if abs(turn) > 1e-4:

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from aike_agent.doorway import STEP_M, feel_along_wall, feel_openings
-from aike_agent.mapping.wall_odometry import shift_walls, slip_between, wall_coordinates
-from aike_agent.robot.base import Pose, normalize_angle, scan_full_turn
+from aike_agent.mapping.wall_odometry import slip_between, wall_coordinates
+from aike_agent.robot.base import Pose, scan_full_turn
 from aike_agent.robot.corrected import CorrectedRobot
 from aike_agent.robot.sim import SimRobot
 from shared.rosmap import load_world
@@ -124,67 +124,3 @@ def test_the_explorer_keeps_the_heading_belief_nearer_the_truth_than_dead_reckon
     walls = [_heading_error_after_exploring(seed, True) for seed in range(6)]
     dead = [_heading_error_after_exploring(seed, False) for seed in range(6)]
     assert sum(walls) / len(walls) < sum(dead) / len(dead), (walls, dead)
-
-
-@pytest.mark.parametrize("seed", range(4))
-def test_the_odometry_distance_scale_is_calibrated_by_the_walls(seed: int) -> None:
-    # a 6 x 3 m room; the robot's wheels make every distance 3 % long or short (its sign
-    # drawn by the seed). Driven east and west along the room with a full-turn scan after
-    # each 0.5 m, the end walls show most moves' slip; calibrated by them, a 2 m drive with
-    # no scan in between drifts a third or less of what the raw odometry does. The range
-    # noise here is a centimetre at any range: a noise growing with the range biases a
-    # wall's coordinate by a share of its distance (the nearest echoes are kept), and the
-    # walls then measure every way short by that share (see ``CorrectedRobot.calibrate``)
-    from aike_agent.robot.sim import NoiseModel
-    from shared.world import World
-
-    res = 0.05
-    occ = np.ones((int(3.4 / res), int(6.4 / res)), dtype=bool)
-    occ[4:-4, 4:-4] = False
-    world = World(occ, res)
-    noise = NoiseModel(range_abs_m=0.01, dist_scale=0.03)
-    inner = SimRobot(world, (1.5, 1.7), noise=noise, seed=seed, heading=0.0)
-    robot = CorrectedRobot(inner)
-    before = wall_coordinates(scan_full_turn(robot))
-    p0 = robot.odometry()
-    for k in range(48):
-        heading = 0.0 if (k // 6) % 2 == 0 else math.pi
-        robot.rotate(normalize_angle(heading - robot.odometry().theta))
-        robot.move(0.5)
-        p1 = robot.odometry()
-        after = wall_coordinates(scan_full_turn(robot))
-        moved = (p1.x - p0.x, p1.y - p0.y)
-        slip = slip_between(before, after, moved)
-        if slip is not None:  # walls seen square-on before and after
-            seen = (slip.dx if slip.seen[0] else None, slip.dy if slip.seen[1] else None)
-            robot.calibrate(moved, seen)
-            robot.correct(-slip.dx, -slip.dy)
-            after = shift_walls(after, slip.dx, slip.dy)
-        before, p0 = after, robot.odometry()
-    # 2 m more, no wall looked at: the calibrated belief against the raw odometry's
-    robot.rotate(normalize_angle(0.0 - robot.odometry().theta))
-    t0, b0, r0 = inner.true_pose.x, robot.odometry().x, inner.odometry().x
-    robot.move(2.0)
-    true_way, raw_way = inner.true_pose.x - t0, inner.odometry().x - r0
-    assert robot.scale == pytest.approx(true_way / raw_way, abs=0.005)
-    calibrated = abs((robot.odometry().x - b0) - true_way)
-    raw = abs(raw_way - true_way)
-    assert raw > 0.05  # 3 % of 2 m
-    assert calibrated < raw / 3
-
-
-def test_a_target_where_the_robot_stands_is_reached_without_a_turn() -> None:
-    # a way retraced over scan poses taken where the robot stood stuck: targets a centimetre
-    # or two apart. Turning toward each (any way round) would add the turn's error to the
-    # heading with no move to show it; the explorer takes them as reached
-    from aike_agent.explorer import Explorer
-    from aike_agent.strategies import make_strategy
-
-    robot = SimRobot(OFFICE, (4.0, -2.0), noise="none")
-    explorer = Explorer(robot, make_strategy("aike"))
-    p = explorer.robot.odometry()
-    for dx, dy in ((0.02, 0.0), (-0.01, 0.03), (0.0, -0.04)):
-        assert explorer._drive_to(p.x + dx, p.y + dy)  # noqa: SLF001 - the explorer's own move
-    assert robot.true_pose.theta == pytest.approx(p.theta)
-    assert explorer._drive_to(p.x + 0.5, p.y)  # noqa: SLF001 - a real move still turns
-    assert robot.true_pose.theta == pytest.approx(0.0, abs=1e-6)

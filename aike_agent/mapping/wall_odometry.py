@@ -83,8 +83,6 @@ class Slip:
     dx: float
     dy: float
     dtheta: float | None  # None when the move says nothing about heading
-    #: Per axis (x, y): whether walls showed the slip along it (else it is 0.0, unknown).
-    seen: tuple[bool, bool] = (True, True)
 
 
 def slip_between(
@@ -120,7 +118,7 @@ def slip_between(
         if not (needs_x and ex is None) and not (needs_y and ey is None):
             cross = mx * (ey or 0.0) - my * (ex or 0.0)
             dtheta = cross / (dist * dist)  # belief heading minus true heading
-    return Slip(ex or 0.0, ey or 0.0, dtheta, (ex is not None, ey is not None))
+    return Slip(ex or 0.0, ey or 0.0, dtheta)
 
 
 def map_walls(grid: OccupancyGrid, x: float, y: float) -> list[float | None]:
