@@ -395,9 +395,8 @@ class RunResult:
     outside: float = 0.0
     #: Each time it left the place: why (``CAUSES``) and the doorway's width.
     crossings: list[tuple[str, float]] = field(default_factory=list)
-    #: How far the belief drifted from the truth (``drift_of``): the largest, and at the end.
+    #: How far the belief drifted from the truth at worst (``drift_of``).
     drift_m: float = 0.0
-    drift_end_m: float = 0.0
 
 
 def outside_of(truth: GroundTruth, room: int) -> Callable[[float, float], bool]:
@@ -431,18 +430,15 @@ def drift_of(trace: Sequence[StepRecord]) -> list[float]:
     true way (the distance between the two displacements). The odometry frame starts on the
     world's axes (the robot set down facing north, as both believe), so no rotation is
     taken out: a heading error the dead reckoning picked up shows as the drift it causes."""
-    known = [t for t in trace if t.true_x is not None and t.true_y is not None]
+    known = [
+        (t.x, t.y, t.true_x, t.true_y)
+        for t in trace
+        if t.true_x is not None and t.true_y is not None
+    ]
     if not known:
         return []
-    t0 = known[0]
-    assert t0.true_x is not None and t0.true_y is not None
-    out = []
-    for t in known:
-        assert t.true_x is not None and t.true_y is not None
-        ex = (t.x - t0.x) - (t.true_x - t0.true_x)
-        ey = (t.y - t0.y) - (t.true_y - t0.true_y)
-        out.append(math.hypot(ex, ey))
-    return out
+    x0, y0, tx0, ty0 = known[0]
+    return [math.hypot((x - x0) - (tx - tx0), (y - y0) - (ty - ty0)) for x, y, tx, ty in known]
 
 
 def match_gateways(
@@ -571,7 +567,7 @@ def explore_place(
         (t.true_x, t.true_y) for t in result.trace if t.true_x is not None and t.true_y is not None
     ]
     outside = outside_share(plan.truth, place.room, truly)
-    drift = drift_of(result.trace) or [0.0]
+    drift = max(drift_of(result.trace), default=0.0)
     full = explorer.grid.copy()
     full.data[:] = 0.5
     r0, c0 = full.world_to_cell(result.grid.origin[0] + 1e-6, result.grid.origin[1] + 1e-6)
@@ -614,8 +610,7 @@ def explore_place(
         gws_open,
         outside,
         crossings,
-        max(drift),
-        drift[-1],
+        drift,
     )
 
 
